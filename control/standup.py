@@ -1,0 +1,89 @@
+"""Stand-up behaviour: from the crouched rest pose to standing, hold, and back down.
+
+Feet move vertically in the body frame along minimum-jerk profiles; joint targets come from IK,
+joint velocity feed-forward from the same IK one millisecond ahead, and stance legs carry the
+body weight as feed-forward torque (τ = −Jᵀ f with f = m g / 4 per foot).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from control.kinematics import LITTLEDOG, LegGeometry, forward, inverse, stance_torques
+from control.trajectory import blend
+from firmware_iface.messages import N_JOINTS, N_LEGS, JointCommand
+
+GRAVITY = 9.81
+
+# Crouched rest pose: legs folded, body low, weight on the feet. Front/hind mirrored.
+REST_Q = np.array([0.1, 2.3, -3.0, -0.1, 2.3, -3.0, 0.1, -2.3, 3.0, -0.1, -2.3, 3.0])
+
+
+def stand_feet(body_height_m: float, geo: LegGeometry = LITTLEDOG,
+               foot_x_m: float = 0.08, foot_y_m: float = 0.074) -> np.ndarray:
+    """Nominal standing foot positions (4, 3) in the body frame for a hip height above ground."""
+    z = -(body_height_m - geo.foot_radius_m)
+    return np.stack([geo.sx * foot_x_m, geo.sy * foot_y_m, np.full(N_LEGS, z)], axis=1)
+
+
+def gains(kp3, kd3) -> tuple[np.ndarray, np.ndarray]:
+    return np.tile(np.asarray(kp3, float), N_LEGS), np.tile(np.asarray(kd3, float), N_LEGS)
+
+
+class StandUp:
+    """rest → rise → hold → sit → done. `phase` names the current one."""
+
+    SETTLE_S = 0.3
+
+    def __init__(self, body_height_m: float, stand_s: float, hold_s: float, sit_s: float,
+                 kp3, kd3, mass_kg: float, gravity_comp: bool = True,
+                 geo: LegGeometry = LITTLEDOG):
+        self.geo = geo
+        self.rest_feet = forward(REST_Q, geo)
+        # Rise straight up: feet keep the rest pose's footprint, so nothing slides under friction.
+        self.stand_feet = self.rest_feet.copy()
+        self.stand_feet[:, 2] = -(body_height_m - geo.foot_radius_m)
+        self.stand_s, self.hold_s, self.sit_s = stand_s, hold_s, sit_s
+        self.kp, self.kd = gains(kp3, kd3)
+        self.weight_per_foot_n = mass_kg * GRAVITY / N_LEGS if gravity_comp else 0.0
+        self.t_start: float | None = None
+        self.phase = "rest"
+        self.done = False
+        self.unreachable = 0
+
+    def _feet(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        a, b, c = self.SETTLE_S, self.SETTLE_S + self.stand_s, self.SETTLE_S + self.stand_s + self.hold_s
+        zero = np.zeros((N_LEGS, 3))
+        if t < a:
+            self.phase = "rest"
+            return self.rest_feet, zero
+        if t < b:
+            self.phase = "rise"
+            return blend(self.rest_feet, self.stand_feet, (t - a) / self.stand_s, self.stand_s)
+        if t < c:
+            self.phase = "hold"
+            return self.stand_feet, zero
+        if t < c + self.sit_s:
+            self.phase = "sit"
+            return blend(self.stand_feet, self.rest_feet, (t - c) / self.sit_s, self.sit_s)
+        self.phase = "done"
+        self.done = True
+        return self.rest_feet, zero
+
+    def step(self, state, t_s: float) -> JointCommand:
+        if self.t_start is None:
+            self.t_start = t_s
+        t = t_s - self.t_start
+        feet, feet_vel = self._feet(t)
+        q, ok = inverse(feet, self.geo)
+        self.unreachable += int((~ok).sum())
+        h = 1e-3
+        q_ahead, _ = inverse(feet + feet_vel * h, self.geo)
+        qd = (q_ahead - q) / h
+        f = np.zeros((N_LEGS, 3))
+        f[:, 2] = self.weight_per_foot_n
+        tau_ff = stance_torques(q, f, self.geo)
+        return JointCommand(q=q, qd=qd, kp=self.kp.copy(), kd=self.kd.copy(), tau_ff=tau_ff)
+
+    @property
+    def duration_s(self) -> float:
+        return self.SETTLE_S + self.stand_s + self.hold_s + self.sit_s

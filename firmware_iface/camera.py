@@ -1,0 +1,94 @@
+"""StereoCamera: frames with timestamps, images or depth, intrinsics and the camera mount.
+
+Camera frame is OpenCV's (x right, y down, z forward). `T_body_cam` maps camera-frame points into
+the body frame.
+"""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_iface.errors import CameraTimeout, DriverClosed
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_rad: float) -> "CameraIntrinsics":
+        fx = 0.5 * width / np.tan(0.5 * hfov_rad)
+        return cls(width, height, fx, fx, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+@dataclass
+class StereoFrame:
+    """One capture. Either `depth_m` (an ideal range image) or a rectified `left`/`right` pair."""
+
+    t_s: float
+    intrinsics: CameraIntrinsics
+    T_body_cam: np.ndarray
+    baseline_m: float
+    left: np.ndarray | None = None
+    right: np.ndarray | None = None
+    depth_m: np.ndarray | None = None   # (H, W) float32, metres along camera z, NaN where no return
+    seq: int = 0
+
+
+class StereoCamera(abc.ABC):
+    """Base of every camera source; backends implement `_grab` only."""
+
+    def __init__(self, timeout_s: float = 1.0):
+        self.timeout_s = timeout_s
+        self.frames = 0
+        self.timeouts = 0
+        self._is_open = False
+
+    def open(self) -> "StereoCamera":
+        if not self._is_open:
+            self._open()
+            self._is_open = True
+        return self
+
+    def close(self) -> None:
+        if self._is_open:
+            self._is_open = False
+            self._close()
+
+    def __enter__(self) -> "StereoCamera":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def grab(self, timeout_s: float | None = None) -> StereoFrame:
+        if not self._is_open:
+            raise DriverClosed(f"{type(self).__name__} is not open")
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        frame = self._grab(timeout)
+        if frame is None:
+            self.timeouts += 1
+            raise CameraTimeout(f"no frame within {timeout:.2f} s", timeout)
+        self.frames += 1
+        frame.seq = self.frames
+        return frame
+
+    def _open(self) -> None:  # optional hook
+        pass
+
+    def _close(self) -> None:  # optional hook
+        pass
+
+    @abc.abstractmethod
+    def _grab(self, timeout_s: float) -> StereoFrame | None: ...

@@ -1,0 +1,1 @@
+"""The onboard process: clocks, the fixed-rate loop, configuration, the CLI."""

@@ -1,0 +1,1 @@
+"""Subcommands of `rockstep`: every module here defines register(subparsers)."""

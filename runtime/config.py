@@ -1,0 +1,299 @@
+"""Configuration: one TOML file validated once into frozen dataclasses, one per section.
+
+Defaults live here and only here. Every key declares its unit and its allowed values; an unknown
+key, a wrong type or an out-of-range value raises ConfigError naming `[section] key` and what is
+allowed, before anything touches a simulator or a motor.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid; the message names the key."""
+
+
+def param(default, *, unit: str = "", doc: str = "", lo=None, hi=None, choices=None, length=None):
+    """A config key: default, unit, one-line doc and allowed values (range, choices, tuple length)."""
+    return field(default=default, metadata=dict(unit=unit, doc=doc, lo=lo, hi=hi,
+                                                 choices=choices, length=length))
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = param(500.0, unit="Hz", lo=50.0, hi=2000.0, doc="control loop rate")
+    clock: str = param("sim", choices=("sim", "wall"),
+                       doc="sim: lockstep with the simulator; wall: absolute real-time deadlines")
+    spin_s: float = param(0.0003, unit="s", lo=0.0, hi=0.005,
+                          doc="busy-wait this long before each deadline instead of sleeping")
+    stats_capacity: int = param(1 << 20, unit="ticks", lo=1024, hi=1 << 24,
+                                doc="per-tick samples kept for lateness/compute statistics")
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    kind: str = param("sim", choices=("sim", "serial", "can"), doc="robot transport")
+    read_timeout_s: float = param(0.05, unit="s", lo=0.001, hi=1.0, doc="driver read timeout")
+    port: str = param("/dev/rockstep-hub", doc="serial device of the motor hub (kind = serial)")
+    baud: int = param(1_000_000, unit="baud", lo=9600, hi=12_000_000, doc="serial baud rate")
+    can_interface: str = param("socketcan", choices=("socketcan", "virtual"),
+                               doc="python-can interface (kind = can)")
+    can_channel: str = param("can0", doc="CAN channel (kind = can)")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    kind: str = param("sim", choices=("sim", "opencv", "none"), doc="stereo camera source")
+    stereo: str = param("ideal", choices=("ideal", "rendered"),
+                        doc="sim camera: ideal depth image or rendered textured stereo pair")
+    width: int = param(320, unit="px", lo=16, hi=4096, doc="image width")
+    height: int = param(240, unit="px", lo=16, hi=4096, doc="image height")
+    hfov_deg: float = param(62.0, unit="deg", lo=10.0, hi=150.0, doc="horizontal field of view")
+    baseline_m: float = param(0.06, unit="m", lo=0.01, hi=0.5, doc="stereo baseline")
+    mount_xyz_m: tuple = param((0.13, 0.0, 0.03), unit="m", length=3,
+                               doc="camera centre in the body frame")
+    mount_pitch_deg: float = param(40.0, unit="deg", lo=0.0, hi=90.0,
+                                   doc="camera tilt down from the body's forward axis")
+    min_range_m: float = param(0.08, unit="m", lo=0.01, hi=5.0, doc="nearest valid depth")
+    max_range_m: float = param(1.2, unit="m", lo=0.1, hi=20.0, doc="farthest valid depth")
+    calibration: str = param("", doc="OpenCV stereo calibration YAML (kind = opencv)")
+    device: str = param("", doc="capture device index or path (kind = opencv)")
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    mode: str = param("off", choices=("off", "onboard", "no-fill", "oracle"),
+                      doc="where the terrain map comes from")
+    cell_m: float = param(0.005, unit="m", lo=0.001, hi=0.05, doc="height-map cell size")
+    latency_budget_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
+                                    doc="lockstep: a frame's result is applied this long after capture")
+
+
+@dataclass(frozen=True)
+class FillConfig:
+    window: int = param(9, unit="cells", lo=3, hi=41, doc="Fill-Terrain window w (odd)")
+    samples: int = param(100, lo=1, hi=10_000, doc="library patches drawn per missing cell (n)")
+    seed: int = param(0, lo=0, doc="random seed of the patch draws")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    horizon_steps: int = param(4, unit="steps", lo=1, hi=16, doc="footsteps planned ahead")
+    stability_margin_m: float = param(0.02, unit="m", lo=0.0, hi=0.05,
+                                      doc="COG distance inside the support triangle before a swing")
+    goal_x_m: float = param(1.6, unit="m", lo=0.0, hi=20.0, doc="walking goal along world x")
+
+
+@dataclass(frozen=True)
+class GaitConfig:
+    leg_order: tuple = param(("HR", "FR", "HL", "FL"), length=4,
+                             doc="static crawl swing order (a permutation of FL FR HL HR)")
+    swing_s: float = param(0.5, unit="s", lo=0.05, hi=5.0, doc="swing duration")
+    shift_s: float = param(0.6, unit="s", lo=0.05, hi=5.0, doc="COG shift duration before a swing")
+    stride_m: float = param(0.08, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
+    body_height_m: float = param(0.14, unit="m", lo=0.06, hi=0.2,
+                                 doc="nominal hip height above the terrain under the feet")
+    step_height_m: float = param(0.03, unit="m", lo=0.005, hi=0.12, doc="swing clearance")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    kp: tuple = param((7.5, 7.5, 6.7), unit="N·m/rad", length=3,
+                      doc="servo stiffness (hip roll, hip pitch, knee), the vendor walker's gains")
+    kd: tuple = param((0.32, 0.32, 0.32), unit="N·m·s/rad", length=3, doc="servo damping")
+    gravity_comp: bool = param(True, doc="stance legs carry the body weight as feed-forward torque")
+    stand_s: float = param(2.0, unit="s", lo=0.2, hi=20.0, doc="lying-to-standing duration")
+    hold_s: float = param(2.0, unit="s", lo=0.0, hi=3600.0, doc="stand-up demo: time held standing")
+    sit_s: float = param(2.0, unit="s", lo=0.2, hi=20.0, doc="standing-to-lying duration")
+    max_tilt_deg: float = param(35.0, unit="deg", lo=5.0, hi=90.0,
+                                doc="body roll or pitch beyond this is a fall: go limp")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    physics_hz: float = param(1000.0, unit="Hz", lo=200.0, hi=10_000.0, doc="physics step rate")
+    terrain: str = param("flat", choices=("flat", "rocks"),
+                         doc="flat ground, or a procedural rock field between start and goal pads")
+    terrain_seed: int = param(0, lo=0, doc="terrain random seed")
+    terrain_height_m: float = param(0.06, unit="m", lo=0.0, hi=0.2,
+                                    doc="rock field maximum height difference")
+    friction: float = param(0.9, lo=0.1, hi=2.0, doc="foot/terrain friction coefficient")
+    rotor_inertia_kgm2: float = param(1e-7, unit="kg·m²", lo=0.0, hi=1e-4,
+                                      doc="motor rotor inertia, reflected through the gear ratio")
+    gui: bool = param(False, doc="open the pybullet GUI (needs a display)")
+
+
+@dataclass(frozen=True)
+class Config:
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    fill: FillConfig = field(default_factory=FillConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    gait: GaitConfig = field(default_factory=GaitConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+SECTIONS: dict[str, type] = {f.name: f.default_factory for f in fields(Config)}  # type: ignore[misc]
+
+
+# -- validation ----------------------------------------------------------------------------------
+def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
+    key = f"[{section}] {f.name}"
+    meta = f.metadata
+    default = f.default
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int) and not isinstance(default, bool):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number{unit}, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number{unit}, got {value!r}")
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+    elif isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list of {meta['length']}, got {value!r}")
+        n = meta.get("length")
+        if n is not None and len(value) != n:
+            raise ConfigError(f"{key}: expected {n} values, got {len(value)}")
+        kind = type(default[0])
+        out = []
+        for v in value:
+            if kind is float:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ConfigError(f"{key}: expected finite numbers{unit}, got {value!r}")
+                out.append(float(v))
+            elif not isinstance(v, kind):
+                raise ConfigError(f"{key}: expected {kind.__name__} values, got {value!r}")
+            else:
+                out.append(v)
+        value = tuple(out)
+    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(repr, choices))}")
+    if lo is not None and value < lo or hi is not None and value > hi:
+        rng = f"{lo if lo is not None else '-inf'} .. {hi if hi is not None else 'inf'}"
+        raise ConfigError(f"{key}: {value!r} is out of range {rng}{unit}")
+    return value
+
+
+def _post_checks(cfg: Config) -> None:
+    order = cfg.gait.leg_order
+    if sorted(order) != ["FL", "FR", "HL", "HR"]:
+        raise ConfigError(f"[gait] leg_order: {list(order)!r} must be a permutation of FL FR HL HR")
+    if cfg.fill.window % 2 == 0:
+        raise ConfigError(f"[fill] window: {cfg.fill.window} must be odd")
+    if cfg.camera.min_range_m >= cfg.camera.max_range_m:
+        raise ConfigError("[camera] min_range_m: must be below max_range_m "
+                          f"({cfg.camera.min_range_m} >= {cfg.camera.max_range_m})")
+    if cfg.sim.physics_hz < cfg.loop.rate_hz:
+        raise ConfigError(f"[sim] physics_hz: {cfg.sim.physics_hz} must be >= [loop] rate_hz "
+                          f"({cfg.loop.rate_hz})")
+    ratio = cfg.sim.physics_hz / cfg.loop.rate_hz
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ConfigError(f"[sim] physics_hz: {cfg.sim.physics_hz} must be a whole multiple of "
+                          f"[loop] rate_hz ({cfg.loop.rate_hz})")
+
+
+def from_dict(data: dict) -> Config:
+    """Validate a parsed TOML document (sections of keys) into a Config."""
+    if not isinstance(data, dict):
+        raise ConfigError("configuration must be a table of sections")
+    sections = {}
+    for name, table in data.items():
+        if name not in SECTIONS:
+            raise ConfigError(f"[{name}]: unknown section; sections are {', '.join(SECTIONS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{name}]: expected a table of keys, got {table!r}")
+        cls = SECTIONS[name]
+        known = {f.name: f for f in fields(cls)}
+        values = {}
+        for key, value in table.items():
+            if key not in known:
+                raise ConfigError(f"[{name}] {key}: unknown key; keys are {', '.join(known)}")
+            values[key] = _check_value(name, known[key], value)
+        sections[name] = cls(**values)
+    cfg = Config(**sections)
+    _post_checks(cfg)
+    return cfg
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Defaults, or the defaults overridden by the TOML file at `path`."""
+    if path is None:
+        return from_dict({})
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such configuration file")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    try:
+        return from_dict(data)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from None
+
+
+def override(cfg: Config, **dotted: Any) -> Config:
+    """Replace keys given as section__key=value (command-line flags), validating each."""
+    data = to_dict(cfg)
+    for k, v in dotted.items():
+        section, key = k.split("__", 1)
+        data[section][key] = v
+    return from_dict(data)
+
+
+def to_dict(cfg: Config) -> dict:
+    return {name: {f.name: getattr(getattr(cfg, name), f.name) for f in fields(SECTIONS[name])}
+            for name in SECTIONS}
+
+
+# -- TOML output ---------------------------------------------------------------------------------
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(v)
+
+
+def to_toml(cfg: Config, with_docs: bool = False) -> str:
+    """The effective configuration as TOML; with_docs adds each key's unit, range and doc."""
+    out = []
+    for name in SECTIONS:
+        out.append(f"[{name}]")
+        section = getattr(cfg, name)
+        for f in fields(SECTIONS[name]):
+            if with_docs:
+                m = f.metadata
+                allowed = ""
+                if m.get("choices"):
+                    allowed = " one of " + ", ".join(map(str, m["choices"])) + "."
+                elif m.get("lo") is not None or m.get("hi") is not None:
+                    allowed = f" range {m.get('lo', '-inf')} .. {m.get('hi', 'inf')}."
+                unit = f" [{m['unit']}]" if m.get("unit") else ""
+                out.append(f"# {m.get('doc', '')}{unit}.{allowed} Default {_toml_value(f.default)}.")
+            out.append(f"{f.name} = {_toml_value(getattr(section, f.name))}")
+        out.append("")
+    return "\n".join(out)

@@ -1,0 +1,116 @@
+"""The fixed-rate control loop: read → supervise → control → write, at absolute deadlines.
+
+Lateness is how far past its deadline a tick woke (wall clock only; lockstep ticks are never late).
+Compute is the supervisor and controller's wall time; io is the driver's read and write. A tick that ends
+past the next deadline counts as missed, and the schedule skips ahead instead of bunching up.
+"""
+from __future__ import annotations
+
+import gc
+import logging
+import time
+from typing import Callable, Protocol
+
+from firmware_iface.driver import RobotDriver
+from firmware_iface.errors import CommandRejected, DriverError, DriverTimeout
+from firmware_iface.messages import JointCommand, RobotState
+from runtime.clock import Clock
+from runtime.safety import Mode, Supervisor
+from runtime.stats import TickStats
+
+log = logging.getLogger(__name__)
+
+
+class Controller(Protocol):
+    done: bool
+
+    def step(self, state: RobotState, t_s: float) -> JointCommand: ...
+
+
+class ControlLoop:
+    def __init__(self, clock: Clock, driver: RobotDriver, controller: Controller,
+                 supervisor: Supervisor, rate_hz: float = 500.0, stats_capacity: int = 1 << 20,
+                 on_tick: Callable[[int, RobotState | None, JointCommand], None] | None = None):
+        self.clock = clock
+        self.driver = driver
+        self.controller = controller
+        self.supervisor = supervisor
+        self.period_s = 1.0 / rate_hz
+        self.stats = TickStats(stats_capacity)
+        self.on_tick = on_tick
+        self.read_timeouts = 0
+        self.driver_errors = 0
+        self.ticks = 0
+        self.wall_s = 0.0
+        self._stop = False
+
+    def stop(self) -> None:
+        """Ask the loop to end after the current tick (safe from a signal handler)."""
+        self._stop = True
+
+    def decide(self, state: RobotState | None) -> JointCommand:
+        sup = self.supervisor
+        if sup.reading_ok(state):
+            try:
+                return sup.accept(self.controller.step(state, state.t_s))
+            except Exception as e:  # a controller bug must not leave the motors on a stale setpoint
+                log.exception("controller failed")
+                sup.rejected(f"controller raised {type(e).__name__}: {e}")
+        return sup.fallback()
+
+    def send(self, cmd: JointCommand) -> JointCommand:
+        try:
+            self.driver.write(cmd)
+        except CommandRejected as e:
+            self.supervisor.rejected(str(e))
+            cmd = self.supervisor.fallback()
+            self.driver.write(cmd)
+        except DriverError as e:
+            self.driver_errors += 1
+            log.error("driver write failed: %s", e)
+        return cmd
+
+    def run(self, duration_s: float | None = None) -> TickStats:
+        clock, period = self.clock, self.period_s
+        gc.collect()
+        gc.freeze()          # start-up objects never get scanned again
+        wall0 = time.perf_counter()
+        t0 = clock.now()
+        k = 0
+        n_max = None if duration_s is None else int(round(duration_s / period))
+        try:
+            while not self._stop and (n_max is None or self.ticks < n_max):
+                k += 1
+                deadline = t0 + k * period
+                clock.sleep_until(deadline)
+                lateness = clock.now() - deadline if clock.realtime else 0.0
+                c0 = time.perf_counter()
+                try:
+                    state = self.driver.read()
+                except DriverTimeout:
+                    self.read_timeouts += 1
+                    state = None
+                except DriverError as e:
+                    self.driver_errors += 1
+                    log.error("driver read failed: %s", e)
+                    state = None
+                c1 = time.perf_counter()
+                cmd = self.decide(state)
+                c2 = time.perf_counter()
+                cmd = self.send(cmd)
+                c3 = time.perf_counter()
+                self.stats.record(lateness, c2 - c1, (c1 - c0) + (c3 - c2))
+                if self.on_tick is not None:
+                    self.on_tick(self.ticks, state, cmd)
+                self.ticks += 1
+                if clock.realtime:
+                    behind = int((clock.now() - t0) / period) - k
+                    if behind > 0:
+                        self.stats.missed += behind
+                        k += behind
+                if getattr(self.controller, "done", False) and self.supervisor.mode != Mode.HOLD:
+                    break
+        finally:
+            self.wall_s = time.perf_counter() - wall0
+            gc.unfreeze()
+        return self.stats

@@ -1,0 +1,4 @@
+"""Shared fixtures. Simulation fixtures live beside the tests that need them."""
+import os
+
+os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".venv", "numba-cache"))

@@ -1,0 +1,124 @@
+import numpy as np
+
+from firmware_iface import Fault, JointCommand, RobotDriver, RobotState
+from firmware_iface.messages import N_JOINTS, JointLimits
+from runtime.clock import SimClock, WallClock
+from runtime.loop import ControlLoop
+from runtime.safety import Mode, Supervisor
+
+
+def test_simclock_period_is_exact():
+    advanced = []
+    period = 1.0 / 500.0
+    clock = SimClock(period, advanced.append)
+    for k in range(1, 5001):
+        clock.sleep_until(k * period)
+    assert clock.now() == 5000 * period
+    assert len(advanced) == 5000
+    assert all(dt == period for dt in advanced)           # every tick is exactly one period
+
+
+def test_wallclock_meets_absolute_deadlines():
+    clock = WallClock(spin_s=0.0005)
+    t0 = clock.now()
+    late = []
+    for k in range(1, 51):
+        d = t0 + k * 0.002
+        clock.sleep_until(d)
+        late.append(clock.now() - d)
+    assert min(late) >= 0.0          # never early
+    # absolute deadlines: total elapsed tracks k * period, no drift accumulates
+    assert clock.now() - t0 < 50 * 0.002 + 0.05
+
+
+class ScriptedDriver(RobotDriver):
+    def __init__(self, readings):
+        super().__init__(read_timeout_s=0.01)
+        self.readings = list(readings)
+        self.sent = []
+
+    def _open(self):
+        pass
+
+    def _close(self):
+        pass
+
+    def _read(self, timeout_s):
+        return self.readings.pop(0) if self.readings else RobotState()
+
+    def _write(self, cmd):
+        self.sent.append(cmd)
+
+
+class NaNController:
+    """A broken controller: emits NaN setpoints after a few ticks."""
+
+    done = False
+
+    def __init__(self):
+        self.n = 0
+
+    def step(self, state, t_s):
+        self.n += 1
+        q = np.full(N_JOINTS, np.nan if self.n > 3 else 0.0)
+        return JointCommand(q=q, kp=np.full(N_JOINTS, 5.0), kd=np.full(N_JOINTS, 0.2))
+
+
+class HoldController:
+    done = False
+
+    def step(self, state, t_s):
+        return JointCommand(q=np.zeros(N_JOINTS), kp=np.full(N_JOINTS, 5.0),
+                            kd=np.full(N_JOINTS, 0.2))
+
+
+def make_loop(driver, controller, ticks_hold=5):
+    sup = Supervisor(JointLimits.littledog(), max_tilt_rad=0.6, hold_ticks=ticks_hold)
+    clock = SimClock(1.0 / 500.0)
+    return ControlLoop(clock, driver.open(), controller, sup, 500.0, 4096), sup
+
+
+def test_bad_reading_holds_then_limps_and_never_sends_nan():
+    bad = []
+    for _ in range(20):
+        s = RobotState()
+        s.q[2] = np.nan
+        bad.append(s)
+    drv = ScriptedDriver([RobotState()] * 3 + bad)
+    loop, sup = make_loop(drv, HoldController(), ticks_hold=5)
+    loop.run(duration_s=23 / 500)
+    assert all(np.isfinite(c.q).all() and np.isfinite(c.tau_ff).all() for c in drv.sent)
+    hold_cmds = drv.sent[3:8]
+    assert all((c.kp > 0).all() for c in hold_cmds)            # safe hold first
+    assert (drv.sent[-1].kp == 0).all() and sup.mode == Mode.LIMP   # then limp, latched
+    assert drv.health.bad_readings == 20
+
+
+def test_nan_command_from_controller_is_caught_and_replaced():
+    drv = ScriptedDriver([])
+    loop, sup = make_loop(drv, NaNController())
+    loop.run(duration_s=10 / 500)
+    assert len(drv.sent) == 10
+    assert drv.health.rejected_commands >= 1
+    assert all(np.isfinite(c.q).all() for c in drv.sent)
+    assert sup.mode == Mode.LIMP
+
+
+def test_fall_goes_limp():
+    tilted = RobotState()
+    a = np.radians(60) / 2
+    tilted.imu_quat_xyzw = np.array([np.sin(a), 0, 0, np.cos(a)])
+    drv = ScriptedDriver([RobotState(), tilted])
+    loop, sup = make_loop(drv, HoldController())
+    loop.run(duration_s=3 / 500)
+    assert sup.mode == Mode.LIMP and "tilt" in sup.reason
+    assert (drv.sent[-1].kp == 0).all()
+
+
+def test_loop_stats_count_ticks():
+    drv = ScriptedDriver([])
+    loop, _ = make_loop(drv, HoldController())
+    stats = loop.run(duration_s=0.2)
+    s = stats.summary()
+    assert s["ticks"] == 100 and s["missed"] == 0 and s["lateness_p99_s"] == 0.0
+    assert s["compute_p50_s"] > 0

@@ -1,0 +1,90 @@
+"""The simulated servo behaves like LittleDog's on-board PD at the vendor's gains."""
+import numpy as np
+import pybullet as pb
+import pytest
+
+from control.kinematics import HOME_Q
+from firmware_iface import JointCommand
+from firmware_iface.messages import N_JOINTS
+from firmware_iface.robot import BODY
+from runtime.clock import SimClock
+from sim_backend.driver import SimDriver
+from sim_backend.terrain import flat_course
+from sim_backend.world import SimWorld
+
+KP = np.tile([7.5, 7.5, 6.7], 4)
+KD = np.full(N_JOINTS, 0.32)
+
+
+@pytest.fixture
+def bench():
+    """Robot on a stand (fixed base), feet in the air: the servo sees only its own links."""
+    world = SimWorld(flat_course(0.01), fixed_base=True)
+    world.reset_robot(HOME_Q, (0, 0, 0.4))
+    driver = SimDriver(world).open()
+    yield world, driver, SimClock(0.002, driver.advance)
+    world.close()
+
+
+def test_rotor_inertia_is_on_the_joint_axis(bench):
+    world, _, _ = bench
+    knee = world.joint_ids[2]
+    inertia = pb.getDynamicsInfo(world.robot, knee, physicsClientId=world.client)[2]
+    assert inertia[1] == pytest.approx(1e-7 * 126 ** 2, rel=0.05)   # reflected rotor dominates
+
+
+def test_pd_step_response(bench):
+    world, driver, clock = bench
+    target = HOME_Q.copy()
+    target[2::3] += np.where(target[2::3] < 0, 0.3, -0.3)    # 0.3 rad knee step on every leg
+    cmd = JointCommand(q=target, kp=KP, kd=KD)
+    q0 = driver.read().q[2::3]
+    trace = []
+    for k in range(1, 251):                                    # 0.5 s at 500 Hz
+        driver.write(cmd)
+        clock.sleep_until(k * 0.002)
+        trace.append(driver.read().q[2::3])
+    trace = np.array(trace)
+    frac = (trace - q0) / (target[2::3] - q0)
+    t90 = (np.argmax(frac >= 0.9, axis=0) + 1) * 0.002
+    assert (t90 < 0.2).all(), t90
+    assert frac.max() < 1.05                                   # < 5 % overshoot
+    assert np.abs(trace[-1] - target[2::3]).max() < 0.01
+
+
+def test_standing_hold_under_gravity():
+    """Standing on flat ground with gravity-compensation feed-forward: joint error < 0.01 rad."""
+    from runtime import config
+    from runtime.commands.run import run_standup
+
+    cfg = config.override(config.load(None), control__hold_s=1.0)
+    s = run_standup(cfg)
+    assert s["standup"]["stood"]
+    assert s["standup"]["hold_joint_error_max_rad"] < 0.01
+    assert abs(s["standup"]["hold_body_height_m"] - cfg.gait.body_height_m) < 0.01
+    assert s["safety"]["mode"] == "run"
+    assert s["driver"]["rejected_commands"] == 0
+
+
+def test_lockstep_advances_exactly_one_period_per_tick(bench):
+    world, driver, clock = bench
+    for k in range(1, 101):
+        clock.sleep_until(k * 0.002)
+    assert world.steps == 200 and world.t == pytest.approx(0.2, abs=1e-12)
+
+
+def test_imu_at_rest_reads_gravity():
+    world = SimWorld(flat_course(0.01))
+    try:
+        from control.standup import REST_Q
+        world.reset_robot(REST_Q, (0, 0, world.rest_height(REST_Q)))
+        d = SimDriver(world).open()
+        world.set_servo(REST_Q, np.zeros(12), KP, KD, np.zeros(12))
+        for _ in range(50):
+            d.advance(0.01)
+        s = d.read()
+        assert s.imu_accel[2] == pytest.approx(9.81, abs=0.3)
+        assert s.foot_contact.all()
+        assert s.foot_force[:, 2].sum() == pytest.approx(BODY.total_mass_kg * 9.81, rel=0.25)
+    finally:
+        world.close()
