@@ -25,4 +25,4 @@ def test_help_lists_only_existing_commands():
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "--help"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0
-    assert "run" in r.stdout and "config" in r.stdout
+    assert "run" in r.stdout and "config" in r.stdout and "bench" in r.stdout
