@@ -1,0 +1,1 @@
+"""Perception: stereo, point clouds, ICP, height-map fusion, line-of-sight bound, Fill-Terrain, cost map."""

@@ -1,0 +1,272 @@
+"""The perception worker process and its shared-memory transport.
+
+The control loop hands a frame to a separate (spawned) process and gets maps and a pose
+correction back, without pickling images: frames go through one shared-memory frame slot, maps
+come back through two alternating result slots, and only small metadata travels on queues.
+The loop never blocks on the worker in wall-clock mode (`poll`); in lockstep it waits for a
+frame's result at capture time + latency budget (`wait`). A worker that dies or stops beating
+its heartbeat is detected (`health`) and can be restarted; the shared memory survives it.
+
+Slot reuse is safe by protocol: only one frame is in flight, and the worker writes result k+2
+into the slot of result k only after the loop has polled result k+1 and submitted frame k+2.
+"""
+from __future__ import annotations
+
+import importlib
+import logging
+import multiprocessing as mp
+import queue
+import time
+from dataclasses import dataclass, field
+from multiprocessing import shared_memory
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MAP_LAYERS = ("heights", "bound", "cost")
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    height: int
+    width: int
+
+    @property
+    def nbytes(self) -> int:
+        px = self.height * self.width
+        return px * 4 + 2 * px     # depth float32 + left/right uint8
+
+
+@dataclass(frozen=True)
+class MapSpec:
+    shape: tuple
+    cell_m: float
+    origin_xy: tuple
+
+    @property
+    def nbytes(self) -> int:
+        return len(MAP_LAYERS) * int(np.prod(self.shape)) * 8
+
+
+def frame_views(buf, spec: FrameSpec) -> dict[str, np.ndarray]:
+    h, w = spec.height, spec.width
+    depth = np.ndarray((h, w), np.float32, buffer=buf, offset=0)
+    left = np.ndarray((h, w), np.uint8, buffer=buf, offset=h * w * 4)
+    right = np.ndarray((h, w), np.uint8, buffer=buf, offset=h * w * 5)
+    return {"depth": depth, "left": left, "right": right}
+
+
+def map_views(buf, spec: MapSpec) -> dict[str, np.ndarray]:
+    n = int(np.prod(spec.shape)) * 8
+    return {name: np.ndarray(spec.shape, np.float64, buffer=buf, offset=i * n)
+            for i, name in enumerate(MAP_LAYERS)}
+
+
+@dataclass
+class Job:
+    seq: int
+    t_capture_s: float
+    pose_guess: np.ndarray          # 4×4 world ← body at capture, the controller's estimate
+    K: np.ndarray                   # 3×3 intrinsics
+    T_body_cam: np.ndarray
+    baseline_m: float
+    has_depth: bool
+    has_stereo: bool
+
+
+@dataclass
+class Result:
+    seq: int
+    t_capture_s: float
+    pose: np.ndarray                # 4×4 corrected world ← body at capture time
+    accepted: bool                  # False: ICP rejected (jump gate, degenerate): ignore the pose
+    maps: dict = field(default_factory=dict)    # views into shared memory: heights, bound, cost
+    stats: dict = field(default_factory=dict)   # stage timings (s) and counters
+    t_done_wall_s: float = 0.0
+
+
+def _load_factory(path: str):
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec, map_spec: MapSpec,
+                 frame_shm: str, result_shms: list[str], inbox, outbox, heartbeat, ready) -> None:
+    """Entry point of the spawned process."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s perception: %(message)s")
+    fshm = shared_memory.SharedMemory(name=frame_shm)
+    rshm = [shared_memory.SharedMemory(name=n) for n in result_shms]
+    frames = frame_views(fshm.buf, frame_spec)
+    results = [map_views(s.buf, map_spec) for s in rshm]
+    pipeline = _load_factory(factory_path)(map_spec=map_spec, **factory_kwargs)
+    if hasattr(pipeline, "warmup"):
+        pipeline.warmup()
+    heartbeat.value = time.monotonic()
+    ready.set()
+    slot = 0
+    while True:
+        heartbeat.value = time.monotonic()
+        try:
+            job = inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if job is None:
+            break
+        t0 = time.perf_counter()
+        frame = {k: v.copy() for k, v in frames.items()}   # free the slot's contents at once
+        out = pipeline.process(job, depth=frame["depth"] if job.has_depth else None,
+                               left=frame["left"] if job.has_stereo else None,
+                               right=frame["right"] if job.has_stereo else None)
+        dst = results[slot]
+        for name in MAP_LAYERS:
+            dst[name][...] = out.maps[name]
+        stats = dict(out.stats)
+        stats["worker_total_s"] = time.perf_counter() - t0
+        outbox.put((job.seq, job.t_capture_s, out.pose, out.accepted, slot, stats, time.monotonic()))
+        heartbeat.value = time.monotonic()
+        slot = 1 - slot
+    for s in [fshm, *rshm]:
+        s.close()
+
+
+class PerceptionWorker:
+    """Parent-side handle of the perception process."""
+
+    def __init__(self, frame_spec: FrameSpec, map_spec: MapSpec, factory: str,
+                 factory_kwargs: dict | None = None, hang_timeout_s: float = 2.0,
+                 start_timeout_s: float = 60.0):
+        self.frame_spec, self.map_spec = frame_spec, map_spec
+        self.factory, self.factory_kwargs = factory, dict(factory_kwargs or {})
+        self.hang_timeout_s, self.start_timeout_s = hang_timeout_s, start_timeout_s
+        self._ctx = mp.get_context("spawn")
+        self._frame_shm = shared_memory.SharedMemory(create=True, size=frame_spec.nbytes)
+        self._result_shm = [shared_memory.SharedMemory(create=True, size=map_spec.nbytes)
+                            for _ in range(2)]
+        self._frames = frame_views(self._frame_shm.buf, frame_spec)
+        self._results = [map_views(s.buf, map_spec) for s in self._result_shm]
+        self._proc = None
+        self._seq = 0
+        self.in_flight: int | None = None
+        self.restarts = 0
+        self.results = 0
+        self.latest: Result | None = None
+
+    # -- life cycle ---------------------------------------------------------------------------
+    def start(self) -> "PerceptionWorker":
+        ctx = self._ctx
+        self._inbox, self._outbox = ctx.Queue(maxsize=2), ctx.Queue()
+        self._heartbeat = ctx.Value("d", time.monotonic(), lock=False)
+        ready = ctx.Event()
+        self._proc = ctx.Process(
+            target=_worker_main, name="rockstep-perception", daemon=True,
+            args=(self.factory, self.factory_kwargs, self.frame_spec, self.map_spec,
+                  self._frame_shm.name, [s.name for s in self._result_shm], self._inbox,
+                  self._outbox, self._heartbeat, ready))
+        self._proc.start()
+        if not ready.wait(self.start_timeout_s):
+            self._kill()
+            raise RuntimeError(f"perception worker did not start within {self.start_timeout_s} s")
+        self.in_flight = None
+        log.info("perception worker up (pid %d)", self._proc.pid)
+        return self
+
+    def _kill(self) -> None:
+        if self._proc is not None and self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+
+    def restart(self) -> None:
+        log.warning("restarting the perception worker")
+        self._kill()
+        self.restarts += 1
+        self.start()
+
+    def stop(self) -> None:
+        if self._proc is not None:
+            if self._proc.is_alive():
+                try:
+                    self._inbox.put(None, timeout=0.5)
+                except queue.Full:
+                    pass
+                self._proc.join(3)
+            self._kill()
+            self._proc = None
+        for s in [self._frame_shm, *self._result_shm]:
+            s.close()
+            try:
+                s.unlink()
+            except FileNotFoundError:
+                pass
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def health(self) -> str:
+        """'ok', 'dead' (process gone) or 'hung' (busy and no heartbeat within the timeout)."""
+        if self._proc is None or not self._proc.is_alive():
+            return "dead"
+        if self.in_flight is not None and time.monotonic() - self._heartbeat.value > self.hang_timeout_s:
+            return "hung"
+        return "ok"
+
+    # -- frames and results -------------------------------------------------------------------
+    @property
+    def free(self) -> bool:
+        return self.in_flight is None
+
+    def submit(self, frame: Any, pose_guess: np.ndarray, t_capture_s: float) -> int | None:
+        """Copy a StereoFrame into shared memory and queue it. None when busy."""
+        if not self.free:
+            return None
+        v = self._frames
+        has_depth = frame.depth_m is not None
+        has_stereo = frame.left is not None and frame.right is not None
+        if has_depth:
+            v["depth"][...] = frame.depth_m
+        if has_stereo:
+            v["left"][...] = frame.left
+            v["right"][...] = frame.right
+        self._seq += 1
+        job = Job(self._seq, t_capture_s, np.asarray(pose_guess, float), frame.intrinsics.K,
+                  np.asarray(frame.T_body_cam, float), float(frame.baseline_m), has_depth, has_stereo)
+        try:
+            self._inbox.put_nowait(job)
+        except queue.Full:
+            return None
+        self.in_flight = self._seq
+        return self._seq
+
+    def _take(self, item) -> Result:
+        seq, t_cap, pose, accepted, slot, stats, t_done = item
+        self.in_flight = None
+        self.results += 1
+        self.latest = Result(seq, t_cap, pose, accepted, self._results[slot], stats, t_done)
+        return self.latest
+
+    def poll(self) -> Result | None:
+        """Newest finished result, never blocking."""
+        try:
+            return self._take(self._outbox.get_nowait())
+        except queue.Empty:
+            return None
+
+    def wait(self, timeout_s: float) -> Result | None:
+        """Block (wall time) up to timeout_s for the in-flight result (lockstep mode)."""
+        if self.in_flight is None:
+            return None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                return self._take(self._outbox.get(timeout=0.05))
+            except queue.Empty:
+                if time.monotonic() > deadline or self.health() != "ok":
+                    return None
+
+    def __enter__(self) -> "PerceptionWorker":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,83 @@
+"""The perception worker process: shared-memory round trip, crash and hang detection, restart."""
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from firmware_iface.camera import CameraIntrinsics, StereoFrame
+from runtime.perception_proc import FrameSpec, MapSpec, PerceptionWorker
+
+FACTORY = "perception.worker:DeadReckoningPipeline"
+
+
+def flat_frame(h=60, w=80, z_m=0.5, t=0.0):
+    """A camera looking straight down from z_m over flat ground at z = 0."""
+    K = CameraIntrinsics.from_fov(w, h, np.radians(60))
+    T_body_cam = np.eye(4)
+    T_body_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])       # optical axis down
+    return StereoFrame(t_s=t, intrinsics=K, T_body_cam=T_body_cam, baseline_m=0.06,
+                       depth_m=np.full((h, w), z_m, np.float32))
+
+
+@pytest.fixture
+def worker():
+    spec = MapSpec((100, 100), 0.01, (-0.5, -0.5))
+    w = PerceptionWorker(FrameSpec(60, 80), spec, FACTORY, hang_timeout_s=0.5).start()
+    yield w
+    w.stop()
+
+
+def pose_at(z):
+    T = np.eye(4)
+    T[2, 3] = z
+    return T
+
+
+def test_round_trip_through_shared_memory(worker):
+    seq = worker.submit(flat_frame(z_m=0.5), pose_at(0.5), 0.0)
+    assert seq == 1 and not worker.free
+    assert worker.submit(flat_frame(), pose_at(0.5), 0.1) is None        # one frame in flight
+    r = worker.wait(10.0)
+    assert r is not None and r.seq == 1 and worker.free
+    h = r.maps["heights"]
+    seen = np.isfinite(h)
+    assert seen.sum() > 1000
+    assert np.abs(h[seen]).max() < 1e-6          # flat ground at z = 0 from 0.5 m up
+    assert np.isinf(r.maps["bound"]).all()
+    assert r.stats["points"] > 1000 and r.stats["worker_total_s"] > 0
+
+
+def test_poll_never_blocks(worker):
+    worker.submit(flat_frame(), pose_at(0.5), 0.0)
+    t0 = time.perf_counter()
+    worker.poll()
+    assert time.perf_counter() - t0 < 0.05
+
+
+def test_killed_worker_is_detected_and_restarted(worker):
+    worker.submit(flat_frame(), pose_at(0.5), 0.0)
+    assert worker.wait(10.0) is not None
+    os.kill(worker.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 5
+    while worker.health() == "ok" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert worker.health() == "dead"
+    worker.restart()
+    assert worker.health() == "ok" and worker.restarts == 1
+    assert worker.submit(flat_frame(), pose_at(0.5), 1.0) is not None
+    assert worker.wait(10.0) is not None
+
+
+def test_hung_worker_is_detected(worker):
+    os.kill(worker.pid, signal.SIGSTOP)
+    try:
+        worker.submit(flat_frame(), pose_at(0.5), 0.0)
+        time.sleep(0.7)
+        assert worker.health() == "hung"
+        assert worker.wait(0.2) is None
+    finally:
+        os.kill(worker.pid, signal.SIGCONT)
+    worker.restart()
+    assert worker.health() == "ok"
