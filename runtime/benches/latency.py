@@ -32,14 +32,14 @@ def _suite(args, rounds: int, scale: float) -> dict:
                      progress=None if args.json == "-" else lambda m: print(f"  {m}", file=sys.stderr))
 
 
-def _run_rev(worktree: Path, scale: float) -> dict:
+def _run_rev(worktree: Path, scale: float, label: str = "this tree") -> dict:
     env = dict(os.environ, PYTHONPATH=str(worktree))
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "--log-level", "ERROR", "bench", "latency",
                         "--rounds", "1", "--json", "-", "--baseline", "", *(["--smoke"] if scale < 1 else [])],
                        cwd=worktree, env=env, capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
         if "invalid choice: 'latency'" in r.stderr:
-            raise SystemExit(f"rockstep: {worktree.name} has no latency suite (it predates it)")
+            raise SystemExit(f"rockstep: {label} has no latency suite (it predates it)")
         raise SystemExit(f"rockstep: the suite failed at {worktree}:\n{r.stderr[-2000:]}")
     return json.loads(r.stdout)
 
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
                 for i in range(rounds):
                     print(f"  round {i + 1}/{rounds}: this tree, then {args.against}", file=sys.stderr)
                     cur_runs.append(_run_rev(root, scale))
-                    ref_runs.append(_run_rev(wt, scale))
+                    ref_runs.append(_run_rev(wt, scale, args.against))
             finally:
                 subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(wt)],
                                capture_output=True)
