@@ -2,13 +2,15 @@
 
 Feet move vertically in the body frame along minimum-jerk profiles; joint targets come from IK,
 joint velocity feed-forward from the same IK one millisecond ahead, and stance legs carry the
-body weight as feed-forward torque (τ = −Jᵀ f with f = m g / 4 per foot).
+body weight as feed-forward torque (τ = −Jᵀ f with f = m g / 4 per foot, plus the torque that
+holds each leg's own links up).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from control.kinematics import LITTLEDOG, LegGeometry, forward, inverse, stance_torques
+from control.statics import leg_gravity_torques
 from control.trajectory import blend
 from firmware_iface.messages import N_JOINTS, N_LEGS, JointCommand
 
@@ -82,6 +84,8 @@ class StandUp:
         f = np.zeros((N_LEGS, 3))
         f[:, 2] = self.weight_per_foot_n
         tau_ff = stance_torques(q, f, self.geo)
+        if self.weight_per_foot_n:
+            tau_ff = tau_ff + leg_gravity_torques(q, self.geo)
         return JointCommand(q=q, qd=qd, kp=self.kp.copy(), kd=self.kd.copy(), tau_ff=tau_ff)
 
     @property
