@@ -117,8 +117,9 @@ class ControlConfig:
 @dataclass(frozen=True)
 class SimConfig:
     physics_hz: float = param(1000.0, unit="Hz", lo=200.0, hi=10_000.0, doc="physics step rate")
-    terrain: str = param("flat", choices=("flat", "rocks"),
-                         doc="flat ground, or a procedural rock field between start and goal pads")
+    terrain: str = param("flat", choices=("flat", "rocks", "paper"),
+                         doc="flat ground, or a rock field between start and goal pads: quick "
+                             "procedural slabs (rocks) or the paper's pybullet rock drop (paper)")
     terrain_seed: int = param(0, lo=0, doc="terrain random seed")
     terrain_height_m: float = param(0.06, unit="m", lo=0.0, hi=0.2,
                                     doc="rock field maximum height difference")

@@ -98,4 +98,10 @@ def build_course(kind: str, seed: int, height_m: float, cell_m: float = 0.005) -
         return flat_course(cell_m)
     if kind == "rocks":
         return rock_course(seed, height_m, cell_m)
-    raise ValueError(f"unknown terrain kind {kind!r}; expected 'flat' or 'rocks'")
+    if kind == "paper":
+        # The paper's generator (pybullet rock drop, cached on disk after the first build).
+        from sim_backend.rockgen import rock_board
+        t = rock_course(seed, height_m, cell_m, board=rock_board(seed, height_m, cell_m))
+        t.name = f"paper-rocks-seed{seed}-{height_m * 100:.0f}cm"
+        return t
+    raise ValueError(f"unknown terrain kind {kind!r}; expected 'flat', 'rocks' or 'paper'")

@@ -1,0 +1,432 @@
+"""Fill-Terrain (the paper's Fig. 6) and the baselines of its Table I.
+
+Fill-Terrain fills each missing cell of a height map from the centre of the library patch that
+best matches the cell's w x w neighbourhood, subject to the line-of-sight upper bound:
+
+- n random w x w patches C are drawn from a library of fully known height maps;
+- each is biased by b, the mean of (A - C) over the window's known cells, so only relative heights
+  matter;
+- similarity s = sum W B (C + b - A)^2 over the known cells (B), W a Gaussian of sigma w / 6.4
+  (Efros and Leung's choice);
+- violation v = sum (1 - B) max(C + b - Abar, 0)^2 over the window's missing cells, Abar the upper
+  bound. (At known cells the bound is the height itself, which the similarity already scores; the
+  literal reading of the printed formula, violation over the known cells only, lost to
+  constraints-as-heights in a trial.)
+- the cell takes C_centre + b of the most similar patch with v = 0, else of the least violating.
+Filled cells count as known for the cells after them.
+
+Fill orders: "scan" (x outer, y inner, as printed) or "priority" (Efros and Leung: the missing cell
+with the most known 8-neighbours first, ties in scan order). The random draws come from a
+counter-based generator (splitmix64 of seed, fill step and sample index), so a plain-numpy
+implementation reproduces the numba kernel draw for draw.
+
+Baselines: `fill_unconstrained` (texture synthesis without the bound), `fill_constraints_as_heights`,
+`fill_constant`, `fill_inpaint` (OpenCV Telea on float32). The "ignore missing heights" baseline
+needs no fill: `perception.costmap.cost_map(..., ignore_missing=True)`.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+log = logging.getLogger(__name__)
+
+ORDERS = ("priority", "scan")
+_ORDER_CODE = {"scan": 0, "priority": 1}
+_MASK64 = (1 << 64) - 1
+
+
+@dataclass(frozen=True)
+class PatchLibrary:
+    """Library maps packed for the kernel: one flat buffer, per-map offsets and shapes, and the
+    cumulative count of w x w patch positions (a patch index in [0, n_patches) names one patch)."""
+
+    window: int
+    flat: np.ndarray          # float64, all maps concatenated row-major
+    offset: np.ndarray        # int64 (L,)
+    nx: np.ndarray            # int64 (L,)
+    ny: np.ndarray            # int64 (L,)
+    cum: np.ndarray           # int64 (L + 1,), cum[l] = patches in maps before l
+    mean: float               # mean height of the library, a last-resort level
+
+    @property
+    def n_patches(self) -> int:
+        return int(self.cum[-1])
+
+
+def prepare_library(library, window: int) -> PatchLibrary:
+    """Validate and pack a list of fully known height maps for patches of side `window`."""
+    if isinstance(library, PatchLibrary):
+        if library.window != window:
+            raise ValueError(f"library was prepared for window {library.window}, not {window}")
+        return library
+    maps = list(library) if library is not None else []
+    if not maps:
+        raise ValueError("library is empty: Fill-Terrain needs at least one fully known height map")
+    flats, offs, nxs, nys, counts = [], [], [], [], []
+    off = 0
+    for k, m in enumerate(maps):
+        a = np.asarray(m, dtype=np.float64)
+        if a.ndim != 2:
+            raise ValueError(f"library map {k} must be 2-D, got shape {a.shape}")
+        if a.shape[0] < window or a.shape[1] < window:
+            raise ValueError(f"library map {k} of shape {a.shape} is smaller than the "
+                             f"{window}x{window} window")
+        if not np.isfinite(a).all():
+            raise ValueError(f"library map {k} has unknown (non-finite) cells; library maps "
+                             "must be fully known")
+        flats.append(a.ravel())
+        offs.append(off)
+        off += a.size
+        nxs.append(a.shape[0])
+        nys.append(a.shape[1])
+        counts.append((a.shape[0] - window + 1) * (a.shape[1] - window + 1))
+    flat = np.concatenate(flats)
+    return PatchLibrary(window, flat, np.array(offs, np.int64), np.array(nxs, np.int64),
+                        np.array(nys, np.int64), np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                        float(flat.mean()))
+
+
+def gaussian_weights(window: int) -> np.ndarray:
+    """W: a Gaussian of sigma window / 6.4 over the w x w window (Efros and Leung)."""
+    half = window // 2
+    d = np.arange(window) - half
+    sigma = window / 6.4
+    g = np.exp(-(d[:, None] ** 2 + d[None, :] ** 2) / (2 * sigma * sigma))
+    return g / g.max()
+
+
+# -- the kernel ------------------------------------------------------------------------------------
+@njit(cache=True)
+def _splitmix64(x):
+    z = np.uint64(x) + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def _draw(seed_mix, step, k, n_samples, cum):
+    """Patch (library index, top-left row, top-left column) of sample k at fill step `step`."""
+    z = _splitmix64(seed_mix ^ np.uint64(step * n_samples + k))
+    total = np.uint64(cum[cum.shape[0] - 1])
+    p = np.int64(z % total)
+    lo, hi = 0, cum.shape[0] - 1
+    while hi - lo > 1:            # cum[lo] <= p < cum[hi]
+        mid = (lo + hi) // 2
+        if cum[mid] <= p:
+            lo = mid
+        else:
+            hi = mid
+    return lo, p - cum[lo]
+
+
+@njit(cache=True)
+def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
+               flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a, ms_rel, ms_u, rel_tab):
+    """Fill H[x, y]; returns False if the window has no known cell (nothing was written)."""
+    nx, ny = H.shape
+    half = window // 2
+    nk = 0
+    nm = 0
+    for i in range(window):
+        xi = x - half + i
+        if xi < 0 or xi >= nx:
+            continue
+        for j in range(window):
+            yj = y - half + j
+            if yj < 0 or yj >= ny:
+                continue
+            q = i * window + j
+            if known[xi, yj]:
+                kn_rel[nk] = q
+                kn_w[nk] = W[i, j]
+                kn_a[nk] = H[xi, yj]
+                nk += 1
+            elif use_bound and U[xi, yj] < np.inf:
+                ms_rel[nm] = q
+                ms_u[nm] = U[xi, yj]
+                nm += 1
+    if nk == 0:
+        return False
+    centre_q = half * window + half
+    best_s = np.inf
+    best_v = np.inf
+    best_h = 0.0
+    feasible = False
+    for k in range(n_samples):
+        lib, r = _draw(seed_mix, step, k, n_samples, cum)
+        pw = lny[lib] - window + 1
+        base = offset[lib] + (r // pw) * lny[lib] + (r % pw)
+        rel = rel_tab[lib]
+        # b = mean over known cells of (A - C); s expanded around e = C - A.
+        se = 0.0
+        swe = 0.0
+        swe2 = 0.0
+        sw = 0.0
+        for t in range(nk):
+            e = flat[base + rel[kn_rel[t]]] - kn_a[t]
+            w = kn_w[t]
+            se += e
+            swe += w * e
+            swe2 += w * e * e
+            sw += w
+        b = -se / nk
+        s = swe2 + 2.0 * b * swe + b * b * sw
+        if feasible and not s < best_s:
+            continue
+        v = 0.0
+        for t in range(nm):
+            d = flat[base + rel[ms_rel[t]]] + b - ms_u[t]
+            if d > 0.0:
+                v += d * d
+                if feasible or v > best_v:
+                    break
+        if v == 0.0:
+            feasible = True
+            best_s = s
+            best_h = flat[base + rel[centre_q]] + b
+        elif not feasible and v < best_v:
+            best_v = v
+            best_h = flat[base + rel[centre_q]] + b
+    H[x, y] = best_h
+    known[x, y] = True
+    return True
+
+
+@njit(cache=True)
+def _heap_push(heap, n, key):
+    i = n
+    heap[i] = key
+    while i > 0:
+        p = (i - 1) >> 1
+        if heap[p] <= heap[i]:
+            break
+        heap[p], heap[i] = heap[i], heap[p]
+        i = p
+    return n + 1
+
+
+@njit(cache=True)
+def _heap_pop(heap, n):
+    top = heap[0]
+    n -= 1
+    heap[0] = heap[n]
+    i = 0
+    while True:
+        l = 2 * i + 1
+        if l >= n:
+            break
+        c = l
+        if l + 1 < n and heap[l + 1] < heap[l]:
+            c = l + 1
+        if heap[i] <= heap[c]:
+            break
+        heap[i], heap[c] = heap[c], heap[i]
+        i = c
+    return top, n
+
+
+@njit(cache=True)
+def _fill(H, U, order, n_samples, seed, use_bound, W, flat, offset, lnx, lny, cum, window,
+          fallback_level, flags):
+    nx, ny = H.shape
+    known = np.empty((nx, ny), dtype=np.bool_)
+    for x in range(nx):
+        for y in range(ny):
+            known[x, y] = np.isfinite(H[x, y])
+    ww = window * window
+    kn_rel = np.empty(ww, np.int64)
+    kn_w = np.empty(ww)
+    kn_a = np.empty(ww)
+    ms_rel = np.empty(ww, np.int64)
+    ms_u = np.empty(ww)
+    # Flat-buffer offset of window cell q = i * window + j, per library map.
+    rel_tab = np.empty((lny.shape[0], ww), np.int64)
+    for l in range(lny.shape[0]):
+        for i in range(window):
+            for j in range(window):
+                rel_tab[l, i * window + j] = i * lny[l] + j
+    seed_mix = _splitmix64(np.uint64(seed))
+    step = 0
+    if order == 0:
+        for x in range(nx):
+            for y in range(ny):
+                if not known[x, y]:
+                    if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
+                                      flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a,
+                                      ms_rel, ms_u, rel_tab):
+                        h = fallback_level
+                        if use_bound and U[x, y] < h:
+                            h = U[x, y]
+                        H[x, y] = h
+                        known[x, y] = True
+                        flags[x, y] = True
+                    step += 1
+        return
+    # Priority order: min-heap of (8 - known neighbours) * N + scan index, stale keys skipped.
+    N = nx * ny
+    count = np.zeros((nx, ny), np.int64)
+    n_missing = 0
+    for x in range(nx):
+        for y in range(ny):
+            if not known[x, y]:
+                n_missing += 1
+                c = 0
+                for dx in range(-1, 2):
+                    for dy in range(-1, 2):
+                        xi, yj = x + dx, y + dy
+                        if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and known[xi, yj]:
+                            c += 1
+                count[x, y] = c
+    heap = np.empty(9 * n_missing + 1, np.int64)
+    n = 0
+    for x in range(nx):
+        for y in range(ny):
+            if not known[x, y]:
+                n = _heap_push(heap, n, (8 - count[x, y]) * N + x * ny + y)
+    while n > 0:
+        key, n = _heap_pop(heap, n)
+        idx = key % N
+        x, y = idx // ny, idx % ny
+        if known[x, y] or key // N != 8 - count[x, y]:
+            continue
+        if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
+                          flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a,
+                          ms_rel, ms_u, rel_tab):
+            h = fallback_level
+            if use_bound and U[x, y] < h:
+                h = U[x, y]
+            H[x, y] = h
+            known[x, y] = True
+            flags[x, y] = True
+        step += 1
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                xi, yj = x + dx, y + dy
+                if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and not known[xi, yj]:
+                    count[xi, yj] += 1
+                    n = _heap_push(heap, n, (8 - count[xi, yj]) * N + xi * ny + yj)
+
+
+# -- public API ------------------------------------------------------------------------------------
+def _check_inputs(heights, upper_bound, bound_tol_m):
+    H = np.asarray(heights, dtype=np.float64)
+    if H.ndim != 2 or min(H.shape) < 1:
+        raise ValueError(f"heights must be a non-empty 2-D grid, got shape {H.shape}")
+    U = np.asarray(upper_bound, dtype=np.float64)
+    if U.shape != H.shape:
+        raise ValueError(f"upper_bound shape {U.shape} does not match heights shape {H.shape}")
+    if np.isnan(U).any():
+        raise ValueError("upper_bound has NaN cells; use +inf for unconstrained cells")
+    known = np.isfinite(H)
+    if np.isinf(H).any():
+        raise ValueError("heights has infinite cells; use NaN for unknown cells")
+    if not known.any():
+        raise ValueError("heights has no known cell (all NaN); there is nothing to fill from")
+    below = known & (U < H - bound_tol_m)
+    if below.any():
+        i, j = np.argwhere(below)[0]
+        raise ValueError(f"upper_bound is below a known height at {below.sum()} cells, e.g. "
+                         f"[{i}, {j}]: bound {U[i, j]:.4f} m < height {H[i, j]:.4f} m")
+    return H, U
+
+
+def _run(heights, upper_bound, library, window, samples, seed, order, use_bound, return_flags,
+         bound_tol_m):
+    if not (isinstance(window, (int, np.integer)) and window >= 3 and window % 2 == 1):
+        raise ValueError(f"window must be an odd integer >= 3, got {window!r}")
+    if not (isinstance(samples, (int, np.integer)) and samples >= 1):
+        raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
+    if order not in _ORDER_CODE:
+        raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+    if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2 ** 63):
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    H, U = _check_inputs(heights, upper_bound, bound_tol_m)
+    lib = prepare_library(library, int(window))
+    out = np.ascontiguousarray(H.copy())
+    flags = np.zeros(H.shape, dtype=np.bool_)
+    known = np.isfinite(H)
+    fallback = float(H[known].mean())
+    if (~known).any():
+        _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
+              bool(use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
+              lib.ny, lib.cum, int(window), fallback, flags)
+    if flags.any():
+        log.warning("%d cells had no known cell within the %dx%d window and were set from the "
+                    "bound / the mean known height", int(flags.sum()), window, window)
+    return (out, flags) if return_flags else out
+
+
+def fill_terrain(heights: np.ndarray, upper_bound: np.ndarray, library, *, window: int = 9,
+                 samples: int = 100, seed: int = 0, order: str = "priority",
+                 return_flags: bool = False, bound_tol_m: float = 1e-6):
+    """Fill every NaN cell of `heights` (Fill-Terrain), respecting `upper_bound` (+inf = free).
+
+    library: a list of fully known height maps at the same cell size (or a PatchLibrary from
+    prepare_library). Known cells are returned unchanged. With return_flags, also returns a bool
+    mask of cells that had no known cell in their window and were set from the bound or the mean
+    known height instead (only possible in scan order). A bound below a known height by more than
+    bound_tol_m is an error (clip the bound up to the fused heights first).
+    """
+    return _run(heights, upper_bound, library, window, samples, seed, order, True, return_flags,
+                bound_tol_m)
+
+
+def fill_unconstrained(heights: np.ndarray, library, *, window: int = 9, samples: int = 100,
+                       seed: int = 0, order: str = "priority", return_flags: bool = False):
+    """Baseline: texture synthesis without the geometric constraints (the same kernel, no bound)."""
+    return _run(heights, np.full(np.shape(heights), np.inf), library, window, samples, seed,
+                order, False, return_flags, 0.0)
+
+
+def fill_constant(heights: np.ndarray, value: float | None = None) -> np.ndarray:
+    """Baseline: every missing cell set to one value (default: the mean known height)."""
+    H = np.array(heights, dtype=np.float64)
+    known = np.isfinite(H)
+    if not known.any():
+        raise ValueError("heights has no known cell (all NaN)")
+    H[~known] = float(H[known].mean()) if value is None else float(value)
+    return H
+
+
+def fill_constraints_as_heights(heights: np.ndarray, upper_bound: np.ndarray) -> np.ndarray:
+    """Baseline: a missing cell takes its upper bound; cells with no bound take the mean known
+    height."""
+    H, U = _check_inputs(heights, upper_bound, np.inf)
+    out = H.copy()
+    missing = ~np.isfinite(H)
+    out[missing] = U[missing]
+    rest = ~np.isfinite(out)
+    out[rest] = float(H[~missing].mean())
+    return out
+
+
+def fill_inpaint(heights: np.ndarray, radius_cells: int = 5) -> np.ndarray:
+    """Baseline: OpenCV's Telea inpainting on float32 (what elevation-mapping stacks ship, in
+    8-bit); heights are offset to the known mean so float32 keeps sub-micrometre resolution."""
+    import cv2
+
+    H = np.asarray(heights, dtype=np.float64)
+    known = np.isfinite(H)
+    if not known.any():
+        raise ValueError("heights has no known cell (all NaN)")
+    ref = float(H[known].mean())
+    src = np.where(known, H - ref, 0.0).astype(np.float32)
+    mask = (~known).astype(np.uint8)
+    filled = cv2.inpaint(src, mask, float(radius_cells), cv2.INPAINT_TELEA).astype(np.float64) + ref
+    out = H.copy()
+    out[~known] = filled[~known]
+    return out
+
+
+def warm_up() -> None:
+    """Compile (or load from the numba cache) both fill orders before any control loop starts."""
+    lib = [np.zeros((12, 12))]
+    H = np.zeros((8, 8))
+    H[3:5, 3:5] = np.nan
+    for order in ORDERS:
+        fill_terrain(H, np.full(H.shape, np.inf), lib, window=3, samples=2, order=order)

@@ -1,0 +1,57 @@
+"""`rockstep terrain gen`: generate one of the paper's rock terrains (cached) with a PNG preview."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from runtime.config import ConfigError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("terrain", help="rock terrains of the paper's generator")
+    tsub = p.add_subparsers(dest="terrain_cmd", metavar="ACTION", required=True)
+    g = tsub.add_parser("gen", help="generate a 1 m rock board (pybullet rock drop), write .npz + .png")
+    g.add_argument("--seed", type=int, default=0, help="terrain seed")
+    g.add_argument("--height-m", type=float, default=0.06, help="maximum height difference (m)")
+    g.add_argument("--cell-m", type=float, default=0.005, help="output cell size (m)")
+    g.add_argument("--bodies", type=int, default=200, help="number of convex rocks dropped")
+    g.add_argument("--sample-m", type=float, default=0.001, help="ray-cast sampling (m)")
+    g.add_argument("--out", required=True, metavar="F.npz", help="output file; F.png beside it")
+    g.set_defaults(func=gen)
+
+
+def gen(args: argparse.Namespace) -> int:
+    from perception.terrain_eval import colourise
+    from sim_backend import rockgen
+    import cv2
+
+    if args.seed < 0:
+        raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
+    if not 0.0 < args.height_m <= 0.5:
+        raise ConfigError(f"--height-m: must be in (0, 0.5] m, got {args.height_m}")
+    if not args.sample_m <= args.cell_m <= 0.05:
+        raise ConfigError(f"--cell-m: must be in [--sample-m, 0.05] m, got {args.cell_m}")
+    if args.bodies < 1:
+        raise ConfigError(f"--bodies: must be >= 1, got {args.bodies}")
+    cached = rockgen._cache_path(args.seed, args.bodies, args.sample_m, None).is_file()
+    H = rockgen.rock_board(args.seed, args.height_m, args.cell_m, n_bodies=args.bodies,
+                           sample_m=args.sample_m)
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        out = out.with_suffix(".npz")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, heights=H, cell_m=args.cell_m,
+                        origin_xy=np.array([args.cell_m / 2, args.cell_m / 2]), seed=args.seed,
+                        height_m=args.height_m, n_bodies=args.bodies, sample_m=args.sample_m)
+    png = out.with_suffix(".png")
+    scale = max(1, int(round(600 / H.shape[0])))
+    img = colourise(H, 0.0, args.height_m, scale=scale,
+                    label=f"seed {args.seed}: 0 .. {args.height_m * 100:.1f} cm, {args.cell_m * 1000:.0f} mm cells")
+    cv2.imwrite(str(png), img)
+    print(f"terrain seed {args.seed}: {H.shape[0]}x{H.shape[1]} cells of {args.cell_m * 1000:.1f} mm, "
+          f"heights 0 .. {H.max() * 100:.2f} cm (median {np.median(H) * 100:.2f} cm)"
+          f"{' [cached]' if cached else ''}")
+    print(f"wrote {out} and {png}")
+    return 0

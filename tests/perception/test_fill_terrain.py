@@ -1,0 +1,182 @@
+import numpy as np
+import pytest
+
+from perception.fill_terrain import (fill_constant, fill_constraints_as_heights, fill_inpaint,
+                                     fill_terrain, fill_unconstrained, gaussian_weights)
+
+M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+# -- plain-numpy reference of the same algorithm ---------------------------------------------------
+def _splitmix64(x):
+    with np.errstate(over="ignore"):
+        z = np.asarray(x, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def _patches(library, window, seed_mix, step, samples):
+    counts = [(m.shape[0] - window + 1) * (m.shape[1] - window + 1) for m in library]
+    cum = np.concatenate([[0], np.cumsum(counts)])
+    k = np.arange(samples, dtype=np.uint64)
+    z = _splitmix64(seed_mix ^ (np.uint64(step * samples) + k))
+    p = (z % np.uint64(cum[-1])).astype(np.int64)
+    out = np.empty((samples, window, window))
+    for s, ps in enumerate(p):
+        lib = int(np.searchsorted(cum, ps, side="right") - 1)
+        r = ps - cum[lib]
+        pw = library[lib].shape[1] - window + 1
+        x0, y0 = r // pw, r % pw
+        out[s] = library[lib][x0:x0 + window, y0:y0 + window]
+    return out
+
+
+def reference_fill(heights, bound, library, window, samples, seed, order, use_bound=True):
+    H = heights.astype(float).copy()
+    nx, ny = H.shape
+    half = window // 2
+    W = gaussian_weights(window)
+    known = np.isfinite(H)
+    seed_mix = _splitmix64(np.uint64(seed))
+    pad = lambda a, v: np.pad(a, half, constant_values=v)
+    step = 0
+    while not known.all():
+        if order == "scan":
+            x, y = np.argwhere(~known)[0]
+        else:
+            kp = np.pad(known, 1).astype(int)
+            cnt = sum(kp[1 + dx:1 + dx + nx, 1 + dy:1 + dy + ny]
+                      for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy)
+            score = np.where(known, -1, cnt)
+            best = score.max()
+            x, y = np.argwhere(score == best)[0]
+        A = pad(np.where(known, H, 0.0), 0.0)[x:x + window, y:y + window]
+        B = pad(known, False)[x:x + window, y:y + window]
+        Ub = pad(bound if use_bound else np.full(H.shape, np.inf), np.inf)[x:x + window, y:y + window]
+        C = _patches(library, window, seed_mix, step, samples)
+        m = B.sum()
+        b = ((A - C) * B).sum(axis=(1, 2)) / m
+        h = C[:, half, half] + b
+        s = (W * B * (C - A + b[:, None, None]) ** 2).sum(axis=(1, 2))
+        free = ~B & np.isfinite(Ub)
+        over = np.where(free, C + b[:, None, None] - np.where(free, Ub, 0.0), 0.0)
+        v = (np.maximum(over, 0.0) ** 2).sum(axis=(1, 2))
+        feasible = v == 0
+        k = np.flatnonzero(feasible)[np.argmin(s[feasible])] if feasible.any() else np.argmin(v)
+        H[x, y] = h[k]
+        known[x, y] = True
+        step += 1
+    return H
+
+
+# -- fixtures --------------------------------------------------------------------------------------
+def _rough(rng, shape):
+    """Small rock-like maps: random plateaus (steps) plus a little noise."""
+    H = np.zeros(shape)
+    for _ in range(shape[0] * shape[1] // 40):
+        x, y = rng.integers(0, shape[0]), rng.integers(0, shape[1])
+        r = rng.integers(2, 6)
+        H[max(0, x - r):x + r, max(0, y - r):y + r] = rng.uniform(0, 0.05)
+    return H + rng.normal(0, 0.0005, shape)
+
+
+@pytest.fixture(scope="module")
+def case():
+    rng = np.random.default_rng(11)
+    library = [_rough(rng, (30, 30)), _rough(rng, (25, 34))]
+    truth = _rough(rng, (24, 22))
+    heights = truth.copy()
+    heights[6:13, 8:15] = np.nan
+    heights[rng.random(truth.shape) < 0.05] = np.nan
+    bound = np.full(truth.shape, np.inf)
+    missing = np.isnan(heights)
+    bound[missing] = truth[missing] + rng.uniform(0.0, 0.01, missing.sum())
+    bound[18:, :4] = np.inf
+    return heights, bound, library, truth
+
+
+@pytest.mark.parametrize("order", ["scan", "priority"])
+def test_numba_fill_agrees_with_numpy_reference(case, order):
+    heights, bound, library, _ = case
+    got = fill_terrain(heights, bound, library, window=5, samples=12, seed=3, order=order)
+    ref = reference_fill(heights, bound, library, 5, 12, 3, order)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    again = fill_terrain(heights, bound, library, window=5, samples=12, seed=3, order=order)
+    np.testing.assert_array_equal(got, again)
+    other = fill_terrain(heights, bound, library, window=5, samples=12, seed=4, order=order)
+    assert np.abs(other - got).max() > 0
+
+
+def test_unconstrained_agrees_with_reference(case):
+    heights, bound, library, _ = case
+    got = fill_unconstrained(heights, library, window=5, samples=8, seed=1)
+    ref = reference_fill(heights, bound, library, 5, 8, 1, "priority", use_bound=False)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+
+
+def test_known_cells_unchanged_and_no_nan(case):
+    heights, bound, library, _ = case
+    known = np.isfinite(heights)
+    for out in (fill_terrain(heights, bound, library, window=7, samples=20),
+                fill_unconstrained(heights, library, window=7, samples=20),
+                fill_constraints_as_heights(heights, bound), fill_constant(heights),
+                fill_inpaint(heights)):
+        assert np.isfinite(out).all()
+        np.testing.assert_array_equal(out[known], heights[known])
+    assert np.isnan(heights).sum() > 60          # the input is not modified
+
+
+def test_fill_respects_bound_when_a_feasible_patch_exists():
+    # A flat library cannot fit a bound lying below the known rim except by the bias, so every
+    # patch is feasible when the bound is above the rim level and the fill must stay under it.
+    rng = np.random.default_rng(2)
+    library = [rng.normal(0, 0.002, (40, 40))]
+    H = np.zeros((30, 30))
+    H[10:20, 10:20] = np.nan
+    bound = np.full(H.shape, np.inf)
+    bound[10:20, 10:20] = np.linspace(0.02, -0.03, 10)[:, None]   # a sight line dipping away
+    bound[10:20, 10:20] = np.maximum(bound[10:20, 10:20], 0.01)   # stays above 1 cm: feasible
+    out = fill_terrain(H, bound, library, window=5, samples=30)
+    assert (out[10:20, 10:20] <= bound[10:20, 10:20] + 1e-12).all()
+    # With a bound 5 cm below the rim some patches still violate; the best-effort fill goes down
+    # towards the bound while the unconstrained fill stays at the rim level.
+    low = np.full(H.shape, np.inf)
+    low[10:20, 10:20] = -0.05
+    con = fill_terrain(H, low, library, window=5, samples=30)
+    unc = fill_unconstrained(H, library, window=5, samples=30)
+    assert con[10:20, 10:20].mean() < unc[10:20, 10:20].mean() - 0.002
+
+
+def test_isolated_region_is_filled_and_flagged():
+    library = [np.zeros((20, 20))]
+    H = np.full((20, 20), np.nan)
+    H[19, 19] = 0.01      # scan order starts at [0, 0], far from the only known cell
+    bound = np.full(H.shape, np.inf)
+    bound[10:15, 10:15] = -0.02
+    out, flags = fill_terrain(H, bound, library, window=3, samples=4, order="scan",
+                              return_flags=True)
+    assert np.isfinite(out).all() and flags.any()
+    assert (out[flags] <= 0.01 + 1e-12).all()
+    _, flags_p = fill_terrain(H, bound, library, window=3, samples=4, order="priority",
+                              return_flags=True)
+    assert not flags_p.any()          # the priority order grows from known cells
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(upper_bound=np.full((5, 6), np.inf)), "shape"),
+    (dict(library=[]), "empty"),
+    (dict(library=[np.zeros((4, 30))]), "smaller than"),
+    (dict(library=[np.full((30, 30), np.nan)]), "fully known"),
+    (dict(window=4), "odd"),
+    (dict(heights=np.full((6, 6), np.nan)), "all NaN"),
+    (dict(upper_bound=np.full((6, 6), -1.0)), "below a known height"),
+])
+def test_bad_input_is_a_clear_value_error(kwargs, message):
+    H = np.zeros((6, 6))
+    H[2, 2] = np.nan
+    args = dict(heights=H, upper_bound=np.full((6, 6), np.inf), library=[np.zeros((30, 30))])
+    args.update(kwargs)
+    window = args.pop("window", 5)
+    with pytest.raises(ValueError, match=message):
+        fill_terrain(args["heights"], args["upper_bound"], args["library"], window=window)
