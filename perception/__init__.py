@@ -1,1 +1,2 @@
-"""Perception: stereo, point clouds, ICP, height-map fusion, line-of-sight bound, Fill-Terrain, cost map."""
+"""Perception: pure computation on arrays (stereo, point clouds, ICP, height maps, line-of-sight
+bound, Fill-Terrain and its baselines, terrain features and the cost map). No I/O, no pybullet."""
