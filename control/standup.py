@@ -30,7 +30,10 @@ def gains(kp3, kd3) -> tuple[np.ndarray, np.ndarray]:
 
 
 class StandUp:
-    """rest → rise → hold → sit → done. `phase` names the current one."""
+    """rest → rise → hold → sit → done. `phase` names the current one.
+
+    hold_s may be math.inf (a service): it then holds until `request_sit()`.
+    """
 
     SETTLE_S = 0.3
 
@@ -49,8 +52,33 @@ class StandUp:
         self.phase = "rest"
         self.done = False
         self.unreachable = 0
+        self._sit_requested = False
+        self._sit_t: float | None = None
+        self._sit_from: np.ndarray | None = None
+
+    def request_sit(self) -> None:
+        """End the hold (or the rise, from wherever the feet are) now: sit down, then done.
+        Safe from a signal handler: it only sets a flag that the next step() acts on."""
+        self._sit_requested = True
 
     def _feet(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._sit_requested and self._sit_t is None and not self.done:
+            feet, _ = self._scheduled_feet(t)
+            if self.phase in ("rest", "rise", "hold"):
+                # lying still already: nothing to sit down from
+                self._sit_t = t - self.sit_s if self.phase == "rest" else t
+                self._sit_from = feet.copy()
+        if self._sit_t is not None:
+            u = t - self._sit_t
+            if u < self.sit_s:
+                self.phase = "sit"
+                return blend(self._sit_from, self.rest_feet, u / self.sit_s, self.sit_s)
+            self.phase = "done"
+            self.done = True
+            return self.rest_feet, np.zeros((N_LEGS, 3))
+        return self._scheduled_feet(t)
+
+    def _scheduled_feet(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         a, b, c = self.SETTLE_S, self.SETTLE_S + self.stand_s, self.SETTLE_S + self.stand_s + self.hold_s
         zero = np.zeros((N_LEGS, 3))
         if t < a:

@@ -7,12 +7,14 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from firmware_iface.camera import CameraIntrinsics, StereoCamera
 from firmware_iface.driver import RobotDriver
+from firmware_iface.errors import DriverOpenError
 from runtime.clock import Clock, SimClock, WallClock
-from runtime.config import Config
+from runtime.config import Config, ConfigError
 from runtime.safety import Supervisor
 
 log = logging.getLogger(__name__)
@@ -69,14 +71,36 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
     return Rig(clock=clock, driver=driver, camera=camera, world=world)
 
 
+def build_rig(cfg: Config) -> Rig:
+    """The rig the configured [driver] kind names, not yet opened. A missing device raises
+    DriverOpenError naming it; a kind this build cannot drive yet raises ConfigError."""
+    kind = cfg.driver.kind
+    if kind == "sim":
+        return build_sim_rig(cfg)
+    d = cfg.driver
+    if kind == "serial" and not Path(d.port).exists():
+        raise DriverOpenError(f"[driver] port: {d.port} does not exist (motor hub unplugged or "
+                              "unpowered? deploy/99-rockstep.rules makes /dev/rockstep-hub)")
+    if kind == "can" and d.can_interface == "socketcan" and \
+            not Path("/sys/class/net", d.can_channel).exists():
+        raise DriverOpenError(f"[driver] can_channel: no network interface {d.can_channel!r} "
+                              "(CAN adapter missing or not configured: ip link set "
+                              f"{d.can_channel} up type can bitrate 1000000)")
+    # The serial and CAN transports (issue 7) plug in here.
+    raise ConfigError(f"[driver] kind: {kind!r} is not available in this build yet "
+                      "(only 'sim'; the serial and CAN drivers are still to come)")
+
+
 def build_supervisor(cfg: Config, driver: RobotDriver) -> Supervisor:
     return Supervisor(driver.limits, max_tilt_rad=math.radians(cfg.control.max_tilt_deg),
                       hold_ticks=int(0.1 * cfg.loop.rate_hz))
 
 
-def build_standup(cfg: Config):
+def build_standup(cfg: Config, hold_s: float | None = None):
+    """The stand-up behaviour; hold_s overrides [control] hold_s (math.inf: until request_sit)."""
     from control.standup import StandUp
     from firmware_iface.robot import BODY
     c = cfg.control
-    return StandUp(cfg.gait.body_height_m, c.stand_s, c.hold_s, c.sit_s, c.kp, c.kd,
+    hold = c.hold_s if hold_s is None else hold_s
+    return StandUp(cfg.gait.body_height_m, c.stand_s, hold, c.sit_s, c.kp, c.kd,
                    mass_kg=BODY.total_mass_kg, gravity_comp=c.gravity_comp)

@@ -129,6 +129,35 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class ServiceConfig:
+    ready_timeout_s: float = param(5.0, unit="s", lo=0.1, hi=120.0,
+                                   doc="serve: every joint must report within this after the driver opens")
+    watchdog_fraction: float = param(0.5, lo=0.1, hi=0.9,
+                                     doc="WATCHDOG=1 interval as a fraction of systemd's WatchdogSec")
+    watchdog_max_miss_ratio: float = param(0.1, lo=0.0, hi=1.0,
+                                           doc="a watchdog interval missing more than this fraction of its "
+                                               "deadlines sends no WATCHDOG=1")
+    status_period_s: float = param(1.0, unit="s", lo=0.1, hi=60.0, doc="STATUS= update period")
+    stop_timeout_s: float = param(6.0, unit="s", lo=0.5, hi=60.0,
+                                  doc="SIGTERM to limp at the latest (keep below the unit's TimeoutStopSec)")
+    rt_priority: int = param(80, lo=0, hi=99,
+                             doc="SCHED_FIFO priority of the control thread; 0 keeps the normal scheduler")
+    loop_cpu: int = param(1, lo=-1, hi=1023, doc="CPU core of the control thread; -1 does not pin")
+    worker_cpu: int = param(0, lo=-1, hi=1023,
+                            doc="CPU core of the perception worker and other threads; -1: every core but loop_cpu")
+    mlock: bool = param(True, doc="lock all memory (mlockall) so the loop never page-faults")
+    gc_freeze: bool = param(True, doc="collect and freeze the garbage collector after warm-up")
+    timer_slack_ns: int = param(1, unit="ns", lo=0, hi=10_000_000,
+                                doc="control thread timer slack; 0 leaves the kernel default (50 µs)")
+    telemetry_dir: str = param("", doc="telemetry files; empty: $STATE_DIRECTORY, else ~/.local/state/rockstep")
+    telemetry_hz: float = param(50.0, unit="Hz", lo=0.0, hi=2000.0,
+                                doc="telemetry records per second (decimated loop ticks); 0 turns it off")
+    telemetry_max_bytes: int = param(16 << 20, unit="B", lo=4096, hi=1 << 32,
+                                     doc="a telemetry file rotates when it would grow beyond this")
+    telemetry_keep: int = param(8, unit="files", lo=1, hi=1000, doc="rotated telemetry files kept")
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
@@ -139,6 +168,7 @@ class Config:
     gait: GaitConfig = field(default_factory=GaitConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
 
 
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in fields(Config)}  # type: ignore[misc]
