@@ -1,0 +1,233 @@
+"""`rockstep serve` against the simulated robot, with a notify socket the test owns."""
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_iface.driver import RobotDriver
+from firmware_iface.messages import RobotState
+from runtime import app, config
+from runtime.commands.serve import NotReady, wait_for_joints
+
+ROOT = Path(__file__).resolve().parents[2]
+
+FAST = """
+[control]
+stand_s = 0.4
+sit_s = 0.4
+[service]
+rt_priority = 0       # a shared test machine: no SCHED_FIFO, no locked memory
+mlock = false
+stop_timeout_s = 3.0
+# Other jobs share this machine's two cores and make the loop miss deadlines at random; here the
+# watchdog checks liveness only (test_sdnotify covers withholding on missed deadlines).
+watchdog_max_miss_ratio = 1.0
+telemetry_dir = "{state}"
+telemetry_max_bytes = 65536
+telemetry_keep = 3
+"""
+
+
+class NotifySocket:
+    def __init__(self, path: Path):
+        self.path = str(path)
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.messages: list[tuple[float, str]] = []
+
+    def collect(self, seconds: float, until=None) -> None:
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.sock.settimeout(max(0.001, t_end - time.monotonic()))
+            try:
+                msg = self.sock.recv(4096).decode()
+            except socket.timeout:
+                break
+            self.messages.append((time.monotonic(), msg))
+            if until is not None and until(msg):
+                return
+
+    def times(self, field: str) -> list[float]:
+        return [t for t, m in self.messages if field in m.split("\n")]
+
+    def close(self):
+        self.sock.close()
+
+
+def start(cfg_path, env_extra, stderr):
+    env = {**os.environ, **env_extra}
+    return subprocess.Popen([sys.executable, "-m", "runtime.cli", "serve", "--config", str(cfg_path)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+
+
+@pytest.fixture
+def notify(tmp_path):
+    n = NotifySocket(tmp_path / "notify")
+    yield n
+    n.close()
+
+
+def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
+    state = tmp_path / "state"
+    cfg = tmp_path / "serve.toml"
+    cfg.write_text(FAST.format(state=state))
+    log = open(tmp_path / "stderr.txt", "w+")
+    p = start(cfg, {"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "400000"}, log)
+    try:
+        notify.collect(60.0, until=lambda m: "READY=1" in m.split("\n"))
+        assert notify.times("READY=1"), "no READY=1; stderr:\n" + Path(log.name).read_text()
+        t_ready = notify.times("READY=1")[0]
+        notify.collect(1.6)              # standing up and holding
+        p.send_signal(signal.SIGTERM)
+        t_term = time.monotonic()
+        rc = p.wait(timeout=10)
+        t_exit = time.monotonic()
+        notify.collect(0.2)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    err = Path(log.name).read_text()
+    assert rc == 0, err
+    assert t_exit - t_term < 3.0 + 1.0, "stop took longer than stop_timeout_s"
+    pings = [t for t in notify.times("WATCHDOG=1") if t < t_term]
+    # WatchdogSec 0.4 s x watchdog_fraction 0.5 -> one ping per 0.2 s over 1.6 s
+    assert len(pings) >= 4, notify.messages
+    assert all(t > t_ready for t in notify.times("WATCHDOG=1")), "WATCHDOG=1 before READY=1"
+    assert max(np.diff(pings)) < 0.4, "a gap longer than WatchdogSec would have fired systemd's watchdog"
+    status = [m for _, m in notify.messages if m.startswith("STATUS=") and "ticks" in m]
+    assert status and "missed" in status[-1] and "read_timeouts" in status[-1]
+    assert notify.times("STOPPING=1") and notify.times("STOPPING=1")[0] >= t_term
+    assert "sitting down" in err and "limp" in err
+    # the telemetry shows the sequence: rise, hold, then sitting down after the signal
+    files = sorted(state.glob("telemetry.jsonl*"))
+    assert 1 <= len(files) <= 4 and all(f.stat().st_size <= 65536 for f in files)
+    records = [json.loads(line) for f in reversed(files) for line in f.read_text().splitlines()]
+    phases = [r["phase"] for r in records]
+    assert "hold" in phases and "sit" in phases
+    assert phases.index("sit") > phases.index("hold")
+    hold = [r for r in records if r["phase"] == "hold" and "q" in r]
+    err_rad = max(np.abs(np.array(r["q"]) - np.array(r["q_cmd"])).max() for r in hold[5:])
+    assert err_rad < 0.05, f"not holding the stand: joint error {err_rad:.3f} rad"
+
+
+def test_broken_notify_socket_is_tolerated(tmp_path):
+    cfg = tmp_path / "serve.toml"
+    cfg.write_text(FAST.format(state=tmp_path / "state"))
+    log_path = tmp_path / "stderr.txt"
+    with open(log_path, "w") as log:
+        p = start(cfg, {"NOTIFY_SOCKET": str(tmp_path / "nobody" / "listens"),
+                        "WATCHDOG_USEC": "400000"}, log)
+        try:
+            t_end = time.monotonic() + 60
+            while "ready:" not in log_path.read_text() and time.monotonic() < t_end and p.poll() is None:
+                time.sleep(0.1)
+            time.sleep(0.5)
+            p.send_signal(signal.SIGINT)
+            rc = p.wait(timeout=10)
+        finally:
+            if p.poll() is None:
+                p.kill()
+    err = log_path.read_text()
+    assert rc == 0, err
+    assert "ready:" in err and err.count("sd_notify") == 1
+
+
+@pytest.mark.parametrize("body, code, words", [
+    (None, 2, "no such configuration file"),
+    ("[service]\nrt_priority = 200\n", 2, "[service] rt_priority"),
+    ("[service]\nloop_cpu = 1\nworker_cpu = 1\n", 2, "worker_cpu"),
+    ("[driver]\nkind = 'serial'\nport = '/dev/rockstep-test-no-such-hub'\n", 3, "does not exist"),
+    ("[driver]\nkind = 'can'\ncan_interface = 'virtual'\n", 2, "not available"),
+])
+def test_bad_input_exits_non_zero_without_ready(tmp_path, notify, body, code, words):
+    cfg = tmp_path / "serve.toml"
+    if body is not None:
+        cfg.write_text(body)
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "serve", "--config", str(cfg)], cwd=ROOT,
+                       env={**os.environ, "NOTIFY_SOCKET": notify.path}, capture_output=True,
+                       text=True, timeout=60)
+    notify.collect(0.1)
+    assert r.returncode == code, r.stderr
+    assert words in r.stderr
+    assert not notify.times("READY=1")
+
+
+class SilentJointDriver(RobotDriver):
+    """Reports, but the knee of the hind-right leg never answers."""
+
+    def _open(self):
+        pass
+
+    def _close(self):
+        pass
+
+    def _read(self, timeout_s):
+        s = RobotState()
+        s.q = 0.5 * (self.limits.q_min + self.limits.q_max)
+        s.q[11] = np.nan
+        return s
+
+    def _write(self, cmd):
+        pass
+
+
+def test_joints_that_never_report_are_named():
+    d = SilentJointDriver().open()
+    with pytest.raises(NotReady, match="HR_knee"):
+        wait_for_joints(d, timeout_s=0.1)
+
+
+def test_standup_holds_until_asked_then_sits():
+    cfg = config.load(None)
+    c = app.build_standup(cfg, hold_s=math.inf)
+    assert c.duration_s == math.inf
+    period = 0.002
+    t = 0.0
+    for _ in range(int(10.0 / period)):          # ten seconds: still holding
+        c.step(None, t)
+        t += period
+    assert c.phase == "hold" and not c.done
+    c.request_sit()
+    c.step(None, t)
+    assert c.phase == "sit"
+    t_sit = t
+    while not c.done:
+        t += period
+        c.step(None, t)
+    assert t - t_sit == pytest.approx(cfg.control.sit_s, abs=2 * period)
+
+
+def test_sit_requested_while_rising_starts_from_the_current_feet():
+    cfg = config.load(None)
+    c = app.build_standup(cfg, hold_s=math.inf)
+    t_mid = c.SETTLE_S + 0.5 * cfg.control.stand_s
+    c.step(None, 0.0)
+    rising = c.step(None, t_mid).q
+    assert c.phase == "rise"
+    c.request_sit()
+    first = c.step(None, t_mid + 1e-9).q
+    assert c.phase == "sit"
+    assert np.abs(first - rising).max() < 1e-3      # no jump in the setpoints
+
+
+def test_sit_requested_at_rest_is_done_at_once():
+    c = app.build_standup(config.load(None), hold_s=math.inf)
+    c.step(None, 0.0)
+    c.request_sit()
+    c.step(None, 0.01)
+    assert c.done
+
+
+def test_finite_hold_is_unchanged():
+    cfg = config.load(None)
+    c = app.build_standup(cfg)
+    assert c.duration_s == pytest.approx(c.SETTLE_S + cfg.control.stand_s + cfg.control.hold_s
+                                         + cfg.control.sit_s)
