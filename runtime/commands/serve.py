@@ -12,6 +12,7 @@ Exit codes: 0 clean stop, 1 control failure, 2 configuration, 3 driver or device
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import signal
@@ -115,6 +116,9 @@ class Service:
             self.notifier.status("warming numba kernels")
             warmup.warm_all()
             realtime.setup_process()
+            # Locking takes a while for a few hundred MB: do it before the driver opens, so the
+            # robot never waits on it between its first reading and the first tick.
+            realtime.lock_memory()
             self._check_stop()
             self.notifier.status(f"opening the {cfg.driver.kind} driver")
             rig = app.build_rig(cfg)
@@ -123,7 +127,6 @@ class Service:
             state = wait_for_joints(rig.driver, svc.ready_timeout_s, self._check_stop)
             self.last_q = state.q.copy()
             realtime.freeze_gc()
-            realtime.lock_memory()
             self._check_stop()
             return self._serve(cfg, rig, realtime)
         except _Stopped:
@@ -216,12 +219,32 @@ class Service:
         log.info("stopped: %d ticks, %d missed deadlines, lateness p99 %.0f µs max %.0f µs, "
                  "compute p99 %.0f µs; %s", s["ticks"], s["missed"], s["lateness_p99_s"] * 1e6,
                  s["lateness_max_s"] * 1e6, s["compute_p99_s"] * 1e6, self.status_line())
+        self._write_summary(telemetry_dir, s, rig, realtime)
         if self.thread_error is not None:
             return EXIT_FAILED
         if not self.stopping:
             log.error("the control loop ended without a stop request (phase %s)", controller.phase)
             return EXIT_FAILED
         return EXIT_OK
+
+    def _write_summary(self, directory, loop_stats: dict, rig: app.Rig, realtime: rt.RealTime) -> None:
+        """DIR/last-run.json: what the last run achieved, for the bench and for a post-mortem."""
+        hb = self.heartbeat
+        summary = {"loop": {"rate_hz": self.cfg.loop.rate_hz, **loop_stats,
+                            "read_timeouts": self.loop.read_timeouts,
+                            "driver_errors": self.loop.driver_errors},
+                   "driver": rig.driver.health.as_dict(),
+                   "safety": {"mode": self.supervisor.mode.value, "faults": self.supervisor.faults},
+                   "phase": self.controller.phase,
+                   "watchdog": {"interval_s": hb.interval_s if hb else None,
+                                "pings": hb.pings if hb else 0, "withheld": hb.withheld if hb else 0},
+                   "telemetry": {"written": self.telemetry.written, "dropped": self.telemetry.dropped},
+                   "realtime": dict(realtime.outcome)}
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            (directory / "last-run.json").write_text(json.dumps(summary, indent=2) + "\n")
+        except OSError as e:
+            log.warning("cannot write %s/last-run.json: %s", directory, e)
 
     def _on_tick(self, i: int, state, cmd: JointCommand) -> None:
         """Runs in the control thread after every tick: keep it short and allocation-light."""

@@ -106,6 +106,9 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     assert status and "missed" in status[-1] and "read_timeouts" in status[-1]
     assert notify.times("STOPPING=1") and notify.times("STOPPING=1")[0] >= t_term
     assert "sitting down" in err and "limp" in err
+    last = json.loads((state / "last-run.json").read_text())
+    assert last["phase"] == "done" and last["safety"]["mode"] == "run"
+    assert last["realtime"]["SCHED_FIFO"] == "off" and last["watchdog"]["pings"] >= len(pings)
     # the telemetry shows the sequence: rise, hold, then sitting down after the signal
     files = sorted(state.glob("telemetry.jsonl*"))
     assert 1 <= len(files) <= 4 and all(f.stat().st_size <= 65536 for f in files)
@@ -118,26 +121,37 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     assert err_rad < 0.05, f"not holding the stand: joint error {err_rad:.3f} rad"
 
 
-def test_broken_notify_socket_is_tolerated(tmp_path):
+def test_broken_notify_socket_journal_levels_and_a_second_signal(tmp_path):
+    """A NOTIFY_SOCKET nobody listens on costs one warning; under journald (JOURNAL_STREAM names
+    stderr) lines carry syslog priorities; a second SIGINT goes limp without sitting down."""
     cfg = tmp_path / "serve.toml"
-    cfg.write_text(FAST.format(state=tmp_path / "state"))
+    cfg.write_text(FAST.format(state=tmp_path / "state").replace("sit_s = 0.4", "sit_s = 2.5"))
     log_path = tmp_path / "stderr.txt"
     with open(log_path, "w") as log:
+        st = os.fstat(log.fileno())
         p = start(cfg, {"NOTIFY_SOCKET": str(tmp_path / "nobody" / "listens"),
-                        "WATCHDOG_USEC": "400000"}, log)
+                        "WATCHDOG_USEC": "400000", "JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}, log)
         try:
             t_end = time.monotonic() + 60
             while "ready:" not in log_path.read_text() and time.monotonic() < t_end and p.poll() is None:
-                time.sleep(0.1)
-            time.sleep(0.5)
+                time.sleep(0.05)
+            time.sleep(0.3)
             p.send_signal(signal.SIGINT)
+            time.sleep(0.1)
+            p.send_signal(signal.SIGINT)
+            t_sig = time.monotonic()
             rc = p.wait(timeout=10)
+            stop_s = time.monotonic() - t_sig
         finally:
             if p.poll() is None:
                 p.kill()
     err = log_path.read_text()
     assert rc == 0, err
     assert "ready:" in err and err.count("sd_notify") == 1
+    assert "going limp now" in err and stop_s < 1.5     # a sit would take 2.5 s
+    lines = [line for line in err.splitlines() if line.startswith("<")]
+    assert any(line.startswith("<6>runtime.commands.serve: ready:") for line in lines)
+    assert any(line.startswith("<4>runtime.sdnotify:") for line in lines)
 
 
 @pytest.mark.parametrize("body, code, words", [
