@@ -17,15 +17,17 @@ import numpy as np
 RADII_M = (0.01, 0.02, 0.04)
 
 #: cost weights per feature kind, per radius. A feature is divided by its scale and weighted; the
-#: sum z over all features and radii gives cost = 1 - exp(-z). Scales are what counts as "rough" for
-#: a 1 cm ball foot on rock: a 0.5 slope, 1 cm of spread, 5 mm into a crack, 1 cm on a crest.
+#: sum z over all features and radii gives cost = 1 - exp(-z). The relative weights favour the
+#: small radii (a 1 cm ball foot) and punish cracks more than crests (feet slip into cracks; rims
+#: roll them off). The overall level is set so the cost discriminates on both whole-system
+#: terrains: median cost about 0.3 on the 6 cm rock boards and about 0.5 on the 12 cm ones.
 COST_WEIGHTS = {
     "slope": (0.5, 0.2, 0.1),        # per 1.0 of rise/run
-    "hole": (0.6, 0.3, 0.15),        # centre below the mean, per 5 mm: feet slip into cracks
-    "crest": (0.2, 0.1, 0.05),       # centre above the mean, per 10 mm: rims roll the foot off
-    "std": (0.2, 0.2, 0.1),          # per 10 mm of height spread
+    "hole": (0.6, 0.3, 0.15),        # centre below the neighbourhood mean, per scale
+    "crest": (0.2, 0.1, 0.05),       # centre above the neighbourhood mean, per scale
+    "std": (0.2, 0.2, 0.1),          # height spread, per scale
 }
-FEATURE_SCALES = {"slope": 1.0, "hole": 0.005, "crest": 0.010, "std": 0.010}
+FEATURE_SCALES = {"slope": 2.2, "hole": 0.011, "crest": 0.022, "std": 0.022}
 
 
 def _integral(stack: np.ndarray) -> np.ndarray:

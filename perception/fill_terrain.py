@@ -125,7 +125,7 @@ def _draw(seed_mix, step, k, n_samples, cum):
 
 
 @njit(cache=True)
-def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
+def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a, ms_rel, ms_u, rel_tab):
     """Fill H[x, y]; returns False if the window has no known cell (nothing was written)."""
     nx, ny = H.shape
@@ -192,6 +192,8 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
         elif not feasible and v < best_v:
             best_v = v
             best_h = flat[base + rel[centre_q]] + b
+    if clamp and best_h > U[x, y]:
+        best_h = U[x, y]
     H[x, y] = best_h
     known[x, y] = True
     return True
@@ -231,7 +233,7 @@ def _heap_pop(heap, n):
 
 
 @njit(cache=True)
-def _fill(H, U, order, n_samples, seed, use_bound, W, flat, offset, lnx, lny, cum, window,
+def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, cum, window,
           fallback_level, flags):
     nx, ny = H.shape
     known = np.empty((nx, ny), dtype=np.bool_)
@@ -256,7 +258,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, W, flat, offset, lnx, lny, cu
         for x in range(nx):
             for y in range(ny):
                 if not known[x, y]:
-                    if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
+                    if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                                       flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a,
                                       ms_rel, ms_u, rel_tab):
                         h = fallback_level
@@ -294,7 +296,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, W, flat, offset, lnx, lny, cu
         x, y = idx // ny, idx % ny
         if known[x, y] or key // N != 8 - count[x, y]:
             continue
-        if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, W,
+        if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                           flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a,
                           ms_rel, ms_u, rel_tab):
             h = fallback_level
@@ -336,7 +338,7 @@ def _check_inputs(heights, upper_bound, bound_tol_m):
 
 
 def _run(heights, upper_bound, library, window, samples, seed, order, use_bound, return_flags,
-         bound_tol_m):
+         bound_tol_m, clamp=False):
     if not (isinstance(window, (int, np.integer)) and window >= 3 and window % 2 == 1):
         raise ValueError(f"window must be an odd integer >= 3, got {window!r}")
     if not (isinstance(samples, (int, np.integer)) and samples >= 1):
@@ -353,7 +355,7 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
     fallback = float(H[known].mean())
     if (~known).any():
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
-              bool(use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
+              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
               lib.ny, lib.cum, int(window), fallback, flags)
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "
@@ -363,7 +365,8 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
 
 def fill_terrain(heights: np.ndarray, upper_bound: np.ndarray, library, *, window: int = 9,
                  samples: int = 100, seed: int = 0, order: str = "priority",
-                 return_flags: bool = False, bound_tol_m: float = 1e-6):
+                 return_flags: bool = False, bound_tol_m: float = 1e-6,
+                 clamp_to_bound: bool = False):
     """Fill every NaN cell of `heights` (Fill-Terrain), respecting `upper_bound` (+inf = free).
 
     library: a list of fully known height maps at the same cell size (or a PatchLibrary from
@@ -373,7 +376,7 @@ def fill_terrain(heights: np.ndarray, upper_bound: np.ndarray, library, *, windo
     bound_tol_m is an error (clip the bound up to the fused heights first).
     """
     return _run(heights, upper_bound, library, window, samples, seed, order, True, return_flags,
-                bound_tol_m)
+                bound_tol_m, clamp_to_bound)
 
 
 def fill_unconstrained(heights: np.ndarray, library, *, window: int = 9, samples: int = 100,
@@ -407,19 +410,21 @@ def fill_constraints_as_heights(heights: np.ndarray, upper_bound: np.ndarray) ->
 
 def fill_inpaint(heights: np.ndarray, radius_cells: int = 5) -> np.ndarray:
     """Baseline: OpenCV's Telea inpainting on float32 (what elevation-mapping stacks ship, in
-    8-bit); heights are offset to the known mean so float32 keeps sub-micrometre resolution."""
+    8-bit). Heights are mapped onto 0 .. 255 first: on float32 metres (values well below 1) this
+    OpenCV build's Telea returned values of +-1 m inside a 5 cm ramp."""
     import cv2
 
     H = np.asarray(heights, dtype=np.float64)
     known = np.isfinite(H)
     if not known.any():
         raise ValueError("heights has no known cell (all NaN)")
-    ref = float(H[known].mean())
-    src = np.where(known, H - ref, 0.0).astype(np.float32)
+    lo, hi = float(H[known].min()), float(H[known].max())
+    span = hi - lo if hi > lo else 1.0
+    src = np.where(known, (H - lo) * (255.0 / span), 0.0).astype(np.float32)
     mask = (~known).astype(np.uint8)
-    filled = cv2.inpaint(src, mask, float(radius_cells), cv2.INPAINT_TELEA).astype(np.float64) + ref
+    filled = cv2.inpaint(src, mask, float(radius_cells), cv2.INPAINT_TELEA).astype(np.float64)
     out = H.copy()
-    out[~known] = filled[~known]
+    out[~known] = filled[~known] * (span / 255.0) + lo
     return out
 
 

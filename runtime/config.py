@@ -79,6 +79,14 @@ class FillConfig:
     window: int = param(9, unit="cells", lo=3, hi=41, doc="Fill-Terrain window w (odd)")
     samples: int = param(100, lo=1, hi=10_000, doc="library patches drawn per missing cell (n)")
     seed: int = param(0, lo=0, doc="random seed of the patch draws")
+    order: str = param("priority", choices=("priority", "scan"),
+                       doc="fill order: most known neighbours first (Efros-Leung) or the printed "
+                           "x-then-y scan")
+    library_terrains: int = param(10, lo=1, hi=100, doc="terrains in the Fill-Terrain library")
+    library_seed: int = param(1000, lo=0, doc="first seed of the library terrains (seeds "
+                                               "library_seed .. library_seed + library_terrains - 1)")
+    library_height_m: float = param(0.12, unit="m", lo=0.01, hi=0.5,
+                                    doc="max height difference of the library terrains")
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from perception.costmap import RADII_M, cost_map, terrain_features
+from perception.costmap import COST_WEIGHTS, FEATURE_SCALES, RADII_M, cost_map, terrain_features
 
 CELL = 0.005
 
@@ -56,15 +56,19 @@ def test_pit_differential_and_std_match_hand_values():
     d = 0.02
     h[20, 20] = -d
     f = terrain_features(h, CELL)
-    for r_m in RADII_M:
+    z = 0.0
+    for ir, r_m in enumerate(RADII_M):
         k = int(round(r_m / CELL))
         n = (2 * k + 1) ** 2
+        z += (COST_WEIGHTS["hole"][ir] * d * (1 - 1 / n) / FEATURE_SCALES["hole"]
+              + COST_WEIGHTS["std"][ir] * d * np.sqrt((1 / n) * (1 - 1 / n)) / FEATURE_SCALES["std"])
         mm = f"{r_m * 1000:.0f}mm"
         assert f[f"diff_r{mm}"][20, 20] == pytest.approx(-d * (1 - 1 / n), rel=1e-9)
         assert f[f"std_r{mm}"][20, 20] == pytest.approx(d * np.sqrt((1 / n) * (1 - 1 / n)), rel=1e-9)
         assert f[f"slope_r{mm}"][20, 20] == pytest.approx(0.0, abs=1e-9)   # symmetric pit
     c = cost_map(h, CELL)
-    assert c[20, 20] > 0.9 and c[0, 0] == 0.0
+    assert c[20, 20] == pytest.approx(1 - np.exp(-z), rel=1e-9)
+    assert c[0, 0] == 0.0 and c.max() == c[20, 20]
 
 
 @pytest.mark.parametrize("ignore_missing", [False, True])
