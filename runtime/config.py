@@ -63,6 +63,11 @@ class CameraConfig:
     max_range_m: float = param(1.2, unit="m", lo=0.1, hi=20.0, doc="farthest valid depth")
     calibration: str = param("", doc="OpenCV stereo calibration YAML (kind = opencv)")
     device: str = param("", doc="capture device index or path (kind = opencv)")
+    layout: str = param("side_by_side", choices=("side_by_side", "two_devices"),
+                        doc="opencv camera: one side-by-side UVC frame, or device + device_right")
+    device_right: str = param("", doc="right capture device (layout = two_devices)")
+    timeout_s: float = param(1.0, unit="s", lo=0.01, hi=30.0,
+                             doc="a grab waiting longer than this is a CameraTimeout")
 
 
 @dataclass(frozen=True)
@@ -72,6 +77,41 @@ class PerceptionConfig:
     cell_m: float = param(0.005, unit="m", lo=0.001, hi=0.05, doc="height-map cell size")
     latency_budget_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
                                     doc="lockstep: a frame's result is applied this long after capture")
+    stereo_mode: str = param("hh", choices=("sgbm", "3way", "hh"),
+                             doc="OpenCV SGBM variant (5 paths, 3-way, 8 paths)")
+    stereo_num_disparities: int = param(64, unit="px", lo=16, hi=256,
+                                        doc="disparity search width (multiple of 16)")
+    stereo_min_disparity: int = param(16, unit="px", lo=0, hi=256,
+                                      doc="smallest disparity searched (sets the farthest range)")
+    stereo_block_size: int = param(5, unit="px", lo=1, hi=21, doc="SGBM block size (odd)")
+    stereo_lr_max_diff_px: int = param(1, unit="px", lo=0, hi=16,
+                                       doc="left-right consistency tolerance")
+    stereo_texture_min_std: float = param(3.0, unit="grey levels", lo=0.0, hi=100.0,
+                                          doc="pixels whose 7x7 grey-level deviation is lower are invalid")
+    disparity_sigma_px: float = param(0.25, unit="px", lo=0.01, hi=5.0,
+                                      doc="stereo matching noise: depth variance = (z^2 sigma / f B)^2")
+    coarse_stride_px: int = param(5, unit="px", lo=1, hi=32,
+                                  doc="pixel step of the coarse (ICP) cloud")
+    fine_stride_px: int = param(1, unit="px", lo=1, hi=8, doc="pixel step of the fine (map) cloud")
+    map_max_range_m: float = param(0.8, unit="m", lo=0.1, hi=20.0,
+                                   doc="points beyond this range are not used for ICP or the map")
+    icp_max_dist_m: float = param(0.05, unit="m", lo=0.001, hi=1.0, doc="ICP association radius")
+    icp_max_tangent_m: float = param(0.01, unit="m", lo=0.001, hi=1.0,
+                                     doc="ICP match must lie this close to the point's normal line")
+    icp_kernel_m: float = param(0.01, unit="m", lo=1e-4, hi=0.5, doc="ICP Cauchy kernel scale")
+    icp_max_iterations: int = param(30, lo=1, hi=500, doc="ICP iteration cap")
+    icp_weak_ratio: float = param(1e-3, lo=0.0, hi=0.5,
+                                  doc="ICP ignores directions constrained this weakly (eigenvalue ratio)")
+    jump_gate_m: float = param(0.05, unit="m", lo=0.001, hi=1.0,
+                               doc="a frame whose ICP correction moves more is rejected")
+    jump_gate_deg: float = param(5.0, unit="deg", lo=0.1, hi=90.0,
+                                 doc="a frame whose ICP correction turns more is rejected")
+    fusion_gate_sigma: float = param(4.0, lo=1.0, hi=100.0,
+                                     doc="a cell measurement this many sigmas off the map is an outlier")
+    fusion_gate_floor_m: float = param(0.01, unit="m", lo=0.0, hi=1.0,
+                                       doc="... and only if it is also this far off")
+    bound_stride: int = param(2, lo=1, hi=64,
+                              doc="every n-th fine point casts a line-of-sight ray for the upper bound")
 
 
 @dataclass(frozen=True)
@@ -199,6 +239,11 @@ def _post_checks(cfg: Config) -> None:
         raise ConfigError(f"[gait] leg_order: {list(order)!r} must be a permutation of FL FR HL HR")
     if cfg.fill.window % 2 == 0:
         raise ConfigError(f"[fill] window: {cfg.fill.window} must be odd")
+    if cfg.perception.stereo_num_disparities % 16:
+        raise ConfigError(f"[perception] stereo_num_disparities: {cfg.perception.stereo_num_disparities}"
+                          " must be a multiple of 16")
+    if cfg.perception.stereo_block_size % 2 == 0:
+        raise ConfigError(f"[perception] stereo_block_size: {cfg.perception.stereo_block_size} must be odd")
     if cfg.camera.min_range_m >= cfg.camera.max_range_m:
         raise ConfigError("[camera] min_range_m: must be below max_range_m "
                           f"({cfg.camera.min_range_m} >= {cfg.camera.max_range_m})")

@@ -1,0 +1,375 @@
+"""Height-map fusion with localisation: each frame is aligned to the map by ICP, then fused.
+
+HeightMap holds H[ix, iy] (NaN unknown), a per-cell variance, observation counts and the
+line-of-sight upper bound (+inf unconstrained), on the grid convention of
+sim_backend.terrain.Terrain (`origin_xy` is the centre of cell (0, 0)).
+
+TerrainMapper.integrate(clouds, T_world_body_guess) is one frame of the onboard pipeline, pure
+computation: the coarse cloud is aligned by point-to-plane ICP against the map (cell centres
+with normals from the map's gradient) from the dead-reckoning guess; a correction beyond the
+jump gate rejects the frame; otherwise the fine cloud is fused (inverse-variance per cell, with
+outlier gating) and every camera-to-point ray lowers the upper bound.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from perception import clouds as clouds_mod
+from perception import icp as icp_mod
+from perception import nn_index
+from perception.clouds import FrameClouds
+from perception.icp import IcpParams, IcpResult, TargetCloud, icp_point_to_plane, transform_points
+from perception.los_bound import update_upper_bound
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    gate_sigma: float = 4.0          # reject a cell measurement beyond this many sigmas ...
+    gate_floor_m: float = 0.01       # ... and beyond this absolute difference
+    gate_min_count: int = 2          # gate only cells already seen this many times
+    min_var_m2: float = 1e-8         # variance floor of one frame's cell measurement
+    bound_stride: int = 2            # every n-th fine point casts a line-of-sight ray
+
+
+@dataclass(frozen=True)
+class MapperParams:
+    fusion: FusionParams = FusionParams()
+    icp: IcpParams = IcpParams()
+    icp_enabled: bool = True
+    jump_m: float = 0.05             # a larger ICP correction rejects the frame
+    jump_deg: float = 5.0
+    min_map_cells: int = 500         # below this the map cannot anchor ICP: fuse at the guess
+    target_stride: int = 1           # map cells subsampled for the ICP target
+    max_target_points: int = 40_000
+    target_margin_m: float = 0.05    # the ICP target covers the guessed cloud's footprint plus this
+    index_cell_m: float = 0.02
+    target_interior_only: bool = True
+    target_max_slope: float = 1.5    # tan of the steepest map cell used as an ICP target
+
+
+@dataclass
+class FrameStats:
+    seq: int
+    accepted: bool
+    reason: str
+    icp: IcpResult | None
+    correction: np.ndarray           # 4x4 applied to the guess (identity when not aligned)
+    fused_cells: int = 0
+    gated_cells: int = 0
+    target_points: int = 0
+    timings_s: dict = field(default_factory=dict)
+
+    @property
+    def correction_m(self) -> float:
+        return float(np.linalg.norm(self.correction[:3, 3]))
+
+    @property
+    def correction_deg(self) -> float:
+        c = np.clip((np.trace(self.correction[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        return math.degrees(math.acos(c))
+
+
+# -- kernels --------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def _fuse(points, var, ox, oy, cell, H, W, count, acc_w, acc_wz, acc_n, touched,
+          gate_sigma, gate_floor, gate_min_count, min_var):
+    """Fold one frame into the map. Returns (fused cells, gated cells)."""
+    nx, ny = H.shape
+    nt = 0
+    for k in range(points.shape[0]):
+        x, y, z = points[k, 0], points[k, 1], points[k, 2]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        i = int(math.floor((x - ox) / cell + 0.5))
+        j = int(math.floor((y - oy) / cell + 0.5))
+        if i < 0 or i >= nx or j < 0 or j >= ny:
+            continue
+        v = max(var[k], min_var)
+        if acc_n[i, j] == 0:
+            touched[nt, 0] = i
+            touched[nt, 1] = j
+            nt += 1
+        w = 1.0 / v
+        acc_w[i, j] += w
+        acc_wz[i, j] += w * z
+        acc_n[i, j] += 1
+    fused = 0
+    gated = 0
+    for t in range(nt):
+        i, j = touched[t, 0], touched[t, 1]
+        n = acc_n[i, j]
+        z_f = acc_wz[i, j] / acc_w[i, j]
+        # neighbouring pixels share their matching error (the SGBM window), so a cell's frame
+        # measurement is as uncertain as its mean point, not n times better
+        v_f = max(n / acc_w[i, j], min_var)
+        acc_w[i, j] = 0.0
+        acc_wz[i, j] = 0.0
+        acc_n[i, j] = 0
+        if count[i, j] == 0:
+            H[i, j] = z_f
+            W[i, j] = 1.0 / v_f
+            count[i, j] = 1
+            fused += 1
+            continue
+        v_m = 1.0 / W[i, j]
+        dz = z_f - H[i, j]
+        if count[i, j] >= gate_min_count and abs(dz) > gate_floor and \
+                dz * dz > gate_sigma * gate_sigma * (v_m + v_f):
+            gated += 1
+            continue
+        w_f = 1.0 / v_f
+        H[i, j] = (W[i, j] * H[i, j] + w_f * z_f) / (W[i, j] + w_f)
+        W[i, j] += w_f
+        count[i, j] += 1
+        fused += 1
+    return fused, gated
+
+
+@nb.njit(cache=True)
+def _map_target(H, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slope):
+    """Cell centres (x, y, H) with unit normals from central differences of H, over a window.
+
+    interior_only keeps cells whose four neighbours are known (no occlusion edges, where a
+    cell's mean mixes a rock's top with the ground behind it); cells steeper than max_slope
+    (walls, whose mean height depends on the viewpoint) are left out too.
+    """
+    nx, ny = H.shape
+    m = 0
+    for i in range(i0, i1, stride):
+        for j in range(j0, j1, stride):
+            if np.isfinite(H[i, j]):
+                m += 1
+    pts = np.empty((m, 3))
+    nrm = np.empty((m, 3))
+    k = 0
+    for i in range(i0, i1, stride):
+        for j in range(j0, j1, stride):
+            h = H[i, j]
+            if not np.isfinite(h):
+                continue
+            hl = H[i - 1, j] if i > 0 else np.nan
+            hr = H[i + 1, j] if i + 1 < nx else np.nan
+            if np.isfinite(hl) and np.isfinite(hr):
+                gx = (hr - hl) / (2 * cell)
+            elif np.isfinite(hr):
+                gx = (hr - h) / cell
+            elif np.isfinite(hl):
+                gx = (h - hl) / cell
+            else:
+                gx = 0.0
+            hd = H[i, j - 1] if j > 0 else np.nan
+            hu = H[i, j + 1] if j + 1 < ny else np.nan
+            if np.isfinite(hd) and np.isfinite(hu):
+                gy = (hu - hd) / (2 * cell)
+            elif np.isfinite(hu):
+                gy = (hu - h) / cell
+            elif np.isfinite(hd):
+                gy = (h - hd) / cell
+            else:
+                gy = 0.0
+            if interior_only and not (np.isfinite(hl) and np.isfinite(hr) and np.isfinite(hd)
+                                      and np.isfinite(hu)):
+                continue
+            if gx * gx + gy * gy > max_slope * max_slope:
+                continue
+            s = math.sqrt(gx * gx + gy * gy + 1.0)
+            pts[k, 0] = ox + i * cell
+            pts[k, 1] = oy + j * cell
+            pts[k, 2] = h
+            nrm[k, 0] = -gx / s
+            nrm[k, 1] = -gy / s
+            nrm[k, 2] = 1.0 / s
+            k += 1
+    return pts[:k].copy(), nrm[:k].copy()
+
+
+# -- the map ----------------------------------------------------------------------------------------
+class HeightMap:
+    """A fixed grid (board-sized or robot-centred) of fused heights and the upper bound."""
+
+    def __init__(self, shape: tuple[int, int], origin_xy, cell_m: float):
+        nx, ny = int(shape[0]), int(shape[1])
+        if nx < 1 or ny < 1:
+            raise ValueError(f"height map shape must be positive, got {shape}")
+        if not cell_m > 0:
+            raise ValueError(f"cell_m must be > 0, got {cell_m}")
+        self.cell_m = float(cell_m)
+        self.origin_xy = (float(origin_xy[0]), float(origin_xy[1]))
+        self.heights = np.full((nx, ny), np.nan)
+        self.weight = np.zeros((nx, ny))           # sum of inverse variances, 1/m^2
+        self.count = np.zeros((nx, ny), np.int32)
+        self.bound = np.full((nx, ny), np.inf)
+        self._acc_w = np.zeros((nx, ny))
+        self._acc_wz = np.zeros((nx, ny))
+        self._acc_n = np.zeros((nx, ny), np.int32)
+        self._touched = np.zeros((nx * ny, 2), np.int64)
+
+    @classmethod
+    def covering(cls, x_range_m, y_range_m, cell_m: float) -> "HeightMap":
+        nx = int(math.floor((x_range_m[1] - x_range_m[0]) / cell_m + 1e-9)) + 1
+        ny = int(math.floor((y_range_m[1] - y_range_m[0]) / cell_m + 1e-9)) + 1
+        return cls((nx, ny), (x_range_m[0], y_range_m[0]), cell_m)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.heights.shape
+
+    @property
+    def variance(self) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return np.where(self.count > 0, 1.0 / self.weight, np.inf)
+
+    @property
+    def known_cells(self) -> int:
+        return int(np.count_nonzero(self.count))
+
+    def cell_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xy = np.asarray(xy, float)
+        return (np.floor((xy[..., 0] - self.origin_xy[0]) / self.cell_m + 0.5).astype(np.int64),
+                np.floor((xy[..., 1] - self.origin_xy[1]) / self.cell_m + 0.5).astype(np.int64))
+
+    def fuse(self, points_world: np.ndarray, var_m2: np.ndarray, p: FusionParams = FusionParams()
+             ) -> tuple[int, int]:
+        """Fold world points with per-point height variance in; returns (fused, gated) cells."""
+        pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
+        var = np.ascontiguousarray(np.broadcast_to(np.asarray(var_m2, np.float64), (pts.shape[0],)))
+        f, g = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
+                     self.weight, self.count, self._acc_w, self._acc_wz, self._acc_n, self._touched,
+                     p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2)
+        return int(f), int(g)
+
+    def update_bound(self, cam_pos_world: np.ndarray, points_world: np.ndarray) -> None:
+        update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
+
+    def target(self, x_range_m=None, y_range_m=None, stride: int = 1, interior_only: bool = True,
+               max_slope: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """Known cells (x, y, H) and their normals inside a window (default: the whole map)."""
+        nx, ny = self.shape
+        if x_range_m is None:
+            i0, i1, j0, j1 = 0, nx, 0, ny
+        else:
+            (i0, j0), (i1, j1) = (np.array(self.cell_index(np.array([x_range_m[0], y_range_m[0]]))),
+                                  np.array(self.cell_index(np.array([x_range_m[1], y_range_m[1]]))) + 1)
+            i0, i1 = int(np.clip(i0, 0, nx)), int(np.clip(i1, 0, nx))
+            j0, j1 = int(np.clip(j0, 0, ny)), int(np.clip(j1, 0, ny))
+        return _map_target(self.heights, self.origin_xy[0], self.origin_xy[1], self.cell_m,
+                           i0, i1, j0, j1, max(1, int(stride)), bool(interior_only),
+                           float(max_slope))
+
+    def to_npz_dict(self) -> dict:
+        return dict(heights=self.heights, variance=self.variance, count=self.count,
+                    bound=self.bound, origin_xy=np.array(self.origin_xy), cell_m=self.cell_m)
+
+    def to_image(self, z_range_m=None) -> np.ndarray:
+        """(ny, nx, 3) uint8 BGR picture, x to the right and y up; unknown cells red."""
+        H = self.heights
+        known = np.isfinite(H)
+        lo, hi = z_range_m if z_range_m is not None else (
+            (float(np.nanmin(H)), float(np.nanmax(H))) if known.any() else (0.0, 1.0))
+        g = np.clip((np.nan_to_num(H, nan=lo) - lo) / max(hi - lo, 1e-9), 0, 1)
+        img = np.empty(H.shape + (3,), np.uint8)
+        img[...] = (g * 255).astype(np.uint8)[..., None]
+        img[~known] = (40, 40, 200)
+        return np.ascontiguousarray(np.transpose(img, (1, 0, 2))[::-1])
+
+
+# -- per-frame alignment and fusion -----------------------------------------------------------------
+class TerrainMapper:
+    """The map and the pose estimate it yields, updated one frame at a time."""
+
+    def __init__(self, heightmap: HeightMap, params: MapperParams = MapperParams()):
+        self.map = heightmap
+        self.params = params
+        self.frames = 0
+        self.rejected = 0
+        self.unaligned = 0
+
+    def integrate(self, clouds: FrameClouds, T_world_body_guess: np.ndarray
+                  ) -> tuple[np.ndarray, FrameStats]:
+        """Align the frame from the guess, fuse it, and return (corrected T_world_body, stats).
+
+        A rejected frame returns the guess unchanged and leaves the map untouched.
+        """
+        p = self.params
+        tm = {}
+        t0 = time.perf_counter()
+        self.frames += 1
+        T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
+        T_wc_guess = T_guess @ clouds.T_body_cam
+        coarse_w = transform_points(T_wc_guess, clouds.coarse)
+        correction = np.eye(4)
+        result = None
+        reason = ""
+        n_target = 0
+        if p.icp_enabled and self.map.known_cells >= p.min_map_cells and coarse_w.shape[0] > 0:
+            lo = np.nanmin(coarse_w[:, :2], axis=0) - p.target_margin_m
+            hi = np.nanmax(coarse_w[:, :2], axis=0) + p.target_margin_m
+            stride = p.target_stride
+            window = ((lo[0], hi[0]), (lo[1], hi[1]))
+            tgt, nrm = self.map.target(*window, stride, p.target_interior_only, p.target_max_slope)
+            while tgt.shape[0] > p.max_target_points:
+                stride += 1
+                tgt, nrm = self.map.target(*window, stride, p.target_interior_only,
+                                           p.target_max_slope)
+            n_target = tgt.shape[0]
+            tm["target_s"] = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            tc = TargetCloud(tgt, nrm, p.index_cell_m)
+            tm["index_s"] = time.perf_counter() - t1
+            t1 = time.perf_counter()
+            result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=p.icp)
+            tm["icp_s"] = time.perf_counter() - t1
+            if not result.converged:
+                # an unaligned frame is still fused at the guess only if the map cannot say better
+                self.rejected += 1
+                tm["total_s"] = time.perf_counter() - t0
+                return T_guess, FrameStats(clouds.seq, False, f"icp: {result.reason}", result,
+                                           correction, target_points=n_target, timings_s=tm)
+            correction = result.transform
+            st = FrameStats(0, True, "", None, correction)
+            if st.correction_m > p.jump_m or st.correction_deg > p.jump_deg:
+                self.rejected += 1
+                tm["total_s"] = time.perf_counter() - t0
+                return T_guess, FrameStats(
+                    clouds.seq, False, f"jump gate ({st.correction_m * 1000:.0f} mm, "
+                    f"{st.correction_deg:.1f} deg)", result, correction, target_points=n_target,
+                    timings_s=tm)
+        else:
+            self.unaligned += 1
+            reason = "unaligned (map too small)" if p.icp_enabled else "unaligned (icp off)"
+        T_body = correction @ T_guess
+        T_wc = T_body @ clouds.T_body_cam
+        t1 = time.perf_counter()
+        fine_w = transform_points(T_wc, clouds.fine)
+        fused, gated = self.map.fuse(fine_w, clouds.fine_var_m2, p.fusion)
+        tm["fuse_s"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        s = max(1, p.fusion.bound_stride)
+        self.map.update_bound(T_wc[:3, 3], fine_w[::s])
+        tm["bound_s"] = time.perf_counter() - t1
+        tm["total_s"] = time.perf_counter() - t0
+        return T_body, FrameStats(clouds.seq, True, reason, result, correction, fused, gated,
+                                  n_target, tm)
+
+
+def warmup() -> None:
+    """Compile every numba kernel of the perception front end on tiny inputs (cached on disk)."""
+    from perception import los_bound
+    nn_index.warmup()
+    icp_mod.warmup()
+    clouds_mod.warmup()
+    los_bound.warm_up()
+    m = HeightMap((20, 20), (0.0, 0.0), 0.01)
+    xy = np.random.default_rng(0).uniform(0, 0.19, (300, 2))
+    pts = np.column_stack([xy, 0.01 * np.sin(30 * xy[:, 0])])
+    m.fuse(pts, np.full(300, 1e-6))
+    m.target((0.0, 0.1), (0.0, 0.1))
+    m.update_bound(np.array([0.0, 0.0, 0.3]), pts[:10])

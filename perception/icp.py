@@ -1,0 +1,410 @@
+"""Point-to-plane ICP (numba): Cauchy-weighted Levenberg-Marquardt on SE(3), hand-written 6x6 solve.
+
+Each iteration re-associates every source point with its nearest target point (GridIndex, exact
+within `max_dist_m`) and linearises E = sum rho((R p + t - q) . n) about the source centroid,
+with the rotation columns scaled by the source's RMS radius so that the 6x6 normal matrix is
+dimensionless. A step is kept only if the robust cost does not rise (so the cost never ends above
+the initial guess and cannot limit-cycle); otherwise the damping grows. Unmatched points count
+with the cost of a residual of `max_dist_m`, so costs of different association sets compare.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from perception.nn_index import GridIndex, nearest
+
+
+@dataclass(frozen=True)
+class IcpParams:
+    max_dist_m: float = 0.05        # association radius
+    max_tangent_m: float = 0.01     # a match must lie (nearly) under the point, along the normal
+    kernel_m: float = 0.01          # Cauchy scale
+    max_iterations: int = 30
+    step_tol_m: float = 1e-5        # stop when the accepted step is below both tolerances ...
+    step_tol_rad: float = 1e-5
+    cost_rtol: float = 1e-7         # ... or the relative cost decrease is below this
+    damping: float = 1e-4           # initial Levenberg-Marquardt lambda (times diag)
+    min_points: int = 30
+    min_fitness: float = 0.3        # matched fraction of the source needed to call it converged
+    min_degeneracy: float = 1e-3    # below this the result is flagged degenerate (not failed)
+    weak_ratio: float = 1e-3        # steps along eigen-directions this weak are dropped
+
+
+@dataclass
+class IcpResult:
+    transform: np.ndarray           # 4x4, maps source into the target frame
+    rmse: float                     # unweighted point-to-plane residual RMS of matched points, m
+    iterations: int
+    converged: bool
+    degeneracy: float               # smallest / largest eigenvalue of the scaled normal matrix
+    fitness: float                  # matched fraction of the (finite) source points
+    cost: float                     # final robust cost per source point
+    initial_cost: float
+    reason: str = ""
+
+    @property
+    def degenerate(self) -> bool:
+        return self.reason == "degenerate"
+
+
+# -- small dense linear algebra (numba's np.linalg needs scipy, which is not a runtime dep) -----
+@nb.njit(cache=True)
+def solve_spd6(A, b):
+    """Solve A x = b for a symmetric positive definite 6x6 A by Cholesky; NaNs if not SPD."""
+    L = np.zeros((6, 6))
+    x = np.empty(6)
+    for i in range(6):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if s <= 0.0:
+                    x[:] = np.nan
+                    return x
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    y = np.empty(6)
+    for i in range(6):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(5, -1, -1):
+        s = y[i]
+        for k in range(i + 1, 6):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@nb.njit(cache=True)
+def eigh_sym(A_in, sweeps=30):
+    """Eigenvalues (ascending) and eigenvectors (columns) of a small symmetric matrix by cyclic
+    Jacobi rotations."""
+    A = A_in.copy()
+    n = A.shape[0]
+    V = np.eye(n)
+    for _ in range(sweeps):
+        off = 0.0
+        scale = 0.0
+        for p in range(n):
+            scale += A[p, p] * A[p, p]
+            for q in range(p + 1, n):
+                off += A[p, q] * A[p, q]
+        if off <= 1e-28 * scale or off < 1e-300:
+            break
+        for p in range(n):
+            for q in range(p + 1, n):
+                if abs(A[p, q]) < 1e-300:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):
+                    akp, akq = A[k, p], A[k, q]
+                    A[k, p] = c * akp - s * akq
+                    A[k, q] = s * akp + c * akq
+                for k in range(n):
+                    apk, aqk = A[p, k], A[q, k]
+                    A[p, k] = c * apk - s * aqk
+                    A[q, k] = s * apk + c * aqk
+                for k in range(n):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p] = c * vkp - s * vkq
+                    V[k, q] = s * vkp + c * vkq
+    ev = np.empty(n)
+    for i in range(n):
+        ev[i] = A[i, i]
+    order = np.argsort(ev)
+    W = np.empty((n, n))
+    for j in range(n):
+        for i in range(n):
+            W[i, j] = V[i, order[j]]
+    return ev[order], W
+
+
+@nb.njit(cache=True)
+def project_out_weak(xi, A, weak_ratio):
+    """Drop the parts of a step along directions the data barely constrains (eigenvalue below
+    weak_ratio times the largest): there the answer is the initial guess, not noise."""
+    ev, V = eigh_sym(A)
+    if ev[-1] <= 0.0:
+        return np.zeros(6)
+    out = xi.copy()
+    for j in range(6):
+        if ev[j] < weak_ratio * ev[-1]:
+            d = 0.0
+            for i in range(6):
+                d += V[i, j] * xi[i]
+            for i in range(6):
+                out[i] -= d * V[i, j]
+    return out
+
+
+@nb.njit(cache=True)
+def se3_step(xi, centre, lever_m):
+    """4x4 increment: rotate by xi[:3]/lever about `centre`, then translate by xi[3:]."""
+    wx, wy, wz = xi[0] / lever_m, xi[1] / lever_m, xi[2] / lever_m
+    th = math.sqrt(wx * wx + wy * wy + wz * wz)
+    R = np.eye(3)
+    if th > 1e-12:
+        kx, ky, kz = wx / th, wy / th, wz / th
+        c, s = math.cos(th), math.sin(th)
+        v = 1.0 - c
+        R[0, 0] = c + kx * kx * v
+        R[0, 1] = kx * ky * v - kz * s
+        R[0, 2] = kx * kz * v + ky * s
+        R[1, 0] = ky * kx * v + kz * s
+        R[1, 1] = c + ky * ky * v
+        R[1, 2] = ky * kz * v - kx * s
+        R[2, 0] = kz * kx * v - ky * s
+        R[2, 1] = kz * ky * v + kx * s
+        R[2, 2] = c + kz * kz * v
+    T = np.eye(4)
+    T[:3, :3] = R
+    for i in range(3):
+        T[i, 3] = centre[i] + xi[3 + i] - (R[i, 0] * centre[0] + R[i, 1] * centre[1] + R[i, 2] * centre[2])
+    return T
+
+
+@nb.njit(cache=True)
+def matmul4(A, B):
+    # np.dot in numba needs scipy's BLAS, which is not a runtime dependency
+    C = np.zeros((4, 4))
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for k in range(4):
+                s += A[i, k] * B[k, j]
+            C[i, j] = s
+    return C
+
+
+@nb.njit(cache=True)
+def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel,
+              centre, lever, A, b, match):
+    """Robust cost, matched count and residual sum of squares at pose T; fills A (6x6), b (6).
+
+    `match` holds each source point's previous match (sorted target index, -1 for none) as a
+    search hint and receives the new one.
+    """
+    A[:, :] = 0.0
+    b[:] = 0.0
+    k2 = kernel * kernel
+    miss_cost = 0.5 * k2 * math.log(1.0 + max_dist * max_dist / k2)
+    cost = 0.0
+    matched = 0
+    rss = 0.0
+    J = np.empty(6)
+    for i in range(src.shape[0]):
+        x, y, z = src[i, 0], src[i, 1], src[i, 2]
+        px = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+        py = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+        pz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+        j, d2 = nearest(px, py, pz, tgt, start, lo, cell, nx, ny, nz, max_dist, match[i])
+        match[i] = j
+        if j < 0:
+            cost += miss_cost
+            continue
+        n0, n1, n2 = nrm[j, 0], nrm[j, 1], nrm[j, 2]
+        r = (px - tgt[j, 0]) * n0 + (py - tgt[j, 1]) * n1 + (pz - tgt[j, 2]) * n2
+        if d2 - r * r > max_tangent2:
+            # the nearest target point is off to the side, not below: the surface under this
+            # point is missing from the target (a hole, an occlusion edge), so no match
+            cost += miss_cost
+            continue
+        u = r * r / k2
+        w = 1.0 / (1.0 + u)
+        cost += 0.5 * k2 * math.log(1.0 + u)
+        matched += 1
+        rss += r * r
+        ax, ay, az = px - centre[0], py - centre[1], pz - centre[2]
+        J[0] = (ay * n2 - az * n1) / lever
+        J[1] = (az * n0 - ax * n2) / lever
+        J[2] = (ax * n1 - ay * n0) / lever
+        J[3], J[4], J[5] = n0, n1, n2
+        for p in range(6):
+            wj = w * J[p]
+            b[p] += wj * r
+            for q in range(p, 6):
+                A[p, q] += wj * J[q]
+    for p in range(6):
+        for q in range(p):
+            A[p, q] = A[q, p]
+    return cost, matched, rss
+
+
+@nb.njit(cache=True)
+def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel, max_iter,
+         step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio):
+    n = src.shape[0]
+    centre = np.zeros(3)
+    for i in range(n):
+        for a in range(3):
+            centre[a] += init[a, 0] * src[i, 0] + init[a, 1] * src[i, 1] + init[a, 2] * src[i, 2] + init[a, 3]
+    centre /= n
+    lever = 0.0
+    for i in range(n):
+        for a in range(3):
+            d = init[a, 0] * src[i, 0] + init[a, 1] * src[i, 1] + init[a, 2] * src[i, 2] + init[a, 3] - centre[a]
+            lever += d * d
+    lever = max(math.sqrt(lever / n), 1e-3)
+
+    A = np.zeros((6, 6))
+    b = np.zeros(6)
+    An = np.zeros((6, 6))
+    bn = np.zeros(6)
+    T = init.copy()
+    match = np.full(n, -1, np.int64)
+    match_n = np.full(n, -1, np.int64)
+    cost, matched, rss = linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
+                                   max_tangent2, kernel, centre, lever, A, b, match)
+    cost0 = cost
+    lam = lam0
+    converged = False
+    it = 0
+    M = np.empty((6, 6))
+    while it < max_iter:
+        it += 1
+        if matched < 6:
+            break
+        dmax = 0.0
+        for p in range(6):
+            dmax = max(dmax, A[p, p])
+        for p in range(6):
+            for q in range(6):
+                M[p, q] = A[p, q]
+            # Marquardt scaling with a floor, so unconstrained axes are damped too
+            M[p, p] += lam * max(A[p, p], 1e-6 * dmax) + 1e-12 * dmax + 1e-300
+        xi = solve_spd6(M, -b)
+        if not np.isfinite(xi).all():
+            break
+        if weak_ratio > 0.0:
+            xi = project_out_weak(xi, A, weak_ratio)
+        Tn = matmul4(se3_step(xi, centre, lever), T)
+        match_n[:] = match
+        cost_n, matched_n, rss_n = linearize(src, Tn, tgt, nrm, start, lo, cell, nx, ny, nz,
+                                             max_dist, max_tangent2, kernel, centre, lever, An,
+                                             bn, match_n)
+        if cost_n <= cost:
+            drop = (cost - cost_n) / max(cost, 1e-300)
+            T = Tn
+            cost, matched, rss = cost_n, matched_n, rss_n
+            A[:, :] = An
+            b[:] = bn
+            match[:] = match_n
+            lam = max(lam / 3.0, 1e-7)
+            step_t = math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2)
+            step_r = math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) / lever
+            if (step_t < step_tol_m and step_r < step_tol_rad) or drop < cost_rtol:
+                converged = True
+                break
+        else:
+            lam *= 6.0
+            if lam > 1e6:
+                # no descent direction left at any damping: a (local) minimum
+                converged = True
+                break
+    # degeneracy of the final normal matrix (already dimensionless through the lever scaling)
+    ev, _ = eigh_sym(A)
+    degeneracy = ev[0] / ev[5] if ev[5] > 0 else 0.0
+    return T, cost, cost0, matched, rss, it, converged, degeneracy
+
+
+class TargetCloud:
+    """A target cloud with normals and its nearest-neighbour index, reusable across ICP calls."""
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, cell_m: float = 0.01):
+        self.index = GridIndex(points, cell_m, normals=normals)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+
+def _failed(init, reason, fitness=0.0) -> IcpResult:
+    return IcpResult(np.array(init, dtype=np.float64), float("nan"), 0, False, 0.0, fitness,
+                     float("nan"), float("nan"), reason)
+
+
+def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | None = None,
+                       target_normals: np.ndarray | None = None, init: np.ndarray = np.eye(4),
+                       params: IcpParams = IcpParams(), index_cell_m: float = 0.01) -> IcpResult:
+    """Align `source` (N, 3) to `target` (M, 3) with unit `target_normals` (M, 3).
+
+    Pass a TargetCloud as `target` (and no normals) to reuse its index. Non-finite points are
+    dropped. The result never raises on bad data: it reports converged=False with a reason.
+    """
+    init = np.ascontiguousarray(np.asarray(init, dtype=np.float64))
+    if init.shape != (4, 4) or not np.isfinite(init).all():
+        return _failed(np.eye(4), "bad initial guess")
+    if isinstance(target, TargetCloud):
+        tc = target
+    else:
+        if target is None or target_normals is None:
+            raise ValueError("icp_point_to_plane: give target and target_normals, or a TargetCloud")
+        tc = TargetCloud(target, target_normals, index_cell_m)
+    idx = tc.index
+    src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    src = np.ascontiguousarray(src[np.isfinite(src).all(axis=1)])
+    if src.shape[0] < params.min_points:
+        return _failed(init, f"too few source points ({src.shape[0]})")
+    if len(idx) < params.min_points:
+        return _failed(init, f"too few target points ({len(idx)})")
+    T, cost, cost0, matched, rss, it, conv, degen = _icp(
+        src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
+        params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations, params.step_tol_m,
+        params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio)
+    n = src.shape[0]
+    fitness = matched / n
+    reason = ""
+    if not conv:
+        reason = "iteration cap" if it >= params.max_iterations else "no solution"
+    elif fitness < params.min_fitness:
+        conv, reason = False, f"low overlap (fitness {fitness:.2f})"
+    elif degen < params.min_degeneracy:
+        reason = "degenerate"
+    return IcpResult(T, math.sqrt(rss / matched) if matched else float("nan"), int(it), bool(conv),
+                     float(degen), float(fitness), cost / n, cost0 / n, reason)
+
+
+@nb.njit(cache=True)
+def _transform(T, P):
+    out = np.empty((P.shape[0], 3))
+    for i in range(P.shape[0]):
+        x, y, z = P[i, 0], P[i, 1], P[i, 2]
+        for a in range(3):
+            out[i, a] = T[a, 0] * x + T[a, 1] * y + T[a, 2] * z + T[a, 3]
+    return out
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 3) points mapped by the 4x4 pose T, float64 C-contiguous."""
+    return _transform(np.ascontiguousarray(T, dtype=np.float64),
+                      np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3)))
+
+
+def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation error m, rotation error rad) of T_est against T_true."""
+    D = np.linalg.inv(T_true) @ T_est
+    c = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])), float(np.arccos(c))
+
+
+def warmup() -> None:
+    """Compile every ICP kernel on a tiny input (numba cache makes this fast after the first run)."""
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.1, 0.1, (200, 2))
+    tgt = np.column_stack([xy, 0.02 * np.sin(20 * xy[:, 0]) * np.cos(15 * xy[:, 1])])
+    nrm = np.tile([0.0, 0.0, 1.0], (200, 1))
+    init = np.eye(4)
+    init[0, 3] = 0.002
+    icp_point_to_plane(tgt[:100], tgt, nrm, init, IcpParams(max_iterations=2))
+    transform_points(init, tgt)
+    solve_spd6(np.eye(6), np.ones(6))

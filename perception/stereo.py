@@ -1,0 +1,249 @@
+"""Stereo front end: calibration file, rectification, SGBM disparity, validity masks, depth.
+
+A calibration is OpenCV's stereo model (K1, D1, K2, D2, R, T and the image size) in a FileStorage
+YAML. Rectification gives a pinhole pair with the right camera at +baseline along x. SGBM
+disparity is masked by the disparity search range (which is the range limit), left-right
+consistency (OpenCV's disp12MaxDiff check), texture (local grey-level deviation of the left
+image) and speckle filtering, then becomes a depth image (NaN invalid) for perception.clouds.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from firmware_iface.camera import CameraIntrinsics
+
+MATRIX_KEYS = ("K1", "D1", "K2", "D2", "R", "T")
+
+
+class CalibrationError(ValueError):
+    """A stereo calibration file is missing keys or holds inconsistent values."""
+
+
+@dataclass
+class StereoCalibration:
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    image_size: tuple[int, int]      # (width, height) px
+    rms_px: float = float("nan")
+
+    def __post_init__(self):
+        self.validate()
+
+    @property
+    def baseline_m(self) -> float:
+        return float(np.linalg.norm(self.T))
+
+    def validate(self, source: str = "calibration") -> None:
+        shapes = {"K1": (3, 3), "K2": (3, 3), "R": (3, 3)}
+        for k, shp in shapes.items():
+            a = np.asarray(getattr(self, k), dtype=np.float64)
+            if a.shape != shp:
+                raise CalibrationError(f"{source}: {k} must be {shp[0]}x{shp[1]}, got shape {a.shape}")
+            setattr(self, k, a)
+        for k in ("D1", "D2"):
+            a = np.asarray(getattr(self, k), dtype=np.float64).reshape(-1)
+            if a.size not in (4, 5, 8, 12, 14):
+                raise CalibrationError(f"{source}: {k} must hold 4, 5, 8, 12 or 14 distortion "
+                                       f"coefficients, got {a.size}")
+            setattr(self, k, a.reshape(1, -1))
+        t = np.asarray(self.T, dtype=np.float64).reshape(-1)
+        if t.size != 3:
+            raise CalibrationError(f"{source}: T must hold 3 values, got {t.size}")
+        self.T = t.reshape(3, 1)
+        for k in MATRIX_KEYS:
+            if not np.isfinite(getattr(self, k)).all():
+                raise CalibrationError(f"{source}: {k} holds non-finite values")
+        w, h = (int(v) for v in self.image_size)
+        if w <= 0 or h <= 0:
+            raise CalibrationError(f"{source}: image size must be positive, got {w}x{h}")
+        self.image_size = (w, h)
+        for k in ("K1", "K2"):
+            K = getattr(self, k)
+            if not (K[0, 0] > 0 and K[1, 1] > 0 and 0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+                raise CalibrationError(f"{source}: {k} (fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
+                                       f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}) does not fit a {w}x{h} image")
+        if abs(np.linalg.det(self.R) - 1.0) > 1e-3:
+            raise CalibrationError(f"{source}: R is not a rotation (det {np.linalg.det(self.R):.4f})")
+        if not self.baseline_m > 1e-4:
+            raise CalibrationError(f"{source}: baseline |T| = {self.baseline_m:g} m is too small")
+
+    # -- FileStorage YAML -------------------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.write("image_width", int(self.image_size[0]))
+            fs.write("image_height", int(self.image_size[1]))
+            for k in MATRIX_KEYS:
+                fs.write(k, np.asarray(getattr(self, k), dtype=np.float64))
+            fs.write("rms_px", float(self.rms_px))
+        finally:
+            fs.release()
+
+    @classmethod
+    def load(cls, path: str | Path) -> "StereoCalibration":
+        p = Path(path)
+        if not p.is_file():
+            raise CalibrationError(f"{p}: no such calibration file")
+        try:
+            fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+        except cv2.error as e:
+            raise CalibrationError(f"{p}: not an OpenCV FileStorage file ({e.msg.strip()})") from None
+        try:
+            if not fs.isOpened():
+                raise CalibrationError(f"{p}: not an OpenCV FileStorage file")
+            values = {}
+            missing = []
+            for k in MATRIX_KEYS:
+                node = fs.getNode(k)
+                m = None if node.empty() else node.mat()
+                if m is None:
+                    missing.append(k)
+                values[k] = m
+            size = []
+            for k in ("image_width", "image_height"):
+                node = fs.getNode(k)
+                if node.empty():
+                    missing.append(k)
+                    size.append(0)
+                else:
+                    size.append(int(node.real()))
+            if missing:
+                raise CalibrationError(f"{p}: missing keys {', '.join(missing)} "
+                                       f"(expected {', '.join(MATRIX_KEYS)}, image_width, image_height)")
+            rms = fs.getNode("rms_px")
+            rms_px = float(rms.real()) if not rms.empty() else float("nan")
+        finally:
+            fs.release()
+        try:
+            return cls(**values, image_size=(size[0], size[1]), rms_px=rms_px)
+        except CalibrationError as e:
+            raise CalibrationError(f"{p}: {e}") from None
+
+
+class Rectifier:
+    """Undistort-and-rectify maps of a calibration: a pinhole pair, right camera at +B along x."""
+
+    def __init__(self, calib: StereoCalibration, alpha: float = 0.0):
+        self.calib = calib
+        size = calib.image_size
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(calib.K1, calib.D1, calib.K2, calib.D2, size,
+                                                     calib.R, calib.T, alpha=alpha,
+                                                     flags=cv2.CALIB_ZERO_DISPARITY)
+        self.R1, self.R2, self.P1, self.P2, self.Q = R1, R2, P1, P2, Q
+        self._maps = (cv2.initUndistortRectifyMap(calib.K1, calib.D1, R1, P1, size, cv2.CV_16SC2),
+                      cv2.initUndistortRectifyMap(calib.K2, calib.D2, R2, P2, size, cv2.CV_16SC2))
+        self.intrinsics = CameraIntrinsics(size[0], size[1], float(P1[0, 0]), float(P1[1, 1]),
+                                           float(P1[0, 2]), float(P1[1, 2]))
+        self.baseline_m = float(-P2[0, 3] / P2[0, 0])
+        if not self.baseline_m > 0:
+            raise CalibrationError("rectified right camera is not to the right of the left one "
+                                   f"(baseline {self.baseline_m:.4f} m): swap the cameras")
+        # the rectified left camera is rotated by R1 from the physical left camera
+        self.T_left_rect = np.eye(4)
+        self.T_left_rect[:3, :3] = R1.T
+
+    def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w, h = self.calib.image_size
+        for name, img in (("left", left), ("right", right)):
+            if img.shape[1] != w or img.shape[0] != h:
+                raise ValueError(f"{name} image is {img.shape[1]}x{img.shape[0]}, calibration is {w}x{h}")
+        (m1a, m1b), (m2a, m2b) = self._maps
+        return (cv2.remap(left, m1a, m1b, cv2.INTER_LINEAR),
+                cv2.remap(right, m2a, m2b, cv2.INTER_LINEAR))
+
+
+@dataclass(frozen=True)
+class StereoParams:
+    num_disparities: int = 64        # search width (multiple of 16)
+    min_disparity: int = 16          # nearest range = f B / (min + num), farthest = f B / min
+    block_size: int = 5
+    uniqueness_pct: int = 10
+    lr_max_diff_px: int = 1          # left-right consistency tolerance
+    speckle_window_px: int = 60
+    speckle_range_px: int = 2
+    texture_window_px: int = 7
+    texture_min_std: float = 3.0     # grey levels; flatter patches cannot be matched reliably
+    min_range_m: float = 0.08
+    max_range_m: float = 1.2
+    mode: str = "sgbm"               # sgbm (5 paths), 3way (faster), hh (8 paths)
+
+
+_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+          "hh": cv2.STEREO_SGBM_MODE_HH}
+
+
+class StereoMatcher:
+    """SGBM on a rectified grey pair, disparity (px, NaN invalid) and depth (m, NaN invalid)."""
+
+    def __init__(self, p: StereoParams = StereoParams()):
+        if p.num_disparities % 16 or p.num_disparities <= 0:
+            raise ValueError(f"num_disparities must be a positive multiple of 16, got {p.num_disparities}")
+        if p.block_size % 2 == 0 or p.block_size < 1:
+            raise ValueError(f"block_size must be odd, got {p.block_size}")
+        if p.mode not in _MODES:
+            raise ValueError(f"stereo mode {p.mode!r}: expected one of {tuple(_MODES)}")
+        self.p = p
+        area = p.block_size * p.block_size
+        self.sgbm = cv2.StereoSGBM_create(
+            minDisparity=p.min_disparity, numDisparities=p.num_disparities, blockSize=p.block_size,
+            P1=8 * area, P2=32 * area, disp12MaxDiff=p.lr_max_diff_px,
+            uniquenessRatio=p.uniqueness_pct, speckleWindowSize=p.speckle_window_px,
+            speckleRange=p.speckle_range_px, mode=_MODES[p.mode])
+
+    def texture_mask(self, left: np.ndarray) -> np.ndarray:
+        img = left.astype(np.float32)
+        k = (self.p.texture_window_px, self.p.texture_window_px)
+        mean = cv2.boxFilter(img, -1, k)
+        sq = cv2.boxFilter(img * img, -1, k)
+        return (sq - mean * mean) >= self.p.texture_min_std ** 2
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        if left.shape != right.shape:
+            raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
+        l8 = _grey(left)
+        r8 = _grey(right)
+        raw = self.sgbm.compute(l8, r8)
+        disp = raw.astype(np.float32) / 16.0
+        bad = (raw <= (self.p.min_disparity - 1) * 16) | ~self.texture_mask(l8)
+        disp[bad] = np.nan
+        return disp
+
+    def depth(self, left: np.ndarray, right: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
+        """(H, W) float32 depth along the optical axis, NaN where invalid or out of range."""
+        d = self.disparity(left, right)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = (fx * baseline_m) / d
+        z[~((z >= self.p.min_range_m) & (z <= self.p.max_range_m))] = np.nan
+        return z.astype(np.float32)
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+def depth_from_frame(frame, matcher: StereoMatcher | None = None,
+                     rectifier: Rectifier | None = None) -> np.ndarray:
+    """A StereoFrame's depth image: its ideal depth, or SGBM on its (rectified) pair."""
+    if frame.depth_m is not None:
+        return frame.depth_m
+    if frame.left is None or frame.right is None:
+        raise ValueError("frame has neither a depth image nor a left/right pair")
+    if matcher is None:
+        raise ValueError("an image frame needs a StereoMatcher")
+    left, right = frame.left, frame.right
+    if rectifier is not None:
+        left, right = rectifier.rectify(left, right)
+    return matcher.depth(left, right, frame.intrinsics.fx, frame.baseline_m)

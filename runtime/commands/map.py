@@ -1,0 +1,264 @@
+"""`rockstep map --sim`: carry the simulated stereo camera along a crawl and map the rock board.
+
+The body pose follows a crawl-like trajectory (stops every 0.5 s, sway, terrain-following height
+and pitch); dead reckoning drifts with seeded noise. Every stop gives a frame (ideal depth or a
+rendered textured pair through SGBM), aligned by ICP against the map from the dead-reckoning
+guess and fused. Reports the map's height RMSE on visible cells against the true terrain,
+coverage, and the pose error with ICP and with dead reckoning alone; writes the map (npz, PNG)
+and the paths (PNG, like the paper's Fig. 10).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from runtime import config
+
+log = logging.getLogger(__name__)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("map", help="map a simulated rock board along a crawl (ICP + fusion)")
+    p.add_argument("--sim", action="store_true", help="use the pybullet world (required)")
+    p.add_argument("--terrain-seed", type=int, default=None, metavar="N",
+                   help="rock board seed (default: [sim] terrain_seed)")
+    p.add_argument("--stereo", choices=("ideal", "rendered"), help="override [camera] stereo")
+    p.add_argument("--drift-seed", type=int, default=0, metavar="S", help="dead-reckoning noise seed")
+    p.add_argument("--length", type=float, default=1.5, metavar="M", help="crawl length (m)")
+    p.add_argument("--no-icp", action="store_true", help="fuse at the dead-reckoning guess")
+    p.add_argument("--config", help="TOML configuration file")
+    p.add_argument("--report", metavar="DIR", default="reports/map",
+                   help="output directory (default reports/map)")
+    p.set_defaults(func=run)
+
+
+# -- factories from configuration (shared with `rockstep bench perception`) -----------------------
+def cloud_params(cfg: config.Config):
+    from perception.clouds import CloudParams
+    c, p = cfg.camera, cfg.perception
+    return CloudParams(coarse_stride_px=p.coarse_stride_px, fine_stride_px=p.fine_stride_px,
+                       min_range_m=c.min_range_m, max_range_m=min(c.max_range_m, p.map_max_range_m),
+                       disparity_sigma_px=p.disparity_sigma_px)
+
+
+def stereo_params(cfg: config.Config):
+    from perception.stereo import StereoParams
+    c, p = cfg.camera, cfg.perception
+    return StereoParams(num_disparities=p.stereo_num_disparities,
+                        min_disparity=p.stereo_min_disparity, block_size=p.stereo_block_size,
+                        lr_max_diff_px=p.stereo_lr_max_diff_px,
+                        texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
+                        max_range_m=c.max_range_m, mode=p.stereo_mode)
+
+
+def mapper_params(cfg: config.Config, icp_enabled: bool = True):
+    from perception.heightmap import FusionParams, MapperParams
+    from perception.icp import IcpParams
+    p = cfg.perception
+    icp = IcpParams(max_dist_m=p.icp_max_dist_m, max_tangent_m=p.icp_max_tangent_m,
+                    kernel_m=p.icp_kernel_m, max_iterations=p.icp_max_iterations,
+                    weak_ratio=p.icp_weak_ratio)
+    fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
+                          bound_stride=p.bound_stride)
+    return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
+                        jump_deg=p.jump_gate_deg)
+
+
+class FrameProcessor:
+    """StereoFrame -> FrameClouds: ideal depth as is, an image pair through SGBM."""
+
+    def __init__(self, cfg: config.Config):
+        from perception.stereo import StereoMatcher
+        self.cloud_params = cloud_params(cfg)
+        self.matcher = StereoMatcher(stereo_params(cfg))
+
+    def __call__(self, frame):
+        from perception.clouds import clouds_from_depth
+        from perception.stereo import depth_from_frame
+        depth = depth_from_frame(frame, self.matcher)
+        return clouds_from_depth(depth, frame.intrinsics, frame.baseline_m, frame.T_body_cam,
+                                 self.cloud_params, frame.t_s, frame.seq)
+
+
+# -- the run ------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    cfg = config.load(args.config)
+    if not args.sim:
+        raise config.ConfigError("map: only --sim is available (the real robot maps while walking)")
+    if args.stereo:
+        cfg = config.override(cfg, camera__stereo=args.stereo)
+    if args.terrain_seed is not None:
+        cfg = config.override(cfg, sim__terrain_seed=args.terrain_seed)
+    if not 0.05 <= args.length <= 2.4:
+        raise config.ConfigError(f"--length: {args.length} m is outside 0.05 .. 2.4 m")
+    summary, artefacts = map_sim(cfg, drift_seed=args.drift_seed, length_m=args.length,
+                                 icp=not args.no_icp)
+    out = Path(args.report)
+    out.mkdir(parents=True, exist_ok=True)
+    write_artefacts(out, summary, artefacts)
+    print_summary(summary)
+    print(f"report: {out}/summary.json, map.npz, map.png, paths.png")
+    return 0
+
+
+def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
+            progress: bool = True) -> tuple[dict, dict]:
+    import pybullet as pb
+
+    from perception import heightmap
+    from perception.heightmap import HeightMap, TerrainMapper
+    from perception.mapping import CrawlParams, DriftingOdometry, crawl_poses, map_errors, run_crawl
+    from runtime.app import camera_intrinsics
+    from sim_backend.camera import SimStereoCamera, mount_transform
+    from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, build_course
+    from sim_backend.world import SimWorld
+
+    s, c = cfg.sim, cfg.camera
+    t0 = time.perf_counter()
+    heightmap.warmup()
+    warm_s = time.perf_counter() - t0
+    kind = s.terrain if s.terrain != "flat" else "rocks"
+    terrain = build_course(kind, s.terrain_seed, s.terrain_height_m, cfg.perception.cell_m)
+    world = SimWorld(terrain, physics_hz=s.physics_hz)
+    try:
+        # only the camera is carried: park the robot out of sight
+        pb.resetBasePositionAndOrientation(world.robot, [0, 0, -5], [0, 0, 0, 1],
+                                           physicsClientId=world.client)
+        camera = SimStereoCamera(world, camera_intrinsics(cfg),
+                                 mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
+                                 baseline_m=c.baseline_m, min_range_m=c.min_range_m,
+                                 max_range_m=c.max_range_m, mode=c.stereo)
+        crawl = CrawlParams(length_m=length_m, body_height_m=cfg.gait.body_height_m)
+        t_s, true = crawl_poses(terrain.height_at, crawl)
+        process = FrameProcessor(cfg)
+        hmap = HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m)
+        mapper = TerrainMapper(hmap, mapper_params(cfg, icp_enabled=icp))
+        frame_s, clouds_s = [], []
+
+        def source(k, T_true):
+            a = time.perf_counter()
+            frame = camera.frame_at(T_true, float(t_s[k]))
+            frame.seq = k
+            b = time.perf_counter()
+            clouds = process(frame)
+            frame_s.append(b - a)
+            clouds_s.append(time.perf_counter() - b)
+            return clouds
+
+        def report(k, n, st):
+            if progress and (k % 10 == 0 or k == n - 1):
+                log.info("frame %d/%d: %s%s", k + 1, n, "accepted" if st.accepted else "REJECTED",
+                         f" ({st.reason})" if st.reason else "")
+
+        wall0 = time.perf_counter()
+        run = run_crawl(true, t_s, source, mapper, DriftingOdometry(drift_seed), report)
+        wall = time.perf_counter() - wall0
+    finally:
+        world.close()
+
+    e_icp, e_dr = run.position_errors()
+    xs, ys = terrain.cell_centres()
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    x0, x1 = true[0, 0, 3], true[-1, 0, 3]
+    board = (X >= BOARD_X0_M) & (X < BOARD_X0_M + BOARD_SIZE_M) & (np.abs(Y) < BOARD_SIZE_M / 2)
+    corridor = board & (np.abs(Y) <= 0.15) & (X >= x0 + 0.25) & (X <= x1 + 0.25)
+    errs = map_errors(hmap, terrain.heights, corridor)
+    errs_board = map_errors(hmap, terrain.heights, board)
+    bound = np.isfinite(hmap.bound) & ~np.isfinite(hmap.heights)
+    viol = terrain.heights[bound] - hmap.bound[bound]
+
+    def med(key):
+        v = [st.timings_s[key] for st in run.stats if key in st.timings_s]
+        return float(np.median(v)) if v else float("nan")
+
+    icp_stats = [st.icp for st in run.stats if st.icp is not None]
+    summary = {
+        "terrain": terrain.name, "stereo": c.stereo, "icp": icp, "drift_seed": drift_seed,
+        "frames": len(run.stats), "crawl_m": float(x1 - x0),
+        "rejected_frames": mapper.rejected, "unaligned_frames": mapper.unaligned,
+        "map": {"rmse_visible_m": errs["rmse_m"], "median_abs_m": errs["median_abs_m"],
+                "p95_abs_m": errs["p95_abs_m"], "known_cells": errs["known_cells"],
+                "corridor_coverage": errs["coverage"], "board_coverage": errs_board["coverage"],
+                "occluded_cells_bounded": int(bound.sum()),
+                "bound_violations_over_5mm": int(np.sum(viol > 0.005))},
+        "pose": {"final_error_icp_m": float(e_icp[-1]), "final_error_dead_reckoning_m": float(e_dr[-1]),
+                 "max_error_icp_m": float(e_icp.max()), "max_error_dead_reckoning_m": float(e_dr.max()),
+                 "final_yaw_error_icp_deg": _yaw_err(run.estimate[-1], true[-1]),
+                 "final_yaw_error_dead_reckoning_deg": _yaw_err(run.dead_reckoning[-1], true[-1])},
+        "icp": {"iterations_median": float(np.median([r.iterations for r in icp_stats])) if icp_stats else 0,
+                "rmse_median_m": float(np.median([r.rmse for r in icp_stats])) if icp_stats else float("nan"),
+                "degeneracy_min": float(min((r.degeneracy for r in icp_stats), default=float("nan")))},
+        "timing_median_s": {"render": float(np.median(frame_s)), "stereo_and_clouds": float(np.median(clouds_s)),
+                            "icp": med("icp_s"), "index": med("index_s"), "fuse": med("fuse_s"),
+                            "bound": med("bound_s"), "integrate": med("total_s"),
+                            "warmup": warm_s, "run_wall": wall},
+    }
+    artefacts = {"map": hmap, "terrain": terrain, "run": run}
+    return summary, artefacts
+
+
+def _yaw_err(T_est, T_true) -> float:
+    D = np.linalg.inv(T_true) @ T_est
+    return float(math.degrees(math.atan2(D[1, 0], D[0, 0])))
+
+
+def write_artefacts(out: Path, summary: dict, art: dict) -> None:
+    import cv2
+    hmap, terrain, run = art["map"], art["terrain"], art["run"]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    np.savez_compressed(out / "map.npz", **hmap.to_npz_dict(), true_heights=terrain.heights,
+                        true_poses=run.true, estimated_poses=run.estimate,
+                        dead_reckoning_poses=run.dead_reckoning)
+    zr = (float(terrain.heights.min()), float(terrain.heights.max()))
+    scale = 2
+    img = hmap.to_image(zr)
+    truth = replace_heights(hmap, terrain.heights).to_image(zr)
+    big = cv2.resize(np.vstack([truth, img]), None, fx=scale, fy=scale,
+                     interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(out / "map.png"), big)
+    # paths drawn over the estimated map: true (green), ICP (blue), dead reckoning (red)
+    canvas = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    ny = hmap.shape[1]
+
+    def px(T):
+        i, j = hmap.cell_index(T[:3, 3][None, :2])
+        return int(i[0] * scale), int((ny - 1 - j[0]) * scale)
+
+    for poses, colour in ((run.true, (0, 200, 0)), (run.estimate, (255, 80, 0)),
+                          (run.dead_reckoning, (0, 0, 255))):
+        pts = np.array([px(T) for T in poses], np.int32)
+        cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, colour, 1, cv2.LINE_AA)
+    cv2.putText(canvas, "true", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 200, 0), 1)
+    cv2.putText(canvas, "ICP", (8, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 80, 0), 1)
+    cv2.putText(canvas, "dead reckoning", (8, 48), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 255), 1)
+    cv2.imwrite(str(out / "paths.png"), canvas)
+
+
+def replace_heights(hmap, heights):
+    from perception.heightmap import HeightMap
+    m = HeightMap(hmap.shape, hmap.origin_xy, hmap.cell_m)
+    m.heights = heights
+    return m
+
+
+def print_summary(s: dict) -> None:
+    m, p, tm = s["map"], s["pose"], s["timing_median_s"]
+    print(f"map     {s['terrain']}, {s['stereo']} stereo, {'ICP' if s['icp'] else 'no ICP'}, "
+          f"{s['frames']} frames over {s['crawl_m']:.2f} m, {s['rejected_frames']} rejected")
+    print(f"        height RMSE on visible cells {m['rmse_visible_m'] * 1000:.2f} mm "
+          f"(median |e| {m['median_abs_m'] * 1000:.2f}, p95 {m['p95_abs_m'] * 1000:.2f} mm); "
+          f"coverage corridor {m['corridor_coverage'] * 100:.0f} %, board {m['board_coverage'] * 100:.0f} %")
+    print(f"pose    final error {p['final_error_icp_m'] * 1000:.1f} mm with ICP, "
+          f"{p['final_error_dead_reckoning_m'] * 1000:.1f} mm dead reckoning alone "
+          f"(max {p['max_error_icp_m'] * 1000:.1f} / {p['max_error_dead_reckoning_m'] * 1000:.1f} mm; "
+          f"yaw {p['final_yaw_error_icp_deg']:.2f} / {p['final_yaw_error_dead_reckoning_deg']:.2f} deg)")
+    print(f"time    median per frame: render {tm['render'] * 1000:.0f} ms, stereo+clouds "
+          f"{tm['stereo_and_clouds'] * 1000:.1f} ms, ICP {tm['icp'] * 1000:.1f} ms, fuse "
+          f"{tm['fuse'] * 1000:.1f} ms, bound {tm['bound'] * 1000:.1f} ms; warm-up {tm['warmup']:.2f} s")
