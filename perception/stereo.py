@@ -95,8 +95,9 @@ class StereoCalibration:
             raise CalibrationError(f"{p}: no such calibration file")
         try:
             fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-        except cv2.error as e:
-            raise CalibrationError(f"{p}: not an OpenCV FileStorage file ({e.msg.strip()})") from None
+        except (cv2.error, SystemError) as e:
+            # OpenCV's parser error surfaces as cv2.error or, from the constructor, SystemError
+            raise CalibrationError(f"{p}: not a readable OpenCV FileStorage YAML ({e})") from None
         try:
             if not fs.isOpened():
                 raise CalibrationError(f"{p}: not an OpenCV FileStorage file")

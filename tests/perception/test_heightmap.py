@@ -1,0 +1,194 @@
+"""Height-map fusion: numpy agreement, variance and gating, the ICP target, per-frame localisation
+with the jump gate, and the line-of-sight bound from real camera rays."""
+import math
+
+import numpy as np
+import pytest
+
+from firmware_iface.camera import CameraIntrinsics
+from perception.clouds import FrameClouds, clouds_from_depth
+from perception.heightmap import FusionParams, HeightMap, MapperParams, TerrainMapper, warmup
+from perception.icp import transform_points
+
+
+def reference_fuse(H, W, count, pts, var, origin, cell, p):
+    """Plain numpy: per-cell frame mean (inverse-variance), then a gated Kalman update."""
+    H, W, count = H.copy(), W.copy(), count.copy()
+    i = np.floor((pts[:, 0] - origin[0]) / cell + 0.5).astype(int)
+    j = np.floor((pts[:, 1] - origin[1]) / cell + 0.5).astype(int)
+    ok = (i >= 0) & (i < H.shape[0]) & (j >= 0) & (j < H.shape[1])
+    for (a, b) in set(zip(i[ok], j[ok])):
+        sel = ok & (i == a) & (j == b)
+        w = 1.0 / np.maximum(var[sel], p.min_var_m2)
+        z_f = np.sum(w * pts[sel, 2]) / w.sum()
+        v_f = max(sel.sum() / w.sum(), p.min_var_m2)
+        if count[a, b] == 0:
+            H[a, b], W[a, b], count[a, b] = z_f, 1 / v_f, 1
+            continue
+        dz = z_f - H[a, b]
+        if count[a, b] >= p.gate_min_count and abs(dz) > p.gate_floor_m and \
+                dz * dz > p.gate_sigma ** 2 * (1 / W[a, b] + v_f):
+            continue
+        H[a, b] = (W[a, b] * H[a, b] + z_f / v_f) / (W[a, b] + 1 / v_f)
+        W[a, b] += 1 / v_f
+        count[a, b] += 1
+    return H, W, count
+
+
+def test_fusion_matches_numpy_reference_over_frames():
+    rng = np.random.default_rng(0)
+    m = HeightMap((12, 10), (0.0, -0.02), 0.01)
+    p = FusionParams(gate_floor_m=0.003)
+    ref = (m.heights.copy(), m.weight.copy(), m.count.copy())
+    for k in range(4):
+        pts = np.column_stack([rng.uniform(-0.01, 0.12, 400), rng.uniform(-0.03, 0.08, 400),
+                               0.02 + 0.002 * rng.standard_normal(400)])
+        if k == 3:
+            pts[:40, 2] += 0.05                   # outliers the gate must reject
+        var = rng.uniform(1e-7, 4e-6, 400)
+        m.fuse(pts, var, p)
+        ref = reference_fuse(*ref, pts, var, m.origin_xy, m.cell_m, p)
+    np.testing.assert_allclose(m.heights, ref[0], rtol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(m.weight, ref[1], rtol=1e-12)
+    np.testing.assert_array_equal(m.count, ref[2])
+
+
+def test_variance_shrinks_with_frames_and_outliers_are_gated():
+    m = HeightMap((3, 3), (0.0, 0.0), 0.01)
+    pt = np.array([[0.0, 0.0, 0.10]])
+    for _ in range(4):
+        m.fuse(pt, 1e-6)
+    assert m.variance[0, 0] == pytest.approx(0.25e-6)
+    f, g = m.fuse(np.array([[0.0, 0.0, 0.2]]), 1e-6)
+    assert (f, g) == (0, 1) and m.heights[0, 0] == pytest.approx(0.10)
+    assert np.isnan(m.heights[1, 1]) and np.isinf(m.variance[1, 1])
+
+
+def test_map_target_normals_follow_the_slope():
+    m = HeightMap((30, 20), (0.0, 0.0), 0.005)
+    xs = np.arange(30) * 0.005
+    m.heights[:] = 0.3 * xs[:, None]                 # slope 0.3 along x
+    m.heights[10, 10] = np.nan
+    pts, nrm = m.target()
+    n = np.array([-0.3, 0.0, 1.0]) / math.hypot(0.3, 1.0)
+    np.testing.assert_allclose(nrm, np.broadcast_to(n, nrm.shape), atol=1e-9)
+    # the unknown cell and the borders (no 4 known neighbours) are left out
+    assert len(pts) == 28 * 18 - 5
+    pts_w, _ = m.target((0.02, 0.05), (0.0, 0.03))
+    assert pts_w[:, 0].min() >= 0.02 - 1e-9 and pts_w[:, 0].max() <= 0.05 + 1e-9
+
+
+def rock_grid(nx=160, ny=120, cell=0.005, seed=3):
+    rng = np.random.default_rng(seed)
+    x = np.arange(nx) * cell
+    y = np.arange(ny) * cell
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    H = np.zeros_like(X)
+    for _ in range(25):
+        cx, cy, s, h = rng.uniform(0, nx * cell), rng.uniform(0, ny * cell), rng.uniform(0.02, 0.05), rng.uniform(0.01, 0.04)
+        H += h * np.exp(-((X - cx) ** 2 + (Y - cy) ** 2) / (2 * s * s))
+    return X, Y, H
+
+
+def clouds_of(X, Y, H, T_world_cam, rng, n_coarse=3000):
+    """World surface samples expressed in a camera frame: a stand-in for a depth frame."""
+    pts_w = np.column_stack([X.ravel(), Y.ravel(), H.ravel()])
+    inv = np.linalg.inv(T_world_cam)
+    fine = transform_points(inv, pts_w)
+    coarse = fine[rng.choice(len(fine), n_coarse, replace=False)]
+    return FrameClouds(0.0, coarse, fine, np.full(len(fine), 1e-6), np.eye(4))
+
+
+def test_integrate_corrects_the_guess_and_gates_jumps():
+    X, Y, H = rock_grid()
+    m = HeightMap(H.shape, (0.0, 0.0), 0.005)
+    m.heights[:] = H
+    m.weight[:] = 1e6
+    m.count[:] = 1
+    mapper = TerrainMapper(m, MapperParams(jump_m=0.03))
+    T_true = np.eye(4)
+    T_true[:3, 3] = (0.3, 0.25, 0.25)
+    rng = np.random.default_rng(1)
+    inner = (X > 0.15) & (X < 0.65) & (Y > 0.1) & (Y < 0.5)
+    frame = clouds_of(X[inner], Y[inner], H[inner], T_true, rng)
+    guess = T_true.copy()
+    guess[:3, 3] += (0.008, -0.006, 0.004)
+    T_est, st = mapper.integrate(frame, guess)
+    assert st.accepted and st.icp.converged
+    assert np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) < 5e-4
+    far = T_true.copy()
+    far[:3, 3] += (0.04, 0.0, 0.0)
+    T_rej, st = mapper.integrate(frame, far)
+    assert not st.accepted and mapper.rejected == 1
+    np.testing.assert_array_equal(T_rej, far)
+
+
+def test_first_frame_fuses_at_the_guess():
+    X, Y, H = rock_grid(40, 30)
+    m = HeightMap(H.shape, (0.0, 0.0), 0.005)
+    mapper = TerrainMapper(m)
+    T = np.eye(4)
+    T[2, 3] = 0.3
+    T_est, st = mapper.integrate(clouds_of(X, Y, H, T, np.random.default_rng(0), 300), T)
+    assert st.accepted and "unaligned" in st.reason and mapper.unaligned == 1
+    np.testing.assert_allclose(m.heights, H, atol=1e-9)
+
+
+def test_bound_from_real_camera_rays_over_a_step():
+    """A camera at x = 0, 0.3 m up, looks along +x at a floor with a 5 cm high, 5 cm deep block
+    at x = 0.20 .. 0.25 m. Behind the block the floor is hidden; the bound there is the sight
+    line grazing the block's back top edge, z = 0.3 - 0.25 x / 0.25."""
+    cell = 0.005
+    m = HeightMap((100, 10), (0.0, -0.0225), cell)
+    intr = CameraIntrinsics(4, 400, 200.0, 200.0, 1.5, 199.5)    # a 90 deg vertical fan
+    # camera looking straight down the x axis, pitched down 45 deg (OpenCV axes)
+    a = math.radians(45)
+    z_cam = np.array([math.cos(a), 0.0, -math.sin(a)])
+    x_cam = np.array([0.0, -1.0, 0.0])
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = np.stack([x_cam, np.cross(z_cam, x_cam), z_cam], axis=1)
+    T_wc[:3, 3] = (0.0, 0.0, 0.3)
+    # exact ray casting against floor + block for every pixel
+    v, u = np.mgrid[0:400, 0:4]
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((400, 4))], -1)
+    dw = rays @ T_wc[:3, :3].T
+    depth = np.full((400, 4), np.nan)
+    t_floor = -0.3 / dw[..., 2]
+    for idx in np.ndindex(400, 4):
+        d = dw[idx]
+        if d[2] >= 0:
+            continue
+        best = t_floor[idx]
+        t_top = (0.05 - 0.3) / d[2]
+        if 0.20 <= t_top * d[0] <= 0.25:
+            best = min(best, t_top)
+        if d[0] > 0:
+            t_front = 0.20 / d[0]
+            if 0 <= 0.3 + t_front * d[2] <= 0.05:
+                best = min(best, t_front)
+        depth[idx] = best                              # depth along the optical axis = t (rays have z = 1)
+    c = clouds_from_depth(depth.astype(np.float32), intr, 0.06, np.eye(4))
+    pts_w = transform_points(T_wc, c.fine)
+    m.fuse(pts_w, c.fine_var_m2)
+    m.update_bound(T_wc[:3, 3], pts_w)
+    xs = m.origin_xy[0] + cell * np.arange(100)
+    j = 4                                              # the row through y = -0.0025 m
+    shadow_end = 0.25 * 0.3 / 0.25                     # where the grazing line meets the floor
+    hidden = (xs > 0.255) & (xs < shadow_end - 0.01)
+    assert np.isnan(m.heights[hidden, j]).all()
+    expected = 0.3 - 0.25 * xs[hidden] / 0.25
+    np.testing.assert_allclose(m.bound[hidden, j], expected, atol=2.5e-3)
+    # seen floor in front of the block: the bound sits on it, never below the truth
+    front = (xs > 0.10) & (xs < 0.19)
+    assert (m.bound[front, j] >= -1e-6).all() and (m.bound[front, j] < 0.01).all()
+    np.testing.assert_allclose(m.heights[front, j], 0.0, atol=1e-6)   # float32 depth
+
+
+def test_export_shapes():
+    m = HeightMap((5, 4), (0.0, 0.0), 0.01)
+    m.heights[1, 2] = 0.02
+    img = m.to_image()
+    assert img.shape == (4, 5, 3) and img.dtype == np.uint8
+    d = m.to_npz_dict()
+    assert set(d) >= {"heights", "variance", "bound", "origin_xy", "cell_m"}
+    warmup()

@@ -1,0 +1,210 @@
+"""Stereo front end: calibration files, rectification, SGBM depth on synthetic textured pairs,
+the OpenCV camera source (with a fake capture device) and the simulated rendered pair."""
+import math
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from firmware_iface.errors import CameraError, CameraTimeout
+from perception.camera import OpenCVStereoCamera
+from perception.stereo import (CalibrationError, Rectifier, StereoCalibration, StereoMatcher,
+                               StereoParams, depth_from_frame)
+
+W, H, F, B = 320, 240, 266.0, 0.06
+
+
+def ideal_calibration(w=W, h=H):
+    K = np.array([[F, 0, (w - 1) / 2], [0, F, (h - 1) / 2], [0, 0, 1]])
+    return StereoCalibration(K, np.zeros(5), K.copy(), np.zeros(5), np.eye(3),
+                             np.array([-B, 0, 0]), (w, h))
+
+
+def texture(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    t = rng.standard_normal((h, w)).astype(np.float32)
+    t = cv2.GaussianBlur(t, (0, 0), 1.2) + 0.5 * cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), 4)
+    return t / t.std()
+
+
+def synthetic_pair(disp_of_row, seed=0):
+    """Left = texture; right(u) = left(u + d(v)): a scene whose disparity depends on the row
+    only (a plane tilted about the camera x axis, like the ground ahead)."""
+    tex = texture(H, W + 200, seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    left = cv2.remap(tex, u + 100, v, cv2.INTER_CUBIC)
+    d = disp_of_row(v)
+    right = cv2.remap(tex, u + 100 + d, v, cv2.INTER_CUBIC)
+    to8 = lambda a: np.clip(128 + 40 * a, 0, 255).astype(np.uint8)
+    return to8(left), to8(right), d
+
+
+def test_depth_of_a_textured_ground_plane_within_stated_error():
+    # ground-like: disparity from 20 px (top) to 70 px (bottom) -> depth 0.8 .. 0.23 m
+    left, right, d = synthetic_pair(lambda v: 20 + 50 * v / (H - 1))
+    m = StereoMatcher(StereoParams(min_disparity=16, num_disparities=64))
+    z = m.depth(left, right, F, B)
+    z_true = F * B / d
+    inner = np.zeros_like(z, bool)
+    inner[10:-10, 90:-10] = True                    # left border has no match within 80 px
+    ok = inner & np.isfinite(z)
+    assert ok.sum() > 0.85 * inner.sum()
+    rel = np.abs(z[ok] - z_true[ok]) / z_true[ok]
+    # stated: median relative depth error below 0.5 %, 95 % of pixels below 2 %
+    assert np.median(rel) < 0.005 and np.percentile(rel, 95) < 0.02
+
+
+def test_masks_reject_untextured_and_out_of_range():
+    left, right, _ = synthetic_pair(lambda v: 40 + 0 * v)
+    left[:, 150:200] = 128
+    right[:, 110:160] = 128                          # the same patch, shifted by 40 px
+    m = StereoMatcher(StereoParams(max_range_m=0.5))  # 40 px is 0.40 m: kept
+    z = m.depth(left, right, F, B)
+    assert np.isnan(z[20:-20, 160:190]).all()         # no texture, no depth
+    assert np.isfinite(z[20:-20, 220:300]).mean() > 0.9
+    far = StereoMatcher(StereoParams(max_range_m=0.3)).depth(left, right, F, B)
+    assert np.isnan(far[20:-20, 220:300]).all()       # beyond the range limit
+
+
+def test_calibration_round_trip_and_rectifier(tmp_path):
+    c = ideal_calibration()
+    c.rms_px = 0.21
+    path = tmp_path / "cal.yaml"
+    c.save(path)
+    d = StereoCalibration.load(path)
+    for k in ("K1", "D1", "K2", "D2", "R", "T"):
+        np.testing.assert_allclose(getattr(d, k), getattr(c, k))
+    assert d.image_size == (W, H) and d.rms_px == pytest.approx(0.21)
+    r = Rectifier(d)
+    assert r.baseline_m == pytest.approx(B)
+    assert r.intrinsics.fx == pytest.approx(F, rel=1e-6)
+    img = texture(H, W).astype(np.uint8)
+    a, b = r.rectify(img, img)
+    assert a.shape == (H, W)
+
+
+def test_bad_calibration_files_are_clear_errors(tmp_path):
+    path = tmp_path / "bad.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("K1", np.eye(3))
+    fs.write("image_width", 320)
+    fs.release()
+    with pytest.raises(CalibrationError, match="missing keys D1, K2, D2, R, T, image_height"):
+        StereoCalibration.load(path)
+    c = ideal_calibration()
+    for change, msg in ((dict(image_size=(100, 80)), "does not fit a 100x80 image"),
+                        (dict(K2=np.eye(2)), "K2 must be 3x3"),
+                        (dict(D1=np.zeros(3)), "D1 must hold"),
+                        (dict(T=np.zeros(3)), "baseline"),
+                        (dict(R=2 * np.eye(3)), "not a rotation")):
+        kw = dict(K1=c.K1, D1=c.D1, K2=c.K2, D2=c.D2, R=c.R, T=c.T, image_size=c.image_size)
+        kw.update(change)
+        with pytest.raises(CalibrationError, match=msg):
+            StereoCalibration(**kw)
+    with pytest.raises(CalibrationError, match="no such"):
+        StereoCalibration.load(tmp_path / "missing.yaml")
+    (tmp_path / "junk.yaml").write_text("not: [a, calibration\n")
+    with pytest.raises(CalibrationError):
+        StereoCalibration.load(tmp_path / "junk.yaml")
+
+
+class FakeCapture:
+    """cv2.VideoCapture stand-in: side-by-side frames at ~100 Hz, then optionally disappears."""
+
+    def __init__(self, frames_before_loss=None, hang=False):
+        self.n = 0
+        self.frames_before_loss = frames_before_loss
+        self.hang = hang
+        left, right, _ = synthetic_pair(lambda v: 30 + 0 * v)
+        self.img = np.hstack([left, right])
+        self.released = False
+
+    def isOpened(self):
+        return True
+
+    def read(self):
+        time.sleep(0.01)
+        if self.hang:
+            threading.Event().wait(10)               # a driver stuck in read()
+        self.n += 1
+        if self.frames_before_loss is not None and self.n > self.frames_before_loss:
+            return False, None
+        return True, self.img
+
+    def release(self):
+        self.released = True
+
+
+def test_opencv_camera_frames_have_timestamps_and_loss_is_typed():
+    cap = FakeCapture(frames_before_loss=5)
+    cam = OpenCVStereoCamera(0, ideal_calibration(), np.eye(4), capture_factory=lambda d: cap)
+    with cam:
+        f1 = cam.grab(timeout_s=1.0)
+        f2 = cam.grab(timeout_s=1.0)
+        assert f1.left.shape == (H, W) and f1.right.shape == (H, W)
+        assert f2.t_s > f1.t_s and f2.seq == f1.seq + 1
+        assert f1.baseline_m == pytest.approx(B)
+        z = depth_from_frame(f1, StereoMatcher())
+        assert np.nanmedian(z) == pytest.approx(F * B / 30, rel=0.01)
+        t0 = time.monotonic()
+        with pytest.raises(CameraError, match="stopped delivering"):
+            for _ in range(10):
+                cam.grab(timeout_s=1.0)
+        assert time.monotonic() - t0 < 1.0
+    assert cap.released
+
+
+def test_opencv_camera_times_out_instead_of_hanging():
+    cam = OpenCVStereoCamera("0", ideal_calibration(), np.eye(4),
+                             capture_factory=lambda d: FakeCapture(hang=True))
+    with cam:
+        t0 = time.monotonic()
+        with pytest.raises(CameraTimeout):
+            cam.grab(timeout_s=0.2)
+        assert time.monotonic() - t0 < 0.5
+
+
+def test_opencv_camera_open_failure_is_typed():
+    class Closed(FakeCapture):
+        def isOpened(self):
+            return False
+    with pytest.raises(CameraError, match="could not open"):
+        OpenCVStereoCamera(3, ideal_calibration(), np.eye(4), capture_factory=lambda d: Closed()).open()
+    with pytest.raises(ValueError, match="right device"):
+        OpenCVStereoCamera(0, ideal_calibration(), np.eye(4), layout="two_devices")
+
+
+def test_sim_camera_rendered_pair_gives_metric_depth():
+    from firmware_iface.camera import CameraIntrinsics
+    from sim_backend.camera import SimStereoCamera, mount_transform
+    from sim_backend.terrain import flat_course
+    from sim_backend.world import SimWorld
+    world = SimWorld(flat_course(0.01))
+    try:
+        import pybullet as pb
+        pb.resetBasePositionAndOrientation(world.robot, [0, 0, -5], [0, 0, 0, 1],
+                                           physicsClientId=world.client)
+        intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+        T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
+        ideal = SimStereoCamera(world, intr, T_bc, mode="ideal")
+        rendered = SimStereoCamera(world, intr, T_bc, mode="rendered")
+        T_wb = np.eye(4)
+        T_wb[:3, 3] = (0.2, 0.0, 0.14)
+        zi = ideal.frame_at(T_wb).depth_m
+        fr = rendered.frame_at(T_wb)
+        assert fr.left.dtype == np.uint8 and fr.left.std() > 10     # the terrain is textured
+        zr = depth_from_frame(fr, StereoMatcher())
+        ok = np.isfinite(zr) & np.isfinite(zi)
+        assert ok.mean() > 0.5
+        # flat ground from 0.2 to 0.8 m: rendered stereo within a few mm of the ideal depth
+        assert np.median(np.abs(zr[ok] - zi[ok])) < 0.003
+        # the ideal depth is exact: every pixel lies on the floor z = 0
+        v, u = np.mgrid[0:H, 0:W]
+        rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones((H, W))], -1)
+        T_wc = T_wb @ T_bc
+        z_world = T_wc[2, 3] + (rays * zi[..., None]) @ T_wc[2, :3]
+        assert np.nanmedian(np.abs(z_world)) < 1e-5
+    finally:
+        world.close()
