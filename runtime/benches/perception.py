@@ -1,0 +1,281 @@
+"""`rockstep bench perception`: ICP, index, SGBM, fusion, bound, a whole frame, warm start-up.
+
+ICP runs side by side with a numpy/scipy reference of the same algorithm (cKDTree association,
+Cauchy-weighted Gauss-Newton) and with Open3D where it happens to be installed (never a
+dependency). Everything runs on one core (OpenCV threads off, numba serial).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def register(sub) -> None:
+    p = sub.add_parser("perception", help="ICP vs numpy/scipy (and Open3D), SGBM, fusion, whole frame")
+    p.add_argument("--trials", type=int, default=30, help="ICP trials (default 30)")
+    p.add_argument("--frames", type=int, default=12, help="simulated frames for the whole-frame run")
+    p.add_argument("--config", help="TOML configuration file")
+    p.set_defaults(func=run)
+
+
+# -- the ICP problem of the issue: 3k source vs 20k target, 2 cm / 3 deg initial error ----------
+def rock_scene(seed: int = 1, n_side: int = 141, n_source: int = 3000):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(0, 0.7, (25, 2))
+    s = rng.uniform(0.03, 0.08, 25)
+    h = rng.uniform(0.01, 0.06, 25)
+
+    def f(x, y):
+        z, gx, gy = np.zeros_like(x), np.zeros_like(x), np.zeros_like(x)
+        for (cx, cy), si, hi in zip(c, s, h):
+            e = hi * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * si * si))
+            z += e
+            gx -= e * (x - cx) / si ** 2
+            gy -= e * (y - cy) / si ** 2
+        return z, gx, gy
+
+    g = np.arange(n_side) * 0.005
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    Z, GX, GY = f(X, Y)
+    tgt = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    nrm = np.column_stack([-GX.ravel(), -GY.ravel(), np.ones(X.size)])
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    sources = []
+    for _ in range(64):
+        xy = rng.uniform(0.1, 0.6, (n_source, 2))
+        sources.append(np.column_stack([xy, f(xy[:, 0], xy[:, 1])[0]]))
+    return tgt, nrm, sources
+
+
+def random_offset(rng, centre, trans_m=0.02, rot_deg=3.0) -> np.ndarray:
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    th = math.radians(rot_deg)
+    R = np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+    d = rng.normal(size=3)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = trans_m * d / np.linalg.norm(d) + centre - R @ centre
+    return T
+
+
+def icp_numpy_reference(src, tree, tgt, nrm, init, max_dist=0.05, kernel=0.01, iters=30, tol=1e-5):
+    """The same point-to-plane Gauss-Newton with Cauchy weights, in numpy + scipy's cKDTree."""
+    T = init.copy()
+    centre = src @ T[:3, :3].T + T[:3, 3]
+    centre = centre.mean(axis=0)
+    for it in range(1, iters + 1):
+        p = src @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(p, distance_upper_bound=max_dist)
+        ok = np.isfinite(d)
+        q, n, pp = tgt[j[ok]], nrm[j[ok]], p[ok]
+        r = np.einsum("ij,ij->i", pp - q, n)
+        w = 1.0 / (1.0 + (r / kernel) ** 2)
+        J = np.hstack([np.cross(pp - centre, n), n])
+        A = (J * w[:, None]).T @ J
+        xi = np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(6), -(J * w[:, None]).T @ r)
+        th = np.linalg.norm(xi[:3])
+        R = np.eye(3)
+        if th > 1e-12:
+            k = xi[:3] / th
+            Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            R = np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+        D = np.eye(4)
+        D[:3, :3] = R
+        D[:3, 3] = centre + xi[3:] - R @ centre
+        T = D @ T
+        if np.linalg.norm(xi[3:]) < tol and th < tol:
+            break
+    return T, it
+
+
+def _ms(v) -> str:
+    return f"{np.median(v) * 1000:8.2f}"
+
+
+def bench_icp(trials: int) -> list[tuple]:
+    from perception.icp import IcpParams, TargetCloud, icp_point_to_plane, pose_error, transform_points
+    tgt, nrm, sources = rock_scene()
+    rng = np.random.default_rng(7)
+    cases = []
+    for k in range(trials):
+        src_true = sources[k % len(sources)]
+        T = random_offset(rng, src_true.mean(axis=0))
+        cases.append((transform_points(np.linalg.inv(T), src_true), T))
+    rows = []
+    build, t_icp, err_t, err_r, iters = [], [], [], [], []
+    TargetCloud(tgt, nrm, 0.02)
+    for src, T in cases:
+        a = time.perf_counter()
+        tc = TargetCloud(tgt, nrm, 0.02)
+        b = time.perf_counter()
+        r = icp_point_to_plane(src, tc, init=np.eye(4), params=IcpParams())
+        c = time.perf_counter()
+        build.append(b - a)
+        t_icp.append(c - b)
+        et, er = pose_error(r.transform, T)
+        err_t.append(et)
+        err_r.append(math.degrees(er))
+        iters.append(r.iterations)
+    rows.append(("rockstep numba", t_icp, build, err_t, err_r, iters))
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:
+        print("(scipy not installed: no numpy/scipy reference)")
+    else:
+        build, t_icp, err_t, err_r, iters = [], [], [], [], []
+        for src, T in cases:
+            a = time.perf_counter()
+            tree = cKDTree(tgt)
+            b = time.perf_counter()
+            Te, it = icp_numpy_reference(src, tree, tgt, nrm, np.eye(4))
+            c = time.perf_counter()
+            build.append(b - a)
+            t_icp.append(c - b)
+            et, er = pose_error(Te, T)
+            err_t.append(et)
+            err_r.append(math.degrees(er))
+            iters.append(it)
+        rows.append(("numpy + scipy cKDTree", t_icp, build, err_t, err_r, iters))
+    try:
+        import open3d as o3d
+    except ImportError:
+        print("(Open3D not installed: skipped; it is optional and never a dependency)")
+    else:
+        pcd_t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
+        pcd_t.normals = o3d.utility.Vector3dVector(nrm)
+        est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+        crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30)
+        build, t_icp, err_t, err_r, iters = [], [], [], [], []
+        for src, T in cases:
+            pcd_s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+            a = time.perf_counter()
+            res = o3d.pipelines.registration.registration_icp(pcd_s, pcd_t, 0.05, np.eye(4), est, crit)
+            c = time.perf_counter()
+            t_icp.append(c - a)
+            build.append(0.0)
+            et, er = pose_error(np.asarray(res.transformation), T)
+            err_t.append(et)
+            err_r.append(math.degrees(er))
+            iters.append(0)
+        rows.append(("Open3D point-to-plane", t_icp, build, err_t, err_r, iters))
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from perception import heightmap
+    from runtime import config
+    cfg = config.load(args.config)
+    cv2.setNumThreads(1)
+    heightmap.warmup()
+
+    print(f"ICP: 3000-point source vs 19881-point target, 2 cm / 3 deg initial error, "
+          f"{args.trials} trials, one core")
+    rows = bench_icp(args.trials)
+    print(f"{'implementation':24} {'ICP ms':>8} {'index ms':>9} {'err mm':>8} {'err deg':>8} {'iters':>6}")
+    for name, t, b, et, er, it in rows:
+        print(f"{name:24} {_ms(t)} {np.median(b) * 1000:9.3f} {np.median(et) * 1000:8.4f} "
+              f"{np.median(er):8.4f} {np.median(it):6.0f}")
+    if len(rows) > 1:
+        print(f"ratio numpy/scipy : numba = {np.median(rows[1][1]) / np.median(rows[0][1]):.1f}x")
+
+    print()
+    whole_frame(cfg, args.frames)
+    print()
+    startup()
+    return 0
+
+
+def whole_frame(cfg, n_frames: int) -> None:
+    """SGBM, clouds, ICP, fusion and bound on rendered frames of the simulated crawl."""
+    import pybullet as pb
+
+    from perception.clouds import clouds_from_depth
+    from perception.heightmap import HeightMap, TerrainMapper
+    from perception.icp import transform_points
+    from perception.mapping import CrawlParams, crawl_poses
+    from runtime.app import camera_intrinsics
+    from runtime.commands.map import FrameProcessor, cloud_params, mapper_params
+    from sim_backend.camera import SimStereoCamera, mount_transform
+    from sim_backend.terrain import build_course
+    from sim_backend.world import SimWorld
+
+    s, c = cfg.sim, cfg.camera
+    terrain = build_course("rocks", s.terrain_seed, s.terrain_height_m, cfg.perception.cell_m)
+    world = SimWorld(terrain)
+    try:
+        pb.resetBasePositionAndOrientation(world.robot, [0, 0, -5], [0, 0, 0, 1],
+                                           physicsClientId=world.client)
+        cam = SimStereoCamera(world, camera_intrinsics(cfg), mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
+                              baseline_m=c.baseline_m, min_range_m=c.min_range_m,
+                              max_range_m=c.max_range_m, mode="rendered")
+        _, poses = crawl_poses(terrain.height_at, CrawlParams(start_x_m=0.0, length_m=0.02 * (n_frames - 1)))
+        frames = [cam.frame_at(T) for T in poses]
+        ideal = SimStereoCamera(world, cam.intrinsics, cam.T_body_cam, mode="ideal")
+        depth0 = ideal.frame_at(poses[0]).depth_m
+    finally:
+        world.close()
+    proc = FrameProcessor(cfg)
+    m = proc.matcher
+    sgbm = []
+    for f in frames:
+        a = time.perf_counter()
+        m.disparity(f.left, f.right)
+        sgbm.append(time.perf_counter() - a)
+    w, h = cfg.camera.width, cfg.camera.height
+    print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {cfg.perception.stereo_num_disparities} "
+          f"disparities, with masks: median {_ms(sgbm)} ms")
+
+    # fusion of a full ideal frame (every pixel valid where the floor is in range)
+    cp = cloud_params(cfg)
+    cl = clouds_from_depth(depth0, cam.intrinsics, c.baseline_m, cam.T_body_cam, cp)
+    hm = HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m)
+    T_wc = poses[0] @ cam.T_body_cam
+    fuse_t, bound_t = [], []
+    for _ in range(10):
+        a = time.perf_counter()
+        pw = transform_points(T_wc, cl.fine)
+        hm.fuse(pw, cl.fine_var_m2)
+        b = time.perf_counter()
+        hm.update_bound(T_wc[:3, 3], pw[::cfg.perception.bound_stride])
+        fuse_t.append(b - a)
+        bound_t.append(time.perf_counter() - b)
+    print(f"fusion of one frame ({len(cl.fine)} points): median {_ms(fuse_t)} ms; line-of-sight "
+          f"bound ({len(cl.fine) // cfg.perception.bound_stride} rays): median {_ms(bound_t)} ms")
+
+    mapper = TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m), mapper_params(cfg))
+    totals, parts = [], {k: [] for k in ("stereo+clouds", "target", "index", "icp", "fuse", "bound")}
+    for k, (f, T) in enumerate(zip(frames, poses)):
+        a = time.perf_counter()
+        clouds = proc(f)
+        b = time.perf_counter()
+        _, st = mapper.integrate(clouds, T)
+        e = time.perf_counter()
+        if k == 0:
+            continue                        # the first frame has no map to align to
+        totals.append(e - a)
+        parts["stereo+clouds"].append(b - a)
+        for key in ("target", "index", "icp", "fuse", "bound"):
+            parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
+    desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
+    print(f"whole frame (rendered pair -> SGBM -> clouds -> ICP -> fusion -> bound), "
+          f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms)")
+
+
+def startup() -> None:
+    code = ("import time; t = time.perf_counter(); from perception import heightmap; "
+            "heightmap.warmup(); print(time.perf_counter() - t)")
+    times = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        times.append(float(out.stdout.strip().splitlines()[-1]))
+    print(f"start-up: import + warm every perception kernel from the numba cache in a fresh "
+          f"process: {times[-1]:.2f} s (first run {times[0]:.2f} s)")
