@@ -203,9 +203,9 @@ def test_standup_holds_until_asked_then_sits():
     cfg = config.load(None)
     c = app.build_standup(cfg, hold_s=math.inf)
     assert c.duration_s == math.inf
-    period = 0.002
+    period = 0.01
     t = 0.0
-    for _ in range(int(10.0 / period)):          # ten seconds: still holding
+    for _ in range(int(10.0 / period)):          # ten seconds, well past a finite hold: still holding
         c.step(None, t)
         t += period
     assert c.phase == "hold" and not c.done
