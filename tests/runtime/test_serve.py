@@ -5,6 +5,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import sys
 import time
 from pathlib import Path
@@ -66,6 +67,14 @@ def start(cfg_path, env_extra, stderr):
     env = {**os.environ, **env_extra}
     return subprocess.Popen([sys.executable, "-m", "runtime.cli", "serve", "--config", str(cfg_path)],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+
+
+@pytest.fixture(autouse=True)
+def restore_switch_interval():
+    # the in-process service shortens the GIL hand-over for the whole process
+    before = sys.getswitchinterval()
+    yield
+    sys.setswitchinterval(before)
 
 
 @pytest.fixture
@@ -245,3 +254,105 @@ def test_finite_hold_is_unchanged():
     c = app.build_standup(cfg)
     assert c.duration_s == pytest.approx(c.SETTLE_S + cfg.control.stand_s + cfg.control.hold_s
                                          + cfg.control.sit_s)
+
+
+# -- the service in-process, against a scripted robot (no simulator) ------------------------------
+class ScriptedRobot(RobotDriver):
+    """Follows its commands exactly (q = commanded q); `tilt` tips the IMU over (a fall)."""
+
+    def __init__(self):
+        super().__init__(read_timeout_s=0.01)
+        from control.standup import REST_Q
+        self.q = REST_Q.copy()
+        self.tilt = False
+        self.sent: list = []
+
+    def _open(self):
+        pass
+
+    def _close(self):
+        pass
+
+    def _read(self, timeout_s):
+        s = RobotState(t_s=time.perf_counter(), q=self.q.copy())
+        if self.tilt:
+            s.imu_quat_xyzw = np.array([np.sin(0.5), 0.0, 0.0, np.cos(0.5)])   # 57° roll
+        return s
+
+    def _write(self, cmd):
+        self.sent.append(cmd)
+        self.q = np.array(cmd.q, float)
+
+
+def run_service(tmp_path, monkeypatch, robot, body="", act=None):
+    from runtime.clock import WallClock
+    from runtime.commands.serve import Service
+    from runtime.sdnotify import Notifier
+    monkeypatch.setattr(app, "build_rig", lambda cfg: app.Rig(WallClock(), robot, None))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[control]\nstand_s = 0.3\nsit_s = 2.0\n[service]\nrt_priority = 0\nmlock = false\n"
+                   f"loop_cpu = -1\nworker_cpu = -1\ntelemetry_hz = 0\ntelemetry_dir = '{tmp_path}'\n"
+                   + body)
+    service = Service(Notifier(None))
+    box = {}
+
+    def main():
+        box["rc"] = service.run(str(cfg))
+    t = threading.Thread(target=main)
+    t.start()
+    assert service.first_tick.wait(10) or not t.is_alive()
+    if act is not None:
+        act(service)
+    t.join(15)
+    assert not t.is_alive()
+    return box["rc"], service
+
+
+def test_a_fallen_robot_goes_limp_at_once_on_stop(tmp_path, monkeypatch):
+    robot = ScriptedRobot()
+
+    def fall_then_stop(service):
+        time.sleep(0.3)
+        robot.tilt = True
+        time.sleep(0.2)
+        assert service.supervisor.mode.value == "limp"
+        service.t_stop = time.monotonic()
+        service.on_signal(signal.SIGTERM, None)
+
+    rc, service = run_service(tmp_path, monkeypatch, robot, act=fall_then_stop)
+    assert rc == 0
+    assert time.monotonic() - service.t_stop < 1.0          # no 2 s sit for a robot on its side
+    last = robot.sent[-1]
+    assert not last.kp.any() and not last.tau_ff.any()     # limp: no stiffness, no torque
+
+
+def test_stop_sits_down_then_limp_and_records_the_run(tmp_path, monkeypatch):
+    robot = ScriptedRobot()
+
+    def stop(service):
+        time.sleep(0.8)
+        assert service.controller.phase == "hold"
+        service.on_signal(signal.SIGTERM, None)
+
+    rc, service = run_service(tmp_path, monkeypatch, robot, act=stop)
+    assert rc == 0 and service.controller.phase == "done"
+    from control.standup import REST_Q
+    kp = np.array([c.kp.any() for c in robot.sent])
+    assert kp[:-1].any() and not robot.sent[-1].kp.any()
+    sat = [c for c in robot.sent if c.kp.any()][-1]         # the last stiff command: back at rest
+    assert np.abs(sat.q - REST_Q).max() < 0.05
+    last = json.loads((tmp_path / "last-run.json").read_text())
+    assert last["phase"] == "done" and last["loop"]["ticks"] > 1000
+
+
+def test_joints_that_never_report_exit_5_without_moving(tmp_path, monkeypatch):
+    from runtime.commands.serve import EXIT_NOT_READY, Service
+    from runtime.clock import WallClock
+    from runtime.sdnotify import Notifier
+    robot = SilentJointDriver()
+    monkeypatch.setattr(app, "build_rig", lambda cfg: app.Rig(WallClock(), robot, None))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[service]\nready_timeout_s = 0.2\nrt_priority = 0\nmlock = false\n"
+                   "loop_cpu = -1\nworker_cpu = -1\n")
+    assert Service(Notifier(None)).run(str(cfg)) == EXIT_NOT_READY
+    assert not robot.is_open
