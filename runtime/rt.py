@@ -28,7 +28,21 @@ PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
 # control thread once it wakes; CPython's default is 5 ms, more than two control periods.
 SWITCH_INTERVAL_S = 0.0005
 
+CAP_IPC_LOCK = 14      # exempts from RLIMIT_MEMLOCK
+
 _libc = None
+
+
+def has_capability(cap: int) -> bool:
+    """Whether the process holds `cap` in its effective set (Linux /proc/self/status CapEff)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    return bool(int(line.split()[1], 16) >> cap & 1)
+    except (OSError, ValueError):
+        pass
+    return False
 
 
 def libc():
@@ -126,7 +140,7 @@ class RealTime:
         soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
         # With MCL_FUTURE and a finite limit, any later mmap beyond it fails (numpy would raise
         # MemoryError mid-run), so a finite limit is a reason to skip, not to try.
-        if soft != resource.RLIM_INFINITY and os.geteuid() != 0:
+        if soft != resource.RLIM_INFINITY and not has_capability(CAP_IPC_LOCK):
             return self._skip(step, f"RLIMIT_MEMLOCK is {soft} bytes; the unit sets "
                                     "LimitMEMLOCK=infinity")
         if libc().mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
@@ -175,7 +189,8 @@ class RealTime:
         except OSError as e:
             soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
             return self._skip(step, f"priority {prio}: {e.strerror} (RLIMIT_RTPRIO {soft}; the "
-                                    "unit sets LimitRTPRIO)")
+                                    "unit sets LimitRTPRIO; with it, EPERM means the kernel's RT "
+                                    "group scheduling gives this cgroup no real-time budget)")
         return self._ok(step, f"control thread SCHED_FIFO priority {prio}")
 
     def summary(self) -> str:

@@ -102,7 +102,7 @@ def test_fifo_on_the_control_thread_only():
 
 
 def test_mlock_skipped_under_a_finite_memlock_limit(monkeypatch, caplog):
-    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    monkeypatch.setattr(rt, "has_capability", lambda cap: False)
     monkeypatch.setattr(resource, "getrlimit", lambda which: (65536, 65536))
     called = []
     monkeypatch.setattr(rt, "libc", lambda: called.append(1))
@@ -112,6 +112,11 @@ def test_mlock_skipped_under_a_finite_memlock_limit(monkeypatch, caplog):
     assert not called, "mlockall must not even be tried under a finite limit"
     (w,) = warnings(caplog)
     assert "LimitMEMLOCK" in w.message
+
+
+def test_capability_check_reads_this_process():
+    assert rt.has_capability(rt.CAP_IPC_LOCK) in (True, False)
+    assert rt.has_capability(63) is False or os.geteuid() == 0
 
 
 def test_gc_freeze_moves_objects_to_the_permanent_generation():
