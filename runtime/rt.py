@@ -185,7 +185,9 @@ class RealTime:
             self.outcome[step] = "off"
             return "off"
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            # RESET_ON_FORK: a process started from the control thread (a perception worker)
+            # must not inherit its real-time priority
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(prio))
         except OSError as e:
             soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
             return self._skip(step, f"priority {prio}: {e.strerror} (RLIMIT_RTPRIO {soft}; the "

@@ -1,43 +1,46 @@
-import json
 import logging
 import os
 
 import numpy as np
 
 from runtime import logfiles
-from runtime.logfiles import JournalFormatter, JsonlTelemetry, RotatingFile
+from runtime.logfiles import JournalFormatter, MsgpackTelemetry
+from runtime.telemetry import read_log
+
+
+def chronological(directory):
+    """telemetry.N.msgpack (oldest, highest N) ... telemetry.msgpack (newest)."""
+    files = list(directory.glob("telemetry*.msgpack"))
+    index = lambda p: int(p.name.split(".")[1]) if p.name.count(".") == 2 else 0  # noqa: E731
+    return sorted(files, key=index, reverse=True)
+
+
+def test_records_with_numpy_arrays_round_trip(tmp_path):
+    t = MsgpackTelemetry(tmp_path, max_bytes=1 << 20, keep=2)
+    for i in range(100):
+        assert t.put({"tick": i, "t_s": i * 0.002, "q": np.arange(3) * 0.5, "phase": "hold"})
+    t.close()
+    assert t.written == 100 and t.dropped == 0
+    recs = [r for f in chronological(tmp_path) for r in read_log(f).records]
+    assert [r["tick"] for r in recs] == list(range(100))
+    assert recs[7]["kind"] == "tick" and recs[7]["t_s"] == 0.014 and recs[7]["phase"] == "hold"
+    np.testing.assert_array_equal(recs[7]["q"], [0.0, 0.5, 1.0])
 
 
 def test_rotation_by_size_keeps_the_newest_files(tmp_path):
-    f = RotatingFile(tmp_path, "t.jsonl", max_bytes=100, keep=2)
-    for i in range(30):
-        f.write(b"%09d\n" % i)          # 10 bytes each: 10 records a file
-    f.close()
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["t.jsonl", "t.jsonl.1", "t.jsonl.2"]
-    assert f.rotations == 2
-    assert (tmp_path / "t.jsonl").read_bytes().split() == [b"%09d" % i for i in range(20, 30)]
-    assert (tmp_path / "t.jsonl.2").read_bytes().split()[0] == b"000000000"
-    f = RotatingFile(tmp_path, "t.jsonl", max_bytes=100, keep=2)   # reopening appends
-    f.write(b"x" * 10)
-    f.close()
-    assert (tmp_path / "t.jsonl.1").read_bytes().split()[0] == b"000000020"
-    assert not (tmp_path / "t.jsonl.3").exists()
-    assert all(p.stat().st_size <= 100 for p in tmp_path.iterdir())
-
-
-def test_telemetry_writes_numpy_records_as_json_lines(tmp_path):
-    t = JsonlTelemetry(tmp_path, max_bytes=1 << 20, keep=2)
-    for i in range(100):
-        assert t.put({"tick": i, "q": np.arange(3) * 0.5, "phase": "hold"})
+    t = MsgpackTelemetry(tmp_path, max_bytes=4096, keep=2)
+    for i in range(400):                 # about 140 bytes each: several rotations
+        t.put({"tick": i, "q": np.zeros(12)})
     t.close()
-    lines = (tmp_path / "telemetry.jsonl").read_text().splitlines()
-    assert len(lines) == 100 and t.written == 100 and t.dropped == 0
-    assert json.loads(lines[7]) == {"tick": 7, "q": [0.0, 0.5, 1.0], "phase": "hold"}
+    files = chronological(tmp_path)
+    assert [f.name for f in files] == ["telemetry.2.msgpack", "telemetry.1.msgpack", "telemetry.msgpack"]
+    assert all(f.stat().st_size < 4096 + 512 for f in files)
+    ticks = [r["tick"] for f in files for r in read_log(f).records]
+    assert ticks == list(range(ticks[0], 400)) and ticks[0] > 0      # the oldest went away
 
 
 def test_a_full_queue_drops_and_counts_instead_of_blocking(tmp_path):
-    t = JsonlTelemetry(tmp_path, max_bytes=1 << 20, keep=2, queue_size=4)
+    t = MsgpackTelemetry(tmp_path, max_bytes=1 << 20, keep=2, queue_size=4)
     results = [t.put({"i": i, "big": np.zeros(2000)}) for i in range(2000)]
     t.close()
     assert not all(results) and t.dropped == results.count(False)

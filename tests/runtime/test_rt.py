@@ -2,6 +2,8 @@ import gc
 import logging
 import os
 import resource
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -97,8 +99,21 @@ def test_fifo_on_the_control_thread_only():
     out = in_thread(r.setup_control_thread)
     if r.outcome["SCHED_FIFO"] != "ok":
         pytest.skip("SCHED_FIFO not permitted here (no CAP_SYS_NICE / RLIMIT_RTPRIO)")
-    assert out["policy"] == os.SCHED_FIFO
+    assert out["policy"] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
     assert os.sched_getscheduler(0) == os.SCHED_OTHER   # the calling (main) thread is untouched
+
+
+def test_a_process_started_from_the_fifo_thread_is_not_real_time():
+    r = rt.RealTime(svc(rt_priority=1, loop_cpu=-1, worker_cpu=-1, timer_slack_ns=0))
+
+    def body():
+        r.setup_control_thread()
+        return subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                              capture_output=True, text=True, timeout=30).stdout
+    out = in_thread(body)
+    if r.outcome["SCHED_FIFO"] != "ok":
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert int(out["result"]) == os.SCHED_OTHER
 
 
 def test_mlock_skipped_under_a_finite_memlock_limit(monkeypatch, caplog):

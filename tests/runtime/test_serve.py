@@ -17,6 +17,8 @@ from firmware_iface.driver import RobotDriver
 from firmware_iface.messages import RobotState
 from runtime import app, config
 from runtime.commands.serve import NotReady, wait_for_joints
+from runtime.telemetry import read_log
+from tests.runtime.test_logfiles import chronological
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -32,7 +34,7 @@ stop_timeout_s = 3.0
 # watchdog checks liveness only (test_sdnotify covers withholding on missed deadlines).
 watchdog_max_miss_ratio = 1.0
 telemetry_dir = "{state}"
-telemetry_max_bytes = 65536
+telemetry_max_bytes = 16384
 telemetry_keep = 3
 """
 
@@ -119,9 +121,9 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     assert last["phase"] == "done" and last["safety"]["mode"] == "run"
     assert last["realtime"]["SCHED_FIFO"] == "off" and last["watchdog"]["pings"] >= len(pings)
     # the telemetry shows the sequence: rise, hold, then sitting down after the signal
-    files = sorted(state.glob("telemetry.jsonl*"))
-    assert 1 <= len(files) <= 4 and all(f.stat().st_size <= 65536 for f in files)
-    records = [json.loads(line) for f in reversed(files) for line in f.read_text().splitlines()]
+    files = chronological(state)
+    assert 2 <= len(files) <= 4 and all(f.stat().st_size <= 16384 + 4096 for f in files)
+    records = [r for f in files for r in read_log(f).records]
     phases = [r["phase"] for r in records]
     assert "hold" in phases and "sit" in phases
     assert phases.index("sit") > phases.index("hold")
