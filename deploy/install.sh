@@ -121,8 +121,19 @@ else
     fi
     pip_opt=(--quiet --disable-pip-version-check)
     [ -n "$WHEELHOUSE" ] && pip_opt+=(--no-index --find-links "$WHEELHOUSE")
-    # Not editable: the service must not run whatever the checkout holds tomorrow.
-    run "$(at "$VENV")/bin/python" -m pip install "${pip_opt[@]}" --upgrade "$SRC"
+    # Not editable: the service must not run whatever the checkout holds tomorrow. A git checkout
+    # installs its committed HEAD; either way the build happens in a copy, not in the checkout.
+    if git -C "$SRC" rev-parse --verify -q HEAD >/dev/null 2>&1; then
+        say "installing rockstep $(git -C "$SRC" describe --always --dirty) (committed HEAD)"
+        run mkdir -p "$TMP/src"
+        echo "+ git -C $SRC archive HEAD | tar -x -C $TMP/src"
+        [ $DRY -eq 1 ] || git -C "$SRC" archive HEAD | tar -x -C "$TMP/src"
+    else
+        echo "+ tar -c --exclude=.venv --exclude=build -C $SRC . | tar -x -C $TMP/src"
+        [ $DRY -eq 1 ] || { mkdir -p "$TMP/src" &&
+            tar -c --exclude=.venv --exclude=build --exclude='*.egg-info' -C "$SRC" . | tar -x -C "$TMP/src"; }
+    fi
+    run "$(at "$VENV")/bin/python" -m pip install "${pip_opt[@]}" --upgrade "$TMP/src"
 fi
 
 # 3. the configuration: the example always, the live file only if there is none yet
