@@ -2,6 +2,8 @@ import gc
 import logging
 import os
 import resource
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -97,12 +99,25 @@ def test_fifo_on_the_control_thread_only():
     out = in_thread(r.setup_control_thread)
     if r.outcome["SCHED_FIFO"] != "ok":
         pytest.skip("SCHED_FIFO not permitted here (no CAP_SYS_NICE / RLIMIT_RTPRIO)")
-    assert out["policy"] == os.SCHED_FIFO
+    assert out["policy"] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
     assert os.sched_getscheduler(0) == os.SCHED_OTHER   # the calling (main) thread is untouched
 
 
+def test_a_process_started_from_the_fifo_thread_is_not_real_time():
+    r = rt.RealTime(svc(rt_priority=1, loop_cpu=-1, worker_cpu=-1, timer_slack_ns=0))
+
+    def body():
+        r.setup_control_thread()
+        return subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                              capture_output=True, text=True, timeout=30).stdout
+    out = in_thread(body)
+    if r.outcome["SCHED_FIFO"] != "ok":
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert int(out["result"]) == os.SCHED_OTHER
+
+
 def test_mlock_skipped_under_a_finite_memlock_limit(monkeypatch, caplog):
-    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    monkeypatch.setattr(rt, "has_capability", lambda cap: False)
     monkeypatch.setattr(resource, "getrlimit", lambda which: (65536, 65536))
     called = []
     monkeypatch.setattr(rt, "libc", lambda: called.append(1))
@@ -112,6 +127,11 @@ def test_mlock_skipped_under_a_finite_memlock_limit(monkeypatch, caplog):
     assert not called, "mlockall must not even be tried under a finite limit"
     (w,) = warnings(caplog)
     assert "LimitMEMLOCK" in w.message
+
+
+def test_capability_check_reads_this_process():
+    assert rt.has_capability(rt.CAP_IPC_LOCK) in (True, False)
+    assert rt.has_capability(63) is False or os.geteuid() == 0
 
 
 def test_gc_freeze_moves_objects_to_the_permanent_generation():
