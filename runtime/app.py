@@ -80,3 +80,79 @@ def build_standup(cfg: Config):
     c = cfg.control
     return StandUp(cfg.gait.body_height_m, c.stand_s, c.hold_s, c.sit_s, c.kp, c.kd,
                    mass_kg=BODY.total_mass_kg, gravity_comp=c.gravity_comp)
+
+
+# -- hardware drivers and the firmware emulator ------------------------------------------------
+def can_ids(cfg: Config):
+    from firmware_iface.can_protocol import CanIds
+    from runtime.config import ConfigError
+
+    d = cfg.driver
+    ids = CanIds(host_id=d.can_host_id, joint_ids=tuple(d.can_joint_ids),
+                 foot_ids=tuple(d.can_foot_ids), imu_id=d.can_imu_id)
+    try:
+        ids.check()
+    except ValueError as e:
+        raise ConfigError(f"[driver] can_*_ids: {e}") from None
+    return ids
+
+
+def mit_ranges(cfg: Config):
+    from firmware_iface.can_protocol import MitRanges
+
+    d = cfg.driver
+    return MitRanges(p_max_rad=d.can_p_max_rad, v_max_rads=d.can_v_max_rads, kp_max=d.can_kp_max,
+                     kd_max=d.can_kd_max, t_max_nm=d.can_t_max_nm)
+
+
+def build_driver(cfg: Config, clock: Clock | None = None) -> RobotDriver:
+    """The serial or CAN driver of [driver] kind (the simulated robot is built by build_sim_rig)."""
+    from runtime.config import ConfigError
+
+    d = cfg.driver
+    if d.kind == "serial":
+        from firmware_iface.serial_driver import SerialDriver
+        return SerialDriver(d.port, baud=d.baud, read_timeout_s=d.read_timeout_s,
+                            reconnect_s=d.reconnect_s, hello_timeout_s=d.hello_timeout_s)
+    if d.kind == "can":
+        from firmware_iface.can_driver import CanDriver
+        return CanDriver(d.can_interface, d.can_channel, ids=can_ids(cfg), ranges=mit_ranges(cfg),
+                         read_timeout_s=d.read_timeout_s, reconnect_s=d.reconnect_s, clock=clock)
+    raise ConfigError(f"[driver] kind: {d.kind!r} has no hardware driver (use build_sim_rig)")
+
+
+def build_hw_rig(cfg: Config) -> Rig:
+    """A real (or emulated-firmware) robot behind serial or CAN, under the wall clock."""
+    clock = WallClock(cfg.loop.spin_s)
+    return Rig(clock=clock, driver=build_driver(cfg, clock), camera=None)
+
+
+def build_emulator(cfg: Config, pty_link: str | None = None, serial: bool = True, can_bus=None,
+                   faults=None, terrain=None):
+    """pybullet world + firmware emulator with the robot resting on the ground, disarmed.
+
+    serial: a pty endpoint (its path in `emu.serial.link.path`, optionally symlinked at
+    pty_link); can_bus: a python-can bus for the actuator-node endpoint."""
+    from control.standup import REST_Q
+    from sim_backend.firmware_emu import (CanFirmware, Emulator, FaultInjection, FirmwareCore,
+                                          PtyLink, SerialFirmware)
+    from sim_backend.terrain import build_course
+    from sim_backend.world import SimWorld
+
+    s, d = cfg.sim, cfg.driver
+    if terrain is None:
+        terrain = build_course(s.terrain, s.terrain_seed, s.terrain_height_m, cfg.perception.cell_m)
+    world = SimWorld(terrain, physics_hz=s.physics_hz, friction=s.friction,
+                     rotor_inertia_kgm2=s.rotor_inertia_kgm2, gui=s.gui)
+    world.reset_robot(REST_Q, (0.0, 0.0, world.rest_height(REST_Q)))
+    core = FirmwareCore(world, watchdog_s=d.watchdog_s, fault_action=d.fault_action,
+                        damping_kd=d.damping_kd)
+    faults = faults or FaultInjection()
+    emu = Emulator(world, core)
+    if serial:
+        emu.serial = SerialFirmware(core, PtyLink(pty_link), telemetry_hz=d.telemetry_hz,
+                                    faults=faults)
+    if can_bus is not None:
+        emu.can = CanFirmware(core, can_bus, ids=can_ids(cfg), ranges=mit_ranges(cfg),
+                              faults=faults)
+    return emu

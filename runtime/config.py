@@ -44,6 +44,36 @@ class DriverConfig:
     can_interface: str = param("socketcan", choices=("socketcan", "virtual"),
                                doc="python-can interface (kind = can)")
     can_channel: str = param("can0", doc="CAN channel (kind = can)")
+    reconnect_s: float = param(0.2, unit="s", lo=0.01, hi=10.0,
+                               doc="serial/CAN: retry a lost port this often (reconnects disarmed)")
+    hello_timeout_s: float = param(0.5, unit="s", lo=0.01, hi=10.0,
+                                   doc="serial: wait this long for the hub's Hello on connect")
+    watchdog_s: float = param(0.1, unit="s", lo=0.005, hi=2.0,
+                              doc="firmware emulator: command watchdog (only command frames feed it)")
+    fault_action: str = param("damping", choices=("damping", "off"),
+                              doc="firmware emulator: safe output after a watchdog trip or disarm")
+    damping_kd: float = param(0.1, unit="N·m·s/rad", lo=0.0, hi=2.0,
+                              doc="firmware emulator: joint damping of the safe output")
+    telemetry_hz: float = param(500.0, unit="Hz", lo=10.0, hi=10_000.0,
+                                doc="firmware emulator: RobotState stream rate while no command "
+                                    "arrives (each command is answered with a state)")
+    can_host_id: int = param(0, lo=0, hi=0x7FF, doc="CAN id the actuator nodes reply on")
+    can_joint_ids: tuple = param(tuple(range(1, 13)), length=12,
+                                 doc="CAN node id of each joint, in joint order (FL, FR, HL, HR)")
+    can_foot_ids: tuple = param((0x21, 0x22, 0x23, 0x24), length=4,
+                                doc="CAN ids of the foot force sensors, in leg order")
+    can_imu_id: int = param(0x30, lo=0, hi=0x7FD,
+                            doc="CAN id of the IMU quaternion; gyro on +1, acceleration on +2")
+    can_p_max_rad: float = param(12.5, unit="rad", lo=0.1, hi=100.0,
+                                 doc="MIT fixed-point position span ±p_max (as in the nodes' firmware)")
+    can_v_max_rads: float = param(20.0, unit="rad/s", lo=0.1, hi=500.0,
+                                  doc="MIT fixed-point velocity span ±v_max")
+    can_kp_max: float = param(50.0, unit="N·m/rad", lo=0.1, hi=5000.0,
+                              doc="MIT fixed-point stiffness span 0 .. kp_max")
+    can_kd_max: float = param(2.0, unit="N·m·s/rad", lo=0.01, hi=100.0,
+                              doc="MIT fixed-point damping span 0 .. kd_max")
+    can_t_max_nm: float = param(2.0, unit="N·m", lo=0.01, hi=200.0,
+                                doc="MIT fixed-point torque span ±t_max")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,250 @@
+"""CanDriver: one MIT-mode actuator node per joint, foot sensors and an IMU on a CAN bus.
+
+python-can is imported when the driver opens, so a machine without it (or without socketcan)
+loses only this driver. Every node answers every frame it receives with its state, so `write()`
+sends 12 command frames and the next `read()` collects the 12 replies (plus the newest foot and
+IMU samples); a joint that did not answer within the timeout makes the read time out, naming it.
+
+Bus errors are counted and surfaced: error frames, malformed or unexpected frames and failed
+sends go into `bus` counters, and the next reading carries Fault.COMMS. Arming is explicit
+(`arm()` sends enter-motor-mode to every node); after a bus failure the driver reopens the bus
+but stays disarmed.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from firmware_iface import can_protocol as cp
+from firmware_iface.driver import RobotDriver
+from firmware_iface.errors import DriverDisconnected, DriverOpenError
+from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, JointLimits, RobotState
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BusStats:
+    frames_in: int = 0
+    replies: int = 0
+    error_frames: int = 0
+    malformed: int = 0          # right id, wrong length or content
+    unexpected: int = 0         # an id nobody configured
+    send_errors: int = 0
+    recv_errors: int = 0
+    missing_replies: int = 0    # joints that did not answer within a read timeout
+    reopens: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class CanDriver(RobotDriver):
+    def __init__(self, interface: str = "socketcan", channel: str = "can0",
+                 ids: cp.CanIds | None = None, ranges: cp.MitRanges | None = None,
+                 read_timeout_s: float = 0.05, limits: JointLimits | None = None,
+                 reconnect_s: float = 0.2, clock=None):
+        super().__init__(limits, read_timeout_s)
+        # MIT replies carry no time: readings are stamped with the host's clock when read.
+        self._now = clock.now if clock is not None else time.perf_counter
+        self.interface = interface
+        self.channel = channel
+        self.ids = ids or cp.CanIds()
+        self.ids.check()
+        self.ranges = ranges or cp.MitRanges()
+        self.reconnect_s = reconnect_s
+        self.bus_stats = BusStats()
+        self.armed = False
+        self._bus = None
+        self._joint_of = {nid: j for j, nid in enumerate(self.ids.joint_ids)}
+        self._foot_of = {fid: k for k, fid in enumerate(self.ids.foot_ids)}
+        self.q = np.zeros(N_JOINTS)
+        self.qd = np.zeros(N_JOINTS)
+        self.tau = np.zeros(N_JOINTS)
+        self.fresh = np.zeros(N_JOINTS, dtype=bool)
+        self.foot_force = np.zeros((N_LEGS, 3))
+        self.foot_contact = np.zeros(N_LEGS, dtype=bool)
+        self.quat = np.array([0.0, 0.0, 0.0, 1.0])
+        self.gyro = np.zeros(3)
+        self.accel = np.zeros(3)
+        self._errors_seen = 0
+        self._next_retry = 0.0
+
+    # -- bus ------------------------------------------------------------------------------------
+    def _open(self) -> None:
+        self._connect()
+
+    def _connect(self) -> None:
+        try:
+            import can
+        except ImportError as e:
+            raise DriverOpenError(f"python-can is not available: {e}") from None
+        try:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel,
+                                receive_own_messages=False)
+        except (can.CanError, OSError, ValueError, ImportError) as e:
+            raise DriverOpenError(f"cannot open CAN {self.interface}:{self.channel}: {e}") from None
+        self.armed = False
+        self.fresh[:] = False
+        # Exit motor mode on every node: a safe start, and each node answers with its state.
+        self._broadcast(cp.EXIT_MOTOR_MODE)
+
+    def _close(self) -> None:
+        if self._bus is not None:
+            try:
+                self._broadcast(cp.EXIT_MOTOR_MODE)
+            except DriverDisconnected:
+                pass
+            self._drop()
+
+    def _drop(self) -> None:
+        bus, self._bus = self._bus, None
+        self.armed = False
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # a dead bus can fail to shut down in backend-specific ways
+                log.debug("CAN shutdown failed", exc_info=True)
+
+    def _ensure_bus(self) -> None:
+        if self._bus is not None:
+            return
+        now = time.perf_counter()
+        if now < self._next_retry:
+            raise DriverDisconnected(f"CAN {self.channel}: bus down, retrying")
+        self._next_retry = now + self.reconnect_s
+        try:
+            self._connect()
+        except DriverOpenError as e:
+            raise DriverDisconnected(str(e)) from None
+        self.bus_stats.reopens += 1
+        log.warning("CAN %s reopened; disarmed until arm()", self.channel)
+
+    def _send(self, arb_id: int, data: bytes) -> None:
+        import can
+
+        try:
+            self._bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+        except can.CanError as e:
+            self.bus_stats.send_errors += 1
+            self._drop()
+            self._next_retry = time.perf_counter() + self.reconnect_s
+            raise DriverDisconnected(f"CAN {self.channel}: send failed: {e}") from None
+
+    def _broadcast(self, data: bytes) -> None:
+        self.fresh[:] = False
+        for nid in self.ids.joint_ids:
+            self._send(nid, data)
+
+    def _take(self, msg) -> None:
+        st = self.bus_stats
+        st.frames_in += 1
+        if msg.is_error_frame:
+            st.error_frames += 1
+            return
+        aid = msg.arbitration_id
+        data = bytes(msg.data)
+        ids = self.ids
+        try:
+            if aid == ids.host_id:
+                nid, p, v, t = cp.unpack_reply(data, self.ranges)
+                j = self._joint_of.get(nid)
+                if j is None:
+                    st.unexpected += 1
+                    return
+                self.q[j], self.qd[j], self.tau[j] = p, v, t
+                self.fresh[j] = True
+                st.replies += 1
+            elif aid in self._foot_of:
+                k = self._foot_of[aid]
+                self.foot_force[k], self.foot_contact[k], _ = cp.unpack_foot(data)
+            elif aid == ids.imu_id:
+                self.quat = cp.unpack_quat(data)
+            elif aid == ids.imu_id + 1:
+                self.gyro = cp.unpack_vec3(data, cp.GYRO_RADS)
+            elif aid == ids.imu_id + 2:
+                self.accel = cp.unpack_vec3(data, cp.ACCEL_MS2)
+            elif aid in self._joint_of:
+                pass     # another host's command to a node (or our own echo): not a reading
+            else:
+                st.unexpected += 1
+        except cp.CanFrameError as e:
+            st.malformed += 1
+            log.debug("malformed frame on id %#x: %s", aid, e)
+
+    def _drain(self, wait_s: float) -> None:
+        import can
+
+        bus = self._bus
+        try:
+            msg = bus.recv(timeout=wait_s)
+            while msg is not None:
+                self._take(msg)
+                msg = bus.recv(timeout=0.0)
+        except can.CanError as e:
+            self.bus_stats.recv_errors += 1
+            self._drop()
+            self._next_retry = time.perf_counter() + self.reconnect_s
+            raise DriverDisconnected(f"CAN {self.channel}: receive failed: {e}") from None
+
+    @property
+    def _errors(self) -> int:
+        s = self.bus_stats
+        return s.error_frames + s.malformed + s.unexpected + s.send_errors + s.recv_errors
+
+    # -- RobotDriver hooks ----------------------------------------------------------------------
+    def _read(self, timeout_s: float) -> RobotState | None:
+        self._ensure_bus()
+        deadline = time.perf_counter() + timeout_s
+        self._drain(0.0)
+        while not self.fresh.all():
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                missing = np.flatnonzero(~self.fresh).tolist()
+                self.bus_stats.missing_replies += len(missing)
+                log.debug("CAN: joints %s did not answer", missing)
+                return None
+            self._drain(left)
+        self.fresh[:] = False
+        faults = Fault.NONE if self.armed else Fault.DISARMED
+        if self._errors != self._errors_seen:
+            faults |= Fault.COMMS
+            self._errors_seen = self._errors
+        return RobotState(t_s=self._now(), q=self.q.copy(), qd=self.qd.copy(),
+                          tau=self.tau.copy(), foot_contact=self.foot_contact.copy(),
+                          foot_force=self.foot_force.copy(), imu_quat_xyzw=self.quat.copy(),
+                          imu_gyro=self.gyro.copy(), imu_accel=self.accel.copy(), faults=faults)
+
+    def _write(self, cmd: JointCommand) -> None:
+        self._ensure_bus()
+        r = self.ranges
+        self.fresh[:] = False
+        if not self.armed:
+            # Nodes out of motor mode ignore commands but still answer: poll them with a
+            # frame that cannot move anything.
+            self._broadcast(cp.EXIT_MOTOR_MODE)
+            return
+        for j, nid in enumerate(self.ids.joint_ids):
+            self._send(nid, cp.pack_command(cmd.q[j], cmd.qd[j], cmd.kp[j], cmd.kd[j],
+                                            cmd.tau_ff[j], r))
+
+    # -- arming ---------------------------------------------------------------------------------
+    def arm(self) -> None:
+        """Enter motor mode on every node (each answers; the next read collects it)."""
+        self._require_open()
+        self._ensure_bus()
+        self._broadcast(cp.ENTER_MOTOR_MODE)
+        self.armed = True
+        log.info("CAN %s: all %d nodes in motor mode", self.channel, N_JOINTS)
+
+    def disarm(self) -> None:
+        self._require_open()
+        self.armed = False
+        if self._bus is not None:
+            self._broadcast(cp.EXIT_MOTOR_MODE)
+
+    def stats(self) -> dict:
+        return {"health": self.health.as_dict(), "bus": self.bus_stats.as_dict()}

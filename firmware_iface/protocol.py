@@ -1,0 +1,432 @@
+"""The serial wire protocol between rockstep and the motor hub (docs/protocol.md).
+
+A frame is COBS(payload ‖ u32 seq ‖ u32 CRC-32) followed by one 0x00 delimiter. The payload is
+a msgpack array `[type, field, ...]`; joint and sensor vectors travel as msgpack `bin` of
+little-endian float32, which is what a microcontroller can memcpy into `float[12]`.
+
+`encode(msg, seq)` and `FrameDecoder.feed(chunk)` are pure: no I/O, and the decoder never raises
+on bad bytes — it counts what it threw away in `decoder.stats` and carries on at the next 0x00.
+Every decoded field is checked (type, length, finite, range) before it becomes a message.
+"""
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import asdict, dataclass
+
+import msgpack
+import numpy as np
+
+from firmware_iface import cobs
+from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, RobotState
+
+PROTOCOL_VERSION = 1
+
+MAX_PAYLOAD = 512                       # bytes of msgpack; the largest message is about 330
+TRAILER = struct.Struct("<II")          # seq, CRC-32 (IEEE 802.3, as zlib.crc32)
+MAX_BODY = MAX_PAYLOAD + TRAILER.size
+MAX_FRAME = cobs.max_encoded_len(MAX_BODY)   # without the delimiter
+DELIMITER = b"\x00"
+SEQ_MOD = 1 << 32
+
+# Message type ids: the first element of every payload array.
+T_HELLO, T_PING, T_PONG, T_ARM, T_DISARM = 0x01, 0x02, 0x03, 0x04, 0x05
+T_JOINT_COMMAND, T_ROBOT_STATE, T_FAULT = 0x10, 0x20, 0x30
+
+ROLES = ("host", "hub")
+KNOWN_FAULTS = int(Fault.BAD_READING | Fault.WATCHDOG | Fault.HOST_SKIPPED | Fault.OVER_TORQUE
+                   | Fault.OVER_TEMPERATURE | Fault.ESTOP | Fault.DISARMED | Fault.COMMS)
+MAX_TEXT = 200                          # characters of Hello.info / FaultReport.reason
+
+# Wire sanity limits, independent of any one robot: a value outside them is a garbled frame.
+# The robot's own joint limits are checked by the driver (host) and the firmware (hub).
+WIRE_LIMITS = {
+    "q": 2 * np.pi,          # rad
+    "qd": 200.0,             # rad/s
+    "kp": 1000.0,            # N·m/rad, and >= 0
+    "kd": 100.0,             # N·m·s/rad, and >= 0
+    "tau_ff": 100.0,         # N·m
+    "tau": 100.0,            # N·m
+    "foot_force": 1000.0,    # N
+    "imu_gyro": 100.0,       # rad/s
+    "imu_accel": 1000.0,     # m/s²
+}
+QUAT_NORM_TOL = 0.1
+
+
+@dataclass(frozen=True)
+class Hello:
+    """Sent by each side on connect; the hub answers the host's Hello with its own."""
+
+    version: int = PROTOCOL_VERSION
+    role: str = "host"
+    n_joints: int = N_JOINTS
+    watchdog_ms: int = 0      # the hub's command watchdog; 0 from the host
+    info: str = ""
+
+
+@dataclass(frozen=True)
+class Ping:
+    nonce: int
+
+
+@dataclass(frozen=True)
+class Pong:
+    nonce: int
+
+
+@dataclass(frozen=True)
+class Arm:
+    """Host asks the hub to clear latched faults and accept commands again."""
+
+
+@dataclass(frozen=True)
+class Disarm:
+    """Host asks the hub to go to its safe output (damping or torque off) now."""
+
+
+@dataclass(frozen=True)
+class FaultReport:
+    """Hub tells the host a fault latched (or an Arm was refused) and why."""
+
+    faults: Fault
+    reason: str = ""
+
+
+Message = Hello | Ping | Pong | Arm | Disarm | FaultReport | JointCommand | RobotState
+
+
+class ProtocolError(ValueError):
+    """A message cannot be encoded (wrong shape, non-finite or out-of-range field)."""
+
+
+# -- vector layouts -------------------------------------------------------------------------------
+class _Layout:
+    """The float32 vectors of one message type, checked and converted as one block."""
+
+    def __init__(self, fields: list[tuple[str, int, float, float]]):
+        self.names = [f[0] for f in fields]
+        self.sizes = [f[1] for f in fields]
+        self.nbytes = [4 * n for n in self.sizes]
+        self.offsets = np.cumsum([0] + self.sizes)
+        self.lo = np.concatenate([np.full(n, lo) for _, n, lo, _ in fields])
+        self.hi = np.concatenate([np.full(n, hi) for _, n, _, hi in fields])
+        self.byte_offsets = [4 * int(o) for o in self.offsets]
+        self.total = int(self.offsets[-1])
+
+    def pack(self, values) -> list[bytes]:
+        arrays = []
+        for k, v in enumerate(values):
+            if type(v) is not np.ndarray:
+                v = np.asarray(v, dtype=np.float64)
+            if v.size != self.sizes[k]:
+                raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, got {v.size}")
+            arrays.append(v.reshape(-1) if v.ndim != 1 else v)
+        a = np.concatenate(arrays)
+        self._check(a, ProtocolError)
+        raw = a.astype("<f4").tobytes()
+        b = self.byte_offsets
+        return [raw[b[k]:b[k + 1]] for k in range(len(self.sizes))]
+
+    def _check(self, a: np.ndarray, error: type) -> None:
+        # NaN fails both comparisons, so this is also the finiteness check.
+        ok = (a >= self.lo) & (a <= self.hi)
+        if not ok.all():
+            k = int(np.searchsorted(self.offsets, int(np.argmin(ok)), side="right")) - 1
+            raise error(f"{self.names[k]}: not finite or outside the wire limits "
+                        f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
+
+    def unpack(self, bins: list) -> np.ndarray:
+        for k, v in enumerate(bins):
+            if type(v) is not bytes or len(v) != self.nbytes[k]:
+                raise SchemaError(f"{self.names[k]}: expected bin of {self.nbytes[k]} bytes")
+        a = np.frombuffer(b"".join(bins), dtype="<f4").astype(np.float64)
+        self._check(a, SchemaError)
+        return a
+
+
+_L = WIRE_LIMITS
+_CMD = _Layout([("q", N_JOINTS, -_L["q"], _L["q"]), ("qd", N_JOINTS, -_L["qd"], _L["qd"]),
+                ("kp", N_JOINTS, 0.0, _L["kp"]), ("kd", N_JOINTS, 0.0, _L["kd"]),
+                ("tau_ff", N_JOINTS, -_L["tau_ff"], _L["tau_ff"])])
+_STATE = _Layout([("q", N_JOINTS, -_L["q"], _L["q"]), ("qd", N_JOINTS, -_L["qd"], _L["qd"]),
+                  ("tau", N_JOINTS, -_L["tau"], _L["tau"]),
+                  ("foot_force", 3 * N_LEGS, -_L["foot_force"], _L["foot_force"]),
+                  ("imu_quat_xyzw", 4, -1.0 - QUAT_NORM_TOL, 1.0 + QUAT_NORM_TOL),
+                  ("imu_gyro", 3, -_L["imu_gyro"], _L["imu_gyro"]),
+                  ("imu_accel", 3, -_L["imu_accel"], _L["imu_accel"])])
+
+
+# -- encoding ------------------------------------------------------------------------------------
+def _check_int(name: str, v, lo: int, hi: int) -> int:
+    v = int(v)
+    if not lo <= v <= hi:
+        raise ProtocolError(f"{name}: {v} is outside [{lo}, {hi}]")
+    return v
+
+
+def _check_str(name: str, v, choices=None) -> str:
+    if not isinstance(v, str) or len(v) > MAX_TEXT:
+        raise ProtocolError(f"{name}: expected a string of at most {MAX_TEXT} characters")
+    if choices is not None and v not in choices:
+        raise ProtocolError(f"{name}: {v!r} is not one of {choices}")
+    return v
+
+
+def _check_faults(v) -> int:
+    f = _check_int("faults", v, 0, SEQ_MOD - 1)
+    if f & ~KNOWN_FAULTS:
+        raise ProtocolError(f"faults: unknown bits {f & ~KNOWN_FAULTS:#x}")
+    return f
+
+
+def _payload(msg: Message) -> list:
+    if isinstance(msg, JointCommand):
+        return [T_JOINT_COMMAND, *_CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))]
+    if isinstance(msg, RobotState):
+        contact = np.asarray(msg.foot_contact, dtype=bool).reshape(-1)
+        if contact.size != N_LEGS:
+            raise ProtocolError(f"foot_contact: expected {N_LEGS} flags, got {contact.size}")
+        bits = int(contact @ (1 << np.arange(N_LEGS)))
+        t_s = float(msg.t_s)
+        if not 0.0 <= t_s < 1.8e13:
+            raise ProtocolError(f"t_s: {msg.t_s!r} is not a time the hub can send")
+        q, qd, tau, ff, quat, gyro, acc = _STATE.pack(
+            (msg.q, msg.qd, msg.tau, msg.foot_force, msg.imu_quat_xyzw, msg.imu_gyro, msg.imu_accel))
+        n2 = float(np.frombuffer(quat, "<f4").astype(np.float64) @ np.frombuffer(quat, "<f4"))
+        if abs(n2 - 1.0) > 2 * QUAT_NORM_TOL:
+            raise ProtocolError("imu_quat_xyzw: not a unit quaternion")
+        return [T_ROBOT_STATE, int(round(t_s * 1e6)), q, qd, tau, bits, ff, quat, gyro, acc,
+                _check_faults(msg.faults)]
+    if isinstance(msg, Hello):
+        return [T_HELLO, _check_int("version", msg.version, 0, 255),
+                _check_str("role", msg.role, ROLES), _check_int("n_joints", msg.n_joints, 1, 64),
+                _check_int("watchdog_ms", msg.watchdog_ms, 0, 60_000), _check_str("info", msg.info)]
+    if isinstance(msg, Ping):
+        return [T_PING, _check_int("nonce", msg.nonce, 0, SEQ_MOD - 1)]
+    if isinstance(msg, Pong):
+        return [T_PONG, _check_int("nonce", msg.nonce, 0, SEQ_MOD - 1)]
+    if isinstance(msg, Arm):
+        return [T_ARM]
+    if isinstance(msg, Disarm):
+        return [T_DISARM]
+    if isinstance(msg, FaultReport):
+        return [T_FAULT, _check_faults(msg.faults), _check_str("reason", msg.reason)]
+    raise ProtocolError(f"not a protocol message: {type(msg).__name__}")
+
+
+def encode_payload(msg: Message) -> bytes:
+    """The msgpack payload of a message; every field checked as strictly as the decoder will."""
+    return msgpack.packb(_payload(msg), use_bin_type=True)
+
+
+def encode(msg: Message, seq: int) -> bytes:
+    """One complete frame: COBS(payload ‖ u32 seq ‖ u32 CRC-32) ‖ 0x00."""
+    return frame(encode_payload(msg), seq)
+
+
+def frame(payload: bytes, seq: int) -> bytes:
+    """Frame an already packed payload (no schema check: tests and fault injection use it)."""
+    if len(payload) > MAX_PAYLOAD:
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    head = payload + _SEQ.pack(seq % SEQ_MOD)
+    return cobs.encode(head + _SEQ.pack(zlib.crc32(head))) + DELIMITER
+
+
+_SEQ = struct.Struct("<I")
+
+
+# -- decoding ------------------------------------------------------------------------------------
+class SchemaError(ValueError):
+    """A payload unpacked but is not a valid message."""
+
+
+def _unpack(payload: bytes):
+    return msgpack.unpackb(payload, raw=False, use_list=True, strict_map_key=True,
+                           max_bin_len=MAX_PAYLOAD, max_str_len=4 * MAX_TEXT, max_array_len=16,
+                           max_map_len=0, max_ext_len=0)
+
+
+def _int(name: str, v, lo: int, hi: int) -> int:
+    if type(v) is not int or not lo <= v <= hi:
+        raise SchemaError(f"{name}: expected an integer in [{lo}, {hi}]")
+    return v
+
+
+def _str(name: str, v, choices=None) -> str:
+    if type(v) is not str or len(v) > MAX_TEXT:
+        raise SchemaError(f"{name}: expected a string of at most {MAX_TEXT} characters")
+    if choices is not None and v not in choices:
+        raise SchemaError(f"{name}: {v!r} is not one of {choices}")
+    return v
+
+
+def _faults(v) -> Fault:
+    f = _int("faults", v, 0, SEQ_MOD - 1)
+    if f & ~KNOWN_FAULTS:
+        raise SchemaError(f"faults: unknown bits {f & ~KNOWN_FAULTS:#x}")
+    return Fault(f)
+
+
+_ARITY = {T_HELLO: 6, T_PING: 2, T_PONG: 2, T_ARM: 1, T_DISARM: 1, T_JOINT_COMMAND: 6,
+          T_ROBOT_STATE: 11, T_FAULT: 3}
+_CONTACT_BITS = np.array([[bool(b >> i & 1) for i in range(N_LEGS)] for b in range(1 << N_LEGS)])
+
+
+def parse_payload(payload: bytes) -> Message:
+    """msgpack payload to a validated message. Raises SchemaError on anything else."""
+    try:
+        obj = _unpack(payload)
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise SchemaError(f"not msgpack: {type(e).__name__}") from None
+    if type(obj) is not list or not obj or type(obj[0]) is not int:
+        raise SchemaError("payload must be an array starting with a type id")
+    t = obj[0]
+    if _ARITY.get(t) != len(obj):
+        raise SchemaError(f"type {t:#x}: unknown or wrong number of fields ({len(obj)})")
+    if t == T_JOINT_COMMAND:
+        a = _CMD.unpack(obj[1:6]).reshape(5, N_JOINTS)
+        return JointCommand(q=a[0], qd=a[1], kp=a[2], kd=a[3], tau_ff=a[4])
+    if t == T_ROBOT_STATE:
+        t_us = _int("t_us", obj[1], 0, (1 << 64) - 1)
+        bits = _int("foot_contact", obj[5], 0, (1 << N_LEGS) - 1)
+        a = _STATE.unpack([obj[2], obj[3], obj[4], obj[6], obj[7], obj[8], obj[9]])
+        quat = a[48:52]
+        if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
+            raise SchemaError("imu_quat_xyzw: not a unit quaternion")
+        return RobotState(t_s=t_us * 1e-6, q=a[0:12], qd=a[12:24], tau=a[24:36],
+                          foot_contact=_CONTACT_BITS[bits].copy(),
+                          foot_force=a[36:48].reshape(N_LEGS, 3), imu_quat_xyzw=quat,
+                          imu_gyro=a[52:55], imu_accel=a[55:58], faults=_faults(obj[10]))
+    if t == T_HELLO:
+        return Hello(version=_int("version", obj[1], 0, 255), role=_str("role", obj[2], ROLES),
+                     n_joints=_int("n_joints", obj[3], 1, 64),
+                     watchdog_ms=_int("watchdog_ms", obj[4], 0, 60_000), info=_str("info", obj[5]))
+    if t == T_PING:
+        return Ping(_int("nonce", obj[1], 0, SEQ_MOD - 1))
+    if t == T_PONG:
+        return Pong(_int("nonce", obj[1], 0, SEQ_MOD - 1))
+    if t == T_ARM:
+        return Arm()
+    if t == T_DISARM:
+        return Disarm()
+    return FaultReport(_faults(obj[1]), _str("reason", obj[2]))
+
+
+@dataclass
+class DecoderStats:
+    """What the decoder saw. frames == ok + cobs_errors + short + crc_errors + schema_errors
+    + oversize always holds; seq_gaps/lost/repeats describe the accepted frames' sequence."""
+
+    bytes_in: int = 0
+    frames: int = 0          # delimited chunks examined (empty chunks between delimiters excluded)
+    ok: int = 0
+    cobs_errors: int = 0
+    short: int = 0           # decoded body too short to hold seq and CRC
+    crc_errors: int = 0
+    schema_errors: int = 0
+    oversize: int = 0
+    seq_gaps: int = 0        # accepted frames whose seq was not last + 1 (forward jump)
+    lost: int = 0            # frames missing in those jumps
+    repeats: int = 0         # accepted frames whose seq was not newer than the last (dup/reorder)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def rejected(self) -> int:
+        return self.cobs_errors + self.short + self.crc_errors + self.schema_errors + self.oversize
+
+
+class FrameDecoder:
+    """Stream of bytes in, list of (seq, message) out. Never raises on input bytes."""
+
+    def __init__(self, max_frame: int = MAX_FRAME):
+        self.max_frame = max_frame
+        self.stats = DecoderStats()
+        self._buf = bytearray()
+        self._skipping = False      # inside an oversize frame: drop bytes until the next 0x00
+        self._last_seq: int | None = None
+
+    def reset(self) -> None:
+        """Drop any partial frame and the sequence (a reopened port); the stats are kept."""
+        self._buf.clear()
+        self._skipping = False
+        self._last_seq = None
+
+    def reset_sequence(self) -> None:
+        """Forget the last seq (the peer restarted, e.g. after a Hello)."""
+        self._last_seq = None
+
+    def feed(self, chunk: bytes) -> list[tuple[int, Message]]:
+        st = self.stats
+        st.bytes_in += len(chunk)
+        out: list[tuple[int, Message]] = []
+        if DELIMITER not in chunk:
+            if not self._skipping:
+                self._buf += chunk
+                if len(self._buf) > self.max_frame:
+                    st.frames += 1
+                    st.oversize += 1
+                    self._buf.clear()
+                    self._skipping = True
+            return out
+        pieces = (bytes(self._buf) + bytes(chunk)).split(DELIMITER) if self._buf else \
+            bytes(chunk).split(DELIMITER)
+        tail = pieces.pop()
+        for i, piece in enumerate(pieces):
+            if i == 0 and self._skipping:
+                self._skipping = False     # the rest of an oversize frame, already counted
+                continue
+            if not piece:
+                continue
+            self._one(piece, out)
+        self._buf.clear()
+        if len(tail) > self.max_frame:
+            st.frames += 1
+            st.oversize += 1
+            self._skipping = True
+        else:
+            self._buf += tail
+        return out
+
+    def _one(self, block: bytes, out: list) -> None:
+        st = self.stats
+        st.frames += 1
+        if len(block) > self.max_frame:
+            st.oversize += 1
+            return
+        try:
+            body = cobs.decode(block)
+        except cobs.CobsError:
+            st.cobs_errors += 1
+            return
+        if len(body) < TRAILER.size + 1:
+            st.short += 1
+            return
+        seq, crc = TRAILER.unpack_from(body, len(body) - TRAILER.size)
+        if zlib.crc32(memoryview(body)[:-4]) != crc:
+            st.crc_errors += 1
+            return
+        try:
+            msg = parse_payload(body[:-TRAILER.size])
+        except SchemaError:
+            st.schema_errors += 1
+            return
+        st.ok += 1
+        last = self._last_seq
+        if last is not None:
+            delta = (seq - last) % SEQ_MOD
+            if delta == 0 or delta >= SEQ_MOD // 2:
+                st.repeats += 1
+            elif delta > 1:
+                st.seq_gaps += 1
+                st.lost += delta - 1
+        if last is None or 0 < (seq - last) % SEQ_MOD < SEQ_MOD // 2:
+            self._last_seq = seq
+        out.append((seq, msg))
+
+
+def seq_newer(seq: int, than: int | None) -> bool:
+    """True when seq comes after `than` in the u32 sequence space (wrap-around aware)."""
+    return than is None or 0 < (seq - than) % SEQ_MOD < SEQ_MOD // 2

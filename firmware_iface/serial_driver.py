@@ -1,0 +1,283 @@
+"""SerialDriver: the motor hub over a serial port (USB CDC or UART), speaking firmware_iface.protocol.
+
+The hub streams RobotState frames at its telemetry rate; `read()` returns the newest one that
+arrived since the last read, waiting up to the timeout for one. Garbage on the line costs only
+the frames it hit: the decoder resynchronises at the next 0x00.
+
+Unplug: a SerialException becomes DriverDisconnected (the loop goes to its safe state), and
+later reads and writes try to reopen the port every `reconnect_s`. After a reconnect the driver
+is disarmed: it sends no command until `arm()` is called again, and the hub's latched watchdog
+fault keeps the motors in their safe output until then too.
+"""
+from __future__ import annotations
+
+import logging
+import select
+import time
+from dataclasses import asdict, dataclass
+
+from firmware_iface import protocol as P
+from firmware_iface.driver import RobotDriver
+from firmware_iface.errors import DriverDisconnected, DriverError, DriverOpenError, DriverTimeout
+from firmware_iface.messages import N_JOINTS, Fault, JointCommand, JointLimits, RobotState
+
+log = logging.getLogger(__name__)
+
+
+class ArmRefused(DriverError):
+    """The hub did not confirm an Arm (a fault it will not clear, or no answer)."""
+
+
+@dataclass
+class LinkStats:
+    """Transport counters beyond the base's DriverHealth."""
+
+    connects: int = 0
+    reconnects: int = 0
+    disconnects: int = 0
+    reconnect_attempts: int = 0
+    states: int = 0
+    stale_states: int = 0           # duplicates or reordered old states, dropped
+    fault_reports: int = 0
+    commands_sent: int = 0
+    commands_suppressed: int = 0    # not sent because the driver is disarmed
+    arms: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class SerialDriver(RobotDriver):
+    def __init__(self, port: str, baud: int = 1_000_000, read_timeout_s: float = 0.05,
+                 limits: JointLimits | None = None, reconnect_s: float = 0.2,
+                 hello_timeout_s: float = 0.5, write_timeout_s: float = 0.02):
+        super().__init__(limits, read_timeout_s)
+        self.port = port
+        self.baud = int(baud)
+        self.reconnect_s = float(reconnect_s)
+        self.hello_timeout_s = float(hello_timeout_s)
+        self.write_timeout_s = float(write_timeout_s)
+        self.link = LinkStats()
+        self.decoder = P.FrameDecoder()
+        self.hub: P.Hello | None = None
+        self.last_fault: P.FaultReport | None = None
+        self.armed = False
+        self._ser = None
+        self._seq = 0
+        self._newest: RobotState | None = None
+        self._newest_seq: int | None = None
+        self._fresh = False
+        self._next_retry = 0.0
+        self._pongs: dict[int, float] = {}
+        self._rejected_seen = 0
+
+    # -- connection -----------------------------------------------------------------------------
+    def _open(self) -> None:
+        self._connect()
+        self.link.connects += 1
+
+    def _connect(self) -> None:
+        import serial
+
+        try:
+            ser = serial.Serial(self.port, self.baud, timeout=0, write_timeout=self.write_timeout_s,
+                                exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise DriverOpenError(f"cannot open {self.port}: {e}") from None
+        self._ser = ser
+        self.decoder.reset()
+        self._newest, self._newest_seq, self._fresh = None, None, False
+        self.hub = None
+        self.armed = False
+        try:
+            ser.reset_input_buffer()
+            self._send(P.Hello(role="host", info="rockstep"))
+            deadline = time.perf_counter() + self.hello_timeout_s
+            while self.hub is None:
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    raise DriverOpenError(f"{self.port}: no Hello from the hub within "
+                                          f"{self.hello_timeout_s * 1e3:.0f} ms")
+                self._pump(left)
+        except DriverDisconnected as e:
+            self._drop()
+            raise DriverOpenError(f"{self.port}: {e}") from None
+        except DriverOpenError:
+            self._drop()
+            raise
+        h = self.hub
+        if h.version != P.PROTOCOL_VERSION or h.n_joints != N_JOINTS:
+            self._drop()
+            raise DriverOpenError(f"{self.port}: hub speaks protocol {h.version} with "
+                                  f"{h.n_joints} joints; this build needs {P.PROTOCOL_VERSION} "
+                                  f"with {N_JOINTS}")
+        log.info("hub on %s: %s, protocol %d, watchdog %d ms", self.port, h.info, h.version,
+                 h.watchdog_ms)
+
+    def _close(self) -> None:
+        if self._ser is not None:
+            try:
+                self._send(P.Disarm())
+            except DriverError:
+                pass
+        self._drop()
+
+    def _drop(self) -> None:
+        ser, self._ser = self._ser, None
+        self.armed = False
+        if ser is not None:
+            try:
+                ser.close()
+            except Exception:  # closing a vanished device can fail in several ways
+                log.debug("closing %s failed", self.port, exc_info=True)
+
+    def _lost(self, why: str) -> DriverDisconnected:
+        self._drop()
+        self.link.disconnects += 1
+        self._next_retry = time.perf_counter() + self.reconnect_s
+        log.error("hub on %s lost: %s", self.port, why)
+        return DriverDisconnected(f"{self.port}: {why}")
+
+    def _ensure_connected(self) -> None:
+        if self._ser is not None:
+            return
+        now = time.perf_counter()
+        if now < self._next_retry:
+            raise DriverDisconnected(f"{self.port}: disconnected, retrying")
+        self._next_retry = now + self.reconnect_s
+        self.link.reconnect_attempts += 1
+        try:
+            self._connect()
+        except DriverOpenError as e:
+            raise DriverDisconnected(f"{self.port}: disconnected ({e})") from None
+        self.link.reconnects += 1
+        log.warning("hub on %s reconnected; disarmed until arm()", self.port)
+
+    @property
+    def connected(self) -> bool:
+        return self._ser is not None
+
+    # -- bytes in and out -----------------------------------------------------------------------
+    def _send(self, msg) -> None:
+        import serial
+
+        data = P.encode(msg, self._seq)
+        self._seq = (self._seq + 1) % P.SEQ_MOD
+        try:
+            self._ser.write(data)
+        except serial.SerialTimeoutException:
+            raise DriverTimeout(f"{self.port}: write blocked for {self.write_timeout_s * 1e3:.0f} ms",
+                                self.write_timeout_s) from None
+        except (serial.SerialException, OSError) as e:
+            raise self._lost(f"write failed: {e}") from None
+
+    def _pump(self, wait_s: float) -> None:
+        """Take in what has arrived; if nothing has, wait up to wait_s for bytes first."""
+        import serial
+
+        ser = self._ser
+        try:
+            if wait_s > 0 and not ser.in_waiting:
+                select.select([ser.fileno()], [], [], wait_s)
+            data = ser.read(65536)
+        except (serial.SerialException, OSError, TypeError) as e:
+            # TypeError: pyserial on a port closed under it
+            raise self._lost(f"read failed: {e}") from None
+        if data:
+            for seq, msg in self.decoder.feed(data):
+                self._take(seq, msg)
+
+    def _take(self, seq: int, msg) -> None:
+        if isinstance(msg, RobotState):
+            if not P.seq_newer(seq, self._newest_seq):
+                self.link.stale_states += 1
+                return
+            self.link.states += 1
+            self._newest, self._newest_seq, self._fresh = msg, seq, True
+        elif isinstance(msg, P.FaultReport):
+            self.link.fault_reports += 1
+            self.last_fault = msg
+            log.warning("hub fault %s: %s", msg.faults, msg.reason)
+        elif isinstance(msg, P.Hello):
+            if self.hub is not None:
+                log.warning("hub on %s restarted (new Hello); disarmed", self.port)
+                self.armed = False
+            self.hub = msg
+            self.decoder.reset_sequence()
+            self._newest_seq = None
+        elif isinstance(msg, P.Pong):
+            self._pongs[msg.nonce] = time.perf_counter()
+
+    # -- RobotDriver hooks ----------------------------------------------------------------------
+    def _read(self, timeout_s: float) -> RobotState | None:
+        self._ensure_connected()
+        deadline = time.perf_counter() + timeout_s
+        self._pump(0.0)
+        while not self._fresh:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return None
+            self._pump(left)
+        self._fresh = False
+        s = self._newest
+        if not self.armed:
+            s.faults |= Fault.DISARMED
+        rejected = self.decoder.stats.rejected
+        if rejected != self._rejected_seen:
+            s.faults |= Fault.COMMS           # frames were lost to corruption since the last read
+            self._rejected_seen = rejected
+        return s
+
+    def _write(self, cmd: JointCommand) -> None:
+        self._ensure_connected()
+        if not self.armed:
+            self.link.commands_suppressed += 1
+            return
+        self._send(cmd)
+        self.link.commands_sent += 1
+
+    # -- arming and diagnostics -----------------------------------------------------------------
+    def arm(self, timeout_s: float = 0.5) -> None:
+        """Explicit arm: the hub clears its latched faults and accepts commands again."""
+        self._require_open()
+        self._ensure_connected()
+        self._send(P.Arm())
+        deadline = time.perf_counter() + timeout_s
+        while True:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                faults = self._newest.faults if self._newest is not None else "no state"
+                raise ArmRefused(f"{self.port}: hub did not arm within {timeout_s * 1e3:.0f} ms "
+                                 f"(faults {faults})")
+            self._fresh = False
+            self._pump(left)
+            s = self._newest
+            if self._fresh and s is not None and not s.faults & (Fault.DISARMED | Fault.WATCHDOG):
+                break
+        self.armed = True
+        self.link.arms += 1
+        log.info("hub on %s armed", self.port)
+
+    def disarm(self) -> None:
+        self._require_open()
+        self.armed = False
+        if self._ser is not None:
+            self._send(P.Disarm())
+
+    def ping(self, nonce: int, timeout_s: float = 0.1) -> float | None:
+        """Round trip of a Ping in seconds, or None on timeout (telemetry keeps flowing)."""
+        self._require_open()
+        self._ensure_connected()
+        t0 = time.perf_counter()
+        self._send(P.Ping(nonce))
+        deadline = t0 + timeout_s
+        while nonce not in self._pongs:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return None
+            self._pump(left)
+        return self._pongs.pop(nonce) - t0
+
+    def stats(self) -> dict:
+        return {"health": self.health.as_dict(), "link": self.link.as_dict(),
+                "decoder": self.decoder.stats.as_dict()}

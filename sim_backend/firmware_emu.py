@@ -1,0 +1,561 @@
+"""Firmware emulator: the motor hub (serial) and the actuator nodes (CAN) in front of the
+pybullet world, for the hardware-in-loop bench.
+
+The physics is the same SimWorld and the readings are assembled like SimDriver's; what is added
+is the firmware's side of the wire and its safety behaviour:
+
+- a command watchdog per joint (100 ms by default) fed only by command frames — not by pings,
+  hellos or anything the firmware sends itself;
+- on expiry, or on Disarm / exit motor mode: the safe output (damping, or torque off) with the
+  fault latched until an explicit re-arm (Arm frame, enter-motor-mode frame);
+- fault injection on the link: drop, delay, duplicate, corrupt bytes, disconnect.
+
+Real time: `Emulator.run()` steps the physics at its own rate against the wall clock and answers
+frames as they arrive (select on the pty). Lockstep: `Emulator.advance(dt)` is a SimClock hook.
+"""
+from __future__ import annotations
+
+import collections
+import errno
+import logging
+import os
+import random
+import select
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_iface import can_protocol as cp
+from firmware_iface import protocol as P
+from firmware_iface.messages import N_JOINTS, Fault, JointCommand, RobotState
+from sim_backend.driver import SimDriver
+from sim_backend.world import SimWorld
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FaultInjection:
+    """Link faults. Probabilities apply per frame; corruption flips 1-3 random bytes."""
+
+    drop_p: float = 0.0
+    duplicate_p: float = 0.0
+    corrupt_p: float = 0.0
+    delay_s: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("drop_p", "duplicate_p", "corrupt_p"):
+            p = getattr(self, name)
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {p}")
+        if not 0.0 <= self.delay_s <= 5.0:
+            raise ValueError(f"delay_s must be in [0, 5] s, got {self.delay_s}")
+
+
+@dataclass
+class EmuEvent:
+    t_s: float
+    what: str
+    detail: str = ""
+
+
+class FirmwareCore:
+    """Per-joint arming, command watchdog and safe output; transport-agnostic.
+
+    `now` is the firmware's clock (wall time in real time, sim time in lockstep)."""
+
+    def __init__(self, world: SimWorld, watchdog_s: float = 0.1, fault_action: str = "damping",
+                 damping_kd: float = 0.1):
+        if fault_action not in ("damping", "off"):
+            raise ValueError(f"fault_action must be 'damping' or 'off', got {fault_action!r}")
+        if not watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be > 0, got {watchdog_s}")
+        self.world = world
+        self.watchdog_s = float(watchdog_s)
+        self.fault_action = fault_action
+        self.damping_kd = float(damping_kd)
+        self.sensors = SimDriver(world).open()
+        self.armed = np.zeros(N_JOINTS, dtype=bool)
+        self.watchdog_latched = np.zeros(N_JOINTS, dtype=bool)
+        self.last_cmd_t = np.full(N_JOINTS, -np.inf)
+        self.q_d = np.zeros(N_JOINTS)
+        self.qd_d = np.zeros(N_JOINTS)
+        self.kp = np.zeros(N_JOINTS)
+        self.kd = np.zeros(N_JOINTS)
+        self.tau_ff = np.zeros(N_JOINTS)
+        self.commands = 0
+        self.ignored_disarmed = 0
+        self.rejected = 0
+        self.events: list[EmuEvent] = []
+        self.trips: list[dict] = []
+        self._last_tick_t = -np.inf
+        self._apply()
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def command(self, now: float, cmd: JointCommand, joints=slice(None)) -> bool:
+        """A command frame: feeds the watchdog of its joints; applied only where armed."""
+        self.last_cmd_t[joints] = now
+        self.commands += 1
+        lim = self.world.limits
+        sel = np.zeros(N_JOINTS, dtype=bool)
+        sel[joints] = True
+        ok = ((cmd.q >= lim.q_min) & (cmd.q <= lim.q_max) & (np.abs(cmd.qd) <= lim.qd_max)
+              & (cmd.kp >= 0) & (cmd.kp <= lim.kp_max) & (cmd.kd >= 0) & (cmd.kd <= lim.kd_max)
+              & (np.abs(cmd.tau_ff) <= lim.tau_max))
+        if not ok[sel].all():
+            self.rejected += 1
+            return False
+        use = sel & self.armed
+        if not use.all() and (sel & ~self.armed).any():
+            self.ignored_disarmed += 1
+        self.q_d[use] = cmd.q[use]
+        self.qd_d[use] = cmd.qd[use]
+        self.kp[use] = cmd.kp[use]
+        self.kd[use] = cmd.kd[use]
+        self.tau_ff[use] = cmd.tau_ff[use]
+        self._apply()
+        return bool(use.any())
+
+    def arm(self, now: float, joints=slice(None)) -> None:
+        """Explicit re-arm: clears the latched faults and holds the current position until the
+        first command (the watchdog counts from here)."""
+        q, _ = self.world.joint_state()
+        newly = ~self.armed.copy()
+        sel = np.zeros(N_JOINTS, dtype=bool)
+        sel[joints] = True
+        newly &= sel
+        self.armed[sel] = True
+        self.watchdog_latched[sel] = False
+        self.last_cmd_t[sel] = now
+        self.q_d[newly] = q[newly]
+        self.qd_d[newly] = 0.0
+        self.kp[newly] = 0.0
+        self.kd[newly] = self.damping_kd
+        self.tau_ff[newly] = 0.0
+        self._apply()
+        self.events.append(EmuEvent(now, "arm", f"joints {np.flatnonzero(sel).tolist()}"))
+
+    def disarm(self, now: float, reason: str, joints=slice(None)) -> None:
+        sel = np.zeros(N_JOINTS, dtype=bool)
+        sel[joints] = True
+        if (self.armed & sel).any():
+            self.events.append(EmuEvent(now, "disarm", reason))
+        self.armed[sel] = False
+        self._apply()
+
+    def tick(self, now: float) -> list[int]:
+        """Check the watchdog once per firmware cycle; returns the joints that just tripped."""
+        expired = self.armed & (now - self.last_cmd_t >= self.watchdog_s)
+        tripped = np.flatnonzero(expired).tolist()
+        if tripped:
+            gap = float(now - self.last_cmd_t[expired].max())
+            self.trips.append({"t_s": now, "last_command_t_s": float(self.last_cmd_t[expired].max()),
+                               "previous_cycle_t_s": self._last_tick_t, "joints": tripped,
+                               "latency_s": gap})
+            self.watchdog_latched[expired] = True
+            self.armed[expired] = False
+            self._apply()
+            self.events.append(EmuEvent(now, "watchdog", f"no command for {gap * 1e3:.1f} ms, "
+                                        f"joints {tripped} -> {self.fault_action}"))
+            log.warning("watchdog: no command for %.1f ms; %s on joints %s", gap * 1e3,
+                        self.fault_action, tripped)
+        self._last_tick_t = now
+        return tripped
+
+    # -- outputs --------------------------------------------------------------------------------
+    def _apply(self) -> None:
+        """Servo setpoints to the world: the last command where armed, the safe output elsewhere."""
+        on = self.armed
+        kd_safe = self.damping_kd if self.fault_action == "damping" else 0.0
+        q, _ = self.world.joint_state()
+        self.world.set_servo(np.where(on, self.q_d, q), np.where(on, self.qd_d, 0.0),
+                             np.where(on, self.kp, 0.0), np.where(on, self.kd, kd_safe),
+                             np.where(on, self.tau_ff, 0.0))
+
+    @property
+    def faults(self) -> Fault:
+        f = Fault.NONE
+        if self.watchdog_latched.any():
+            f |= Fault.WATCHDOG
+        if not self.armed.all():
+            f |= Fault.DISARMED
+        return f
+
+    def state(self) -> RobotState:
+        s = self.sensors.read()
+        s.faults = self.faults
+        return s
+
+
+# -- serial ---------------------------------------------------------------------------------------
+class PtyLink:
+    """The hub end of a pseudo-terminal: the host opens `path` (or the stable `link` symlink,
+    like a udev name) with pyserial. `unplug()` closes it; `replug()` makes a new one."""
+
+    def __init__(self, link: str | None = None):
+        self.link = link
+        self.master = -1
+        self._slave = -1
+        self.path = ""
+        self.tx_dropped = 0
+        self.replug()
+
+    @property
+    def connected(self) -> bool:
+        return self.master >= 0
+
+    def replug(self) -> None:
+        if self.connected:
+            return
+        self.master, self._slave = os.openpty()
+        # Raw before anyone looks: a cooked pty would echo, and rewrite \n and \r in binary frames.
+        tty.setraw(self._slave)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self._slave)
+        if self.link:
+            tmp = f"{self.link}.tmp{os.getpid()}"
+            os.symlink(self.path, tmp)
+            os.replace(tmp, self.link)
+        log.info("pty %s%s", self.path, f" (link {self.link})" if self.link else "")
+
+    def unplug(self) -> None:
+        if not self.connected:
+            return
+        if self.link:
+            try:
+                os.unlink(self.link)
+            except FileNotFoundError:
+                pass
+        os.close(self.master)
+        os.close(self._slave)
+        self.master = self._slave = -1
+        log.info("pty unplugged")
+
+    def fileno(self) -> int:
+        return self.master
+
+    def read(self) -> bytes:
+        if not self.connected:
+            return b""
+        try:
+            return os.read(self.master, 65536)
+        except BlockingIOError:
+            return b""
+        except OSError as e:
+            if e.errno == errno.EIO:
+                return b""
+            raise
+
+    def write(self, data: bytes) -> None:
+        if not self.connected:
+            return
+        try:
+            n = os.write(self.master, data)
+            if n < len(data):
+                self.tx_dropped += 1
+        except (BlockingIOError, OSError):
+            # Nobody is reading (host gone): the firmware drops telemetry rather than block.
+            self.tx_dropped += 1
+
+    def close(self) -> None:
+        self.unplug()
+
+
+class SerialFirmware:
+    """The motor hub's end of the serial protocol."""
+
+    def __init__(self, core: FirmwareCore, link: PtyLink, telemetry_hz: float = 1000.0,
+                 faults: FaultInjection | None = None, info: str = "rockstep firmware emulator"):
+        self.core = core
+        self.link = link
+        self.telemetry_period_s = 1.0 / telemetry_hz
+        self.faults = faults or FaultInjection()
+        self.info = info
+        self.decoder = P.FrameDecoder()
+        self.tx_seq = 0
+        self.rx_counts: collections.Counter = collections.Counter()
+        self.stale_commands = 0
+        self.rx_dropped = 0
+        self._last_cmd_seq: int | None = None
+        self._last_state_t = -np.inf
+        self._delayed: collections.deque = collections.deque()
+        self._rng = random.Random(self.faults.seed)
+
+    def send(self, msg, now: float) -> None:
+        f = self.faults
+        data = P.encode(msg, self.tx_seq)
+        self.tx_seq = (self.tx_seq + 1) % P.SEQ_MOD
+        rng = self._rng
+        if f.drop_p and rng.random() < f.drop_p:
+            return
+        if f.corrupt_p and rng.random() < f.corrupt_p:
+            b = bytearray(data)
+            for _ in range(rng.randint(1, 3)):
+                b[rng.randrange(len(b) - 1)] ^= 1 << rng.randrange(8)
+            data = bytes(b)
+        if f.duplicate_p and rng.random() < f.duplicate_p:
+            data = data + data
+        if f.delay_s > 0:
+            self._delayed.append((now + f.delay_s, data))
+        else:
+            self.link.write(data)
+
+    def _flush_delayed(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            self.link.write(self._delayed.popleft()[1])
+
+    def poll(self, now: float) -> None:
+        """Read and handle everything that arrived."""
+        self._flush_delayed(now)
+        data = self.link.read()
+        if not data:
+            return
+        for seq, msg in self.decoder.feed(data):
+            self._handle(seq, msg, now)
+
+    def _handle(self, seq: int, msg, now: float) -> None:
+        core = self.core
+        self.rx_counts[type(msg).__name__] += 1
+        if isinstance(msg, JointCommand):
+            if self.faults.drop_p and self._rng.random() < self.faults.drop_p:
+                self.rx_dropped += 1
+                return
+            if not P.seq_newer(seq, self._last_cmd_seq):
+                self.stale_commands += 1       # a duplicate or reordered old setpoint
+                return
+            self._last_cmd_seq = seq
+            core.command(now, msg)
+            # Each command is answered with the newest state, so the host's next read finds
+            # one waiting whatever the phase between the two clocks.
+            self._send_state(now)
+        elif isinstance(msg, P.Hello):
+            # A (re)started host: its sequence restarts; nothing is armed by a Hello.
+            self.decoder.reset_sequence()
+            self._last_cmd_seq = None
+            self.send(P.Hello(role="hub", watchdog_ms=int(round(core.watchdog_s * 1e3)),
+                              info=self.info), now)
+        elif isinstance(msg, P.Ping):
+            self.send(P.Pong(msg.nonce), now)
+        elif isinstance(msg, P.Arm):
+            core.arm(now)
+            self._send_state(now)
+        elif isinstance(msg, P.Disarm):
+            core.disarm(now, "Disarm frame")
+            self._send_state(now)
+
+    def cycle(self, now: float, tripped: list[int]) -> None:
+        """After the core's tick: report a trip, and stream telemetry at its rate."""
+        if tripped:
+            self.send(P.FaultReport(self.core.faults, self.core.events[-1].detail), now)
+        if now - self._last_state_t >= self.telemetry_period_s and self.link.connected:
+            self._send_state(now)      # idle stream: nothing commanded us lately
+
+    def _send_state(self, now: float) -> None:
+        self._last_state_t = now
+        self.send(self.core.state(), now)
+
+    def stats(self) -> dict:
+        return {"decoder": self.decoder.stats.as_dict(), "rx": dict(self.rx_counts),
+                "stale_commands": self.stale_commands, "rx_dropped": self.rx_dropped,
+                "tx_frames": self.tx_seq, "tx_dropped": self.link.tx_dropped}
+
+
+# -- CAN ------------------------------------------------------------------------------------------
+class CanFirmware:
+    """The actuator nodes, foot sensors and IMU on a python-can bus."""
+
+    def __init__(self, core: FirmwareCore, bus, ids: cp.CanIds | None = None,
+                 ranges: cp.MitRanges | None = None, faults: FaultInjection | None = None):
+        import can  # noqa: F401  (python-can only where CAN is used)
+
+        self.core = core
+        self.bus = bus
+        self.ids = ids or cp.CanIds()
+        self.ids.check()
+        self.ranges = ranges or cp.MitRanges()
+        self.faults = faults or FaultInjection()
+        self._joint_of = {nid: j for j, nid in enumerate(self.ids.joint_ids)}
+        self._pending: list[int] = []
+        self._counter = 0
+        self.rx_frames = 0
+        self.rx_malformed = 0
+        self.tx_frames = 0
+        self.silent = False          # fault injection: a node bus that stops answering
+        self._rng = random.Random(self.faults.seed)
+
+    def _send(self, arb_id: int, data: bytes) -> None:
+        import can
+
+        if self.silent or (self.faults.drop_p and self._rng.random() < self.faults.drop_p):
+            return
+        if self.faults.corrupt_p and self._rng.random() < self.faults.corrupt_p:
+            b = bytearray(data)
+            b[self._rng.randrange(len(b))] ^= 1 << self._rng.randrange(8)
+            data = bytes(b)
+        msg = can.Message(arbitration_id=arb_id, data=data, is_extended_id=False)
+        self.bus.send(msg)
+        self.tx_frames += 1
+        if self.faults.duplicate_p and self._rng.random() < self.faults.duplicate_p:
+            self.bus.send(msg)
+
+    def poll(self, now: float) -> None:
+        core = self.core
+        while True:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self.rx_frames += 1
+            j = self._joint_of.get(msg.arbitration_id)
+            if j is None or msg.is_error_frame or msg.is_remote_frame:
+                continue
+            data = bytes(msg.data)
+            if data == cp.ENTER_MOTOR_MODE:
+                core.arm(now, joints=[j])
+            elif data == cp.EXIT_MOTOR_MODE:
+                core.disarm(now, "exit motor mode", joints=[j])
+            elif data == cp.SET_ZERO:
+                pass          # the simulated encoders are absolute
+            elif len(data) == 8:
+                p, v, kp, kd, t = cp.unpack_command(data, self.ranges)
+                cmd = JointCommand(q=np.full(N_JOINTS, p), qd=np.full(N_JOINTS, v),
+                                   kp=np.full(N_JOINTS, kp), kd=np.full(N_JOINTS, kd),
+                                   tau_ff=np.full(N_JOINTS, t))
+                core.command(now, cmd, joints=[j])
+            else:
+                self.rx_malformed += 1
+                continue
+            # Every frame a node receives is answered with its state.
+            self._pending.append(j)
+
+    def cycle(self, now: float) -> None:
+        """End of a firmware cycle: node replies, then one foot and IMU sample."""
+        s = self.core.state()
+        r = self.ranges
+        for j in self._pending:
+            nid = self.ids.joint_ids[j]
+            self._send(self.ids.host_id, cp.pack_reply(nid, s.q[j], s.qd[j], s.tau[j], r))
+        self._pending.clear()
+        self._counter = (self._counter + 1) & 0xFF
+        for k, fid in enumerate(self.ids.foot_ids):
+            self._send(fid, cp.pack_foot(s.foot_force[k], bool(s.foot_contact[k]), self._counter))
+        qf, gf, af = cp.pack_imu(s.imu_quat_xyzw, s.imu_gyro, s.imu_accel)
+        self._send(self.ids.imu_id, qf)
+        self._send(self.ids.imu_id + 1, gf)
+        self._send(self.ids.imu_id + 2, af)
+
+
+# -- the emulator ---------------------------------------------------------------------------------
+@dataclass
+class Emulator:
+    """One world, one core, any number of endpoints (serial and/or CAN)."""
+
+    world: SimWorld
+    core: FirmwareCore
+    serial: SerialFirmware | None = None
+    can: CanFirmware | None = None
+    cycles: int = 0
+    late_cycles: int = 0
+    truth_every: int = 0     # evaluation only: record the true body height every N cycles
+    truth: list = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    @property
+    def cycle_s(self) -> float:
+        return self.world.dt
+
+    def _one_cycle(self, now: float) -> None:
+        if self.serial is not None:
+            self.serial.poll(now)
+        if self.can is not None:
+            self.can.poll(now)
+        tripped = self.core.tick(now)
+        self.world.step(1)
+        if self.serial is not None:
+            self.serial.cycle(now, tripped)
+        if self.can is not None:
+            self.can.cycle(now)
+        self.cycles += 1
+        if self.truth_every and self.cycles % self.truth_every == 0:
+            self.truth.append((self.world.t, float(self.world.base_pose().pos[2])))
+
+    def advance(self, dt_s: float) -> None:
+        """Lockstep hook (SimClock): run whole firmware cycles on the simulation clock."""
+        for _ in range(int(round(dt_s / self.cycle_s))):
+            self._one_cycle(self.world.t)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None, unplug_at: float | None = None,
+            unplug_s: float = 1.0) -> None:
+        """Real time until stop() (or duration_s): one cycle per physics step, frames answered
+        as they arrive. `unplug_at` (s after start) closes the pty for unplug_s seconds."""
+        period = self.cycle_s
+        t0 = time.perf_counter()
+        k = 0
+        plugged_back_at = None
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+            if self.serial is not None and unplug_at is not None and now - t0 >= unplug_at:
+                self.serial.link.unplug()
+                unplug_at = None
+                plugged_back_at = now + unplug_s
+            if plugged_back_at is not None and now >= plugged_back_at:
+                self.serial.link.replug()
+                plugged_back_at = None
+            self._one_cycle(now)
+            k += 1
+            deadline = t0 + k * period
+            behind = int((time.perf_counter() - deadline) / period)
+            if behind > 0:
+                # Too slow for real time: the physics skips ahead rather than running slow-motion.
+                self.late_cycles += behind
+                k += behind
+                deadline = t0 + k * period
+            self._wait(deadline)
+
+    def _wait(self, deadline: float) -> None:
+        """Sleep to the next cycle, but answer serial frames the moment they arrive."""
+        link = self.serial.link if self.serial is not None else None
+        while True:
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return
+            if link is None or not link.connected:
+                time.sleep(remaining)
+                return
+            r, _, _ = select.select([link.fileno()], [], [], remaining)
+            if r:
+                self.serial.poll(time.perf_counter())
+
+    def close(self) -> None:
+        if self.serial is not None:
+            self.serial.link.close()
+        if self.can is not None:
+            try:
+                self.can.bus.shutdown()
+            except Exception:  # shutting down a dead bus must not mask the real error
+                log.debug("CAN bus shutdown failed", exc_info=True)
+        self.world.close()
+
+    def summary(self) -> dict:
+        out = {"cycles": self.cycles, "late_cycles": self.late_cycles,
+               "commands": self.core.commands, "ignored_disarmed": self.core.ignored_disarmed,
+               "rejected": self.core.rejected, "faults": int(self.core.faults),
+               "watchdog_trips": self.core.trips,
+               "events": [(e.t_s, e.what, e.detail) for e in self.core.events]}
+        if self.truth:
+            z = [h for _, h in self.truth]
+            out["true_body_height_m"] = {"max": max(z), "last": z[-1], "samples": self.truth[::20]}
+        if self.serial is not None:
+            out["serial"] = self.serial.stats()
+        if self.can is not None:
+            out["can"] = {"rx_frames": self.can.rx_frames, "rx_malformed": self.can.rx_malformed,
+                          "tx_frames": self.can.tx_frames}
+        return out

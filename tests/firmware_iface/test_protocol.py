@@ -1,0 +1,287 @@
+"""Wire protocol: golden bytes for every message type, round trips, strict decoding, and a
+decoder that never raises and never accepts a corrupted frame (10⁵ mutated frames)."""
+import random
+import struct
+import zlib
+
+import msgpack
+import numpy as np
+import pytest
+
+from firmware_iface import cobs
+from firmware_iface import protocol as P
+from firmware_iface.messages import Fault, JointCommand, RobotState
+
+
+def golden_messages():
+    q = np.arange(12) * 0.125 - 0.75
+    cmd = JointCommand(q=q, qd=np.full(12, 0.5), kp=np.tile([7.5, 7.5, 6.75], 4),
+                       kd=np.full(12, 0.25), tau_ff=np.full(12, -0.125))
+    st = RobotState(t_s=12.345678, q=q, qd=np.full(12, -0.25), tau=np.full(12, 0.0625),
+                    foot_contact=np.array([True, False, True, True]),
+                    foot_force=np.tile([0.5, -0.5, 6.5], (4, 1)),
+                    imu_quat_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+                    imu_gyro=np.array([0.01, -0.02, 0.03]), imu_accel=np.array([0.0, 0.0, 9.81]),
+                    faults=Fault.DISARMED | Fault.WATCHDOG)
+    return {"hello_host": (P.Hello(role="host", info="rockstep"), 0),
+            "hello_hub": (P.Hello(role="hub", watchdog_ms=100, info="hub"), 0),
+            "ping": (P.Ping(0x12345678), 7), "pong": (P.Pong(0x12345678), 9),
+            "arm": (P.Arm(), 1), "disarm": (P.Disarm(), 2),
+            "fault": (P.FaultReport(Fault.WATCHDOG | Fault.DISARMED, "watchdog"), 0xFFFFFFFF),
+            "joint_command": (cmd, 258), "robot_state": (st, 65536)}
+
+
+# Frames as a firmware author can check them byte for byte (docs/protocol.md explains them).
+GOLDEN = {
+    "hello_host": "0a960101a4686f73740c0aa8726f636b737465700101010543aa341500",
+    "hello_hub": "0e960101a36875620c64a3687562010101050256773900",
+    "ping": "099202ce1234567807010105d43e1c7200",
+    "pong": "099203ce1234567809010105d922017d00",
+    "arm": "04910401010105e0a5c42a00",
+    "disarm": "04910502010105be23110500",
+    "fault": "15933042a87761746368646f67ffffffff065ff67100",
+    "joint_command": (
+        "059610c430010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103803e0103c0"
+        "3e0101023f0105203fc4300101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f01"
+        "01023f0101023f0101023f0101043fc4300103f0400103f0400103d8400103f0400103f0400103d8400103f0"
+        "400103f0400103d8400103f0400103f0400105d840c4300103803e0103803e0103803e0103803e0103803e01"
+        "03803e0103803e0103803e0103803e0103803e0103803e0105803ec430010102be010102be010102be010102"
+        "be010102be010102be010102be010102be010102be010102be010102be010104be02010105be3d2acd00"),
+    "robot_state": (
+        "049b20ce06bc614ec430010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103"
+        "803e0103c03e0101023f0105203fc430010380be010380be010380be010380be010380be010380be010380be"
+        "010380be010380be010380be010380be010580bec4300103803d0103803d0103803d0103803d0103803d0103"
+        "803d0103803d0103803d0103803d0103803d0103803d0106803d0dc4300101023f010102bf0103d040010102"
+        "3f010102bf0103d0400101023f010102bf0103d0400101023f010102bf0105d040c410010101010101010101"
+        "0101010113803fc40c0ad7233c0ad7a3bc8fc2f53cc40c0101010101010106c3f51c4142010201051649e655"
+        "00"),
+}
+
+
+def same(a, b) -> bool:
+    """Messages equal field by field (arrays compared exactly)."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, (JointCommand, RobotState)):
+        for k, v in vars(a).items():
+            w = getattr(b, k)
+            if isinstance(v, np.ndarray):
+                if not np.array_equal(v, w):
+                    return False
+            elif v != w:
+                return False
+        return True
+    return a == b
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_golden_bytes(name):
+    msg, seq = golden_messages()[name]
+    frame = P.encode(msg, seq)
+    assert frame.hex() == GOLDEN[name]
+    (got_seq, got), = P.FrameDecoder().feed(bytes.fromhex(GOLDEN[name]))
+    assert got_seq == seq
+    if isinstance(msg, (JointCommand, RobotState)):
+        # float32 on the wire: every golden value is exactly representable except these
+        assert P.encode(got, seq) == frame
+        assert np.allclose(got.q, msg.q) and got.faults == msg.faults if isinstance(got, RobotState) \
+            else np.array_equal(got.kp, msg.kp)
+    else:
+        assert got == msg
+
+
+def test_golden_frame_structure_by_hand():
+    """Arm, seq 1: payload msgpack [4] = 91 04; seq 01 00 00 00; CRC-32 of those six bytes."""
+    payload = bytes([0x91, 0x04])
+    head = payload + struct.pack("<I", 1)
+    body = head + struct.pack("<I", zlib.crc32(head))
+    assert P.encode(P.Arm(), 1) == cobs.encode(body) + b"\x00"
+    assert msgpack.unpackb(payload) == [P.T_ARM]
+
+
+@pytest.mark.parametrize("data, encoded", [
+    (b"\x00", b"\x01\x01"),
+    (b"\x00\x00", b"\x01\x01\x01"),
+    (b"\x11\x22\x00\x33", b"\x03\x11\x22\x02\x33"),
+    (b"\x11\x22\x33\x44", b"\x05\x11\x22\x33\x44"),
+    (b"\x11\x00\x00\x00", b"\x02\x11\x01\x01\x01"),
+    (bytes(range(1, 255)), b"\xff" + bytes(range(1, 255))),
+    (bytes(range(0, 255)), b"\x01\xff" + bytes(range(1, 255))),
+    (bytes(range(1, 256)), b"\xff" + bytes(range(1, 255)) + b"\x02\xff"),
+])
+def test_cobs_reference_vectors(data, encoded):
+    assert cobs.encode(data) == encoded
+    assert cobs.decode(encoded) == data
+
+
+def test_cobs_round_trip_random_and_both_encoder_paths():
+    rng = random.Random(3)
+    for n in list(range(0, 600, 7)) + [253, 254, 255, 508, 509]:
+        for p0 in (0.0, 0.02, 0.5, 1.0):
+            data = bytes(0 if rng.random() < p0 else rng.randint(1, 255) for _ in range(n))
+            enc = cobs.encode(data)
+            assert 0 not in enc and cobs.decode(enc) == data
+            assert len(enc) <= cobs.max_encoded_len(n)
+            fast = cobs._encode_numpy(data)
+            assert fast is None or fast == enc
+
+
+@pytest.mark.parametrize("bad", [b"", b"\x00", b"\x05\x11", b"\x02\x11\x00"])
+def test_cobs_rejects_invalid_blocks(bad):
+    with pytest.raises(cobs.CobsError):
+        cobs.decode(bad)
+
+
+def test_round_trip_every_type_and_float32_exactness():
+    rng = np.random.default_rng(0)
+    cmd = JointCommand(q=rng.uniform(-1, 1, 12), qd=rng.uniform(-5, 5, 12),
+                       kp=rng.uniform(0, 10, 12), kd=rng.uniform(0, 1, 12),
+                       tau_ff=rng.uniform(-0.7, 0.7, 12))
+    dec = P.FrameDecoder()
+    (_, got), = dec.feed(P.encode(cmd, 5))
+    for k in ("q", "qd", "kp", "kd", "tau_ff"):
+        assert np.array_equal(getattr(got, k), getattr(cmd, k).astype(np.float32))
+    for msg, _ in golden_messages().values():
+        (_, back), = P.FrameDecoder().feed(P.encode(msg, 1))
+        assert type(back) is type(msg)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("q", np.nan), ("qd", np.inf), ("kp", -1.0), ("kd", 1e3), ("tau_ff", 1e6), ("q", 7.0)])
+def test_encode_refuses_what_the_decoder_would_refuse(field, value):
+    cmd, _ = golden_messages()["joint_command"]
+    getattr(cmd, field)[3] = value
+    with pytest.raises(P.ProtocolError, match=field):
+        P.encode(cmd, 0)
+
+
+def _pack_frame(obj) -> bytes:
+    return P.frame(msgpack.packb(obj, use_bin_type=True), 0)
+
+
+f32 = lambda *v: np.array(v, "<f4").tobytes()  # noqa: E731
+GOOD_VEC = f32(*[0.1] * 12)
+
+
+@pytest.mark.parametrize("obj", [
+    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],               # arity
+    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC[:-4]],  # short bin
+    [P.T_JOINT_COMMAND, f32(*[np.nan] * 12), GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],
+    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, f32(*[-1.0] * 12), GOOD_VEC, GOOD_VEC],  # kp < 0
+    [P.T_JOINT_COMMAND, [0.1] * 12, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],   # list not bin
+    [0x7F],                                                                    # unknown type
+    {"type": 1},                                                               # not an array
+    [P.T_PING, -1], [P.T_PING, 1 << 32], [P.T_PING, 1.5], [P.T_PING, True],
+    [P.T_HELLO, 1, "robot", 12, 0, ""],                                        # bad role
+    [P.T_HELLO, 1, "hub", 12, 0, "x" * 201],                                   # long text
+    [P.T_FAULT, 1 << 20, "unknown bit"],
+    "just a string",
+])
+def test_schema_errors_are_counted_not_raised(obj):
+    dec = P.FrameDecoder()
+    assert dec.feed(_pack_frame(obj)) == []
+    assert dec.stats.schema_errors == 1 and dec.stats.frames == 1
+
+
+def test_state_with_non_unit_quaternion_is_refused():
+    st = golden_messages()["robot_state"][0]
+    st.imu_quat_xyzw = np.array([0.0, 0.0, 0.0, 0.5])
+    with pytest.raises(P.ProtocolError):
+        P.encode(st, 0)
+    payload = msgpack.unpackb(P.encode_payload(golden_messages()["robot_state"][0]))
+    payload[7] = f32(0, 0, 0, 0.5)
+    dec = P.FrameDecoder()
+    assert dec.feed(_pack_frame(payload)) == [] and dec.stats.schema_errors == 1
+
+
+def test_resync_after_garbage_split_chunks_and_oversize():
+    frames = [P.encode(P.Ping(i), i) for i in range(6)]
+    stream = (b"\x13\x37garbage" + frames[0] + b"\x00\x00" + frames[1] + bytes([7] * 2000)
+              + b"\x00" + frames[2] + frames[3][:5] + b"\x00" + frames[4] + frames[5])
+    dec = P.FrameDecoder()
+    got = []
+    rng = random.Random(0)
+    i = 0
+    while i < len(stream):           # arbitrary chunking must not matter
+        n = rng.randint(1, 40)
+        got += dec.feed(stream[i:i + n])
+        i += n
+    assert [s for s, _ in got] == [1, 2, 4, 5]     # 0 merged with garbage, 3 truncated
+    st = dec.stats
+    assert st.oversize == 1 and st.ok == 4
+    assert st.frames == st.ok + st.rejected
+    assert st.seq_gaps == 1 and st.lost == 1         # 3 missing between 2 and 4
+
+
+def test_sequence_gaps_repeats_and_wraparound():
+    dec = P.FrameDecoder()
+    seqs = [P.SEQ_MOD - 2, P.SEQ_MOD - 1, 0, 0, 3, 1, 4]
+    for s in seqs:
+        dec.feed(P.encode(P.Ping(1), s))
+    st = dec.stats
+    assert st.ok == 7 and st.repeats == 2 and st.seq_gaps == 1 and st.lost == 2
+    assert P.seq_newer(0, P.SEQ_MOD - 1) and not P.seq_newer(5, 5) and P.seq_newer(3, None)
+
+
+def _mutate(frame: bytes, rng: random.Random) -> bytes:
+    b = bytearray(frame)
+    kind = rng.randrange(5)
+    if kind == 0:                                   # random bit flips
+        for _ in range(rng.randint(1, 8)):
+            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+    elif kind == 1:                                 # a burst of random bytes
+        n = rng.randint(2, 32)
+        at = rng.randrange(len(b))
+        b[at:at + n] = bytes(rng.randrange(256) for _ in range(n))
+    elif kind == 2:                                 # truncation
+        del b[rng.randrange(1, len(b)):]
+    elif kind == 3:                                 # garbage inserted inside the frame
+        at = rng.randrange(len(b))
+        b[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
+    else:                                           # a byte dropped
+        del b[rng.randrange(len(b))]
+    return bytes(b)
+
+
+def test_1e5_mutated_frames_never_raise_never_accept_wrong_content():
+    rng = random.Random(7)
+    nprng = np.random.default_rng(7)
+    pool = {}
+    for seq in range(1, 257):
+        kind = seq % 4
+        if kind == 0:
+            msg = JointCommand(q=nprng.uniform(-1, 1, 12), qd=nprng.uniform(-1, 1, 12),
+                               kp=np.full(12, 7.5), kd=np.full(12, 0.32),
+                               tau_ff=nprng.uniform(-0.3, 0.3, 12))
+        elif kind == 1:
+            msg = RobotState(t_s=seq * 0.002, q=nprng.uniform(-1, 1, 12),
+                             foot_contact=nprng.uniform(size=4) > 0.5)
+        elif kind == 2:
+            msg = P.Ping(rng.randrange(1 << 32))
+        else:
+            msg = P.FaultReport(Fault.WATCHDOG, f"fault {seq}")
+        pool[seq] = P.encode(msg, seq)
+    sentinel = P.encode(P.Pong(42), 0)
+    dec = P.FrameDecoder()
+    accepted = sentinels = 0
+    n_mutated = 100_000
+    frames = list(pool.items())
+    batch = 100
+    for start in range(0, n_mutated, batch):
+        chunk = b"".join(_mutate(frames[rng.randrange(len(frames))][1], rng) for _ in range(batch))
+        # The stream goes on after line noise: a delimiter and a good frame must always come through.
+        for seq, msg in dec.feed(chunk) + dec.feed(b"\x00" + sentinel):
+            if seq == 0:
+                assert msg == P.Pong(42)
+                sentinels += 1
+                continue
+            assert P.encode(msg, seq) == pool[seq], "a corrupted frame was accepted"
+            accepted += 1
+    st = dec.stats
+    assert sentinels == n_mutated // batch
+    assert st.ok == accepted + sentinels
+    assert st.frames == st.ok + st.rejected
+    # A mutation that removes a delimiter merges frames, so fewer frames than mutations are seen.
+    assert st.rejected > 0.6 * n_mutated
+    assert accepted < 0.001 * n_mutated     # only mutations that left a frame intact
+    assert st.crc_errors > 0 and st.cobs_errors > 0 and st.short > 0
