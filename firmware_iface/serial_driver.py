@@ -91,14 +91,20 @@ class SerialDriver(RobotDriver):
         self.armed = False
         try:
             ser.reset_input_buffer()
-            self._send(P.Hello(role="host", info="rockstep"))
-            deadline = time.perf_counter() + self.hello_timeout_s
+            t0 = time.perf_counter()
+            deadline = t0 + self.hello_timeout_s
+            # Say hello again now and then: one Hello lost to line noise must not fail the open.
+            resend_s = max(0.02, self.hello_timeout_s / 5)
+            next_hello = t0
             while self.hub is None:
-                left = deadline - time.perf_counter()
-                if left <= 0:
+                now = time.perf_counter()
+                if now >= deadline:
                     raise DriverOpenError(f"{self.port}: no Hello from the hub within "
                                           f"{self.hello_timeout_s * 1e3:.0f} ms")
-                self._pump(left)
+                if now >= next_hello:
+                    self._send(P.Hello(role="host", info="rockstep"))
+                    next_hello = now + resend_s
+                self._pump(min(deadline, next_hello) - now)
         except DriverDisconnected as e:
             self._drop()
             raise DriverOpenError(f"{self.port}: {e}") from None

@@ -89,7 +89,7 @@ class FirmwareCore:
         self.tau_ff = np.zeros(N_JOINTS)
         self.commands = 0
         self.ignored_disarmed = 0
-        self.rejected = 0
+        self.clamped = 0
         self.events: list[EmuEvent] = []
         self.trips: list[dict] = []
         self._last_tick_t = -np.inf
@@ -103,20 +103,24 @@ class FirmwareCore:
         lim = self.world.limits
         sel = np.zeros(N_JOINTS, dtype=bool)
         sel[joints] = True
-        ok = ((cmd.q >= lim.q_min) & (cmd.q <= lim.q_max) & (np.abs(cmd.qd) <= lim.qd_max)
-              & (cmd.kp >= 0) & (cmd.kp <= lim.kp_max) & (cmd.kd >= 0) & (cmd.kd <= lim.kd_max)
-              & (np.abs(cmd.tau_ff) <= lim.tau_max))
-        if not ok[sel].all():
-            self.rejected += 1
-            return False
+        # Like a motor controller, saturate at the firmware's own limits rather than refuse:
+        # fixed-point setpoints (MIT CAN) can land one quantum past a limit.
+        q = np.clip(cmd.q, lim.q_min, lim.q_max)
+        qd = np.clip(cmd.qd, -lim.qd_max, lim.qd_max)
+        kp = np.clip(cmd.kp, 0.0, lim.kp_max)
+        kd = np.clip(cmd.kd, 0.0, lim.kd_max)
+        tau_ff = np.clip(cmd.tau_ff, -lim.tau_max, lim.tau_max)
+        if ((q != cmd.q) | (qd != cmd.qd) | (kp != cmd.kp) | (kd != cmd.kd)
+                | (tau_ff != cmd.tau_ff))[sel].any():
+            self.clamped += 1
         use = sel & self.armed
         if not use.all() and (sel & ~self.armed).any():
             self.ignored_disarmed += 1
-        self.q_d[use] = cmd.q[use]
-        self.qd_d[use] = cmd.qd[use]
-        self.kp[use] = cmd.kp[use]
-        self.kd[use] = cmd.kd[use]
-        self.tau_ff[use] = cmd.tau_ff[use]
+        self.q_d[use] = q[use]
+        self.qd_d[use] = qd[use]
+        self.kp[use] = kp[use]
+        self.kd[use] = kd[use]
+        self.tau_ff[use] = tau_ff[use]
         self._apply()
         return bool(use.any())
 
@@ -547,7 +551,7 @@ class Emulator:
     def summary(self) -> dict:
         out = {"cycles": self.cycles, "late_cycles": self.late_cycles,
                "commands": self.core.commands, "ignored_disarmed": self.core.ignored_disarmed,
-               "rejected": self.core.rejected, "faults": int(self.core.faults),
+               "clamped": self.core.clamped, "faults": int(self.core.faults),
                "watchdog_trips": self.core.trips,
                "events": [(e.t_s, e.what, e.detail) for e in self.core.events]}
         if self.truth:

@@ -1,0 +1,218 @@
+"""SerialDriver against the emulated firmware over a real pty (pyserial, os.openpty)."""
+import os
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from firmware_iface import protocol as P
+from firmware_iface.errors import DriverDisconnected, DriverError, DriverOpenError
+from firmware_iface.messages import Fault, JointCommand, JointLimits
+from firmware_iface.serial_driver import SerialDriver
+from runtime import app, config
+from runtime.clock import WallClock
+from runtime.loop import ControlLoop
+from runtime.safety import Mode
+from sim_backend.firmware_emu import FaultInjection
+
+
+class Hub:
+    """The emulator running in real time in a thread (tests drive the host side)."""
+
+    def __init__(self, tmp_path, faults=None, **driver_keys):
+        cfg = config.override(config.load(None), **{f"driver__{k}": v for k, v in driver_keys.items()})
+        self.link_path = str(tmp_path / "hub")
+        self.emu = app.build_emulator(cfg, pty_link=self.link_path, faults=faults)
+        self.thread = threading.Thread(target=self.emu.run, daemon=True)
+        self.thread.start()
+
+    @property
+    def core(self):
+        return self.emu.core
+
+    def close(self):
+        self.emu.stop()
+        self.thread.join(5)
+        self.emu.close()
+
+
+@pytest.fixture
+def hub(tmp_path):
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)     # two real-time loops in one process: hand the GIL over often
+    h = Hub(tmp_path)
+    yield h
+    h.close()
+    sys.setswitchinterval(old)
+
+
+LIMITS = JointLimits.littledog()
+
+
+def hold(state):
+    """Stay where you are (a resting leg can sag a little past its nominal range)."""
+    return JointCommand(q=np.clip(state.q, LIMITS.q_min, LIMITS.q_max), kp=np.full(12, 2.0),
+                        kd=np.full(12, 0.1))
+
+
+def wait_for(cond, timeout_s=2.0):
+    t_end = time.perf_counter() + timeout_s
+    while time.perf_counter() < t_end:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_hello_read_arm_command_ping(hub):
+    with SerialDriver(hub.link_path, read_timeout_s=0.1) as d:
+        assert d.hub.role == "hub" and d.hub.watchdog_ms == 100
+        s = d.read()
+        assert s.faults & Fault.DISARMED and s.q.shape == (12,)
+        d.write(hold(s))                       # disarmed: the driver does not send it
+        assert d.link.commands_suppressed == 1 and hub.core.commands == 0
+        d.arm()
+        s = d.read()
+        assert not s.faults & (Fault.DISARMED | Fault.WATCHDOG)
+        for _ in range(20):
+            d.write(hold(s))
+            s = d.read()
+        assert wait_for(lambda: hub.core.commands == 20)
+        assert hub.core.armed.all() and np.allclose(hub.core.kp, 2.0)
+        rtts = [d.ping(i) for i in range(20)]
+        assert all(r is not None for r in rtts)
+        assert d.decoder.stats.rejected == 0 and d.health.read_timeouts == 0
+
+
+def test_missing_port_and_silent_port_are_open_errors(tmp_path):
+    with pytest.raises(DriverOpenError, match="cannot open"):
+        SerialDriver(str(tmp_path / "nothing")).open()
+    master, slave = os.openpty()          # a port with nobody behind it
+    try:
+        d = SerialDriver(os.ttyname(slave), hello_timeout_s=0.05)
+        with pytest.raises(DriverOpenError, match="no Hello"):
+            d.open()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_protocol_version_mismatch_is_refused():
+    import tty
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        def fake_hub():
+            time.sleep(0.02)
+            os.write(master, P.encode(P.Hello(version=9, role="hub"), 0))
+        threading.Thread(target=fake_hub, daemon=True).start()
+        with pytest.raises(DriverOpenError, match="protocol 9"):
+            SerialDriver(os.ttyname(slave), hello_timeout_s=0.5).open()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.parametrize("faults, counter", [
+    (FaultInjection(corrupt_p=0.2, seed=1), "rejected"),
+    (FaultInjection(duplicate_p=0.3, seed=2), "stale_states"),
+    (FaultInjection(drop_p=0.2, seed=3), "dropped"),
+    (FaultInjection(delay_s=0.003), "delayed"),
+])
+def test_reads_survive_injected_link_faults(tmp_path, faults, counter):
+    h = Hub(tmp_path, faults=faults)
+    try:
+        with SerialDriver(h.link_path, read_timeout_s=0.1, hello_timeout_s=2.0) as d:
+            for _ in range(20):                 # the Arm answer itself may be lost: retry
+                try:
+                    d.arm(timeout_s=0.1)
+                    break
+                except DriverError:
+                    pass
+            assert d.armed
+            n_ok = 0
+            t_prev = -1.0
+            comms = 0
+            for _ in range(150):
+                try:
+                    s = d.read()
+                except DriverError:
+                    continue
+                d.write(hold(s))
+                assert s.t_s >= t_prev            # never an older state (two answers may share a cycle)
+                t_prev = s.t_s
+                n_ok += 1
+                comms += bool(s.faults & Fault.COMMS)
+            assert n_ok > 100
+            st = d.decoder.stats
+            assert st.frames == st.ok + st.rejected
+            if counter == "rejected":
+                assert st.rejected > 10 and comms > 0
+            elif counter == "stale_states":
+                assert d.link.stale_states > 10 and h.emu.serial.stale_commands == 0
+            elif counter == "dropped":
+                assert h.emu.serial.rx_dropped > 5 and st.lost > 5
+            else:
+                assert st.rejected == 0
+    finally:
+        h.close()
+
+
+def test_unplug_raises_typed_error_loop_goes_safe_and_reconnects_disarmed(hub):
+    """The pty closes mid-run: DriverDisconnected, the supervisor goes limp, the hub's watchdog
+    trips; when the port returns the driver reconnects but nothing moves until arm()."""
+    d = SerialDriver(hub.link_path, read_timeout_s=0.05, reconnect_s=0.05).open()
+    d.arm()
+
+    class Hold:
+        done = False
+
+        def step(self, state, t_s):
+            return hold(state)
+
+    from runtime.safety import Supervisor
+    sup = Supervisor(d.limits, max_tilt_rad=1.5, hold_ticks=10)
+    loop = ControlLoop(WallClock(0.0002), d, Hold(), sup, rate_hz=200.0, stats_capacity=4096)
+    errors = []
+    orig_read = d._read
+
+    def spy_read(timeout_s):
+        try:
+            return orig_read(timeout_s)
+        except DriverError as e:
+            errors.append(type(e))
+            raise
+
+    d._read = spy_read
+
+    def unplug_later():
+        time.sleep(0.4)
+        hub.emu.serial.link.unplug()
+        time.sleep(0.5)
+        hub.emu.serial.link.replug()
+
+    threading.Thread(target=unplug_later, daemon=True).start()
+    loop.run(1.6)
+    try:
+        assert DriverDisconnected in errors
+        assert all(issubclass(e, DriverError) for e in errors)
+        assert sup.mode == Mode.LIMP and loop.driver_errors > 0
+        assert d.link.disconnects == 1 and d.link.reconnects == 1 and d.connected
+        assert not d.armed
+        assert len(hub.core.trips) == 1 and hub.core.faults & Fault.WATCHDOG
+        # Reconnected and reading, but disarmed: commands are not sent and the hub stays latched.
+        n_cmd = hub.core.commands
+        for _ in range(20):
+            s = d.read()
+            d.write(hold(s))
+        assert s.faults & Fault.DISARMED and s.faults & Fault.WATCHDOG
+        assert hub.core.commands == n_cmd and not hub.core.armed.any()
+        d.arm()
+        s = d.read()
+        d.write(hold(s))
+        assert wait_for(lambda: hub.core.commands == n_cmd + 1)
+        assert hub.core.armed.all() and not hub.core.faults
+    finally:
+        d.close()
