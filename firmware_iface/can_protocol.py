@@ -139,7 +139,7 @@ def unpack_reply(data: bytes, r: MitRanges) -> tuple[int, float, float, float]:
 
 
 def _i16(x: float, scale: float) -> int:
-    return int(np.clip(round(float(x) / scale), -32767, 32767))
+    return max(-32767, min(32767, int(round(float(x) / scale))))
 
 
 def pack_foot(force_n, contact: bool, counter: int) -> bytes:
@@ -157,7 +157,7 @@ def unpack_foot(data: bytes) -> tuple[np.ndarray, bool, int]:
 
 
 def pack_imu(quat_xyzw, gyro, accel) -> tuple[bytes, bytes, bytes]:
-    q = _QUAT.pack(*(int(np.clip(round(float(c) * QUAT_SCALE), -32767, 32767)) for c in quat_xyzw))
+    q = _QUAT.pack(*(_i16(c, 1.0 / QUAT_SCALE) for c in quat_xyzw))
     return (q, _I16x3.pack(*(_i16(g, GYRO_RADS) for g in gyro)),
             _I16x3.pack(*(_i16(a, ACCEL_MS2) for a in accel)))
 

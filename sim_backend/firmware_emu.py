@@ -93,6 +93,7 @@ class FirmwareCore:
         self.events: list[EmuEvent] = []
         self.trips: list[dict] = []
         self._last_tick_t = -np.inf
+        self._dirty = False
         self._apply()
 
     # -- inputs ---------------------------------------------------------------------------------
@@ -121,7 +122,7 @@ class FirmwareCore:
         self.kp[use] = kp[use]
         self.kd[use] = kd[use]
         self.tau_ff[use] = tau_ff[use]
-        self._apply()
+        self._dirty = True            # reaches the servo before the next physics step
         return bool(use.any())
 
     def arm(self, now: float, joints=slice(None)) -> None:
@@ -171,8 +172,14 @@ class FirmwareCore:
         return tripped
 
     # -- outputs --------------------------------------------------------------------------------
+    def flush(self) -> None:
+        """Hand pending setpoints to the servo (once per cycle, however many frames came)."""
+        if self._dirty:
+            self._apply()
+
     def _apply(self) -> None:
         """Servo setpoints to the world: the last command where armed, the safe output elsewhere."""
+        self._dirty = False
         on = self.armed
         kd_safe = self.damping_kd if self.fault_action == "damping" else 0.0
         q, _ = self.world.joint_state()
@@ -408,10 +415,13 @@ class CanFirmware:
 
     def poll(self, now: float) -> None:
         core = self.core
+        # Command frames that arrive together reach the core as one command for their joints.
+        setp = np.zeros((5, N_JOINTS))
+        commanded: list[int] = []
         while True:
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
-                return
+                break
             self.rx_frames += 1
             j = self._joint_of.get(msg.arbitration_id)
             if j is None or msg.is_error_frame or msg.is_remote_frame:
@@ -424,16 +434,15 @@ class CanFirmware:
             elif data == cp.SET_ZERO:
                 pass          # the simulated encoders are absolute
             elif len(data) == 8:
-                p, v, kp, kd, t = cp.unpack_command(data, self.ranges)
-                cmd = JointCommand(q=np.full(N_JOINTS, p), qd=np.full(N_JOINTS, v),
-                                   kp=np.full(N_JOINTS, kp), kd=np.full(N_JOINTS, kd),
-                                   tau_ff=np.full(N_JOINTS, t))
-                core.command(now, cmd, joints=[j])
+                setp[:, j] = cp.unpack_command(data, self.ranges)
+                commanded.append(j)
             else:
                 self.rx_malformed += 1
                 continue
             # Every frame a node receives is answered with its state.
             self._pending.append(j)
+        if commanded:
+            core.command(now, JointCommand(*setp), joints=sorted(set(commanded)))
 
     def cycle(self, now: float) -> None:
         """End of a firmware cycle: node replies, then one foot and IMU sample."""
@@ -477,6 +486,7 @@ class Emulator:
         if self.can is not None:
             self.can.poll(now)
         tripped = self.core.tick(now)
+        self.core.flush()
         self.world.step(1)
         if self.serial is not None:
             self.serial.cycle(now, tripped)

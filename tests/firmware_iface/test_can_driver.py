@@ -134,7 +134,7 @@ def test_read_arm_command_and_sensors(nodes):
             d.write(target)
             nodes.tick()
             s = d.read()
-        assert nodes.emu.core.commands == 150 * 12
+        assert nodes.emu.core.commands == 150       # 12 frames per cycle, one command
         assert np.allclose(nodes.emu.core.kp, 5.0, atol=0.02)
         assert np.abs(nodes.emu.core.q_d - target.q).max() < 4e-4          # one 16-bit quantum
         moved = (s.q[2::3] - knee0) * np.sign(target.q[2::3] - knee0)
@@ -165,7 +165,7 @@ def test_node_watchdog_latches_until_enter_motor_mode(nodes):
             d.write(hold(s))
             nodes.tick()
             s = d.read()
-        assert core.commands == n + 20 * 12 and not core.armed.any() and core.faults & Fault.WATCHDOG
+        assert core.commands == n + 20 and not core.armed.any() and core.faults & Fault.WATCHDOG
         d.arm()
         nodes.tick()
         d.read()
@@ -224,6 +224,6 @@ def test_socketcan_vcan0_round_trip():
             s = d.read()
             d.write(hold(s))
             n.tick()
-            assert not d.read().faults and n.emu.core.commands == 12
+            assert not d.read().faults and n.emu.core.commands == 1
     finally:
         n.close()

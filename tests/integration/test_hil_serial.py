@@ -1,0 +1,140 @@
+"""Hardware-in-loop over the serial path: `rockstep firmware-sim --pty` (emulated hub + pybullet)
+and `rockstep run --driver serial --port PTY`, as separate processes on a real pty."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import serial
+
+from firmware_iface import protocol as P
+from firmware_iface.messages import Fault, JointCommand
+from firmware_iface.serial_driver import SerialDriver
+from runtime import app, config
+
+ROOT = Path(__file__).resolve().parents[2]
+SHORT = "[control]\nstand_s = 1.5\nhold_s = 0.5\nsit_s = 1.0\n"
+
+
+def rockstep(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "runtime.cli", "--log-level", "WARNING", *args],
+                            cwd=ROOT, text=True, **kw)
+
+
+def test_stand_up_through_serial_driver_and_emulated_firmware(tmp_path):
+    cfg_file = tmp_path / "short.toml"
+    cfg_file.write_text(SHORT)
+    emu_report = tmp_path / "emu.json"
+    emu = rockstep("firmware-sim", "--pty", "--report", str(emu_report), "--duration", "60",
+                   stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        line = emu.stdout.readline()
+        assert line.startswith("pty: "), line + emu.stderr.read()
+        pty = line.split()[1]
+        run = subprocess.run([sys.executable, "-m", "runtime.cli", "--log-level", "WARNING", "run",
+                              "--driver", "serial", "--port", pty, "--config", str(cfg_file),
+                              "--report", str(tmp_path / "run")],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        emu.wait(30)
+    assert run.returncode == 0, run.stdout + run.stderr
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    e = json.loads(emu_report.read_text())
+    # On a loaded machine the emulator can fall behind real time (late cycles, slower sim
+    # time): the run then ends while still sitting down, after having stood.
+    assert s["standup"]["stood"] and s["standup"]["phase"] in ("sit", "done"), e["late_cycles"]
+    assert s["standup"]["height_from"] == "leg kinematics"
+    assert s["loop"]["clock"] == "wall" and s["driver"]["rejected_commands"] == 0
+    dec = s["transport"]["decoder"]
+    assert dec["ok"] > 1000 and dec["crc_errors"] == dec["cobs_errors"] == dec["schema_errors"] == 0
+    assert s["transport"]["link"]["stale_states"] == 0
+    # The emulator's ground truth (evaluation only): the simulated body really stood up.
+    assert e["true_body_height_m"]["max"] > 0.8 * 0.14
+    assert e["commands"] > 1000 and e["serial"]["decoder"]["crc_errors"] == 0
+    assert e["watchdog_trips"] == []          # the run ended with a Disarm, not a dead host
+    assert e["faults"] & int(Fault.DISARMED)
+
+
+class HubThread:
+    def __init__(self, tmp_path):
+        self.emu = app.build_emulator(config.load(None), pty_link=str(tmp_path / "hub"))
+        self.link = str(tmp_path / "hub")
+        self.t = threading.Thread(target=self.emu.run, daemon=True)
+        self.t.start()
+
+    def close(self):
+        self.emu.stop()
+        self.t.join(5)
+        self.emu.close()
+
+
+def wait_for(cond, timeout_s):
+    t_end = time.perf_counter() + timeout_s
+    while time.perf_counter() < t_end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_controller_kill_9_torque_off_within_watchdog_and_latched_until_rearm(tmp_path):
+    cfg_file = tmp_path / "long.toml"
+    cfg_file.write_text("[control]\nhold_s = 30.0\n")
+    hub = HubThread(tmp_path)
+    core, world = hub.emu.core, hub.emu.world
+    ctl = None
+    try:
+        ctl = rockstep("run", "--driver", "serial", "--port", hub.link, "--config", str(cfg_file),
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        assert wait_for(lambda: core.commands > 600, 30), "controller never started commanding"
+        assert core.armed.all()
+        os.kill(ctl.pid, signal.SIGKILL)
+        ctl.wait(10)
+        assert wait_for(lambda: core.trips, 2.0)
+        time.sleep(0.3)
+        trip, = core.trips
+        cycle = hub.emu.cycle_s
+        # It tripped in the first firmware cycle past the deadline, watchdog + one cycle at most
+        # (plus whatever the scheduler made that cycle late by, reported below).
+        assert trip["previous_cycle_t_s"] < trip["last_command_t_s"] + core.watchdog_s
+        assert core.watchdog_s <= trip["latency_s"]
+        late = trip["t_s"] - trip["previous_cycle_t_s"] - cycle
+        assert trip["latency_s"] <= core.watchdog_s + cycle + max(late, 0.0) + 1e-6
+        print(f"watchdog trip {trip['latency_s'] * 1e3:.2f} ms after the last command "
+              f"(watchdog {core.watchdog_s * 1e3:.0f} ms, cycle {cycle * 1e3:.1f} ms)")
+        assert not core.armed.any() and core.faults & Fault.WATCHDOG
+        assert np.all(world.kp == 0) and np.all(world.tau_ff == 0)
+        assert np.allclose(world.kd, core.damping_kd)
+        # A new host: commands without an Arm are ignored, the fault stays latched.
+        d = SerialDriver(hub.link, read_timeout_s=0.1).open()
+        try:
+            s = d.read()
+            assert s.faults & Fault.WATCHDOG and s.faults & Fault.DISARMED
+            raw = serial.Serial(hub.link, timeout=0)
+            n = core.commands
+            cmd = JointCommand(q=np.clip(s.q, d.limits.q_min, d.limits.q_max),
+                               kp=np.full(12, 7.5), kd=np.full(12, 0.3))
+            for k in range(50):
+                raw.write(P.encode(cmd, 1000 + k))
+                time.sleep(0.004)
+            raw.close()
+            assert wait_for(lambda: core.commands >= n + 50, 2.0)
+            assert not core.armed.any() and np.all(world.kp == 0)
+            assert d.read().faults & Fault.WATCHDOG
+            d.arm()
+            s = d.read()
+            # (COMMS may be set: opening the second port flushed a partial frame.)
+            assert not s.faults & (Fault.WATCHDOG | Fault.DISARMED) and core.armed.all()
+        finally:
+            d.close()
+    finally:
+        if ctl is not None and ctl.poll() is None:
+            ctl.kill()
+        hub.close()
