@@ -6,10 +6,11 @@ centre (front feet −x, hind feet +x from the knee). All positions are in the b
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
 from firmware_iface.messages import N_LEGS
-from firmware_iface.robot import LITTLEDOG, LegGeometry
+from firmware_iface.robot import BODY, LITTLEDOG, BodyParams, LegGeometry
 
 
 
@@ -89,6 +90,26 @@ def inverse(foot_body: np.ndarray, geo: LegGeometry = LITTLEDOG) -> tuple[np.nda
     return q, ok
 
 
+def com_body(feet_body: np.ndarray, geo: LegGeometry = LITTLEDOG, body: BodyParams = BODY) -> np.ndarray:
+    """Whole-robot centre of mass (3,) in the body frame, from the feet (4, 3).
+
+    Each leg's links are lumped on the hip-to-foot line at the mass-weighted fraction of their
+    centres (hip at 0, upper leg at about 1/4, shank at about 3/4); the body's own COM is its origin.
+    """
+    leg_m = body.hip_mass_kg + body.upper_mass_kg + body.lower_mass_kg + body.foot_mass_kg
+    frac = (0.25 * body.upper_mass_kg + 0.75 * body.lower_mass_kg + body.foot_mass_kg) / leg_m
+    rel = np.asarray(feet_body, float).reshape(N_LEGS, 3) - geo.hips
+    return leg_m * frac * rel.sum(axis=0) / body.total_mass_kg
+
+
+def com_feet_gain(body: BodyParams = BODY) -> float:
+    """d COM / d body position with the feet fixed in the world: 1 − (this) of the body's motion
+    reaches the COM, because the legs' mass trails behind (from com_body's lumped legs)."""
+    leg_m = body.hip_mass_kg + body.upper_mass_kg + body.lower_mass_kg + body.foot_mass_kg
+    frac = (0.25 * body.upper_mass_kg + 0.75 * body.lower_mass_kg + body.foot_mass_kg) / leg_m
+    return N_LEGS * leg_m * frac / body.total_mass_kg
+
+
 def stance_torques(q: np.ndarray, foot_force_body: np.ndarray,
                    geo: LegGeometry = LITTLEDOG) -> np.ndarray:
     """Joint torques (12,) that make each foot push on the ground with −foot_force_body (4, 3).
@@ -99,3 +120,125 @@ def stance_torques(q: np.ndarray, foot_force_body: np.ndarray,
     J = jacobian(q, geo)
     f = np.asarray(foot_force_body, dtype=float).reshape(N_LEGS, 3)
     return -np.einsum("lij,li->lj", J, f).reshape(-1)
+
+
+# -- per-tick kernels ----------------------------------------------------------------------------
+# The functions above are the vectorised numpy reference; the 500 Hz tick uses these scalar numba
+# kernels instead, because numpy's per-call overhead on (4, 3) arrays costs more than the maths.
+
+def geometry_array(geo: LegGeometry = LITTLEDOG) -> np.ndarray:
+    """Leg geometry as the flat float array the kernels take."""
+    return np.array([geo.hip_x_m, geo.hip_y_m, geo.pitch_offset_y_m, geo.upper_m, geo.lower_m,
+                     float(np.arctan2(geo.lower_dx_m, geo.lower_dz_m))])
+
+
+@nb.njit(cache=True)
+def fk_jac_kernel(q, g, feet, J):
+    """Feet (4, 3) and Jacobians (4, 3, 3) in the body frame for q (12,); fills the outputs."""
+    for i in range(4):
+        sx = 1.0 if i < 2 else -1.0
+        sy = 1.0 if i % 2 == 0 else -1.0
+        hx, hy = sx * g[0], sy * g[1]
+        d, L1, L2, beta = sy * g[2], g[3], g[4], sx * g[5]
+        q0, q1, q2 = q[3 * i], q[3 * i + 1], q[3 * i + 2]
+        c0, s0 = np.cos(q0), np.sin(q0)
+        b = q1 + q2 + beta
+        kx, kz = -L1 * np.sin(q1), -L1 * np.cos(q1)
+        fx, fz = kx - L2 * np.sin(b), kz - L2 * np.cos(b)
+        # foot relative to the hip roll joint, rolled
+        vx, vy, vz = fx, c0 * d - s0 * fz, s0 * d + c0 * fz
+        feet[i, 0], feet[i, 1], feet[i, 2] = hx + vx, hy + vy, vz
+        # roll axis x × (foot − hip)
+        J[i, 0, 0], J[i, 1, 0], J[i, 2, 0] = 0.0, -vz, vy
+        # pitch axis a = (0, c0, s0); foot − pitch origin = v − (0, c0 d, s0 d)
+        wx, wy, wz = vx, vy - c0 * d, vz - s0 * d
+        J[i, 0, 1], J[i, 1, 1], J[i, 2, 1] = c0 * wz - s0 * wy, s0 * wx, -c0 * wx
+        # knee: foot − knee = rolled (fx − kx, 0, fz − kz)
+        ux, uz = fx - kx, fz - kz
+        ex, ey, ez = ux, -s0 * uz, c0 * uz
+        J[i, 0, 2], J[i, 1, 2], J[i, 2, 2] = c0 * ez - s0 * ey, s0 * ex, -c0 * ex
+
+
+@nb.njit(cache=True)
+def ik_kernel(feet, g, q, ok):
+    """Joint angles q (12,) for body-frame feet (4, 3), knees bent like HOME_Q; ok (4,) reachable."""
+    for i in range(4):
+        sx = 1.0 if i < 2 else -1.0
+        sy = 1.0 if i % 2 == 0 else -1.0
+        px, py, pz = feet[i, 0] - sx * g[0], feet[i, 1] - sy * g[1], feet[i, 2]
+        d, L1, L2, beta = sy * g[2], g[3], g[4], sx * g[5]
+        r = np.sqrt(py * py + pz * pz)
+        good = r > abs(d)
+        ca = d / max(r, 1e-12)
+        ca = min(max(ca, -1.0), 1.0)
+        q0 = np.arctan2(pz, py) + np.arccos(ca)
+        q0 = (q0 + np.pi) % (2 * np.pi) - np.pi
+        zr = -np.sqrt(max(r * r - d * d, 0.0))
+        cc = (px * px + zr * zr - L1 * L1 - L2 * L2) / (2 * L1 * L2)
+        if abs(cc) > 1.0:
+            good = False
+        c = -sx * np.arccos(min(max(cc, -1.0), 1.0))
+        A, B = L1 + L2 * np.cos(c), L2 * np.sin(c)
+        q[3 * i] = q0
+        q[3 * i + 1] = np.arctan2(-px, -zr) - np.arctan2(B, A)
+        q[3 * i + 2] = c - beta
+        ok[i] = good
+
+
+@nb.njit(cache=True)
+def leg_command_kernel(feet, feet_vel, force, g, q_min, q_max, tau_max, q, qd, tau, J, tmp_feet,
+                       ok):
+    """IK, joint velocity from the Jacobian and τ = −Jᵀ f, clamped to limits.
+
+    feet, feet_vel, force: (4, 3) body frame (force = ground reaction on the foot). Fills q, qd,
+    tau (12,) and ok (4,); returns how many joint values were clamped (limits or torque).
+    """
+    ik_kernel(feet, g, q, ok)
+    clamped = 0
+    for k in range(12):
+        if q[k] < q_min[k]:
+            q[k] = q_min[k]
+            clamped += 1
+        elif q[k] > q_max[k]:
+            q[k] = q_max[k]
+            clamped += 1
+    fk_jac_kernel(q, g, tmp_feet, J)
+    for i in range(4):
+        a, b, c = J[i, 0, 0], J[i, 0, 1], J[i, 0, 2]
+        d, e, f = J[i, 1, 0], J[i, 1, 1], J[i, 1, 2]
+        gg, h, k = J[i, 2, 0], J[i, 2, 1], J[i, 2, 2]
+        det = a * (e * k - f * h) - b * (d * k - f * gg) + c * (d * h - e * gg)
+        vx, vy, vz = feet_vel[i, 0], feet_vel[i, 1], feet_vel[i, 2]
+        if abs(det) > 1e-9:
+            # Cramer's rule for J qd = v
+            qd[3 * i] = (vx * (e * k - f * h) - b * (vy * k - f * vz) + c * (vy * h - e * vz)) / det
+            qd[3 * i + 1] = (a * (vy * k - f * vz) - vx * (d * k - f * gg) + c * (d * vz - vy * gg)) / det
+            qd[3 * i + 2] = (a * (e * vz - vy * h) - b * (d * vz - vy * gg) + vx * (d * h - e * gg)) / det
+        else:
+            qd[3 * i] = 0.0
+            qd[3 * i + 1] = 0.0
+            qd[3 * i + 2] = 0.0
+        fx, fy, fz = force[i, 0], force[i, 1], force[i, 2]
+        for j in range(3):
+            t = -(J[i, 0, j] * fx + J[i, 1, j] * fy + J[i, 2, j] * fz)
+            lim = tau_max[3 * i + j]
+            if t > lim:
+                t = lim
+                clamped += 1
+            elif t < -lim:
+                t = -lim
+                clamped += 1
+            tau[3 * i + j] = t
+    return clamped
+
+
+def warm_kernels() -> None:
+    """Compile (or load from cache) every per-tick kernel, before any control loop starts."""
+    g = geometry_array()
+    feet = forward(HOME_Q)
+    q, qd, tau = np.zeros(12), np.zeros(12), np.zeros(12)
+    J, tmp = np.zeros((4, 3, 3)), np.zeros((4, 3))
+    ok = np.zeros(4, dtype=np.bool_)
+    lim = np.full(12, 10.0)
+    leg_command_kernel(feet, np.zeros((4, 3)), np.zeros((4, 3)), g, -lim, lim, lim, q, qd, tau,
+                       J, tmp, ok)

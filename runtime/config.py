@@ -87,18 +87,43 @@ class PlannerConfig:
     stability_margin_m: float = param(0.02, unit="m", lo=0.0, hi=0.05,
                                       doc="COG distance inside the support triangle before a swing")
     goal_x_m: float = param(1.6, unit="m", lo=0.0, hi=20.0, doc="walking goal along world x")
+    search_radius_m: float = param(0.04, unit="m", lo=0.0, hi=0.1,
+                                   doc="footholds are searched this far around the nominal one")
+    candidate_step_m: float = param(0.005, unit="m", lo=0.001, hi=0.02,
+                                    doc="spacing of the candidate footholds")
+    kinematic_weight: float = param(0.3, lo=0.0, hi=10.0,
+                                    doc="cost added at the search radius from the nominal foothold")
+    beam_width: int = param(6, lo=1, hi=64, doc="partial plans kept per horizon step")
+    max_slope: float = param(0.3, lo=0.05, hi=2.0,
+                             doc="terrain slope within the foot radius above which a foothold is a rim")
+    max_drop_m: float = param(0.035, unit="m", lo=0.005, hi=0.2,
+                              doc="a foothold with a drop larger than this within 2 cm is rejected")
 
 
 @dataclass(frozen=True)
 class GaitConfig:
     leg_order: tuple = param(("HR", "FR", "HL", "FL"), length=4,
                              doc="static crawl swing order (a permutation of FL FR HL HR)")
-    swing_s: float = param(0.5, unit="s", lo=0.05, hi=5.0, doc="swing duration")
-    shift_s: float = param(0.6, unit="s", lo=0.05, hi=5.0, doc="COG shift duration before a swing")
-    stride_m: float = param(0.08, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
+    swing_s: float = param(0.35, unit="s", lo=0.05, hi=5.0, doc="swing duration")
+    shift_s: float = param(0.15, unit="s", lo=0.01, hi=5.0, doc="shortest COG shift before a swing")
+    stride_m: float = param(0.10, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
     body_height_m: float = param(0.14, unit="m", lo=0.06, hi=0.2,
                                  doc="nominal hip height above the terrain under the feet")
     step_height_m: float = param(0.03, unit="m", lo=0.005, hi=0.12, doc="swing clearance")
+    load_s: float = param(0.06, unit="s", lo=0.01, hi=2.0,
+                          doc="a foot's load ramps on after touch-down and off before lift-off")
+    body_speed_m_s: float = param(0.2, unit="m/s", lo=0.01, hi=1.0,
+                                  doc="COG shifts are at most this fast on average")
+    climb_speed_m_s: float = param(0.05, unit="m/s", lo=0.005, hi=1.0,
+                                   doc="body height changes are at most this fast on average")
+    lift_margin_frac: float = param(0.75, lo=0.0, hi=1.0,
+                                    doc="lift-off waits until the measured COM margin is this fraction of the margin")
+    lift_wait_s: float = param(1.0, unit="s", lo=0.0, hi=10.0,
+                               doc="longest wait for the COM margin before the crawl stops")
+    reach_depth_m: float = param(0.04, unit="m", lo=0.0, hi=0.1,
+                                 doc="a late touch-down lowers the foot at most this far below its target")
+    body_accel_m_s2: float = param(0.8, unit="m/s²", lo=0.05, hi=10.0,
+                                   doc="peak body acceleration of a COG move (the feet push it by friction)")
 
 
 @dataclass(frozen=True)

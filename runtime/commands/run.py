@@ -16,34 +16,63 @@ log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
-    p = sub.add_parser("run", help="run the controller (stand up, hold, sit down)")
+    p = sub.add_parser("run", help="run the controller: stand-up demo, or crawl across the course")
     p.add_argument("--sim", action="store_true", help="drive the pybullet simulated robot")
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument("--clock", choices=("sim", "wall"), help="override [loop] clock")
+    p.add_argument("--perception", choices=("off", "onboard", "no-fill", "oracle"),
+                   help="override [perception] mode: off = stand-up demo, oracle = crawl across "
+                        "the course with the true map (never the true pose)")
+    p.add_argument("--terrain-height-m", type=float, metavar="H",
+                   help="override [sim] terrain_height_m; H > 0 on a flat config selects 'rocks'")
+    p.add_argument("--terrain-seed", type=int, metavar="S", help="override [sim] terrain_seed")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: when the behaviour finishes)")
     p.add_argument("--report", metavar="DIR", help="write DIR/summary.json")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config.load(args.config)
+def apply_overrides(cfg: config.Config, args: argparse.Namespace) -> config.Config:
+    over = {}
     if args.clock:
-        cfg = config.override(cfg, loop__clock=args.clock)
+        over["loop__clock"] = args.clock
+    if args.perception:
+        over["perception__mode"] = args.perception
+    if args.terrain_seed is not None:
+        over["sim__terrain_seed"] = args.terrain_seed
+    if args.terrain_height_m is not None:
+        over["sim__terrain_height_m"] = args.terrain_height_m
+        if args.terrain_height_m > 0 and cfg.sim.terrain == "flat":
+            over["sim__terrain"] = "rocks"
+    return config.override(cfg, **over) if over else cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = apply_overrides(config.load(args.config), args)
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
     if not args.sim and cfg.driver.kind == "sim":
         raise config.ConfigError("[driver] kind: 'sim' needs --sim (or choose serial or can)")
     if not args.sim:
         raise config.ConfigError(f"[driver] kind: {cfg.driver.kind!r} is not available in this build")
-    summary = run_standup(cfg, duration_s=args.duration)
-    print_summary(summary)
+    mode = cfg.perception.mode
+    if mode in ("onboard", "no-fill"):
+        raise config.ConfigError(f"[perception] mode: {mode!r} is not available yet; "
+                                 "use 'off' (stand-up demo) or 'oracle'")
+    if mode == "oracle":
+        summary = run_crossing(cfg, duration_s=args.duration)
+        print_crossing(summary)
+        ok = summary["crossing"]["success"]
+    else:
+        summary = run_standup(cfg, duration_s=args.duration)
+        print_summary(summary)
+        ok = summary["standup"]["stood"]
     if args.report:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         print(f"report: {out / 'summary.json'}")
-    return 0 if summary["standup"]["stood"] else 1
+    return 0 if ok else 1
 
 
 def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
@@ -105,3 +134,226 @@ def print_summary(s: dict) -> None:
     print(f"stand   {'stood' if st['stood'] else 'FAILED to stand'}: body height "
           f"{st['hold_body_height_m'] * 100:.1f} cm, hold joint error max "
           f"{st['hold_joint_error_max_rad']:.4f} rad; safety {s['safety']['mode']}")
+
+
+# -- crossing (perception oracle) ------------------------------------------------------------------
+def build_crawl(cfg: config.Config, map_source, threaded_planner: bool = True):
+    """The crawl controller from the [planner], [gait] and [control] sections."""
+    from control.crawl import Crawl, CrawlParams
+    from control.footholds import FootholdWeights
+    from control.planner import PlannerParams
+    from firmware_iface.messages import JointLimits
+    from firmware_iface.robot import BODY
+
+    pl, g, c = cfg.planner, cfg.gait, cfg.control
+    params = CrawlParams(body_height_m=g.body_height_m, stand_s=c.stand_s, swing_s=g.swing_s,
+                         shift_s=g.shift_s, load_s=g.load_s, body_speed_m_s=g.body_speed_m_s,
+                         climb_speed_m_s=g.climb_speed_m_s, body_accel_m_s2=g.body_accel_m_s2,
+                         step_clearance_m=g.step_height_m,
+                         wait_max_s=g.lift_wait_s, lift_margin_frac=g.lift_margin_frac,
+                         reach_depth_m=g.reach_depth_m, goal_x_m=pl.goal_x_m,
+                         margin_m=pl.stability_margin_m)
+    pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
+                            search_radius_m=pl.search_radius_m,
+                            candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
+                            kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
+                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m)
+    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m)
+    lim = JointLimits.littledog()
+    return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
+                 lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
+                 weights=weights)
+
+
+def oracle_map_source(terrain):
+    """The true map as a map source; terrain cost from perception.costmap when it is available."""
+    from control.footholds import MapSnapshot, StaticMapSource
+    cost = None
+    try:
+        from perception.costmap import cost_map
+    except ImportError:
+        log.info("perception.costmap not available: foothold terms only")
+    else:
+        cost = cost_map(terrain.heights, terrain.cell_m)
+    return StaticMapSource(MapSnapshot(np.asarray(terrain.heights, float), terrain.cell_m,
+                                       tuple(terrain.origin_xy), cost=cost, version=1))
+
+
+class CrossingMonitor:
+    """Evaluation only (ground truth): slips per stance, true COM margin on swing ticks,
+    saturated ticks, body contact and tilt. It never feeds anything back to the controller."""
+
+    def __init__(self, world, crawl, tau_max: np.ndarray, contact_every: int = 10):
+        from control.kinematics import com_body, forward
+        self._fk, self._com = forward, com_body
+        self.world, self.crawl, self.tau_max = world, crawl, tau_max
+        self.contact_every = contact_every
+        self.ticks = 0
+        self.walk_ticks = 0
+        self.saturated_ticks = 0
+        self.body_contact = False
+        self.max_tilt_rad = 0.0
+        self.stance_start = [None] * 4
+        self.stance_max = np.zeros(4)
+        self.slips_m: list[float] = []
+        self.true_margin_min = np.inf
+        self.true_margin_ticks_below = 0
+        self.swing_ticks = 0
+        self.t_walk0 = None
+        self.x_walk0 = None
+        self.t_stop = None
+        self.x_end = 0.0
+
+    def __call__(self, i, state, cmd) -> bool:
+        """Per tick; returns True when the run should end (a fall)."""
+        from runtime.safety import tilt_rad
+        from control.body import support_margin
+        w, crawl = self.world, self.crawl
+        self.ticks += 1
+        base = w.base_pose()
+        self.x_end = float(base.pos[0])
+        roll, pitch = tilt_rad(base.quat_xyzw)
+        self.max_tilt_rad = max(self.max_tilt_rad, abs(roll), abs(pitch))
+        if i % self.contact_every == 0 and w.body_contact():
+            self.body_contact = True
+        if crawl.est is None or state is None:
+            return self.body_contact
+        if self.t_walk0 is None:
+            self.t_walk0, self.x_walk0 = w.t, float(base.pos[0])
+        if crawl.seq.phase.value != "stop":
+            self.walk_ticks += 1
+            if np.any(np.abs(w.tau) >= self.tau_max * 0.999):
+                self.saturated_ticks += 1
+        elif self.t_stop is None:
+            self.t_stop = w.t
+        R = base.matrix[:3, :3]
+        feet_b = self._fk(state.q)
+        feet = base.pos + feet_b @ R.T
+        stance = crawl.seq.stance_mask()
+        # A ball foot rolls as its shank turns; slip is what the contact point moved beyond that.
+        yaw = np.arctan2(R[1, 0], R[0, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        shank_x = roll + state.q[0::3]
+        shank_y = pitch + state.q[1::3] + state.q[2::3]
+        r = crawl.geo.foot_radius_m
+        for leg in range(4):
+            if stance[leg]:
+                if self.stance_start[leg] is None:
+                    self.stance_start[leg] = (feet[leg].copy(), shank_x[leg], shank_y[leg])
+                    self.stance_max[leg] = 0.0
+                p0, ax0, ay0 = self.stance_start[leg]
+                dx, dy = r * (shank_y[leg] - ay0), -r * (shank_x[leg] - ax0)
+                roll_xy = np.array([cy * dx - sy * dy, sy * dx + cy * dy])
+                d = float(np.hypot(*(feet[leg, :2] - p0[:2] - roll_xy)))
+                self.stance_max[leg] = max(self.stance_max[leg], d)
+            elif self.stance_start[leg] is not None:
+                self.slips_m.append(float(self.stance_max[leg]))
+                self.stance_start[leg] = None
+        if crawl.seq.swinging:
+            self.swing_ticks += 1
+            leg = crawl.seq.leg
+            com = base.pos + R @ self._com(feet_b)
+            m = support_margin(com[:2], feet[[j for j in range(4) if j != leg], :2])
+            self.true_margin_min = min(self.true_margin_min, m)
+            if m < crawl.p.margin_m:
+                self.true_margin_ticks_below += 1
+        return self.body_contact
+
+
+def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None) -> dict:
+    """Stand up and crawl across the course with the true map; success, time, speed, margins."""
+    from control.kinematics import warm_kernels
+    from runtime.safety import Mode
+
+    warm_kernels()
+    rig = app.build_sim_rig(cfg, terrain=terrain)
+    world = rig.world
+    crawl = build_crawl(cfg, oracle_map_source(world.terrain))
+    try:
+        crawl.warm()
+        rig.driver.open()
+        sup = app.build_supervisor(cfg, rig.driver)
+        mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
+        loop = None
+
+        def on_tick(i, state, cmd):
+            if mon(i, state, cmd) or sup.mode == Mode.LIMP:
+                loop.stop()
+
+        loop = ControlLoop(rig.clock, rig.driver, crawl, sup, cfg.loop.rate_hz,
+                           cfg.loop.stats_capacity, on_tick=on_tick)
+        if duration_s is None:
+            # generous: the course at a quarter of the vendor crawl's speed, plus the stand-up
+            duration_s = cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
+        sim_t0, wall0 = world.t, time.perf_counter()
+        loop.run(duration_s)
+        wall = time.perf_counter() - wall0
+        sim_time = world.t - sim_t0
+        stats = loop.stats.summary()
+        rep = crawl.report()
+        fell = mon.body_contact or sup.mode == Mode.LIMP or \
+            mon.max_tilt_rad > np.radians(cfg.control.max_tilt_deg)
+        t_end = mon.t_stop if mon.t_stop is not None else world.t
+        walk_s = (t_end - mon.t_walk0) if mon.t_walk0 is not None else 0.0
+        dist = mon.x_end - (mon.x_walk0 if mon.x_walk0 is not None else 0.0)
+        reached = mon.x_end >= cfg.planner.goal_x_m - 0.05
+        success = bool(reached and not fell and rep["reached_goal_estimate"])
+        if success:
+            reason = "goal reached"
+        elif fell:
+            reason = ("body touched the terrain" if mon.body_contact else
+                      f"fall: {sup.reason}" if sup.mode == Mode.LIMP else "body tilt beyond the limit")
+        elif rep["stop_reason"]:
+            reason = f"stopped: {rep['stop_reason']}"
+        else:
+            reason = "timeout before the goal"
+        slips = np.array(mon.slips_m) if mon.slips_m else np.array([0.0])
+        return {
+            "loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz, "clock": cfg.loop.clock,
+                     **stats},
+            "sim": {"realtime_factor": sim_time / wall if wall > 0 else float("inf"),
+                    "sim_time_s": sim_time, "wall_s": wall, "physics_hz": cfg.sim.physics_hz,
+                    "torque_saturated_steps": int(world.saturated_steps.sum()),
+                    "terrain": world.terrain.name},
+            "driver": rig.driver.health.as_dict(),
+            "safety": {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults},
+            "crossing": {
+                "success": success, "reason": reason,
+                "terrain_height_m": cfg.sim.terrain_height_m if cfg.sim.terrain != "flat" else 0.0,
+                "terrain_seed": cfg.sim.terrain_seed,
+                "time_s": walk_s, "distance_m": dist,
+                "speed_m_s": dist / walk_s if walk_s > 0 else 0.0,
+                "min_stability_margin_m": float(mon.true_margin_min),
+                "swing_ticks_below_margin_frac": mon.true_margin_ticks_below / max(mon.swing_ticks, 1),
+                "slip_per_stance_p50_m": float(np.median(slips)),
+                "slip_per_stance_max_m": float(slips.max()),
+                "stances": len(mon.slips_m),
+                "saturated_tick_frac": mon.saturated_ticks / max(mon.walk_ticks, 1),
+                "swing_collisions": rep["swing_collisions"],
+                "steps": rep["steps"],
+                "max_tilt_deg": float(np.degrees(mon.max_tilt_rad)),
+                "controller": rep,
+            },
+        }
+    finally:
+        crawl.close()
+        rig.close()
+
+
+def print_crossing(s: dict) -> None:
+    lp, sim, c = s["loop"], s["sim"], s["crossing"]
+    us = 1e6
+    print(f"loop    {lp['rate_hz']:.0f} Hz ({lp['clock']} clock), {lp['ticks']} ticks, "
+          f"{lp['missed']} missed deadlines")
+    print(f"        compute  p50 {lp['compute_p50_s'] * us:.0f} µs  p99 {lp['compute_p99_s'] * us:.0f} µs"
+          f"  max {lp['compute_max_s'] * us:.0f} µs   (controller)")
+    print(f"sim     {sim['sim_time_s']:.1f} s simulated in {sim['wall_s']:.1f} s wall "
+          f"({sim['realtime_factor']:.1f}x real time), terrain {sim['terrain']}")
+    print(f"cross   {'SUCCESS' if c['success'] else 'FAILED'} ({c['reason']}): {c['distance_m']:.2f} m "
+          f"in {c['time_s']:.1f} s = {c['speed_m_s'] * 100:.1f} cm/s, {c['steps']} steps")
+    print(f"        min COM margin on swing ticks {c['min_stability_margin_m'] * 100:.1f} cm "
+          f"({c['swing_ticks_below_margin_frac'] * 100:.1f} % of swing ticks below the margin), "
+          f"slip per stance p50 {c['slip_per_stance_p50_m'] * 1000:.1f} mm max "
+          f"{c['slip_per_stance_max_m'] * 1000:.1f} mm")
+    print(f"        saturated ticks {c['saturated_tick_frac'] * 100:.1f} %, swing collisions "
+          f"{c['swing_collisions']}, max tilt {c['max_tilt_deg']:.1f}°; safety {s['safety']['mode']}")

@@ -1,0 +1,205 @@
+"""Body and COG trajectory of the static crawl: support polygons, COG targets, body pose, load split.
+
+All positions are world frame (x forward, y left, z up). The COG must sit inside the support
+triangle of the three stance feet, a margin in from every edge, before a leg may lift; body height
+and pitch follow the feet so the legs keep their working range over uneven ground.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.trajectory import min_jerk
+
+GRAVITY = 9.81
+
+
+def support_margin(p_xy, tri_xy: np.ndarray) -> float:
+    """Signed distance (m) of point p from the edges of a triangle (3, 2): > 0 inside."""
+    px, py = float(p_xy[0]), float(p_xy[1])
+    t = tri_xy
+    # orientation so that inside is to the left of every edge
+    area2 = (t[1, 0] - t[0, 0]) * (t[2, 1] - t[0, 1]) - (t[1, 1] - t[0, 1]) * (t[2, 0] - t[0, 0])
+    s = 1.0 if area2 >= 0 else -1.0
+    best = math.inf
+    for a in range(3):
+        b = (a + 1) % 3
+        ex, ey = t[b, 0] - t[a, 0], t[b, 1] - t[a, 1]
+        n = math.hypot(ex, ey)
+        if n < 1e-12:
+            return -math.inf
+        d = s * (ex * (py - t[a, 1]) - ey * (px - t[a, 0])) / n
+        best = min(best, d)
+    return best
+
+
+def inradius(tri_xy: np.ndarray) -> float:
+    """Radius of the largest circle inside the triangle (m)."""
+    t = tri_xy
+    a = math.dist(t[1], t[2])
+    b = math.dist(t[0], t[2])
+    c = math.dist(t[0], t[1])
+    area = 0.5 * abs((t[1, 0] - t[0, 0]) * (t[2, 1] - t[0, 1]) - (t[1, 1] - t[0, 1]) * (t[2, 0] - t[0, 0]))
+    per = a + b + c
+    return 2 * area / per if per > 0 else 0.0
+
+
+def incentre(tri_xy: np.ndarray) -> np.ndarray:
+    t = tri_xy
+    a = math.dist(t[1], t[2])
+    b = math.dist(t[0], t[2])
+    c = math.dist(t[0], t[1])
+    w = np.array([a, b, c])
+    return (w[:, None] * t).sum(axis=0) / w.sum()
+
+
+def inset_triangle(tri_xy: np.ndarray, margin_m: float) -> np.ndarray | None:
+    """The triangle shrunk by margin_m toward its incentre (each edge moves in by the margin).
+
+    None when the triangle is too small to hold a point margin_m from every edge.
+    """
+    r = inradius(tri_xy)
+    if r <= margin_m:
+        return None
+    ic = incentre(tri_xy)
+    return ic + (tri_xy - ic) * ((r - margin_m) / r)
+
+
+def project_to_triangle(p_xy, tri_xy: np.ndarray) -> np.ndarray:
+    """Closest point of a triangle (3, 2) to p."""
+    p = np.asarray(p_xy, float)
+    if support_margin(p, tri_xy) >= 0:
+        return p.copy()
+    best, best_d = None, math.inf
+    for a in range(3):
+        u, v = tri_xy[a], tri_xy[(a + 1) % 3]
+        e = v - u
+        s = float(np.clip(np.dot(p - u, e) / max(np.dot(e, e), 1e-18), 0.0, 1.0))
+        c = u + s * e
+        d = float(np.dot(p - c, p - c))
+        if d < best_d:
+            best, best_d = c, d
+    return best
+
+
+def cog_target(stance_xy: np.ndarray, desired_xy, margin_m: float) -> np.ndarray | None:
+    """The point nearest desired_xy that is margin_m inside the stance triangle (3, 2), or None."""
+    inner = inset_triangle(stance_xy, margin_m)
+    if inner is None:
+        return None
+    return project_to_triangle(desired_xy, inner)
+
+
+def body_pose_from_feet(feet_world: np.ndarray, body_height_m: float, foot_radius_m: float,
+                        max_pitch_rad: float = 0.3) -> tuple[float, float]:
+    """Body height z (m) and pitch (rad, + is nose down) that follow the ground under the feet.
+
+    The hips ride body_height_m above the mean contact height; pitch matches the front-to-hind
+    slope of the feet, limited so the legs keep their range.
+    """
+    ground = feet_world[:, 2] - foot_radius_m
+    front = 0.5 * (ground[0] + ground[1])
+    hind = 0.5 * (ground[2] + ground[3])
+    dx = 0.5 * (feet_world[0, 0] + feet_world[1, 0]) - 0.5 * (feet_world[2, 0] + feet_world[3, 0])
+    pitch = -math.atan2(front - hind, max(dx, 0.05))
+    pitch = min(max(pitch, -max_pitch_rad), max_pitch_rad)
+    return float(ground.mean() + body_height_m), float(pitch)
+
+
+def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n: float) -> np.ndarray:
+    """Vertical foot forces (4,) summing to total_n whose moments balance the COG at com_xy.
+
+    weight (4,) in [0, 1] says how much each foot may carry (0 = swing leg): the least-squares
+    split minimising Σ f²/w subject to force and moment balance, then clipped to f ≥ 0.
+    """
+    w = np.maximum(np.asarray(weight, float), 1e-6)
+    A = np.vstack([np.ones(4), feet_xy[:, 0], feet_xy[:, 1]])           # (3, 4)
+    b = np.array([total_n, total_n * com_xy[0], total_n * com_xy[1]])
+    AW = A * w                                                         # A W
+    M = AW @ A.T
+    M += np.eye(3) * 1e-12
+    lam = _solve3(M, b)
+    f = w * (A.T @ lam)
+    f = np.maximum(f, 0.0)
+    s = f.sum()
+    return f * (total_n / s) if s > 0 else np.full(4, total_n / 4)
+
+
+def _det3(M: np.ndarray) -> float:
+    return float(M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+                 - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+                 + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))
+
+
+def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3×3 solve by Cramer's rule: small, exact, and free of LAPACK call overhead."""
+    det = _det3(M)
+    out = np.empty(3)
+    for k in range(3):
+        Mk = M.copy()
+        Mk[:, k] = b
+        out[k] = _det3(Mk) / det
+    return out
+
+
+@dataclass
+class BodyPose:
+    """Planar-ish body pose: position (3,), pitch and yaw (rad); roll is held level."""
+
+    pos: np.ndarray
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+    def vec(self) -> np.ndarray:
+        return np.array([self.pos[0], self.pos[1], self.pos[2], self.pitch, self.yaw])
+
+    @classmethod
+    def from_vec(cls, v) -> "BodyPose":
+        return cls(np.array(v[:3], float), float(v[3]), float(v[4]))
+
+
+class BodyMove:
+    """Minimum-jerk move between two body poses: eval(t) -> (pose vector (5,), rate (5,))."""
+
+    def __init__(self, start: np.ndarray, end: np.ndarray, t0_s: float, duration_s: float):
+        self.start = np.asarray(start, float).copy()
+        self.end = np.asarray(end, float).copy()
+        self.delta = self.end - self.start
+        self.t0 = t0_s
+        self.duration = max(duration_s, 1e-6)
+
+    def eval(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        s = (t_s - self.t0) / self.duration
+        f, df = min_jerk(s)
+        if s >= 1.0 or s <= 0.0:
+            df = 0.0
+        return self.start + self.delta * f, self.delta * (df / self.duration)
+
+    def finished(self, t_s: float) -> bool:
+        return t_s - self.t0 >= self.duration
+
+
+MIN_JERK_PEAK_ACC = 5.7735   # peak |d²f/ds²| of the minimum-jerk blend (10√3/3)
+
+
+def shift_duration(start: np.ndarray, end: np.ndarray, base_s: float, speed_m_s: float,
+                   climb_speed_m_s: float, accel_m_s2: float = math.inf) -> float:
+    """Time for a body move: at least base_s, slower for long moves and large height changes.
+
+    The acceleration limit matters most: the legs must push the body's whole mass to move it,
+    and that push is friction at the feet.
+    """
+    d_xy = math.hypot(end[0] - start[0], end[1] - start[1])
+    d_z = abs(end[2] - start[2])
+    t_acc = math.sqrt(MIN_JERK_PEAK_ACC * d_xy / accel_m_s2) if accel_m_s2 < math.inf else 0.0
+    return max(base_s, d_xy / speed_m_s, d_z / climb_speed_m_s, t_acc)
+
+
+def rotation(pitch: float, yaw: float) -> np.ndarray:
+    """World-from-body rotation for yaw about z then pitch about the body y (roll 0)."""
+    cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    return np.array([[cy * cp, -sy, cy * sp],
+                     [sy * cp, cy, sy * sp],
+                     [-sp, 0.0, cp]])

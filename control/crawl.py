@@ -1,0 +1,487 @@
+"""The static-crawl Controller: rise, then step across the terrain to the goal and stand.
+
+Per tick (500 Hz): leg odometry + IMU → pose estimate; the gait sequencer advances on time, foot
+contact and the measured COM margin; the body follows minimum-jerk moves between statically stable
+poses; the swing foot follows its clearance path; IK on the body-frame feet gives q, the Jacobian
+gives qd, and τ = −Jᵀ f carries the body weight split over the loaded feet (ramped off before
+lift-off and on after touch-down). The footstep planner runs in a worker thread after every
+touch-down on the newest map; its result is joined when the next step begins (in lockstep that
+join makes the run deterministic, in real time it is normally ready long before).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from control import body as bodymod
+from control.body import (BodyMove, body_pose_from_feet, cog_target, incentre, inset_triangle,
+                          rotation, support_margin)
+from control.estimator import DeadReckoning
+from control.footholds import FootholdGrid, FootholdWeights, foothold_grid
+from control.gait import FOUR_FEET, Phase, Sequencer
+from control.kinematics import (LITTLEDOG, com_body, com_feet_gain, fk_jac_kernel, forward, geometry_array,
+                                leg_command_kernel, warm_kernels)
+from control.planner import FootstepPlanner, Plan, PlannerParams
+from control.standup import REST_Q, gains
+from control.swing import SwingPath, apex_height
+from control.trajectory import min_jerk
+from firmware_iface.messages import N_LEGS, JointCommand, RobotState
+
+log = logging.getLogger(__name__)
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class CrawlParams:
+    body_height_m: float = 0.14
+    stand_s: float = 2.0
+    settle_s: float = 0.5
+    swing_s: float = 0.5
+    shift_s: float = 0.4           # shortest COG shift
+    load_s: float = 0.1            # load ramp on after touch-down / off before lift-off
+    body_speed_m_s: float = 0.12   # shifts are at most this fast on average
+    climb_speed_m_s: float = 0.05  # ... and this fast in height
+    body_accel_m_s2: float = 0.8   # ... and accelerate at most this much (friction at the feet)
+    step_clearance_m: float = 0.03
+    swing_body_advance: float = 1.0  # how far the body moves during a swing (fraction of possible)
+    wait_max_s: float = 1.0
+    lift_margin_frac: float = 0.75   # lift-off needs this fraction of the margin, measured
+    reach_depth_m: float = 0.04
+    reach_speed_m_s: float = 0.08
+    press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
+    max_pitch_rad: float = 0.3
+    goal_x_m: float = 1.6
+    margin_m: float = 0.02
+    margin_buffer_m: float = 0.008   # planned COG margin beyond margin_m, for tracking error
+
+
+class Crawl:
+    """Controller protocol: step(state, t_s) -> JointCommand, done."""
+
+    def __init__(self, params: CrawlParams, planner_params: PlannerParams, order, map_source,
+                 mass_kg: float, kp3, kd3, q_min, q_max, tau_max,
+                 start_xy=(0.0, 0.0), start_yaw: float = 0.0, threaded_planner: bool = True,
+                 weights: FootholdWeights = FootholdWeights()):
+        self.p = params
+        self.geo = LITTLEDOG
+        self.g = geometry_array(self.geo)
+        self.map_source = map_source
+        self.weights = weights
+        self.seq = Sequencer(order, params.load_s, params.swing_s, params.wait_max_s,
+                             params.reach_depth_m / params.reach_speed_m_s)
+        self.planner = FootstepPlanner(planner_params, self.seq.order)
+        self.mass_kg = mass_kg
+        self.kp, self.kd = gains(kp3, kd3)
+        self.q_min, self.q_max = np.asarray(q_min, float), np.asarray(q_max, float)
+        self.tau_max = np.asarray(tau_max, float)
+        self.start_xy = np.asarray(start_xy, float)
+        self.start_yaw = start_yaw
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if threaded_planner else None
+        self._grid: FootholdGrid | None = None
+        self._future: Future | None = None
+        self._plan: Plan | None = None
+        # stand-up geometry (body frame)
+        self.rest_feet = forward(REST_Q, self.geo)
+        self.stand_feet = self.rest_feet.copy()
+        self.stand_feet[:, 2] = -(params.body_height_m - self.geo.foot_radius_m)
+        # per-tick buffers
+        self._q = np.zeros(12)
+        self._qd = np.zeros(12)
+        self._tau = np.zeros(12)
+        self._J = np.zeros((N_LEGS, 3, 3))
+        self._tmp = np.zeros((N_LEGS, 3))
+        self._ok = np.zeros(N_LEGS, dtype=np.bool_)
+        self._feet_meas = np.zeros((N_LEGS, 3))
+        self._Jm = np.zeros((N_LEGS, 3, 3))
+        self._com_gain = com_feet_gain()
+        self._com_gain_leg = self._com_gain / N_LEGS
+        self.est: DeadReckoning | None = None
+        self.t_start: float | None = None
+        self.done = False
+        self.move: BodyMove | None = None
+        self.body_vec = np.zeros(5)          # desired x, y, z, pitch, yaw
+        self.body_rate = np.zeros(5)
+        self.swing: SwingPath | None = None
+        self.swing_pos = np.zeros(3)
+        self.swing_vel = np.zeros(3)
+        self.reach_from = np.zeros(3)
+        self.load = np.ones(N_LEGS)           # share of the body weight each foot may carry
+        self.feet_cmd_world = np.zeros((N_LEGS, 3))
+        # report
+        self.clamped = 0
+        self.unreachable_ticks = 0
+        self.min_margin_planned = math.inf
+        self.min_margin_swing = math.inf      # measured (IMU + joint angles + footholds)
+        self.swing_ticks = 0
+        self.swing_ticks_below = 0
+        self.swing_collisions = 0
+        self._collision_latched = False
+        self.plan_times_s: list[float] = []
+        self.plan_failures = 0
+        self.stop_reason = ""
+        self.reached_goal = False
+        self.margin_now = math.nan
+
+    # -- set-up ---------------------------------------------------------------------------------
+    def warm(self) -> None:
+        """Compile the kernels and build the first foothold grid before the loop starts."""
+        warm_kernels()
+        self._foothold_grid()
+
+    def _foothold_grid(self) -> FootholdGrid:
+        snap = self.map_source.latest()
+        if self._grid is None or self._grid.version != snap.version:
+            self._grid = foothold_grid(snap, self.weights)
+        return self._grid
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    # -- planning -------------------------------------------------------------------------------
+    def _plan_job(self, feet: np.ndarray, index: int) -> Plan:
+        grid = self._foothold_grid()
+        return self.planner.plan(grid, feet, index)
+
+    def _submit_plan(self) -> None:
+        feet, index = self.est.feet_world.copy(), self.seq.index
+        if self._pool is None:
+            self._plan = self._plan_job(feet, index)
+            self._future = None
+        else:
+            self._future = self._pool.submit(self._plan_job, feet, index)
+
+    def _take_plan(self) -> Plan:
+        if self._future is not None:
+            self._plan = self._future.result()
+            self._future = None
+        self.plan_times_s.append(self._plan.compute_s)
+        return self._plan
+
+    # -- tick -----------------------------------------------------------------------------------
+    def step(self, state: RobotState, t_s: float) -> JointCommand:
+        if self.t_start is None:
+            self.t_start = t_s
+        t = t_s - self.t_start
+        fk_jac_kernel(state.q, self.g, self._feet_meas, self._Jm)
+        if self.seq.phase == Phase.STAND and self.est is None:
+            return self._stand(state, t)
+        est = self.est
+        stance = self.seq.stance_mask()
+        est.update(self._feet_meas, state.imu_quat_xyzw, stance, t, state.q)
+        self._advance(state, t)
+        return self._command(t)
+
+    def _stand(self, state: RobotState, t: float) -> JointCommand:
+        p = self.p
+        settle0 = 0.3
+        if t < settle0:
+            feet, vel = self.rest_feet, np.zeros((N_LEGS, 3))
+        elif t < settle0 + p.stand_s:
+            s = (t - settle0) / p.stand_s
+            f, df = min_jerk(s)
+            feet = self.rest_feet + (self.stand_feet - self.rest_feet) * f
+            vel = (self.stand_feet - self.rest_feet) * (df / p.stand_s)
+        else:
+            feet, vel = self.stand_feet, np.zeros((N_LEGS, 3))
+        if t >= settle0 + p.stand_s + p.settle_s:
+            self._begin_walk(state, t)
+            return self._command(t)
+        force = np.zeros((N_LEGS, 3))
+        if t >= settle0:
+            force[:, 2] = self.mass_kg * GRAVITY / N_LEGS
+        return self._joint_command(feet, vel, force)
+
+    def _begin_walk(self, state: RobotState, t: float) -> None:
+        """Anchor the world frame at the start pose, build the estimator, plan the first steps."""
+        from control.estimator import quat_to_matrix, rot_z, yaw_of
+        R_imu = quat_to_matrix(state.imu_quat_xyzw)
+        R = rot_z(self.start_yaw - yaw_of(R_imu)) @ R_imu
+        rel = self._feet_meas @ R.T
+        feet = np.zeros((N_LEGS, 3))
+        feet[:, :2] = self.start_xy + rel[:, :2]
+        grid = self._foothold_grid()
+        ground = grid.height_at(feet[:, 0], feet[:, 1])
+        feet[:, 2] = np.nan_to_num(ground, nan=0.0) + self.geo.foot_radius_m
+        self.est = DeadReckoning(feet, self.start_yaw, self.geo.foot_radius_m)
+        self.est.update(self._feet_meas, state.imu_quat_xyzw, np.ones(N_LEGS, bool), t, state.q)
+        self.est.start_rolling()
+        pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+        self.body_vec = np.array([*self.est.pos, pitch, self.start_yaw])
+        self.body_rate = np.zeros(5)
+        self.seq.index = 0
+        self.seq._enter(Phase.LOAD, t)     # the first step begins after one load period
+        self._submit_plan()
+
+    def _advance(self, state: RobotState, t: float) -> None:
+        seq, p = self.seq, self.p
+        ph = seq.phase
+        contact = bool(state.foot_contact[seq.leg])
+        descending = False
+        if ph == Phase.LOAD:
+            leg = seq.last_leg
+            s = min(1.0, seq.elapsed(t) / p.load_s)
+            self.load[leg] = max(self.load[leg], s) if seq.steps > 0 else 1.0
+            if seq.ready_for_step(t):
+                self.load[:] = 1.0
+                self._start_step(t)
+        elif ph == Phase.SHIFT:
+            self._follow_body(t)
+            seq.update(t)
+        elif ph == Phase.UNLOAD:
+            self._follow_body(t)
+            s = min(1.0, seq.elapsed(t) / p.load_s)
+            self.load[seq.leg] = 1.0 - s
+            seq.update(t)
+        elif ph == Phase.WAIT:
+            self._follow_body(t)
+            self.load[seq.leg] = 0.0
+            m = self._measured_margin(seq.leg)
+            new = seq.update(t, margin_ok=m >= p.lift_margin_frac * p.margin_m)
+            if new == Phase.SWING:
+                self._start_swing(t)
+            elif new == Phase.STOP:
+                self.stop_reason = seq.reason
+                self.load[:] = 1.0
+                self.done = True
+        elif ph in (Phase.SWING, Phase.REACH):
+            leg = seq.leg
+            self._follow_body(t)
+            if ph == Phase.SWING:
+                self.swing_pos, self.swing_vel = self.swing.eval(t)
+                descending = self.swing.descending(t)
+                if contact and not descending and self.swing.phase(t) > 0.25:
+                    if not self._collision_latched:
+                        self.swing_collisions += 1
+                        self._collision_latched = True
+                else:
+                    self._collision_latched = False
+            else:
+                depth = min(p.reach_depth_m, p.reach_speed_m_s * seq.elapsed(t))
+                self.swing_pos = self.reach_from - np.array([0.0, 0.0, depth])
+                self.swing_vel = np.array([0.0, 0.0, -p.reach_speed_m_s])
+                descending = True
+            m = self._measured_margin(leg)
+            self.margin_now = m
+            self.swing_ticks += 1
+            self.min_margin_swing = min(self.min_margin_swing, m)
+            if m < p.margin_m:
+                self.swing_ticks_below += 1
+            new = seq.update(t, contact=contact, swing_descending=descending)
+            if new == Phase.REACH:
+                self.reach_from = self.swing.target.copy()
+            elif new == Phase.LOAD:
+                self._touchdown(leg, t)
+
+    def _measured_margin(self, swing_leg: int) -> float:
+        est = self.est
+        com = est.pos + est.R @ com_body(self._feet_meas, self.geo)
+        tri = est.feet_world[[j for j in range(N_LEGS) if j != swing_leg], :2]
+        return support_margin(com[:2], tri)
+
+    def _follow_body(self, t: float) -> None:
+        if self.move is not None:
+            self.body_vec, self.body_rate = self.move.eval(t)
+
+    def _start_step(self, t: float) -> None:
+        p, seq, est = self.p, self.seq, self.est
+        if est.pos[0] >= p.goal_x_m:
+            self._finish(t, "goal reached")
+            self.reached_goal = True
+            return
+        plan = self._take_plan()
+        if not plan.ok:
+            self.plan_failures += 1
+            self._finish(t, f"planner: {plan.reason}")
+            return
+        self._plan = plan
+        step = plan.steps[0]
+        leg = seq.leg
+        if step.leg != leg:
+            raise RuntimeError(f"plan for leg {step.leg} while leg {leg} is next")
+        feet = est.feet_world
+        stance = [j for j in range(N_LEGS) if j != leg]
+        tri = feet[stance, :2]
+        after = feet.copy()
+        after[leg] = step.target
+        # The least shift that makes the swing safe: the COG only moves as far as it must.
+        com_off = self._com_offset()
+        com_now = self.body_vec[:2] + com_off
+        target_com = cog_target(tri, com_now, p.margin_m + p.margin_buffer_m)
+        if target_com is None:
+            self._finish(t, f"support triangle of leg {leg}'s swing cannot hold the margin")
+            return
+        z_now, pitch_now = body_pose_from_feet(feet, p.body_height_m, self.geo.foot_radius_m,
+                                               p.max_pitch_rad)
+        z_after, pitch_after = body_pose_from_feet(after, p.body_height_m, self.geo.foot_radius_m,
+                                                   p.max_pitch_rad)
+        goal_xy = self._body_for_com(target_com, com_now, self.feet_cmd_world)
+        goal = np.array([goal_xy[0], goal_xy[1],
+                         0.5 * (z_now + z_after), 0.5 * (pitch_now + pitch_after), self.start_yaw])
+        dur = bodymod.shift_duration(self.body_vec, goal, p.shift_s, p.body_speed_m_s,
+                                     p.climb_speed_m_s, p.body_accel_m_s2)
+        self.move = BodyMove(self.body_vec, goal, t, dur)
+        self._step_after = after
+        self._step_tri = tri
+        self._step_target_com = target_com
+        self.min_margin_planned = min(self.min_margin_planned, support_margin(target_com, tri))
+        seq.begin_step(t, dur)
+
+    def _start_swing(self, t: float) -> None:
+        p, seq, est = self.p, self.seq, self.est
+        leg = seq.leg
+        step = self._plan.steps[0]
+        grid = self._grid
+        start = est.feet_world[leg].copy()
+        target = step.target.copy()
+        target[2] -= p.press_m
+        top = grid.max_height_along(start[:2], target[:2], 0.02)
+        apex = apex_height(top, start[2], target[2], p.step_clearance_m, self.geo.foot_radius_m)
+        self.swing = SwingPath(start, target, apex, t, p.swing_s)
+        self.swing_pos, self.swing_vel = start, np.zeros(3)
+        # During the swing the body moves, inside the same support triangle, toward the next
+        # swing's support triangle (from the plan's next step), so the next shift is short.
+        tri = self._step_tri
+        nxt = self._next_support()
+        if nxt is not None:
+            inner_next = inset_triangle(nxt, p.margin_m + p.margin_buffer_m)
+            aim = incentre(nxt) if inner_next is None else incentre(inner_next)
+        else:
+            aim = self._step_after[:, :2].mean(axis=0)
+        end_com = cog_target(tri, aim, p.margin_m + p.margin_buffer_m)
+        z_after, pitch_after = body_pose_from_feet(self._step_after, p.body_height_m,
+                                                   self.geo.foot_radius_m, p.max_pitch_rad)
+        # with the swing foot at its target, where must the body be for the COM to be at end_com
+        feet_end = self.feet_cmd_world.copy()
+        feet_end[leg] = target
+        com_now = self.body_vec[:2] + self._com_offset()
+        com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
+        end_xy = self._body_for_com(end_com, com_end_feet, feet_end)
+        end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw])
+        # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
+        d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])
+        d_max = p.body_accel_m_s2 * p.swing_s ** 2 / bodymod.MIN_JERK_PEAK_ACC
+        if d > d_max:
+            f = d_max / d
+            end[:2] = self.body_vec[:2] + (end[:2] - self.body_vec[:2]) * f
+            end_com = com_end_feet + (end[:2] - self.body_vec[:2]) * (1.0 - self._com_gain)
+        self.move = BodyMove(self.body_vec, end, t, p.swing_s)
+        self.min_margin_planned = min(self.min_margin_planned, support_margin(end_com, tri))
+
+    def _body_for_com(self, com_target, com_now, feet_world) -> np.ndarray:
+        """Body xy that puts the COM at com_target, the feet fixed: the legs trail the body."""
+        return self.body_vec[:2] + (np.asarray(com_target) - com_now) / (1.0 - self._com_gain)
+
+    def _com_offset(self) -> np.ndarray:
+        """COM minus body origin, world xy, for the commanded feet."""
+        R = rotation(self.body_vec[3], self.body_vec[4])
+        return (R @ com_body(self._feet_cmd_body(), self.geo))[:2]
+
+    def _next_support(self) -> np.ndarray | None:
+        """Support triangle (3, 2) of the swing after this one, from the plan's next step."""
+        plan = self._plan
+        if plan is None or len(plan.steps) < 2:
+            return None
+        after = self._step_after.copy()
+        nxt = plan.steps[1]
+        return after[[j for j in range(N_LEGS) if j != nxt.leg], :2]
+
+    def _touchdown(self, leg: int, t: float) -> None:
+        self.est.touchdown(leg, self._feet_meas[leg])
+        self.load[leg] = 0.0
+        self.move = BodyMove(self.body_vec, self.body_vec, t, 1e-3)
+        self.body_rate = np.zeros(5)
+        self._submit_plan()
+
+    def _finish(self, t: float, reason: str) -> None:
+        p = self.p
+        feet = self.est.feet_world
+        z, pitch = body_pose_from_feet(feet, p.body_height_m, self.geo.foot_radius_m, p.max_pitch_rad)
+        c = feet[:, :2].mean(axis=0)
+        goal = np.array([c[0], c[1], z, pitch, self.start_yaw])
+        self.move = BodyMove(self.body_vec, goal, t, 1.0)
+        self.stop_reason = reason
+        self.seq.stop(t, reason)
+        self.load[:] = 1.0
+
+    # -- command ----------------------------------------------------------------------------------
+    def _feet_cmd_body(self) -> np.ndarray:
+        R = rotation(self.body_vec[3], self.body_vec[4])
+        return (self.feet_cmd_world - self.body_vec[:3]) @ R
+
+    def _command(self, t: float) -> JointCommand:
+        seq, est = self.seq, self.est
+        if seq.phase == Phase.STOP:
+            self._follow_body(t)
+            if self.move is not None and self.move.finished(t):
+                self.done = True
+        feet_w = self.feet_cmd_world
+        feet_w[:] = est.feet_world
+        vel_w = np.zeros((N_LEGS, 3))
+        if seq.swinging:
+            feet_w[seq.leg] = self.swing_pos
+            vel_w[seq.leg] = self.swing_vel
+        bx = self.body_vec
+        R = rotation(bx[3], bx[4])
+        feet_b = (feet_w - bx[:3]) @ R
+        vel_b = (vel_w - self.body_rate[:3]) @ R
+        # weight split over the loaded feet at the desired COM
+        loads = self.load.copy()
+        if seq.swinging:
+            loads[seq.leg] = 0.0
+        com = bx[:3] + R @ com_body(feet_b, self.geo)
+        fz = bodymod.vertical_load_split(com[:2], feet_w[:, :2], loads, self.mass_kg * GRAVITY)
+        # ground reaction is vertical in the world: express it in the measured body frame
+        Rm = est.R
+        force = np.outer(fz, Rm[2, :])
+        return self._joint_command(feet_b, vel_b, force)
+
+    def _joint_command(self, feet_b, vel_b, force_b) -> JointCommand:
+        n = leg_command_kernel(np.ascontiguousarray(feet_b), np.ascontiguousarray(vel_b),
+                               np.ascontiguousarray(force_b), self.g, self.q_min, self.q_max,
+                               self.tau_max, self._q, self._qd, self._tau, self._J, self._tmp,
+                               self._ok)
+        self.clamped += n
+        if not self._ok.all():
+            self.unreachable_ticks += 1
+        np.clip(self._qd, -15.0, 15.0, out=self._qd)
+        return JointCommand(q=self._q.copy(), qd=self._qd.copy(), kp=self.kp.copy(),
+                            kd=self.kd.copy(), tau_ff=self._tau.copy())
+
+    # -- report -----------------------------------------------------------------------------------
+    @property
+    def phase(self) -> str:
+        return self.seq.phase.value
+
+    @property
+    def stable(self) -> bool:
+        return self.seq.stable
+
+    def report(self) -> dict:
+        pt = np.array(self.plan_times_s) if self.plan_times_s else np.array([np.nan])
+        return {
+            "steps": self.seq.steps,
+            "stop_reason": self.stop_reason,
+            "reached_goal_estimate": self.reached_goal,
+            "estimated_x_m": float(self.est.pos[0]) if self.est is not None else 0.0,
+            "min_margin_planned_m": float(self.min_margin_planned),
+            "min_margin_swing_measured_m": float(self.min_margin_swing),
+            "swing_ticks": self.swing_ticks,
+            "swing_ticks_below_margin": self.swing_ticks_below,
+            "swing_collisions": self.swing_collisions,
+            "early_touchdowns": self.seq.early_touchdowns,
+            "late_touchdowns": self.seq.late_touchdowns,
+            "missed_touchdowns": self.seq.missed_touchdowns,
+            "lift_off_timeouts": self.seq.wait_timeouts,
+            "clamped_values": self.clamped,
+            "unreachable_ticks": self.unreachable_ticks,
+            "plan_p50_s": float(np.nanmedian(pt)),
+            "plan_max_s": float(np.nanmax(pt)),
+            "plans": len(self.plan_times_s),
+        }

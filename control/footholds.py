@@ -1,0 +1,172 @@
+"""Foothold cost: the terrain cost map plus the terms that matter for a ball foot.
+
+Grid terms (one pass per map): slope within the foot radius (rims are rejected outright), local
+roughness, and distance to edges and cracks (the largest drop within a few centimetres). The
+kinematic term (distance from the nominal foothold, reachability) is per candidate, in the planner.
+Height maps are H[ix, iy] with cell_m and origin_xy (world xy of cell (0, 0)), NaN unknown.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FootholdWeights:
+    terrain: float = 1.0          # the perception cost map, [0, 1]
+    slope: float = 1.0            # per unit slope (rise over run) within the foot radius
+    roughness: float = 60.0       # per metre of height standard deviation in the patch
+    edge: float = 12.0            # per metre of drop within the edge radius
+    max_slope: float = 0.3        # slope above this within the foot radius is a rim: rejected
+    max_drop_m: float = 0.035     # a drop larger than this next to the foot: rejected
+    foot_radius_m: float = 0.01
+    edge_radius_m: float = 0.02
+    rough_radius_m: float = 0.015
+
+
+@dataclass
+class MapSnapshot:
+    """One version of the terrain map as the planner sees it."""
+
+    heights: np.ndarray                  # (nx, ny) m, NaN unknown
+    cell_m: float
+    origin_xy: tuple
+    cost: np.ndarray | None = None       # terrain cost in [0, 1], same shape, or None
+    upper_bound: np.ndarray | None = None  # line-of-sight bound, +inf unconstrained, or None
+    version: int = 0
+
+    def index(self, x, y):
+        ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
+        iy = np.rint((np.asarray(y, float) - self.origin_xy[1]) / self.cell_m).astype(np.int64)
+        return ix, iy
+
+    def inside(self, ix, iy):
+        nx, ny = self.heights.shape
+        return (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+
+    def height_at(self, x, y, default: float = np.nan):
+        ix, iy = self.index(x, y)
+        ins = self.inside(ix, iy)
+        out = np.full(np.shape(ix), default, dtype=float)
+        out[ins] = self.heights[ix[ins], iy[ins]]
+        return out
+
+
+class StaticMapSource:
+    """A map provider that always returns the same snapshot (the oracle's true map)."""
+
+    def __init__(self, snapshot: MapSnapshot):
+        self.snapshot = snapshot
+
+    def latest(self) -> MapSnapshot:
+        return self.snapshot
+
+
+def _shifts(r_cells: int):
+    return [(dx, dy) for dx in range(-r_cells, r_cells + 1) for dy in range(-r_cells, r_cells + 1)
+            if dx * dx + dy * dy <= r_cells * r_cells]
+
+
+def _disc_reduce(H: np.ndarray, r_cells: int, op) -> np.ndarray:
+    """max or min of H over a disc of r_cells around each cell (edge cells padded by replication)."""
+    p = np.pad(H, r_cells, mode="edge")
+    nx, ny = H.shape
+    out = None
+    for dx, dy in _shifts(r_cells):
+        v = p[r_cells + dx:r_cells + dx + nx, r_cells + dy:r_cells + dy + ny]
+        out = v.copy() if out is None else op(out, v, out=out)
+    return out
+
+
+def _box_mean(H: np.ndarray, r_cells: int) -> np.ndarray:
+    k = 2 * r_cells + 1
+    p = np.pad(H, r_cells, mode="edge")
+    c = np.cumsum(np.cumsum(p, axis=0), axis=1)
+    c = np.pad(c, ((1, 0), (1, 0)))
+    nx, ny = H.shape
+    s = c[k:k + nx, k:k + ny] - c[:nx, k:k + ny] - c[k:k + nx, :ny] + c[:nx, :ny]
+    return s / (k * k)
+
+
+@dataclass
+class FootholdGrid:
+    """The combined foothold cost of one map version; +inf where a foot must not go."""
+
+    cost: np.ndarray
+    heights: np.ndarray                  # NaN filled with the local maximum, for clearance
+    cell_m: float
+    origin_xy: tuple
+    version: int = 0
+    terms: dict = field(default_factory=dict)
+
+    def index(self, x, y):
+        ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
+        iy = np.rint((np.asarray(y, float) - self.origin_xy[1]) / self.cell_m).astype(np.int64)
+        return ix, iy
+
+    def lookup(self, grid: np.ndarray, x, y, outside: float):
+        ix, iy = self.index(x, y)
+        nx, ny = grid.shape
+        ins = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        out = np.full(np.shape(ix), outside, dtype=float)
+        out[ins] = grid[ix[ins], iy[ins]]
+        return out
+
+    def cost_at(self, x, y):
+        return self.lookup(self.cost, x, y, np.inf)
+
+    def height_at(self, x, y):
+        return self.lookup(self.heights, x, y, np.nan)
+
+    def max_height_along(self, a_xy, b_xy, radius_m: float) -> float:
+        """Highest terrain within radius_m of the segment a→b (m); unknown cells count as high."""
+        L = float(np.hypot(b_xy[0] - a_xy[0], b_xy[1] - a_xy[1]))
+        n = max(2, int(np.ceil(L / self.cell_m)) + 1)
+        s = np.linspace(0.0, 1.0, n)
+        xs = a_xy[0] + s * (b_xy[0] - a_xy[0])
+        ys = a_xy[1] + s * (b_xy[1] - a_xy[1])
+        r = int(np.ceil(radius_m / self.cell_m))
+        ix, iy = self.index(xs, ys)
+        nx, ny = self.heights.shape
+        best = -np.inf
+        for dx, dy in _shifts(r):
+            jx, jy = np.clip(ix + dx, 0, nx - 1), np.clip(iy + dy, 0, ny - 1)
+            best = max(best, float(self.heights[jx, jy].max()))
+        return best
+
+
+def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> FootholdGrid:
+    """Combine the terrain cost with slope, roughness and edge terms into one foothold cost grid."""
+    H = np.asarray(snap.heights, float)
+    c = snap.cell_m
+    unknown = ~np.isfinite(H)
+    r_edge = max(1, int(round(w.edge_radius_m / c)))
+    r_foot = max(1, int(round(w.foot_radius_m / c)))
+    r_rough = max(1, int(round(w.rough_radius_m / c)))
+    # Unknown cells: for clearance treat as high (local max), for footholds as forbidden.
+    Hf = np.where(unknown, np.nan, H)
+    fill_hi = np.nanmax(Hf) if np.isfinite(Hf).any() else 0.0
+    Hc = np.where(unknown, fill_hi, H)
+    gx, gy = np.gradient(Hc, c)
+    slope = np.hypot(gx, gy)
+    slope_foot = _disc_reduce(slope, r_foot, np.maximum)
+    hmin = _disc_reduce(Hc, r_edge, np.minimum)
+    hmax = _disc_reduce(Hc, r_edge, np.maximum)
+    drop = np.maximum(Hc - hmin, 0.0)
+    rise = np.maximum(hmax - Hc, 0.0)
+    mean = _box_mean(Hc, r_rough)
+    var = np.maximum(_box_mean(Hc * Hc, r_rough) - mean * mean, 0.0)
+    rough = np.sqrt(var)
+    terrain = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=1.0)
+    cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
+            + w.edge * np.maximum(drop, 0.5 * rise))
+    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | _disc_reduce(
+        unknown.astype(float), r_foot, np.maximum).astype(bool)
+    cost = np.where(bad, np.inf, cost)
+    return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
+                        version=snap.version,
+                        terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})

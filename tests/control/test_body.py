@@ -1,0 +1,56 @@
+import numpy as np
+
+from control.body import (BodyMove, body_pose_from_feet, cog_target, inradius, inset_triangle,
+                          support_margin, vertical_load_split)
+
+TRI = np.array([[0.10, 0.075], [0.10, -0.075], [-0.10, 0.075]])
+
+
+def test_support_margin_is_signed_distance_to_the_nearest_edge():
+    assert np.isclose(support_margin([0.05, 0.0], TRI), min(0.05, 0.075 - 0.0, ), atol=0.03)
+    assert support_margin([0.5, 0.0], TRI) < 0
+    assert np.isclose(support_margin([0.1, 0.0], TRI), 0.0, atol=1e-12)
+    # orientation does not matter
+    assert np.isclose(support_margin([0.05, 0.03], TRI), support_margin([0.05, 0.03], TRI[::-1]))
+
+
+def test_inset_triangle_edges_are_the_margin_inside():
+    m = 0.02
+    inner = inset_triangle(TRI, m)
+    for p in inner:
+        assert np.isclose(support_margin(p, TRI), m, atol=1e-12)
+    assert inset_triangle(TRI, inradius(TRI) + 1e-3) is None
+
+
+def test_cog_targets_and_planned_moves_keep_the_margin():
+    rng = np.random.default_rng(3)
+    m = 0.02
+    worst = np.inf
+    for _ in range(200):
+        tri = TRI + rng.normal(0, 0.01, TRI.shape)
+        a = cog_target(tri, rng.uniform(-0.15, 0.15, 2), m)
+        b = cog_target(tri, rng.uniform(-0.15, 0.15, 2), m)
+        move = BodyMove(np.r_[a, 0.14, 0, 0], np.r_[b, 0.14, 0, 0], 0.0, 0.4)
+        for t in np.linspace(0.0, 0.4, 41):
+            p, _ = move.eval(t)
+            worst = min(worst, support_margin(p[:2], tri))
+    assert worst >= m - 1e-9
+
+
+def test_load_split_balances_force_and_moment():
+    feet = np.array([[0.1, 0.075], [0.1, -0.075], [-0.1, 0.075], [-0.1, -0.075]])
+    com = np.array([0.02, 0.01])
+    f = vertical_load_split(com, feet, np.ones(4), 27.0)
+    assert np.isclose(f.sum(), 27.0)
+    assert np.allclose(f @ feet, 27.0 * com, atol=1e-9)
+    # a swing leg (weight 0) carries nothing; the other three balance the COG in their triangle
+    c3 = cog_target(feet[[0, 1, 2]], com, 0.02)
+    f3 = vertical_load_split(c3, feet, np.array([1, 1, 1, 0.0]), 27.0)
+    assert f3[3] < 1e-3 and np.allclose(f3 @ feet, 27.0 * c3, atol=1e-3)
+
+
+def test_body_height_and_pitch_follow_the_feet():
+    feet = np.array([[0.1, 0.07, 0.06], [0.1, -0.07, 0.06], [-0.1, 0.07, 0.01], [-0.1, -0.07, 0.01]])
+    z, pitch = body_pose_from_feet(feet, 0.14, 0.01)
+    assert np.isclose(z, 0.035 - 0.01 + 0.14)
+    assert pitch < -0.2          # front higher: nose up (negative pitch about +y)

@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+
+from control.gait import Phase, Sequencer, leg_indices
+
+
+def test_leg_order_names_to_indices():
+    assert leg_indices(("HR", "FR", "HL", "FL")) == (3, 1, 2, 0)
+    with pytest.raises(ValueError):
+        leg_indices(("HR", "FR", "HL", "HL"))
+
+
+def test_stable_phases_are_four_feet_down_after_the_shift():
+    seq = Sequencer(("HR", "FR", "HL", "FL"), unload_s=0.1, swing_s=0.4, wait_max_s=1.0,
+                    reach_max_s=0.5)
+    seq._enter(Phase.LOAD, 0.0)
+    seen = []
+    t = 0.0
+    legs = []
+    while seq.steps < 8 and t < 30:
+        if seq.ready_for_step(t):
+            seq.begin_step(t, 0.3)
+        seq.update(t, margin_ok=t > 0, contact=seq.swinging and seq.elapsed(t) > 0.35,
+                   swing_descending=True)
+        seen.append((seq.phase, seq.stable, seq.stance_mask().sum()))
+        if seq.phase == Phase.SWING and (not legs or legs[-1] != seq.leg):
+            legs.append(seq.leg)
+        t += 0.002
+    assert legs[:4] == [3, 1, 2, 0]
+    for phase, stable, n_stance in seen:
+        assert stable == (phase in (Phase.UNLOAD, Phase.WAIT))
+        if stable:
+            assert n_stance == 4
+        if phase in (Phase.SWING, Phase.REACH):
+            assert n_stance == 3
+    # a stable phase precedes every swing
+    phases = [p for p, _, _ in seen]
+    for i in range(1, len(phases)):
+        if phases[i] == Phase.SWING and phases[i - 1] != Phase.SWING:
+            assert phases[i - 1] == Phase.WAIT
+
+
+def test_lift_off_waits_for_the_margin_and_a_late_foot_reaches_down():
+    seq = Sequencer(("HR", "FR", "HL", "FL"), 0.05, 0.3, 0.5, 0.4)
+    seq.begin_step(0.0, 0.1)
+    seq.update(0.1)
+    assert seq.phase == Phase.UNLOAD
+    seq.update(0.16)
+    assert seq.phase == Phase.WAIT
+    seq.update(0.3, margin_ok=False)
+    assert seq.phase == Phase.WAIT
+    seq.update(0.31, margin_ok=True)
+    assert seq.phase == Phase.SWING
+    seq.update(0.62, contact=False)
+    assert seq.phase == Phase.REACH and seq.late_touchdowns == 1
+    seq.update(0.7, contact=True)
+    assert seq.phase == Phase.LOAD and seq.steps == 1 and seq.last_leg == 3
+
+
+def test_no_margin_no_lift_off():
+    seq = Sequencer(("HR", "FR", "HL", "FL"), 0.05, 0.3, 0.5, 0.4)
+    seq.begin_step(0.0, 0.1)
+    for t in np.arange(0.0, 1.0, 0.002):
+        seq.update(t, margin_ok=False)
+    assert seq.phase == Phase.STOP and "margin" in seq.reason

@@ -1,0 +1,56 @@
+import numpy as np
+
+from control.footholds import MapSnapshot, foothold_grid
+from control.planner import FootstepPlanner, PlannerParams
+
+ORDER = (3, 1, 2, 0)      # HR FR HL FL
+
+
+def _stand_feet():
+    return np.array([[0.1, 0.075, 0.01], [0.1, -0.075, 0.01], [-0.1, 0.075, 0.01], [-0.1, -0.075, 0.01]])
+
+
+def _flat(cell=0.005):
+    H = np.zeros((160, 100))
+    return H, cell, (-0.3, -0.25)
+
+
+def test_planner_avoids_a_hand_made_crack():
+    H, cell, origin = _flat()
+    p = PlannerParams()
+    planner = FootstepPlanner(p, ORDER)
+    snap = MapSnapshot(H, cell, origin, version=1)
+    free = planner.plan(foothold_grid(snap), _stand_feet(), 0)
+    assert free.ok
+    hr = free.steps[0]
+    assert hr.leg == 3
+    # a 1 cm wide, 5 cm deep crack across the nominal HR foothold
+    x_crack = hr.nominal[0]
+    xs = origin[0] + cell * np.arange(H.shape[0])
+    Hc = H.copy()
+    Hc[np.abs(xs - x_crack) < 0.005, :] = -0.05
+    plan = planner.plan(foothold_grid(MapSnapshot(Hc, cell, origin, version=2)), _stand_feet(), 0)
+    assert plan.ok
+    for s in plan.steps:
+        assert abs(s.target[0] - x_crack) > 0.015, s
+        assert abs(s.target[2] - 0.01) < 1e-9         # on the flat, not in the crack
+    assert plan.compute_s < 0.5
+
+
+def test_planner_steps_follow_the_order_and_advance():
+    H, cell, origin = _flat()
+    planner = FootstepPlanner(PlannerParams(horizon_steps=4), ORDER)
+    plan = planner.plan(foothold_grid(MapSnapshot(H, cell, origin)), _stand_feet(), 0)
+    assert [s.leg for s in plan.steps] == list(ORDER)
+    feet = _stand_feet()
+    for s in plan.steps:
+        assert s.target[0] > feet[s.leg, 0] + 0.02
+
+
+def test_planner_says_so_when_no_foothold_is_reachable():
+    H, cell, origin = _flat()
+    H = H.copy()
+    H[:, :] = np.nan                   # nothing known: nowhere to step
+    planner = FootstepPlanner(PlannerParams(), ORDER)
+    plan = planner.plan(foothold_grid(MapSnapshot(H, cell, origin)), _stand_feet(), 0)
+    assert not plan.ok and "no reachable" in plan.reason
