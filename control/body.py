@@ -92,12 +92,23 @@ def cog_target(stance_xy: np.ndarray, desired_xy, margin_m: float) -> np.ndarray
     return project_to_triangle(desired_xy, inner)
 
 
+HIP_ABOVE_LOWEST_MAX_M = 0.15   # the lowest foot must stay within the legs' reach
+HIP_ABOVE_HIGHEST_MIN_M = 0.085  # the highest foot must leave the knee room to bend
+
+
+def hip_height(ground_mean, ground_min, ground_max, body_height_m: float):
+    """Body z over ground: body_height_m above the mean, kept within reach of the lowest foot
+    and clear of the highest (works elementwise on arrays)."""
+    z = np.minimum(ground_mean + body_height_m, ground_min + HIP_ABOVE_LOWEST_MAX_M)
+    return np.maximum(z, ground_max + HIP_ABOVE_HIGHEST_MIN_M)
+
+
 def body_pose_from_feet(feet_world: np.ndarray, body_height_m: float, foot_radius_m: float,
                         max_pitch_rad: float = 0.3) -> tuple[float, float]:
     """Body height z (m) and pitch (rad, + is nose down) that follow the ground under the feet.
 
-    The hips ride body_height_m above the mean contact height; pitch matches the front-to-hind
-    slope of the feet, limited so the legs keep their range.
+    The hips ride body_height_m above the mean contact height (within reach of the lowest foot);
+    pitch matches the front-to-hind slope of the feet, limited so the legs keep their range.
     """
     ground = feet_world[:, 2] - foot_radius_m
     front = 0.5 * (ground[0] + ground[1])
@@ -105,7 +116,7 @@ def body_pose_from_feet(feet_world: np.ndarray, body_height_m: float, foot_radiu
     dx = 0.5 * (feet_world[0, 0] + feet_world[1, 0]) - 0.5 * (feet_world[2, 0] + feet_world[3, 0])
     pitch = -math.atan2(front - hind, max(dx, 0.05))
     pitch = min(max(pitch, -max_pitch_rad), max_pitch_rad)
-    return float(ground.mean() + body_height_m), float(pitch)
+    return float(hip_height(ground.mean(), ground.min(), ground.max(), body_height_m)), float(pitch)
 
 
 def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n: float) -> np.ndarray:

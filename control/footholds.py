@@ -23,9 +23,11 @@ class FootholdWeights:
     edge: float = 12.0            # per metre of drop within the edge radius
     max_slope: float = 0.3        # slope above this within the foot radius is a rim: rejected
     max_drop_m: float = 0.035     # a drop larger than this next to the foot: rejected
+    max_rise_m: float = 0.03      # terrain this much higher next to the foot would hit the shank
     foot_radius_m: float = 0.01
     edge_radius_m: float = 0.02
     rough_radius_m: float = 0.015
+    leg_radius_m: float = 0.008   # shank radius plus a little, for shank clearance
 
 
 @dataclass
@@ -102,6 +104,7 @@ class FootholdGrid:
     origin_xy: tuple
     version: int = 0
     terms: dict = field(default_factory=dict)
+    heights_dilated: np.ndarray | None = None   # max height within a leg's radius, for clearance
 
     def index(self, x, y):
         ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
@@ -121,6 +124,10 @@ class FootholdGrid:
 
     def height_at(self, x, y):
         return self.lookup(self.heights, x, y, np.nan)
+
+    def clearance_height_at(self, x, y):
+        """Highest terrain within a leg's radius of (x, y); outside the map counts as flat 0."""
+        return self.lookup(self.heights_dilated, x, y, 0.0)
 
     def max_height_along(self, a_xy, b_xy, radius_m: float) -> float:
         """Highest terrain within radius_m of the segment a→b (m); unknown cells count as high."""
@@ -164,9 +171,10 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
     terrain = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=1.0)
     cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
             + w.edge * np.maximum(drop, 0.5 * rise))
-    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | _disc_reduce(
+    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | _disc_reduce(
         unknown.astype(float), r_foot, np.maximum).astype(bool)
     cost = np.where(bad, np.inf, cost)
+    dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
     return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
-                        version=snap.version,
+                        version=snap.version, heights_dilated=dil,
                         terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})

@@ -90,6 +90,31 @@ def inverse(foot_body: np.ndarray, geo: LegGeometry = LITTLEDOG) -> tuple[np.nda
     return q, ok
 
 
+def knee_positions(leg: int, foot_body: np.ndarray, geo: LegGeometry = LITTLEDOG) -> tuple[np.ndarray, np.ndarray]:
+    """Knee positions (N, 3) of one leg for N body-frame foot positions (N, 3), and a reachable mask.
+
+    Same solution branch as `inverse`; the planner uses it to check that the shank (knee to
+    foot) clears the terrain.
+    """
+    p = np.asarray(foot_body, float).reshape(-1, 3) - geo.hips[leg]
+    sx, sy = geo.sx[leg], geo.sy[leg]
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    d = sy * geo.pitch_offset_y_m
+    r = np.hypot(py, pz)
+    ok = r > abs(d)
+    q0 = np.arctan2(pz, py) + np.arccos(np.clip(d / np.maximum(r, 1e-12), -1.0, 1.0))
+    zr = -np.sqrt(np.maximum(r * r - d * d, 0.0))
+    L1, L2 = geo.upper_m, geo.lower_m
+    cc = (px * px + zr * zr - L1 * L1 - L2 * L2) / (2 * L1 * L2)
+    ok &= np.abs(cc) <= 1.0
+    c = -sx * np.arccos(np.clip(cc, -1.0, 1.0))
+    q1 = np.arctan2(-px, -zr) - np.arctan2(L2 * np.sin(c), L1 + L2 * np.cos(c))
+    kx, kz = -L1 * np.sin(q1), -L1 * np.cos(q1)
+    c0, s0 = np.cos(q0), np.sin(q0)
+    knee = np.stack([kx, c0 * d - s0 * kz, s0 * d + c0 * kz], axis=1) + geo.hips[leg]
+    return knee, ok
+
+
 def com_body(feet_body: np.ndarray, geo: LegGeometry = LITTLEDOG, body: BodyParams = BODY) -> np.ndarray:
     """Whole-robot centre of mass (3,) in the body frame, from the feet (4, 3).
 

@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from control.body import hip_height
 from control.footholds import FootholdGrid
+from control.kinematics import knee_positions
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,7 @@ class PlannerParams:
     hips_xy: tuple = ((0.101, 0.036), (0.101, -0.036), (-0.101, 0.036), (-0.101, -0.036))
     goal_x_m: float = 1.6
     path_y_m: float = 0.0
+    shank_clearance_m: float = 0.004     # leg segments must stay this far above the terrain
 
 
 @dataclass
@@ -55,6 +58,7 @@ class Plan:
     reason: str = ""
     compute_s: float = 0.0
     map_version: int = 0
+    tier: int = 0                 # how many relaxations it took (0: none)
 
 
 def _offsets(radius_m: float, step_m: float) -> np.ndarray:
@@ -79,35 +83,43 @@ class FootstepPlanner:
         self.p = params
         self.order = tuple(order)                 # leg indices in swing order
         self.offsets = _offsets(params.search_radius_m, params.candidate_step_m)
+        self.offsets_wide = _offsets(1.5 * params.search_radius_m, params.candidate_step_m)
         self.nominal = np.asarray(params.nominal_xy, float)
         self.hips = np.asarray(params.hips_xy, float)
 
-    def body_xy_after(self, centre_x: float, n_quarters: float) -> float:
-        return centre_x + n_quarters * self.p.stride_m / 4
+    # Relaxations tried in turn when no plan is found: (wide search, stride factor, shank check).
+    TIERS = ((False, 1.0, True), (True, 1.0, True), (True, 0.5, True), (True, 1.0, False),
+             (True, 0.5, False))
 
     def _candidates(self, grid: FootholdGrid, feet: np.ndarray, leg: int, body_td: np.ndarray,
-                    next_leg: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    next_leg: int, tier=TIERS[0]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scored candidates for `leg`: (xyz (N, 3), cost (N,), nominal (2,)); infeasible dropped."""
         p = self.p
-        lead = 3 * p.stride_m / 8
+        wide, stride_f, shank = tier
+        stride = p.stride_m * stride_f
+        lead = 3 * stride / 8
         nominal = body_td + self.nominal[leg] + np.array([lead, 0.0])
-        xy = nominal + self.offsets
+        xy = nominal + (self.offsets_wide if wide else self.offsets)
         cost = grid.cost_at(xy[:, 0], xy[:, 1])
         z = grid.height_at(xy[:, 0], xy[:, 1]) + p.foot_radius_m
         d2 = ((xy - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
         cost = cost + p.kinematic_weight * d2
         # Reachability from the body at touch-down and at this leg's next lift-off.
         others = [j for j in range(4) if j != leg]
-        ground = np.mean(feet[others, 2])
+        g_others = feet[others, 2] - p.foot_radius_m
+        g_cand = z - p.foot_radius_m
+        body_z = hip_height(0.25 * (g_others.sum() + g_cand), np.minimum(g_others.min(), g_cand),
+                            np.maximum(g_others.max(), g_cand), p.body_height_m)
         feas = np.isfinite(cost)
-        for body_xy in (body_td, body_td + np.array([3 * p.stride_m / 4, 0.0])):
+        for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
             hip = body_xy + self.hips[leg]
             dx = xy[:, 0] - hip[0]
             dy = xy[:, 1] - hip[1]
-            body_z = 0.25 * (3 * ground + z) + p.body_height_m - p.foot_radius_m
             drop = body_z - z
             feas &= (np.abs(dx) <= p.reach_x_m) & (drop >= p.min_hip_drop_m)
             feas &= dx * dx + dy * dy + drop * drop <= p.reach_m ** 2
+            if shank:
+                feas &= self._legs_clear(grid, leg, xy, z, body_xy, body_z)
         # Static stability of the next swing: its support triangle holds the COG with the margin.
         if next_leg != leg:
             fixed = [j for j in range(4) if j not in (leg, next_leg)]
@@ -116,10 +128,39 @@ class FootstepPlanner:
         pts = np.column_stack([xy, z])
         return pts[feas], cost[feas], nominal
 
+    def _legs_clear(self, grid: FootholdGrid, leg: int, xy: np.ndarray, z: np.ndarray,
+                    body_xy: np.ndarray, body_z: np.ndarray) -> np.ndarray:
+        """Shank and upper leg above the terrain for each candidate (body level, heading +x)."""
+        foot_b = np.column_stack([xy[:, 0] - body_xy[0], xy[:, 1] - body_xy[1], z - body_z])
+        knee_b, ok = knee_positions(leg, foot_b)
+        hip = np.array([self.hips[leg, 0], self.hips[leg, 1], 0.0])
+        clear = ok.copy()
+        base = np.column_stack([np.full(len(xy), body_xy[0]), np.full(len(xy), body_xy[1]), body_z])
+        for a, b, fr in ((knee_b, foot_b, (0.1, 0.35, 0.6)), (hip, knee_b, (0.5, 1.0))):
+            for f in fr:
+                pt = base + a + (b - a) * f
+                clear &= grid.clearance_height_at(pt[:, 0], pt[:, 1]) <= pt[:, 2] - self.p.shank_clearance_m - 0.005
+        return clear
+
     def plan(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int) -> Plan:
-        """Plan horizon_steps footsteps starting with order[next_index] from the feet (4, 3)."""
+        """Plan horizon_steps footsteps starting with order[next_index] from the feet (4, 3).
+
+        When nothing is found, the search widens, the stride shortens, and last the leg-clearance
+        check is dropped; if still nothing, the plan says why (the robot then stops, stable).
+        """
+        t0 = time.perf_counter()
+        for k, tier in enumerate(self.TIERS):
+            plan = self._plan_tier(grid, feet_world, next_index, tier)
+            if plan.ok:
+                plan.tier = k
+                break
+        plan.compute_s = time.perf_counter() - t0
+        return plan
+
+    def _plan_tier(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int, tier) -> Plan:
         t0 = time.perf_counter()
         p = self.p
+        stride = p.stride_m * tier[1]
         feet0 = np.asarray(feet_world, float).copy()
         centre = feet0[:, :2].mean(axis=0)
         # Beam of (total cost, feet, steps).
@@ -128,11 +169,11 @@ class FootstepPlanner:
             k = (next_index + i) % 4
             leg = self.order[k]
             next_leg = self.order[(k + 1) % 4]
-            body_td = np.array([self.body_xy_after(centre[0], i + 1),
+            body_td = np.array([centre[0] + (i + 1) * stride / 4,
                                 centre[1] + (p.path_y_m - centre[1]) * min(1.0, 0.25 * (i + 1))])
             expanded = []
             for total, feet, steps in beam:
-                pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg)
+                pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg, tier)
                 if cost.size == 0:
                     continue
                 best = np.argsort(cost, kind="stable")[:p.beam_width]

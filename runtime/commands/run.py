@@ -188,6 +188,12 @@ class CrossingMonitor:
         self._fk, self._com = forward, com_body
         self.world, self.crawl, self.tau_max = world, crawl, tau_max
         self.contact_every = contact_every
+        from firmware_iface.robot import BODY
+        bx, by, bz = BODY.size_m
+        gx, gy = np.meshgrid(np.linspace(-bx / 2, bx / 2, 9), np.linspace(-by / 2, by / 2, 3))
+        # points of the body box's bottom face and lower edges, body frame
+        self.box_pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -bz / 2)])
+        self.limb_contact_ticks = 0
         self.ticks = 0
         self.walk_ticks = 0
         self.saturated_ticks = 0
@@ -215,7 +221,13 @@ class CrossingMonitor:
         roll, pitch = tilt_rad(base.quat_xyzw)
         self.max_tilt_rad = max(self.max_tilt_rad, abs(roll), abs(pitch))
         if i % self.contact_every == 0 and w.body_contact():
-            self.body_contact = True
+            # the trunk itself on the terrain is a fall; a shank brushing a rock is counted
+            pts = base.pos + self.box_pts @ base.matrix[:3, :3].T
+            ground = w.terrain.height_at(pts[:, 0], pts[:, 1])
+            if np.any(ground > pts[:, 2] - 0.002):
+                self.body_contact = True
+            else:
+                self.limb_contact_ticks += self.contact_every
         if crawl.est is None or state is None:
             return self.body_contact
         if self.t_walk0 is None:
@@ -330,6 +342,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 "stances": len(mon.slips_m),
                 "saturated_tick_frac": mon.saturated_ticks / max(mon.walk_ticks, 1),
                 "swing_collisions": rep["swing_collisions"],
+                "limb_contact_s": mon.limb_contact_ticks / cfg.loop.rate_hz,
                 "steps": rep["steps"],
                 "max_tilt_deg": float(np.degrees(mon.max_tilt_rad)),
                 "controller": rep,
@@ -356,4 +369,4 @@ def print_crossing(s: dict) -> None:
           f"slip per stance p50 {c['slip_per_stance_p50_m'] * 1000:.1f} mm max "
           f"{c['slip_per_stance_max_m'] * 1000:.1f} mm")
     print(f"        saturated ticks {c['saturated_tick_frac'] * 100:.1f} %, swing collisions "
-          f"{c['swing_collisions']}, max tilt {c['max_tilt_deg']:.1f}°; safety {s['safety']['mode']}")
+          f"{c['swing_collisions']}, limb-terrain contact {c['limb_contact_s']:.1f} s, max tilt {c['max_tilt_deg']:.1f}°; safety {s['safety']['mode']}")
