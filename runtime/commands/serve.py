@@ -186,34 +186,38 @@ class Service:
 
         thread = threading.Thread(target=control_thread, name="control", daemon=True)
         thread.start()
-        ready_by = time.monotonic() + svc.ready_timeout_s
-        while not self.first_tick.wait(0.02):
-            if not thread.is_alive() or self.stopping:
-                break
-            if time.monotonic() > ready_by:
-                loop.stop()
-                thread.join(1.0)
-                self._go_limp(rig, loop)
-                raise NotReady(f"the control loop made no good tick within {svc.ready_timeout_s} s "
-                               f"(safety {sup.mode.value}: {sup.reason or 'no reading'})")
-        if self.first_tick.is_set() and not self.stopping:
-            self.notifier.ready(self.status_line())
-            log.info("ready: control loop at %.0f Hz; real-time: %s", cfg.loop.rate_hz,
-                     realtime.summary())
-        next_status = time.monotonic() + svc.status_period_s
-        forced = False
-        while thread.is_alive():
-            thread.join(0.05)
-            now = time.monotonic()
-            if self.stopping and not forced and (sup.mode == Mode.LIMP or now > self.stop_at):
-                forced = True
-                log.warning("stop: %s; going limp without sitting",
-                            "safety is limp" if sup.mode == Mode.LIMP else
-                            f"not sat down within stop_timeout_s {svc.stop_timeout_s} s")
-                loop.stop()
-            if now >= next_status:
-                next_status = now + svc.status_period_s
-                self.notifier.status(self.status_line())
+        try:
+            ready_by = time.monotonic() + svc.ready_timeout_s
+            while not self.first_tick.wait(0.02):
+                if not thread.is_alive() or self.stopping:
+                    break
+                if time.monotonic() > ready_by:   # the except below stops and goes limp
+                    raise NotReady(f"the control loop made no good tick within {svc.ready_timeout_s} s "
+                                   f"(safety {sup.mode.value}: {sup.reason or 'no reading'})")
+            if self.first_tick.is_set() and not self.stopping:
+                self.notifier.ready(self.status_line())
+                log.info("ready: control loop at %.0f Hz; real-time: %s", cfg.loop.rate_hz,
+                         realtime.summary())
+            next_status = time.monotonic() + svc.status_period_s
+            forced = False
+            while thread.is_alive():
+                thread.join(0.05)
+                now = time.monotonic()
+                if self.stopping and not forced and (sup.mode == Mode.LIMP or now > self.stop_at):
+                    forced = True
+                    log.warning("stop: %s; going limp without sitting",
+                                "safety is limp" if sup.mode == Mode.LIMP else
+                                f"not sat down within stop_timeout_s {svc.stop_timeout_s} s")
+                    loop.stop()
+                if now >= next_status:
+                    next_status = now + svc.status_period_s
+                    self.notifier.status(self.status_line())
+        except BaseException:
+            # a failure here, in the main thread, must not leave the robot on its last setpoint
+            loop.stop()
+            thread.join(1.0)
+            self._go_limp(rig, loop)
+            raise
         self._go_limp(rig, loop)
         s = loop.stats.summary()
         log.info("stopped: %d ticks, %d missed deadlines, lateness p99 %.0f µs max %.0f µs, "

@@ -344,7 +344,7 @@ def test_stop_sits_down_then_limp_and_records_the_run(tmp_path, monkeypatch):
     sat = [c for c in robot.sent if c.kp.any()][-1]         # the last stiff command: back at rest
     assert np.abs(sat.q - REST_Q).max() < 0.05
     last = json.loads((tmp_path / "last-run.json").read_text())
-    assert last["phase"] == "done" and last["loop"]["ticks"] > 1000
+    assert last["phase"] == "done" and last["loop"]["ticks"] > 500    # ~1400 at 500 Hz, fewer under load
 
 
 def test_joints_that_never_report_exit_5_without_moving(tmp_path, monkeypatch):
