@@ -164,7 +164,7 @@ else
         run udevadm trigger --subsystem-match=tty
     fi
     if [ $SKIP_VENV -eq 0 ] && [ $DRY -eq 0 ]; then
-        run "$VENV/bin/rockstep" config check "$CONF_DIR/rockstep.toml"
+        run "$VENV/bin/rockstep" serve --check --config "$CONF_DIR/rockstep.toml"
     fi
 fi
 say "done. Start: systemctl start rockstep; logs: journalctl -u rockstep -f"

@@ -46,11 +46,21 @@ def register(sub) -> None:
     p = sub.add_parser("serve", help="run as the robot's service: stand up, hold until stopped "
                                      "(systemd Type=notify with watchdog)")
     p.add_argument("--config", required=True, metavar="FILE", help="TOML configuration file")
+    p.add_argument("--check", action="store_true",
+                   help="validate the configuration as serve would, then exit (no driver, no motion)")
     p.set_defaults(func=serve)
 
 
 def serve(args: argparse.Namespace) -> int:
     logfiles.configure_service_logging(getattr(args, "log_level", "INFO"))
+    if getattr(args, "check", False):
+        try:
+            load_config(args.config)
+        except config.ConfigError as e:
+            log.error("configuration error: %s", e)
+            return EXIT_CONFIG
+        print(f"{args.config}: ok for rockstep serve")
+        return EXIT_OK
     notifier = Notifier.from_env()
     service = Service(notifier)
     previous = {s: signal.signal(s, service.on_signal) for s in (signal.SIGTERM, signal.SIGINT)}

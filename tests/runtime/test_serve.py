@@ -185,6 +185,17 @@ def test_bad_input_exits_non_zero_without_ready(tmp_path, notify, body, code, wo
     assert not notify.times("READY=1")
 
 
+def test_check_validates_like_serve_without_starting(tmp_path):
+    good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
+    good.write_text("[driver]\nkind = 'serial'\nport = '/dev/rockstep-test-no-such-hub'\n")
+    bad.write_text("[service]\nstop_timeout_s = 1.0\n[control]\nsit_s = 2.0\n")
+    cmd = [sys.executable, "-m", "runtime.cli", "serve", "--check", "--config"]
+    r = subprocess.run(cmd + [str(good)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "ok for rockstep serve" in r.stdout, r.stderr   # no device needed
+    r = subprocess.run(cmd + [str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "stop_timeout_s" in r.stderr
+
+
 class SilentJointDriver(RobotDriver):
     """Reports, but the knee of the hind-right leg never answers."""
 
