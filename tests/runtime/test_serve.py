@@ -91,12 +91,12 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     cfg = tmp_path / "serve.toml"
     cfg.write_text(FAST.format(state=state))
     log = open(tmp_path / "stderr.txt", "w+")
-    p = start(cfg, {"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "400000"}, log)
+    p = start(cfg, {"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "1000000"}, log)
     try:
         notify.collect(60.0, until=lambda m: "READY=1" in m.split("\n"))
         assert notify.times("READY=1"), "no READY=1; stderr:\n" + Path(log.name).read_text()
         t_ready = notify.times("READY=1")[0]
-        notify.collect(1.6)              # standing up and holding
+        notify.collect(2.2)              # standing up and holding
         p.send_signal(signal.SIGTERM)
         t_term = time.monotonic()
         rc = p.wait(timeout=10)
@@ -109,10 +109,11 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     assert rc == 0, err
     assert t_exit - t_term < 3.0 + 1.0, "stop took longer than stop_timeout_s"
     pings = [t for t in notify.times("WATCHDOG=1") if t < t_term]
-    # WatchdogSec 0.4 s x watchdog_fraction 0.5 -> one ping per 0.2 s over 1.6 s
-    assert len(pings) >= 4, notify.messages
+    # WatchdogSec 1 s x watchdog_fraction 0.5 -> one ping per 0.5 s over 2.2 s
+    assert len(pings) >= 3, notify.messages
     assert all(t > t_ready for t in notify.times("WATCHDOG=1")), "WATCHDOG=1 before READY=1"
-    assert max(np.diff(pings)) < 0.4, "a gap longer than WatchdogSec would have fired systemd's watchdog"
+    assert max(np.diff(pings)) < 1.0, "a gap longer than WatchdogSec would have fired systemd's watchdog"
+    assert np.median(np.diff(pings)) == pytest.approx(0.5, abs=0.05)
     status = [m for _, m in notify.messages if m.startswith("STATUS=") and "ticks" in m]
     assert status and "missed" in status[-1] and "read_timeouts" in status[-1]
     assert notify.times("STOPPING=1") and notify.times("STOPPING=1")[0] >= t_term
