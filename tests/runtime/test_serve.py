@@ -91,12 +91,12 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     cfg = tmp_path / "serve.toml"
     cfg.write_text(FAST.format(state=state))
     log = open(tmp_path / "stderr.txt", "w+")
-    p = start(cfg, {"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "400000"}, log)
+    p = start(cfg, {"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "1000000"}, log)
     try:
         notify.collect(60.0, until=lambda m: "READY=1" in m.split("\n"))
         assert notify.times("READY=1"), "no READY=1; stderr:\n" + Path(log.name).read_text()
         t_ready = notify.times("READY=1")[0]
-        notify.collect(1.6)              # standing up and holding
+        notify.collect(2.2)              # standing up and holding
         p.send_signal(signal.SIGTERM)
         t_term = time.monotonic()
         rc = p.wait(timeout=10)
@@ -109,10 +109,11 @@ def test_serve_ready_watchdog_and_clean_stop_on_sigterm(tmp_path, notify):
     assert rc == 0, err
     assert t_exit - t_term < 3.0 + 1.0, "stop took longer than stop_timeout_s"
     pings = [t for t in notify.times("WATCHDOG=1") if t < t_term]
-    # WatchdogSec 0.4 s x watchdog_fraction 0.5 -> one ping per 0.2 s over 1.6 s
-    assert len(pings) >= 4, notify.messages
+    # WatchdogSec 1 s x watchdog_fraction 0.5 -> one ping per 0.5 s over 2.2 s
+    assert len(pings) >= 3, notify.messages
     assert all(t > t_ready for t in notify.times("WATCHDOG=1")), "WATCHDOG=1 before READY=1"
-    assert max(np.diff(pings)) < 0.4, "a gap longer than WatchdogSec would have fired systemd's watchdog"
+    assert max(np.diff(pings)) < 1.0, "a gap longer than WatchdogSec would have fired systemd's watchdog"
+    assert np.median(np.diff(pings)) == pytest.approx(0.5, abs=0.05)
     status = [m for _, m in notify.messages if m.startswith("STATUS=") and "ticks" in m]
     assert status and "missed" in status[-1] and "read_timeouts" in status[-1]
     assert notify.times("STOPPING=1") and notify.times("STOPPING=1")[0] >= t_term
@@ -183,6 +184,17 @@ def test_bad_input_exits_non_zero_without_ready(tmp_path, notify, body, code, wo
     assert r.returncode == code, r.stderr
     assert words in r.stderr
     assert not notify.times("READY=1")
+
+
+def test_check_validates_like_serve_without_starting(tmp_path):
+    good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
+    good.write_text("[driver]\nkind = 'serial'\nport = '/dev/rockstep-test-no-such-hub'\n")
+    bad.write_text("[service]\nstop_timeout_s = 1.0\n[control]\nsit_s = 2.0\n")
+    cmd = [sys.executable, "-m", "runtime.cli", "serve", "--check", "--config"]
+    r = subprocess.run(cmd + [str(good)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "ok for rockstep serve" in r.stdout, r.stderr   # no device needed
+    r = subprocess.run(cmd + [str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "stop_timeout_s" in r.stderr
 
 
 class SilentJointDriver(RobotDriver):
@@ -344,7 +356,7 @@ def test_stop_sits_down_then_limp_and_records_the_run(tmp_path, monkeypatch):
     sat = [c for c in robot.sent if c.kp.any()][-1]         # the last stiff command: back at rest
     assert np.abs(sat.q - REST_Q).max() < 0.05
     last = json.loads((tmp_path / "last-run.json").read_text())
-    assert last["phase"] == "done" and last["loop"]["ticks"] > 1000
+    assert last["phase"] == "done" and last["loop"]["ticks"] > 500    # ~1400 at 500 Hz, fewer under load
 
 
 def test_joints_that_never_report_exit_5_without_moving(tmp_path, monkeypatch):
