@@ -76,6 +76,10 @@ class RobotDriver(abc.ABC):
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def arm(self) -> None:
+        """Enable torque: at start-up and after a latched firmware fault. Transports without an
+        arming step (the simulator) are always armed; arming is always an explicit act."""
+
     def read(self, timeout_s: float | None = None) -> RobotState:
         """Newest sensor snapshot. Bad values are flagged as Fault.BAD_READING, never raised."""
         self._require_open()

@@ -73,7 +73,7 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
 
 def build_rig(cfg: Config) -> Rig:
     """The rig the configured [driver] kind names, not yet opened. A missing device raises
-    DriverOpenError naming it; a kind this build cannot drive yet raises ConfigError."""
+    DriverOpenError naming it."""
     kind = cfg.driver.kind
     if kind == "sim":
         return build_sim_rig(cfg)
@@ -86,9 +86,7 @@ def build_rig(cfg: Config) -> Rig:
         raise DriverOpenError(f"[driver] can_channel: no network interface {d.can_channel!r} "
                               "(CAN adapter missing or not configured: ip link set "
                               f"{d.can_channel} up type can bitrate 1000000)")
-    # The serial and CAN transports (issue 7) plug in here.
-    raise ConfigError(f"[driver] kind: {kind!r} is not available in this build yet "
-                      "(only 'sim'; the serial and CAN drivers are still to come)")
+    return build_hw_rig(cfg)
 
 
 def build_supervisor(cfg: Config, driver: RobotDriver) -> Supervisor:

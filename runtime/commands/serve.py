@@ -136,6 +136,7 @@ class Service:
             self.notifier.status("waiting for every joint to report")
             state = wait_for_joints(rig.driver, svc.ready_timeout_s, self._check_stop)
             self.last_q = state.q.copy()
+            rig.driver.arm()      # the service was started: the one explicit arm of this run
             realtime.freeze_gc()
             self._check_stop()
             return self._serve(cfg, rig, realtime)

@@ -171,7 +171,8 @@ def test_broken_notify_socket_journal_levels_and_a_second_signal(tmp_path):
     ("[service]\nrt_priority = 200\n", 2, "[service] rt_priority"),
     ("[service]\nloop_cpu = 1\nworker_cpu = 1\n", 2, "worker_cpu"),
     ("[driver]\nkind = 'serial'\nport = '/dev/rockstep-test-no-such-hub'\n", 3, "does not exist"),
-    ("[driver]\nkind = 'can'\ncan_interface = 'virtual'\n", 2, "not available"),
+    ("[driver]\nkind = 'can'\ncan_interface = 'virtual'\ncan_channel = 'rockstep-test-silent'\n"
+     "[service]\nready_timeout_s = 0.5\n", 5, "did not report every joint"),
 ])
 def test_bad_input_exits_non_zero_without_ready(tmp_path, notify, body, code, words):
     cfg = tmp_path / "serve.toml"
