@@ -102,6 +102,8 @@ class Crawl:
         self._com_gain_leg = self._com_gain / N_LEGS
         self.est: DeadReckoning | None = None
         self.t_start: float | None = None
+        self._standing_still = False
+        self._last_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.done = False
         self.move: BodyMove | None = None
         self.body_vec = np.zeros(5)          # desired x, y, z, pitch, yaw
@@ -169,6 +171,7 @@ class Crawl:
         if self.t_start is None:
             self.t_start = t_s
         t = t_s - self.t_start
+        self._last_quat = state.imu_quat_xyzw
         fk_jac_kernel(state.q, self.g, self._feet_meas, self._Jm)
         if self.seq.phase == Phase.STAND and self.est is None:
             return self._stand(state, t)
@@ -190,7 +193,8 @@ class Crawl:
             vel = (self.stand_feet - self.rest_feet) * (df / p.stand_s)
         else:
             feet, vel = self.stand_feet, np.zeros((N_LEGS, 3))
-        if t >= settle0 + p.stand_s + p.settle_s:
+        self._standing_still = t >= settle0 + p.stand_s
+        if t >= settle0 + p.stand_s + p.settle_s and self._map_ready():
             self._begin_walk(state, t)
             return self._command(t)
         force = np.zeros((N_LEGS, 3))
@@ -228,7 +232,7 @@ class Crawl:
             leg = seq.last_leg
             s = min(1.0, seq.elapsed(t) / p.load_s)
             self.load[leg] = max(self.load[leg], s) if seq.steps > 0 else 1.0
-            if seq.ready_for_step(t):
+            if seq.ready_for_step(t) and self._map_ready():
                 self.load[:] = 1.0
                 self._start_step(t)
         elif ph == Phase.SHIFT:
@@ -461,7 +465,27 @@ class Crawl:
 
     @property
     def stable(self) -> bool:
+        """Body still on four feet: a COG shift finished, or standing before the walk."""
+        if self.est is None:
+            return self._standing_still
         return self.seq.stable
+
+    def _map_ready(self) -> bool:
+        # an onboard map source is not ready before its first map or after a worker failure
+        return getattr(self.map_source, "ready", True)
+
+    def pose_estimate(self) -> np.ndarray:
+        """4×4 world ← body: the controller's own estimate (the start pose before walking)."""
+        T = np.eye(4)
+        if self.est is not None:
+            T[:3, :3], T[:3, 3] = self.est.R, self.est.pos
+            return T
+        from control.estimator import quat_to_matrix, rot_z, yaw_of
+        R_imu = quat_to_matrix(self._last_quat)
+        T[:3, :3] = rot_z(self.start_yaw - yaw_of(R_imu)) @ R_imu
+        foot_z = self.stand_feet[:, 2].mean() if self._standing_still else self.rest_feet[:, 2].mean()
+        T[:3, 3] = (*self.start_xy, self.geo.foot_radius_m - foot_z)
+        return T
 
     def report(self) -> dict:
         pt = np.array(self.plan_times_s) if self.plan_times_s else np.array([np.nan])

@@ -4,10 +4,13 @@ shared-memory transport live in runtime.perception_proc.
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -30,6 +33,14 @@ def depth_to_points_cam(depth: np.ndarray, K: np.ndarray, step: int = 1) -> np.n
     x = (u[ok] - K[0, 2]) * z / K[0, 0]
     y = (v[ok] - K[1, 2]) * z / K[1, 1]
     return np.ascontiguousarray(np.stack([x, y, z], axis=1))
+
+
+def _crop(mask: np.ndarray, window: int) -> tuple[slice, slice]:
+    """The bounding box of a mask's cells, grown by a window so patches see their context."""
+    ii, jj = np.nonzero(mask)
+    m = window
+    return (slice(max(ii.min() - m, 0), min(ii.max() + m + 1, mask.shape[0])),
+            slice(max(jj.min() - m, 0), min(jj.max() + m + 1, mask.shape[1])))
 
 
 def transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -64,5 +75,138 @@ class DeadReckoningPipeline:
         self.heights[seen] = frame[seen]
         cost = np.where(np.isfinite(self.heights), 0.0, 1.0)
         return PipelineOutput(job.pose_guess.copy(), True,
-                              {"heights": self.heights, "bound": self.bound, "cost": cost},
+                              {"heights": self.heights, "bound": self.bound, "cost": cost,
+                               "measured": self.heights},
                               {"points": int(ok.sum()), "fuse_s": time.perf_counter() - t0})
+
+
+class OnboardPipeline:
+    """The paper's onboard perception, one frame at a time.
+
+    depth (ideal, or SGBM on the rendered pair) → coarse and fine clouds → ICP of the coarse
+    cloud against the map from the dead-reckoning guess → fusion of the fine cloud and the
+    line-of-sight bound → Fill-Terrain on the window the frame touched (or nothing, `fill=False`:
+    the no-fill ablation ignores missing cells in the features) → cost map of that window.
+    The returned height layer is the filled map (measured cells unchanged).
+    """
+
+    def __init__(self, map_spec, *, fill: bool = True, library_path: str | None = None,
+                 window: int = 9, samples: int = 100, seed: int = 0, order: str = "priority",
+                 margin_m: float = 0.06, mapper_params=None, cloud_params=None,
+                 stereo_params=None):
+        from perception.clouds import CloudParams
+        from perception.heightmap import HeightMap, MapperParams, TerrainMapper
+
+        self.spec = map_spec
+        self.fill = fill
+        self.fill_kwargs = dict(window=window, samples=samples, order=order)
+        self.seed = seed
+        self.margin_cells = int(round(margin_m / map_spec.cell_m))
+        self.cloud_params = cloud_params or CloudParams()
+        self.stereo_params = stereo_params
+        self.map = HeightMap(tuple(map_spec.shape), tuple(map_spec.origin_xy), map_spec.cell_m)
+        self.mapper = TerrainMapper(self.map, mapper_params or MapperParams())
+        self.heights = np.full(map_spec.shape, np.nan)
+        self.cost = np.full(map_spec.shape, np.nan)
+        self.library = None
+        if fill:
+            from perception.fill_terrain import prepare_library
+            if not library_path:
+                raise ValueError("Fill-Terrain needs a terrain library (library_path)")
+            with np.load(library_path) as z:
+                maps = [z[k] for k in sorted(z.files)]
+            self.library = prepare_library(maps, window)
+        self._matcher = None
+        self.frames = 0
+
+    def warmup(self) -> None:
+        from perception import heightmap
+        from perception.costmap import cost_map
+        heightmap.warmup()
+        cost_map(np.zeros((40, 40)), self.spec.cell_m)
+        if self.fill:
+            from perception.fill_terrain import fill_terrain
+            H = np.zeros((30, 30))
+            H[10:15, 10:15] = np.nan
+            fill_terrain(H, np.full(H.shape, np.inf), self.library, seed=0, **self.fill_kwargs)
+
+    def _depth(self, job, depth, left, right, intr):
+        if depth is not None:
+            return depth
+        from perception.stereo import StereoMatcher, StereoParams
+        if self._matcher is None:
+            self._matcher = StereoMatcher(self.stereo_params or StereoParams())
+        return self._matcher.depth(left, right, intr.fx, job.baseline_m)
+
+    def _window(self, fine_world: np.ndarray):
+        """The map cells a frame touched, plus a margin: the region to refill and re-cost."""
+        s = self.spec
+        nx, ny = s.shape
+        if fine_world.shape[0] == 0:
+            return None
+        lo = np.floor((fine_world[:, :2].min(axis=0) - s.origin_xy) / s.cell_m).astype(int) - self.margin_cells
+        hi = np.ceil((fine_world[:, :2].max(axis=0) - s.origin_xy) / s.cell_m).astype(int) + self.margin_cells
+        i0, j0 = max(lo[0], 0), max(lo[1], 0)
+        i1, j1 = min(hi[0] + 1, nx), min(hi[1] + 1, ny)
+        if i1 - i0 < 3 or j1 - j0 < 3:
+            return None
+        return slice(i0, i1), slice(j0, j1)
+
+    def process(self, job, depth=None, left=None, right=None) -> PipelineOutput:
+        from firmware_iface.camera import CameraIntrinsics
+        from perception.clouds import clouds_from_depth
+        from perception.costmap import cost_map
+        from perception.icp import transform_points
+
+        t0 = time.perf_counter()
+        tm = {}
+        self.frames += 1
+        img = depth if depth is not None else left
+        h, w = img.shape[:2]
+        K = job.K
+        intr = CameraIntrinsics(w, h, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        d = self._depth(job, depth, left, right, intr)
+        tm["stereo_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        clouds = clouds_from_depth(d, intr, job.baseline_m, job.T_body_cam, self.cloud_params,
+                                   t_s=job.t_capture_s, seq=job.seq)
+        tm["clouds_s"] = time.perf_counter() - t1
+        T, st = self.mapper.integrate(clouds, job.pose_guess)
+        for k, v in st.timings_s.items():
+            tm[f"map_{k}"] = v
+        win = None
+        if st.accepted:
+            win = self._window(transform_points(T @ clouds.T_body_cam, clouds.coarse))
+        filled_cells = 0
+        if win is not None:
+            H = self.map.heights[win]
+            known = np.isfinite(H)
+            # Occluded cells: unknown, but a line of sight passed over them. Unknown cells no ray
+            # crossed are simply out of view; they stay unknown rather than being invented.
+            occluded = ~known & np.isfinite(self.map.bound[win])
+            t1 = time.perf_counter()
+            filled = H.copy()
+            if self.fill and known.any() and occluded.any():
+                from perception.fill_terrain import fill_terrain
+                sub = _crop(occluded, self.fill_kwargs["window"])
+                Hs, Ks, Os = H[sub], known[sub], occluded[sub]
+                U = np.maximum(self.map.bound[win][sub], np.where(Ks, Hs, -np.inf))
+                out = fill_terrain(Hs, U, self.library, seed=self.seed + job.seq, **self.fill_kwargs)
+                filled[sub] = np.where(Ks | Os, out, np.nan)
+                filled_cells = int(Os.sum())
+            tm["fill_s"] = time.perf_counter() - t1
+            t1 = time.perf_counter()
+            self.cost[win] = cost_map(filled, self.spec.cell_m, ignore_missing=not self.fill)
+            self.heights[win] = filled
+            tm["cost_s"] = time.perf_counter() - t1
+        tm["total_s"] = time.perf_counter() - t0
+        stats = {"accepted": bool(st.accepted), "reason": st.reason,
+                 "correction_m": st.correction_m, "correction_deg": st.correction_deg,
+                 "fused_cells": st.fused_cells, "filled_cells": filled_cells,
+                 "coarse_points": int(clouds.coarse.shape[0]), "fine_points": int(clouds.fine.shape[0]),
+                 "icp_rmse_m": float(st.icp.rmse) if st.icp is not None else float("nan"),
+                 **tm}
+        return PipelineOutput(T, bool(st.accepted),
+                              {"heights": self.heights, "bound": self.map.bound, "cost": self.cost,
+                               "measured": self.map.heights},
+                              stats)

@@ -25,7 +25,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-MAP_LAYERS = ("heights", "bound", "cost")
+MAP_LAYERS = ("heights", "bound", "cost", "measured")   # measured: fused heights before filling
 
 
 @dataclass(frozen=True)

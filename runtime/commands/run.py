@@ -69,13 +69,14 @@ def run(args: argparse.Namespace) -> int:
             raise config.ConfigError("--clock sim: lockstep needs the simulated robot (--sim)")
         cfg = config.override(cfg, loop__clock="wall")
     mode = cfg.perception.mode
-    if mode in ("onboard", "no-fill"):
-        raise config.ConfigError(f"[perception] mode: {mode!r} is not available yet; "
-                                 "use 'off' (stand-up demo) or 'oracle'")
-    if mode == "oracle" and not args.sim:
-        raise config.ConfigError("[perception] mode: 'oracle' needs the simulated robot (--sim)")
+    if mode != "off" and not args.sim:
+        raise config.ConfigError(f"[perception] mode: {mode!r} crossing runs on the simulated "
+                                 "robot (--sim); the robot service runs the stand-up")
+    if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
+        raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
+                                 f"got {cfg.camera.kind!r}")
     try:
-        if mode == "oracle":
+        if mode != "off":
             summary = run_crossing(cfg, duration_s=args.duration)
             print_crossing(summary)
             ok = summary["crossing"]["success"]
@@ -202,6 +203,25 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool = True):
                  weights=weights)
 
 
+def map_errors(snapshot, terrain, measured_heights: np.ndarray) -> dict:
+    """Evaluation only: the map against the true terrain, on measured cells and on all known
+    (measured or filled) cells."""
+    ox, oy = snapshot.origin_xy
+    nx, ny = snapshot.heights.shape
+    X, Y = np.meshgrid(ox + snapshot.cell_m * np.arange(nx), oy + snapshot.cell_m * np.arange(ny),
+                       indexing="ij")
+    truth = terrain.height_at(X, Y)
+
+    def rms(H):
+        m = np.isfinite(H)
+        return (float(np.sqrt(np.mean((H[m] - truth[m]) ** 2))) if m.any() else float("nan")), int(m.sum())
+
+    rmse_meas, n_meas = rms(measured_heights)
+    rmse_known, n_known = rms(snapshot.heights)
+    return {"map_cells_measured": n_meas, "map_rmse_measured_m": rmse_meas,
+            "map_cells_known": n_known, "map_rmse_known_m": rmse_known}
+
+
 def oracle_map_source(terrain):
     """The true map as a map source; terrain cost from perception.costmap when it is available."""
     from control.footholds import MapSnapshot, StaticMapSource
@@ -315,10 +335,27 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
     from runtime.safety import Mode
 
     warm_kernels()
+    mode = cfg.perception.mode
+    library = None
+    if mode == "onboard":
+        from runtime.onboard import library_file
+        library = library_file(cfg, progress=log.info)
     rig = app.build_sim_rig(cfg, terrain=terrain)
     world = rig.world
-    crawl = build_crawl(cfg, oracle_map_source(world.terrain))
+    onboard = None
+    if mode == "oracle":
+        map_source = oracle_map_source(world.terrain)
+    else:
+        from runtime.onboard import OnboardMapSource, map_spec_for_course
+        map_source = OnboardMapSource(map_spec_for_course(cfg))
+    crawl = build_crawl(cfg, map_source)
+    path_est, path_true = [], []
     try:
+        if mode != "oracle":
+            from runtime.onboard import OnboardPerception
+            rig.camera.open()
+            onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
+                                        lockstep=cfg.loop.clock == "sim", library=library).start()
         crawl.warm()
         rig.driver.open()
         sup = app.build_supervisor(cfg, rig.driver)
@@ -326,6 +363,12 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         loop = None
 
         def on_tick(i, state, cmd):
+            if onboard is not None and state is not None:
+                onboard.on_tick(state.t_s)
+            if i % 50 == 0 and crawl.est is not None:
+                # evaluation only: the estimate beside the true path (Fig. 10)
+                path_est.append(crawl.est.pos.copy())
+                path_true.append(world.base_pose().pos)
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:
                 loop.stop()
 
@@ -357,7 +400,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         else:
             reason = "timeout before the goal"
         slips = np.array(mon.slips_m) if mon.slips_m else np.array([0.0])
-        return {
+        out = {
             "loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz, "clock": cfg.loop.clock,
                      **stats},
             "sim": {"realtime_factor": sim_time / wall if wall > 0 else float("inf"),
@@ -385,7 +428,16 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 "controller": rep,
             },
         }
+        out["crossing"]["final_position_error_m"] = float(
+            np.linalg.norm(path_est[-1][:2] - path_true[-1][:2])) if path_est else float("nan")
+        out["paths"] = {"estimated": np.array(path_est).tolist(), "true": np.array(path_true).tolist()}
+        if onboard is not None:
+            out["perception"] = {"mode": mode, **onboard.report(),
+                                 **map_errors(map_source.latest(), world.terrain, map_source.measured)}
+        return out
     finally:
+        if onboard is not None:
+            onboard.stop()
         crawl.close()
         rig.close()
 

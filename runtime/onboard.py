@@ -1,0 +1,239 @@
+"""Onboard perception in the loop: capture scheduling, the perception worker, the map the
+planner reads, and ICP corrections of the dead-reckoning estimate.
+
+Called once per tick after the command went out (`on_tick`), so it never adds to the tick's
+compute; it never blocks on the worker in wall-clock mode. In lockstep, a frame captured at sim
+time t has its result applied at t + [perception] latency_budget_s, waiting in wall time if the
+worker is not done, so runs are reproducible and honest about latency.
+
+Only driver and camera data reach the controller this way: frames, the controller's own pose
+estimate, and what the worker computes from them.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.config import Config
+from runtime.perception_proc import FrameSpec, MapSpec, PerceptionWorker
+from runtime.scheduler import CaptureScheduler
+
+log = logging.getLogger(__name__)
+
+PIPELINE = "perception.worker:OnboardPipeline"
+
+
+def library_file(cfg: Config, progress=None) -> Path:
+    """The Fill-Terrain library as one npz of height maps at the map's cell size (cached)."""
+    from sim_backend.rockgen import cache_root, rock_board
+
+    f, cell = cfg.fill, cfg.perception.cell_m
+    seeds = range(f.library_seed, f.library_seed + f.library_terrains)
+    path = cache_root() / "libraries" / (
+        f"lib-seed{f.library_seed}x{f.library_terrains}-{f.library_height_m * 100:.0f}cm-"
+        f"{cell * 1000:.1f}mm.npz")
+    if path.is_file():
+        return path
+    maps = {}
+    for n, s in enumerate(seeds, 1):
+        if progress:
+            progress(f"terrain library {n}/{len(seeds)} (seed {s})")
+        maps[f"t{n:03d}"] = rock_board(s, f.library_height_m, cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **maps)
+    tmp.replace(path)
+    return path
+
+
+def map_spec_for_course(cfg: Config) -> MapSpec:
+    """A board-sized map covering the whole course (the controller's world frame = start pose)."""
+    from sim_backend.terrain import COURSE_X_M, COURSE_Y_M
+    cell = cfg.perception.cell_m
+    nx = int(round((COURSE_X_M[1] - COURSE_X_M[0]) / cell)) + 1
+    ny = int(round((COURSE_Y_M[1] - COURSE_Y_M[0]) / cell)) + 1
+    return MapSpec((nx, ny), cell, (COURSE_X_M[0], COURSE_Y_M[0]))
+
+
+def pipeline_kwargs(cfg: Config, library: Path | None) -> dict:
+    from runtime.commands.map import cloud_params, mapper_params, stereo_params
+    f = cfg.fill
+    return dict(fill=cfg.perception.mode == "onboard", library_path=str(library) if library else None,
+                window=f.window, samples=f.samples, seed=f.seed, order=f.order,
+                mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
+                stereo_params=stereo_params(cfg))
+
+
+class OnboardMapSource:
+    """What the planner reads: the newest map from the worker. `ready` is False until a map has
+    arrived, and again after a worker failure until a fresh map arrives."""
+
+    def __init__(self, spec: MapSpec):
+        from control.footholds import MapSnapshot
+        self._Snapshot = MapSnapshot
+        self.spec = spec
+        nan = np.full(spec.shape, np.nan)
+        self.snapshot = MapSnapshot(nan, spec.cell_m, tuple(spec.origin_xy), cost=nan.copy(),
+                                    upper_bound=np.full(spec.shape, np.inf), version=0)
+        self.measured = nan.copy()
+        self.prior = None
+        self.ready = False
+
+    def latest(self):
+        return self.snapshot
+
+    def seed_footprint(self, feet_world: np.ndarray, margin_m: float = 0.06,
+                       ahead_m: float = 0.14, foot_radius_m: float = 0.01) -> None:
+        """The ground the robot stands on at start, from its own legs: the plane through the
+        four feet, over their footprint plus `margin_m`, and `ahead_m` in front of the front
+        feet (up to where the camera's view begins). The body-mounted camera never sees under
+        the body, so without this the first steps would have no map. This assumes the robot
+        starts on level ground; it is used only where the map is unknown."""
+        s = self.spec
+        lo = (feet_world[:, :2].min(axis=0) - margin_m - s.origin_xy) / s.cell_m
+        hi = (feet_world[:, :2].max(axis=0) + np.array([ahead_m, margin_m]) - s.origin_xy) / s.cell_m
+        i0, j0 = np.maximum(np.floor(lo).astype(int), 0)
+        i1, j1 = np.minimum(np.ceil(hi).astype(int) + 1, s.shape)
+        A = np.column_stack([feet_world[:, 0], feet_world[:, 1], np.ones(len(feet_world))])
+        a, b, c = np.linalg.lstsq(A, feet_world[:, 2] - foot_radius_m, rcond=None)[0]
+        xs = s.origin_xy[0] + s.cell_m * np.arange(i0, i1)
+        ys = s.origin_xy[1] + s.cell_m * np.arange(j0, j1)
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        self.prior = (slice(i0, i1), slice(j0, j1), a * X + b * Y + c)
+
+    def update(self, maps: dict) -> None:
+        # copied out of shared memory: the planner thread may still read it when the slot is reused
+        heights, cost = maps["heights"].copy(), maps["cost"].copy()
+        if self.prior is not None:
+            si, sj, plane = self.prior
+            unknown = np.isnan(heights[si, sj])
+            heights[si, sj][unknown] = plane[unknown]
+            cost[si, sj][unknown & np.isnan(cost[si, sj])] = 0.0     # a plane the robot stands on
+        self.snapshot = self._Snapshot(heights, self.spec.cell_m,
+                                       tuple(self.spec.origin_xy), cost=cost,
+                                       upper_bound=maps["bound"].copy(),
+                                       version=self.snapshot.version + 1)
+        self.measured = maps["measured"].copy()
+        self.ready = True
+
+
+def pose_correction(T_corrected: np.ndarray, T_guess: np.ndarray, c_world: np.ndarray):
+    """The world-frame correction C = T_corrected · T_guess⁻¹ as (shift, yaw) about c_world:
+    points move p → Rz(yaw) (p − c) + c + shift (roll and pitch are the IMU's)."""
+    C = T_corrected @ np.linalg.inv(T_guess)
+    yaw = math.atan2(C[1, 0], C[0, 0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    # C maps p to Rc p + tc; with Rc ≈ Rz: Rz (p - c) + c + (Rz c + tc - c)
+    shift = Rz @ c_world + C[:3, 3] - c_world
+    return shift, yaw
+
+
+class OnboardPerception:
+    def __init__(self, cfg: Config, camera, controller, map_source: OnboardMapSource,
+                 lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0):
+        c = cfg.camera
+        self.camera = camera
+        self.ctl = controller
+        self.maps = map_source
+        self.lockstep = lockstep
+        self.budget_s = cfg.perception.latency_budget_s
+        self.scheduler = CaptureScheduler(0.5)
+        self.worker = PerceptionWorker(FrameSpec(c.height, c.width), map_source.spec, PIPELINE,
+                                       pipeline_kwargs(cfg, library), hang_timeout_s=hang_timeout_s)
+        self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall submit)
+        self.latency_s: list[float] = []
+        self.stage_s: dict[str, list] = {}
+        self.corrections: list[dict] = []
+        self.frames = 0
+        self.rejected = 0
+        self.failures = 0
+        self._next_health_s = 0.0
+
+    def start(self) -> "OnboardPerception":
+        self.worker.start()
+        return self
+
+    def stop(self) -> None:
+        self.worker.stop()
+
+    # -- per tick -------------------------------------------------------------------------------
+    def on_tick(self, t_s: float) -> None:
+        if t_s >= self._next_health_s:
+            self._next_health_s = t_s + 0.1
+            self._check_health(t_s)
+        self._collect(t_s)
+        body_stable = bool(self.ctl.stable)
+        if self.scheduler.should_capture(t_s, body_stable, self.worker.free):
+            self._capture(t_s)
+
+    def _check_health(self, t_s: float) -> None:
+        h = self.worker.health()
+        if h == "ok":
+            return
+        self.failures += 1
+        log.error("perception worker %s at t = %.2f s: holding a four-foot stance, restarting", h, t_s)
+        self.maps.ready = False           # the crawl finishes its swing and waits for a fresh map
+        self._pending.clear()
+        self.worker.restart()
+
+    def _collect(self, t_s: float) -> None:
+        if self.worker.in_flight is None:
+            return
+        res = None
+        if self.lockstep:
+            t_cap = self._pending[self.worker.in_flight][0]
+            if t_s + 1e-9 >= t_cap + self.budget_s:
+                res = self.worker.wait(self.worker.hang_timeout_s)
+                if res is None:
+                    self._check_health(t_s)
+                    return
+        else:
+            res = self.worker.poll()
+        if res is None:
+            return
+        t_cap, guess, wall0 = self._pending.pop(res.seq)
+        self.latency_s.append(res.t_done_wall_s - wall0)      # capture → cost map, wall time
+        for k, v in res.stats.items():
+            if k.endswith("_s"):
+                self.stage_s.setdefault(k, []).append(v)
+        self.frames += 1
+        if not res.accepted:
+            self.rejected += 1
+        else:
+            est = getattr(self.ctl, "est", None)
+            if est is not None:
+                shift, yaw = pose_correction(res.pose, guess, est.pos.copy())
+                est.correct(shift, yaw, t_s)
+                self.corrections.append({"t_s": t_s, "shift_m": shift.tolist(), "yaw_rad": yaw})
+        self.maps.update(res.maps)
+
+    def _capture(self, t_s: float) -> None:
+        wall0 = time.monotonic()
+        frame = self.camera.grab()
+        guess = self.ctl.pose_estimate()
+        if self.maps.prior is None:
+            feet = self.ctl.stand_feet @ guess[:3, :3].T + guess[:3, 3]
+            self.maps.seed_footprint(feet)
+        seq = self.worker.submit(frame, guess, t_s)
+        if seq is None:
+            return
+        self.scheduler.captured(t_s)
+        self._pending[seq] = (t_s, guess, wall0)
+
+    # -- report ---------------------------------------------------------------------------------
+    def report(self) -> dict:
+        lat = np.array(self.latency_s) if self.latency_s else np.array([np.nan])
+        stages = {k: {"p50_s": float(np.median(v)), "p95_s": float(np.percentile(v, 95))}
+                  for k, v in self.stage_s.items()}
+        return {"frames": self.frames, "rejected": self.rejected, "worker_failures": self.failures,
+                "worker_restarts": self.worker.restarts,
+                "captures": self.scheduler.stats.triggered,
+                "skipped_unstable": self.scheduler.stats.skipped_unstable,
+                "skipped_busy": self.scheduler.stats.skipped_busy,
+                "latency_p50_s": float(np.nanmedian(lat)), "latency_p95_s": float(np.nanpercentile(lat, 95)),
+                "stages": stages, "corrections": len(self.corrections)}
