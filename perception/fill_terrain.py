@@ -45,12 +45,13 @@ class PatchLibrary:
     cumulative count of w x w patch positions (a patch index in [0, n_patches) names one patch)."""
 
     window: int
-    flat: np.ndarray          # float64, all maps concatenated row-major
+    flat: np.ndarray          # float64, all maps row-major with a common row stride (NaN-padded)
     offset: np.ndarray        # int64 (L,)
     nx: np.ndarray            # int64 (L,)
     ny: np.ndarray            # int64 (L,)
     cum: np.ndarray           # int64 (L + 1,), cum[l] = patches in maps before l
-    mean: float               # mean height of the library, a last-resort level
+    mean: float               # mean height of the library
+    stride: int               # row stride of `flat`
 
     @property
     def n_patches(self) -> int:
@@ -66,8 +67,7 @@ def prepare_library(library, window: int) -> PatchLibrary:
     maps = list(library) if library is not None else []
     if not maps:
         raise ValueError("library is empty: Fill-Terrain needs at least one fully known height map")
-    flats, offs, nxs, nys, counts = [], [], [], [], []
-    off = 0
+    arrays, nxs, nys, counts = [], [], [], []
     for k, m in enumerate(maps):
         a = np.asarray(m, dtype=np.float64)
         if a.ndim != 2:
@@ -78,16 +78,24 @@ def prepare_library(library, window: int) -> PatchLibrary:
         if not np.isfinite(a).all():
             raise ValueError(f"library map {k} has unknown (non-finite) cells; library maps "
                              "must be fully known")
-        flats.append(a.ravel())
-        offs.append(off)
-        off += a.size
+        arrays.append(a)
         nxs.append(a.shape[0])
         nys.append(a.shape[1])
         counts.append((a.shape[0] - window + 1) * (a.shape[1] - window + 1))
+    # One row stride for every map, so a window cell is at the same flat offset in all of them
+    # (patches never reach the padding).
+    stride = max(nys)
+    flats, offs, off = [], [], 0
+    for a in arrays:
+        padded = np.full((a.shape[0], stride), np.nan)
+        padded[:, :a.shape[1]] = a
+        flats.append(padded.ravel())
+        offs.append(off)
+        off += padded.size
     flat = np.concatenate(flats)
     return PatchLibrary(window, flat, np.array(offs, np.int64), np.array(nxs, np.int64),
                         np.array(nys, np.int64), np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-                        float(flat.mean()))
+                        float(np.mean([a.mean() for a in arrays])), int(stride))
 
 
 def gaussian_weights(window: int) -> np.ndarray:
@@ -126,12 +134,13 @@ def _draw(seed_mix, step, k, n_samples, cum):
 
 @njit(cache=True)
 def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-               flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a, ms_rel, ms_u, rel_tab):
+               flat, offset, lny, stride, cum, window, kn_off, kn_w, kn_a, ms_off, ms_u):
     """Fill H[x, y]; returns False if the window has no known cell (nothing was written)."""
     nx, ny = H.shape
     half = window // 2
     nk = 0
     nm = 0
+    sw = 0.0
     for i in range(window):
         xi = x - half + i
         if xi < 0 or xi >= nx:
@@ -140,19 +149,19 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
             yj = y - half + j
             if yj < 0 or yj >= ny:
                 continue
-            q = i * window + j
             if known[xi, yj]:
-                kn_rel[nk] = q
+                kn_off[nk] = i * stride + j
                 kn_w[nk] = W[i, j]
                 kn_a[nk] = H[xi, yj]
+                sw += W[i, j]
                 nk += 1
             elif use_bound and U[xi, yj] < np.inf:
-                ms_rel[nm] = q
+                ms_off[nm] = i * stride + j
                 ms_u[nm] = U[xi, yj]
                 nm += 1
     if nk == 0:
         return False
-    centre_q = half * window + half
+    centre_off = half * stride + half
     best_s = np.inf
     best_v = np.inf
     best_h = 0.0
@@ -160,27 +169,24 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
     for k in range(n_samples):
         lib, r = _draw(seed_mix, step, k, n_samples, cum)
         pw = lny[lib] - window + 1
-        base = offset[lib] + (r // pw) * lny[lib] + (r % pw)
-        rel = rel_tab[lib]
+        base = offset[lib] + (r // pw) * stride + (r % pw)
         # b = mean over known cells of (A - C); s expanded around e = C - A.
         se = 0.0
         swe = 0.0
         swe2 = 0.0
-        sw = 0.0
         for t in range(nk):
-            e = flat[base + rel[kn_rel[t]]] - kn_a[t]
-            w = kn_w[t]
+            e = flat[base + kn_off[t]] - kn_a[t]
+            we = kn_w[t] * e
             se += e
-            swe += w * e
-            swe2 += w * e * e
-            sw += w
+            swe += we
+            swe2 += we * e
         b = -se / nk
         s = swe2 + 2.0 * b * swe + b * b * sw
         if feasible and not s < best_s:
             continue
         v = 0.0
         for t in range(nm):
-            d = flat[base + rel[ms_rel[t]]] + b - ms_u[t]
+            d = flat[base + ms_off[t]] + b - ms_u[t]
             if d > 0.0:
                 v += d * d
                 if feasible or v > best_v:
@@ -188,10 +194,10 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
         if v == 0.0:
             feasible = True
             best_s = s
-            best_h = flat[base + rel[centre_q]] + b
+            best_h = flat[base + centre_off] + b
         elif not feasible and v < best_v:
             best_v = v
-            best_h = flat[base + rel[centre_q]] + b
+            best_h = flat[base + centre_off] + b
     if clamp and best_h > U[x, y]:
         best_h = U[x, y]
     H[x, y] = best_h
@@ -233,7 +239,7 @@ def _heap_pop(heap, n):
 
 
 @njit(cache=True)
-def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, cum, window,
+def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lny, stride, cum, window,
           fallback_level, flags):
     nx, ny = H.shape
     known = np.empty((nx, ny), dtype=np.bool_)
@@ -241,17 +247,11 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
         for y in range(ny):
             known[x, y] = np.isfinite(H[x, y])
     ww = window * window
-    kn_rel = np.empty(ww, np.int64)
+    kn_off = np.empty(ww, np.int64)
     kn_w = np.empty(ww)
     kn_a = np.empty(ww)
-    ms_rel = np.empty(ww, np.int64)
+    ms_off = np.empty(ww, np.int64)
     ms_u = np.empty(ww)
-    # Flat-buffer offset of window cell q = i * window + j, per library map.
-    rel_tab = np.empty((lny.shape[0], ww), np.int64)
-    for l in range(lny.shape[0]):
-        for i in range(window):
-            for j in range(window):
-                rel_tab[l, i * window + j] = i * lny[l] + j
     seed_mix = _splitmix64(np.uint64(seed))
     step = 0
     if order == 0:
@@ -259,8 +259,8 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
             for y in range(ny):
                 if not known[x, y]:
                     if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-                                      flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a,
-                                      ms_rel, ms_u, rel_tab):
+                                      flat, offset, lny, stride, cum, window, kn_off, kn_w,
+                                      kn_a, ms_off, ms_u):
                         h = fallback_level
                         if use_bound and U[x, y] < h:
                             h = U[x, y]
@@ -297,8 +297,8 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
         if known[x, y] or key // N != 8 - count[x, y]:
             continue
         if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-                          flat, offset, lnx, lny, cum, window, kn_rel, kn_w, kn_a,
-                          ms_rel, ms_u, rel_tab):
+                          flat, offset, lny, stride, cum, window, kn_off, kn_w, kn_a,
+                          ms_off, ms_u):
             h = fallback_level
             if use_bound and U[x, y] < h:
                 h = U[x, y]
@@ -355,8 +355,8 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
     fallback = float(H[known].mean())
     if (~known).any():
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
-              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
-              lib.ny, lib.cum, int(window), fallback, flags)
+              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.ny,
+              lib.stride, lib.cum, int(window), fallback, flags)
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "
                     "bound / the mean known height", int(flags.sum()), window, window)
@@ -426,6 +426,77 @@ def fill_inpaint(heights: np.ndarray, radius_cells: int = 5) -> np.ndarray:
     out = H.copy()
     out[~known] = filled[~known] * (span / 255.0) + lo
     return out
+
+
+# -- plain-numpy reference -----------------------------------------------------------------------
+def _splitmix64_np(x):
+    with np.errstate(over="ignore"):
+        z = np.asarray(x, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def _patches_np(library, window, seed_mix, step, samples):
+    counts = [(m.shape[0] - window + 1) * (m.shape[1] - window + 1) for m in library]
+    cum = np.concatenate([[0], np.cumsum(counts)])
+    k = np.arange(samples, dtype=np.uint64)
+    z = _splitmix64_np(seed_mix ^ (np.uint64(step * samples) + k))
+    p = (z % np.uint64(cum[-1])).astype(np.int64)
+    out = np.empty((samples, window, window))
+    for s, ps in enumerate(p):
+        lib = int(np.searchsorted(cum, ps, side="right") - 1)
+        r = ps - cum[lib]
+        pw = library[lib].shape[1] - window + 1
+        x0, y0 = r // pw, r % pw
+        out[s] = library[lib][x0:x0 + window, y0:y0 + window]
+    return out
+
+
+def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, seed=0,
+                       order="priority", use_bound=True):
+    """Plain-numpy Fill-Terrain, the reference the numba kernel must match draw for draw (slow:
+    for tests and the benchmark's ratio only; no input checks, no isolated-cell fallback)."""
+    bound = np.asarray(upper_bound, float)
+    library = [np.asarray(m, float) for m in library]
+    H = np.asarray(heights, float).copy()
+    nx, ny = H.shape
+    half = window // 2
+    W = gaussian_weights(window)
+    known = np.isfinite(H)
+    seed_mix = _splitmix64_np(np.uint64(seed))
+
+    def pad(a, v):
+        return np.pad(a, half, constant_values=v)
+
+    step = 0
+    while not known.all():
+        if order == "scan":
+            x, y = np.argwhere(~known)[0]
+        else:
+            kp = np.pad(known, 1).astype(int)
+            cnt = sum(kp[1 + dx:1 + dx + nx, 1 + dy:1 + dy + ny]
+                      for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy)
+            score = np.where(known, -1, cnt)
+            best = score.max()
+            x, y = np.argwhere(score == best)[0]
+        A = pad(np.where(known, H, 0.0), 0.0)[x:x + window, y:y + window]
+        B = pad(known, False)[x:x + window, y:y + window]
+        Ub = pad(bound if use_bound else np.full(H.shape, np.inf), np.inf)[x:x + window, y:y + window]
+        C = _patches_np(library, window, seed_mix, step, samples)
+        m = B.sum()
+        b = ((A - C) * B).sum(axis=(1, 2)) / m
+        h = C[:, half, half] + b
+        s = (W * B * (C - A + b[:, None, None]) ** 2).sum(axis=(1, 2))
+        free = ~B & np.isfinite(Ub)
+        over = np.where(free, C + b[:, None, None] - np.where(free, Ub, 0.0), 0.0)
+        v = (np.maximum(over, 0.0) ** 2).sum(axis=(1, 2))
+        feasible = v == 0
+        k = np.flatnonzero(feasible)[np.argmin(s[feasible])] if feasible.any() else np.argmin(v)
+        H[x, y] = h[k]
+        known[x, y] = True
+        step += 1
+    return H
 
 
 def warm_up() -> None:

@@ -76,7 +76,8 @@ class PerceptionConfig:
 
 @dataclass(frozen=True)
 class FillConfig:
-    window: int = param(9, unit="cells", lo=3, hi=41, doc="Fill-Terrain window w (odd)")
+    window: int = param(5, unit="cells", lo=3, hi=41,
+                        doc="Fill-Terrain window w (odd); 5 measured best of 5, 7, 9 on held-out terrains")
     samples: int = param(100, lo=1, hi=10_000, doc="library patches drawn per missing cell (n)")
     seed: int = param(0, lo=0, doc="random seed of the patch draws")
     order: str = param("priority", choices=("priority", "scan"),

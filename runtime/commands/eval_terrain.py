@@ -107,16 +107,22 @@ def _figure(fills, height_m, seed, path):
     import cv2
     from perception.terrain_eval import colourise
 
-    occ = np.isnan(fills["observed"]) & ~_outside(fills)
-    bound = np.where(np.isfinite(fills["bound"]), fills["bound"], np.inf)
-    bound = np.where(np.isnan(fills["observed"]), bound, fills["observed"])
+    outside = _outside(fills)
+    occ = np.isnan(fills["observed"]) & ~outside
+    # Cells the walk never had in view are grey: they are unobserved, not occluded.
+    bound = np.where(np.isnan(fills["observed"]), fills["bound"], fills["observed"])
+    bound[outside] = np.nan
+
+    def view(H):
+        return np.where(outside, np.nan, H)
+
     panels = [
         colourise(fills["truth"], 0.0, height_m, outline=occ, label=f"seed {seed}: true height"),
-        colourise(np.minimum(bound, height_m * 1.5), 0.0, height_m, outline=occ,
-                  label="upper bound (seen: height)"),
-        colourise(fills["fill_terrain"], 0.0, height_m, outline=occ, label="Fill-Terrain"),
-        colourise(fills["unconstrained"], 0.0, height_m, outline=occ,
-                  label="texture synthesis, no constraints"),
+        colourise(view(bound), 0.0, height_m, outline=occ,
+                  label="upper bound (white: none; seen cells: height)"),
+        colourise(view(fills["fill_terrain"]), 0.0, height_m, outline=occ, label="Fill-Terrain"),
+        colourise(view(fills["unconstrained"]), 0.0, height_m, outline=occ,
+                  label="texture synthesis without constraints"),
     ]
     h = max(p.shape[0] for p in panels)
     w = max(p.shape[1] for p in panels)

@@ -2,73 +2,7 @@ import numpy as np
 import pytest
 
 from perception.fill_terrain import (fill_constant, fill_constraints_as_heights, fill_inpaint,
-                                     fill_terrain, fill_unconstrained, gaussian_weights)
-
-M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
-
-
-# -- plain-numpy reference of the same algorithm ---------------------------------------------------
-def _splitmix64(x):
-    with np.errstate(over="ignore"):
-        z = np.asarray(x, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15)
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return z ^ (z >> np.uint64(31))
-
-
-def _patches(library, window, seed_mix, step, samples):
-    counts = [(m.shape[0] - window + 1) * (m.shape[1] - window + 1) for m in library]
-    cum = np.concatenate([[0], np.cumsum(counts)])
-    k = np.arange(samples, dtype=np.uint64)
-    z = _splitmix64(seed_mix ^ (np.uint64(step * samples) + k))
-    p = (z % np.uint64(cum[-1])).astype(np.int64)
-    out = np.empty((samples, window, window))
-    for s, ps in enumerate(p):
-        lib = int(np.searchsorted(cum, ps, side="right") - 1)
-        r = ps - cum[lib]
-        pw = library[lib].shape[1] - window + 1
-        x0, y0 = r // pw, r % pw
-        out[s] = library[lib][x0:x0 + window, y0:y0 + window]
-    return out
-
-
-def reference_fill(heights, bound, library, window, samples, seed, order, use_bound=True):
-    H = heights.astype(float).copy()
-    nx, ny = H.shape
-    half = window // 2
-    W = gaussian_weights(window)
-    known = np.isfinite(H)
-    seed_mix = _splitmix64(np.uint64(seed))
-    pad = lambda a, v: np.pad(a, half, constant_values=v)
-    step = 0
-    while not known.all():
-        if order == "scan":
-            x, y = np.argwhere(~known)[0]
-        else:
-            kp = np.pad(known, 1).astype(int)
-            cnt = sum(kp[1 + dx:1 + dx + nx, 1 + dy:1 + dy + ny]
-                      for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy)
-            score = np.where(known, -1, cnt)
-            best = score.max()
-            x, y = np.argwhere(score == best)[0]
-        A = pad(np.where(known, H, 0.0), 0.0)[x:x + window, y:y + window]
-        B = pad(known, False)[x:x + window, y:y + window]
-        Ub = pad(bound if use_bound else np.full(H.shape, np.inf), np.inf)[x:x + window, y:y + window]
-        C = _patches(library, window, seed_mix, step, samples)
-        m = B.sum()
-        b = ((A - C) * B).sum(axis=(1, 2)) / m
-        h = C[:, half, half] + b
-        s = (W * B * (C - A + b[:, None, None]) ** 2).sum(axis=(1, 2))
-        free = ~B & np.isfinite(Ub)
-        over = np.where(free, C + b[:, None, None] - np.where(free, Ub, 0.0), 0.0)
-        v = (np.maximum(over, 0.0) ** 2).sum(axis=(1, 2))
-        feasible = v == 0
-        k = np.flatnonzero(feasible)[np.argmin(s[feasible])] if feasible.any() else np.argmin(v)
-        H[x, y] = h[k]
-        known[x, y] = True
-        step += 1
-    return H
-
+                                     fill_terrain, fill_terrain_numpy, fill_unconstrained)
 
 # -- fixtures --------------------------------------------------------------------------------------
 def _rough(rng, shape):
@@ -100,7 +34,7 @@ def case():
 def test_numba_fill_agrees_with_numpy_reference(case, order):
     heights, bound, library, _ = case
     got = fill_terrain(heights, bound, library, window=5, samples=12, seed=3, order=order)
-    ref = reference_fill(heights, bound, library, 5, 12, 3, order)
+    ref = fill_terrain_numpy(heights, bound, library, window=5, samples=12, seed=3, order=order)
     np.testing.assert_allclose(got, ref, atol=1e-12)
     again = fill_terrain(heights, bound, library, window=5, samples=12, seed=3, order=order)
     np.testing.assert_array_equal(got, again)
@@ -111,7 +45,7 @@ def test_numba_fill_agrees_with_numpy_reference(case, order):
 def test_unconstrained_agrees_with_reference(case):
     heights, bound, library, _ = case
     got = fill_unconstrained(heights, library, window=5, samples=8, seed=1)
-    ref = reference_fill(heights, bound, library, 5, 8, 1, "priority", use_bound=False)
+    ref = fill_terrain_numpy(heights, np.full(heights.shape, np.inf), library, window=5, samples=8, seed=1)
     np.testing.assert_allclose(got, ref, atol=1e-12)
 
 

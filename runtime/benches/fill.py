@@ -1,0 +1,115 @@
+"""`rockstep bench fill`: Fill-Terrain on a 200 x 200 map (1 m at 5 mm), 30 % occluded.
+
+Times the numba kernel after warm-up (median of repeats, both fill orders) and the plain-numpy
+reference of the same algorithm on a smaller map, and prints the per-filled-cell ratio.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from runtime import config
+
+
+def occlusion_case(board: np.ndarray, fraction: float, seed: int):
+    """Heights with `fraction` of cells occluded in rock-shadow-like blobs, and a bound 0..1 cm
+    above the truth over them."""
+    rng = np.random.default_rng(seed)
+    nx, ny = board.shape
+    missing = np.zeros(board.shape, bool)
+    while missing.mean() < fraction:
+        x, y = rng.integers(0, nx), rng.integers(0, ny)
+        a, b = rng.integers(3, max(4, nx // 12)), rng.integers(3, max(4, ny // 12))
+        missing[x:x + a, y:y + b] = True
+    H = board.copy()
+    H[missing] = np.nan
+    U = np.full(board.shape, np.inf)
+    U[missing] = board[missing] + rng.uniform(0.0, 0.01, int(missing.sum()))
+    return H, U, missing
+
+
+def _library(cfg, n: int, cell_m: float):
+    from sim_backend import rockgen
+    from sim_backend.terrain import procedural_rocks
+
+    f = cfg.fill
+    seeds = range(f.library_seed, f.library_seed + n)
+    cached = all(rockgen._cache_path(s, 200, 0.001, None).is_file() for s in seeds)
+    if cached:
+        return [rockgen.rock_board(s, f.library_height_m, cell_m) for s in seeds], "paper generator (cached)"
+    return ([procedural_rocks(s, f.library_height_m, cell_m) for s in seeds],
+            "procedural rocks (paper terrains not cached; run eval-terrain once)")
+
+
+def _board(cfg, cell_m: float) -> np.ndarray:
+    """The first evaluation terrain (seed 0) if cached, else a procedural one: not in the library."""
+    from sim_backend import rockgen
+    from sim_backend.terrain import procedural_rocks
+
+    if rockgen._cache_path(0, 200, 0.001, None).is_file():
+        return rockgen.rock_board(0, cfg.fill.library_height_m, cell_m)
+    return procedural_rocks(0, cfg.fill.library_height_m, cell_m)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fill", help="Fill-Terrain speed: numba kernel vs plain-numpy reference")
+    p.add_argument("--config", help="TOML configuration file ([fill])")
+    p.add_argument("--size", type=int, default=200, help="map side in cells (200 = 1 m at 5 mm)")
+    p.add_argument("--occluded", type=float, default=0.3, help="occluded fraction")
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats of the numba fill")
+    p.add_argument("--ref-size", type=int, default=40, help="map side of the numpy reference run")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from perception.fill_terrain import (ORDERS, fill_terrain, fill_terrain_numpy,
+                                         prepare_library)
+
+    cfg = config.load(args.config)
+    f = cfg.fill
+    cell_m = cfg.perception.cell_m
+    if not 0.0 < args.occluded < 1.0:
+        raise config.ConfigError(f"--occluded: must be in (0, 1), got {args.occluded}")
+    if args.size < f.window or args.ref_size < f.window:
+        raise config.ConfigError(f"--size/--ref-size: must be at least the window ({f.window})")
+    maps, source = _library(cfg, f.library_terrains, cell_m)
+    lib = prepare_library(maps, f.window)
+    board = _board(cfg, cell_m)[:args.size, :args.size].copy()
+    H, U, missing = occlusion_case(board, args.occluded, 0)
+    print(f"library: {len(maps)} maps, {source}; window {f.window}, {f.samples} samples")
+    print(f"map {H.shape[0]}x{H.shape[1]}, {missing.mean() * 100:.0f} % occluded "
+          f"({int(missing.sum())} cells)")
+    kw = dict(window=f.window, samples=f.samples, seed=f.seed)
+    results = {}
+    for order in ORDERS:
+        t = time.perf_counter()
+        fill_terrain(H, U, lib, order=order, **kw)
+        first = time.perf_counter() - t
+        ts = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            fill_terrain(H, U, lib, order=order, **kw)
+            ts.append(time.perf_counter() - t)
+        results[order] = float(np.median(ts))
+        print(f"  numba {order:8s}: median {results[order] * 1e3:7.1f} ms "
+              f"(min {min(ts) * 1e3:.1f}, first call incl. cache load {first * 1e3:.0f} ms); "
+              f"{results[order] / missing.sum() * 1e6:.2f} µs per filled cell")
+    n = args.ref_size
+    Hs, Us, ms = occlusion_case(board[:n, :n].copy(), args.occluded, 0)
+    t = time.perf_counter()
+    ref = fill_terrain_numpy(Hs, Us, maps, order=f.order, **kw)
+    t_ref = time.perf_counter() - t
+    t = time.perf_counter()
+    got = fill_terrain(Hs, Us, lib, order=f.order, **kw)
+    t_nb = time.perf_counter() - t
+    agree = float(np.nanmax(np.abs(got - ref)))
+    per_ref, per_nb = t_ref / ms.sum(), t_nb / ms.sum()
+    print(f"reference {n}x{n} ({int(ms.sum())} cells, {f.order}): numpy {t_ref * 1e3:.0f} ms "
+          f"= {per_ref * 1e6:.0f} µs/cell, numba {t_nb * 1e3:.1f} ms = {per_nb * 1e6:.2f} µs/cell, "
+          f"ratio {per_ref / per_nb:.0f}x; max |numba - numpy| = {agree:.1e} m")
+    best = results[f.order]
+    print(f"target 200 ms / goal 100 ms on {args.size}x{args.size}: {f.order} order "
+          f"{best * 1e3:.1f} ms -> {'goal met' if best <= 0.1 else 'target met' if best <= 0.2 else 'MISSED'}")
+    return 0
