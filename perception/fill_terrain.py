@@ -82,6 +82,8 @@ def prepare_library(library, window: int) -> PatchLibrary:
         nxs.append(a.shape[0])
         nys.append(a.shape[1])
         counts.append((a.shape[0] - window + 1) * (a.shape[1] - window + 1))
+    if sum(counts) >= 2 ** 32:
+        raise ValueError(f"library has {sum(counts)} patches; at most 2^32 - 1 are addressable")
     # One row stride for every map, so a window cell is at the same flat offset in all of them
     # (patches never reach the padding).
     stride = max(nys)
@@ -121,7 +123,8 @@ def _draw(seed_mix, step, k, n_samples, cum):
     """Patch (library index, top-left row, top-left column) of sample k at fill step `step`."""
     z = _splitmix64(seed_mix ^ np.uint64(step * n_samples + k))
     total = np.uint64(cum[cum.shape[0] - 1])
-    p = np.int64(z % total)
+    # Lemire's multiply-shift maps the top 32 bits onto [0, total) without a division.
+    p = np.int64(((z >> np.uint64(32)) * total) >> np.uint64(32))
     lo, hi = 0, cum.shape[0] - 1
     while hi - lo > 1:            # cum[lo] <= p < cum[hi]
         mid = (lo + hi) // 2
@@ -442,7 +445,8 @@ def _patches_np(library, window, seed_mix, step, samples):
     cum = np.concatenate([[0], np.cumsum(counts)])
     k = np.arange(samples, dtype=np.uint64)
     z = _splitmix64_np(seed_mix ^ (np.uint64(step * samples) + k))
-    p = (z % np.uint64(cum[-1])).astype(np.int64)
+    with np.errstate(over="ignore"):
+        p = (((z >> np.uint64(32)) * np.uint64(cum[-1])) >> np.uint64(32)).astype(np.int64)
     out = np.empty((samples, window, window))
     for s, ps in enumerate(p):
         lib = int(np.searchsorted(cum, ps, side="right") - 1)
