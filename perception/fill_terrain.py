@@ -42,7 +42,7 @@ _MASK64 = (1 << 64) - 1
 @dataclass(frozen=True)
 class PatchLibrary:
     """Library maps packed for the kernel: one flat buffer, per-map offsets and shapes, and the
-    cumulative count of w x w patch positions (a patch index in [0, n_patches) names one patch)."""
+    cumulative count of w x w patch positions (maps are drawn in proportion to it)."""
 
     window: int
     flat: np.ndarray          # float64, all maps row-major with a common row stride (NaN-padded)
@@ -52,6 +52,7 @@ class PatchLibrary:
     cum: np.ndarray           # int64 (L + 1,), cum[l] = patches in maps before l
     mean: float               # mean height of the library
     stride: int               # row stride of `flat`
+    lut: np.ndarray           # int64 (256,), map holding the patch index of each top-8-bit bucket
 
     @property
     def n_patches(self) -> int:
@@ -82,8 +83,9 @@ def prepare_library(library, window: int) -> PatchLibrary:
         nxs.append(a.shape[0])
         nys.append(a.shape[1])
         counts.append((a.shape[0] - window + 1) * (a.shape[1] - window + 1))
-    if sum(counts) >= 2 ** 32:
-        raise ValueError(f"library has {sum(counts)} patches; at most 2^32 - 1 are addressable")
+    if sum(counts) >= 2 ** 32 or max(nxs) > 2 ** 16 or max(nys) > 2 ** 16:
+        raise ValueError(f"library too large for the patch draws ({sum(counts)} patches, "
+                         f"maps up to {max(nxs)}x{max(nys)})")
     # One row stride for every map, so a window cell is at the same flat offset in all of them
     # (patches never reach the padding).
     stride = max(nys)
@@ -95,9 +97,12 @@ def prepare_library(library, window: int) -> PatchLibrary:
         offs.append(off)
         off += padded.size
     flat = np.concatenate(flats)
+    cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    bucket_start = (np.arange(256, dtype=np.uint64) << np.uint64(24)) * np.uint64(cum[-1]) >> np.uint64(32)
+    lut = (np.searchsorted(cum, bucket_start.astype(np.int64), side="right") - 1).astype(np.int64)
     return PatchLibrary(window, flat, np.array(offs, np.int64), np.array(nxs, np.int64),
-                        np.array(nys, np.int64), np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-                        float(np.mean([a.mean() for a in arrays])), int(stride))
+                        np.array(nys, np.int64), cum,
+                        float(np.mean([a.mean() for a in arrays])), int(stride), lut)
 
 
 def gaussian_weights(window: int) -> np.ndarray:
@@ -119,25 +124,42 @@ def _splitmix64(x):
 
 
 @njit(cache=True)
-def _draw(seed_mix, step, k, n_samples, cum):
-    """Patch (library index, top-left row, top-left column) of sample k at fill step `step`."""
+def _draw(seed_mix, step, k, n_samples, cum, lut):
+    """Patch of sample k at fill step `step`: (library index, top-left row, top-left column).
+
+    The map is drawn in proportion to its patch count (top 32 bits, multiply-shift onto the
+    patch index, a 256-entry table then at most a step or two along `cum`); row and column come
+    from the low 16-bit halves by multiply-shift. No division anywhere: this runs 100 times per
+    filled cell.
+    """
     z = _splitmix64(seed_mix ^ np.uint64(step * n_samples + k))
-    total = np.uint64(cum[cum.shape[0] - 1])
-    # Lemire's multiply-shift maps the top 32 bits onto [0, total) without a division.
-    p = np.int64(((z >> np.uint64(32)) * total) >> np.uint64(32))
-    lo, hi = 0, cum.shape[0] - 1
-    while hi - lo > 1:            # cum[lo] <= p < cum[hi]
-        mid = (lo + hi) // 2
-        if cum[mid] <= p:
-            lo = mid
-        else:
-            hi = mid
-    return lo, p - cum[lo]
+    hi = z >> np.uint64(32)
+    p = np.int64((hi * np.uint64(cum[cum.shape[0] - 1])) >> np.uint64(32))
+    lib = lut[np.int64(hi >> np.uint64(24))]
+    while cum[lib + 1] <= p:
+        lib += 1
+    return lib, (z >> np.uint64(16)) & np.uint64(0xFFFF), z & np.uint64(0xFFFF)
+
+
+@njit(cache=True, fastmath=True)
+def _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk):
+    """Sums over the known cells of e = C - A: (sum e, sum W e, sum W e^2). Only finite values
+    reach here, so fastmath may reassociate (and vectorise) the three reductions."""
+    se = 0.0
+    swe = 0.0
+    swe2 = 0.0
+    for t in range(nk):
+        e = flat[base + kn_off[t]] - kn_a[t]
+        we = kn_w[t] * e
+        se += e
+        swe += we
+        swe2 += we * e
+    return se, swe, swe2
 
 
 @njit(cache=True)
 def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-               flat, offset, lny, stride, cum, window, kn_off, kn_w, kn_a, ms_off, ms_u):
+               flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a, ms_off, ms_u):
     """Fill H[x, y]; returns False if the window has no known cell (nothing was written)."""
     nx, ny = H.shape
     half = window // 2
@@ -170,19 +192,12 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
     best_h = 0.0
     feasible = False
     for k in range(n_samples):
-        lib, r = _draw(seed_mix, step, k, n_samples, cum)
-        pw = lny[lib] - window + 1
-        base = offset[lib] + (r // pw) * stride + (r % pw)
+        lib, zr, zc = _draw(seed_mix, step, k, n_samples, cum, lut)
+        row = np.int64((zr * np.uint64(lnx[lib] - window + 1)) >> np.uint64(16))
+        col = np.int64((zc * np.uint64(lny[lib] - window + 1)) >> np.uint64(16))
+        base = offset[lib] + row * stride + col
         # b = mean over known cells of (A - C); s expanded around e = C - A.
-        se = 0.0
-        swe = 0.0
-        swe2 = 0.0
-        for t in range(nk):
-            e = flat[base + kn_off[t]] - kn_a[t]
-            we = kn_w[t] * e
-            se += e
-            swe += we
-            swe2 += we * e
+        se, swe, swe2 = _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk)
         b = -se / nk
         s = swe2 + 2.0 * b * swe + b * b * sw
         if feasible and not s < best_s:
@@ -242,8 +257,8 @@ def _heap_pop(heap, n):
 
 
 @njit(cache=True)
-def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lny, stride, cum, window,
-          fallback_level, flags):
+def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, stride, cum,
+          lut, window, fallback_level, flags):
     nx, ny = H.shape
     known = np.empty((nx, ny), dtype=np.bool_)
     for x in range(nx):
@@ -262,7 +277,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lny, 
             for y in range(ny):
                 if not known[x, y]:
                     if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-                                      flat, offset, lny, stride, cum, window, kn_off, kn_w,
+                                      flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w,
                                       kn_a, ms_off, ms_u):
                         h = fallback_level
                         if use_bound and U[x, y] < h:
@@ -300,7 +315,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lny, 
         if known[x, y] or key // N != 8 - count[x, y]:
             continue
         if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-                          flat, offset, lny, stride, cum, window, kn_off, kn_w, kn_a,
+                          flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
                           ms_off, ms_u):
             h = fallback_level
             if use_bound and U[x, y] < h:
@@ -358,8 +373,8 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
     fallback = float(H[known].mean())
     if (~known).any():
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
-              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.ny,
-              lib.stride, lib.cum, int(window), fallback, flags)
+              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
+              lib.ny, lib.stride, lib.cum, lib.lut, int(window), fallback, flags)
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "
                     "bound / the mean known height", int(flags.sum()), window, window)
@@ -450,10 +465,10 @@ def _patches_np(library, window, seed_mix, step, samples):
     out = np.empty((samples, window, window))
     for s, ps in enumerate(p):
         lib = int(np.searchsorted(cum, ps, side="right") - 1)
-        r = ps - cum[lib]
-        pw = library[lib].shape[1] - window + 1
-        x0, y0 = r // pw, r % pw
-        out[s] = library[lib][x0:x0 + window, y0:y0 + window]
+        m = library[lib]
+        x0 = int((int(z[s] >> np.uint64(16)) & 0xFFFF) * (m.shape[0] - window + 1) >> 16)
+        y0 = int((int(z[s]) & 0xFFFF) * (m.shape[1] - window + 1) >> 16)
+        out[s] = m[x0:x0 + window, y0:y0 + window]
     return out
 
 

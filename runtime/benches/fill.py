@@ -116,6 +116,16 @@ def run(args: argparse.Namespace) -> int:
     print(f"reference {n}x{n} ({int(ms.sum())} cells, {f.order}, CPU time): numpy {t_ref * 1e3:.0f} ms "
           f"= {per_ref * 1e6:.0f} µs/cell, numba {t_nb * 1e3:.1f} ms = {per_nb * 1e6:.2f} µs/cell, "
           f"ratio {per_ref / per_nb:.0f}x; max |numba - numpy| = {agree:.1e} m")
+    from perception.costmap import cost_map
+
+    filled = fill_terrain(H, U, lib, order=f.order, **kw)
+    cpu = []
+    for _ in range(args.repeats):
+        c = time.process_time()
+        cost_map(filled, cell_m)
+        cpu.append(time.process_time() - c)
+    print(f"cost_map {H.shape[0]}x{H.shape[1]} (3 radii, 4 features each): CPU median "
+          f"{np.median(cpu) * 1e3:.1f} ms")
     best = results[f.order]
     print(f"target 200 ms / goal 100 ms on {args.size}x{args.size}: {f.order} order CPU "
           f"{best * 1e3:.1f} ms -> {'goal met' if best <= 0.1 else 'target met' if best <= 0.2 else 'MISSED'}")
