@@ -35,6 +35,7 @@ from numba import njit
 log = logging.getLogger(__name__)
 
 ORDERS = ("priority", "scan")
+KNOWN, FEASIBLE, VIOLATING, ISOLATED = 0, 1, 2, 3      # per-cell status of a fill
 _ORDER_CODE = {"scan": 0, "priority": 1}
 _MASK64 = (1 << 64) - 1
 
@@ -160,7 +161,8 @@ def _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk):
 @njit(cache=True)
 def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a, ms_off, ms_u):
-    """Fill H[x, y]; returns False if the window has no known cell (nothing was written)."""
+    """Fill H[x, y]. Returns FEASIBLE or VIOLATING (which patch was used), or ISOLATED if the
+    window has no known cell (then nothing was written)."""
     nx, ny = H.shape
     half = window // 2
     nk = 0
@@ -185,7 +187,7 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
                 ms_u[nm] = U[xi, yj]
                 nm += 1
     if nk == 0:
-        return False
+        return ISOLATED
     centre_off = half * stride + half
     best_s = np.inf
     best_v = np.inf
@@ -220,7 +222,7 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
         best_h = U[x, y]
     H[x, y] = best_h
     known[x, y] = True
-    return True
+    return FEASIBLE if feasible else VIOLATING
 
 
 @njit(cache=True)
@@ -258,7 +260,7 @@ def _heap_pop(heap, n):
 
 @njit(cache=True)
 def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, stride, cum,
-          lut, window, fallback_level, flags):
+          lut, window, fallback_level, status):
     nx, ny = H.shape
     known = np.empty((nx, ny), dtype=np.bool_)
     for x in range(nx):
@@ -276,15 +278,16 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
         for x in range(nx):
             for y in range(ny):
                 if not known[x, y]:
-                    if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-                                      flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w,
-                                      kn_a, ms_off, ms_u):
+                    r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp,
+                                   W, flat, offset, lnx, lny, stride, cum, lut, window, kn_off,
+                                   kn_w, kn_a, ms_off, ms_u)
+                    if r == ISOLATED:
                         h = fallback_level
                         if use_bound and U[x, y] < h:
                             h = U[x, y]
                         H[x, y] = h
                         known[x, y] = True
-                        flags[x, y] = True
+                    status[x, y] = r
                     step += 1
         return
     # Priority order: min-heap of (8 - known neighbours) * N + scan index, stale keys skipped.
@@ -314,15 +317,16 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
         x, y = idx // ny, idx % ny
         if known[x, y] or key // N != 8 - count[x, y]:
             continue
-        if not _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-                          flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
-                          ms_off, ms_u):
+        r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
+                       flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
+                       ms_off, ms_u)
+        if r == ISOLATED:
             h = fallback_level
             if use_bound and U[x, y] < h:
                 h = U[x, y]
             H[x, y] = h
             known[x, y] = True
-            flags[x, y] = True
+        status[x, y] = r
         step += 1
         for dx in range(-1, 2):
             for dy in range(-1, 2):
@@ -356,7 +360,7 @@ def _check_inputs(heights, upper_bound, bound_tol_m):
 
 
 def _run(heights, upper_bound, library, window, samples, seed, order, use_bound, return_flags,
-         bound_tol_m, clamp=False):
+         bound_tol_m, clamp=False, return_status=False):
     if not (isinstance(window, (int, np.integer)) and window >= 3 and window % 2 == 1):
         raise ValueError(f"window must be an odd integer >= 3, got {window!r}")
     if not (isinstance(samples, (int, np.integer)) and samples >= 1):
@@ -368,33 +372,40 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
     H, U = _check_inputs(heights, upper_bound, bound_tol_m)
     lib = prepare_library(library, int(window))
     out = np.ascontiguousarray(H.copy())
-    flags = np.zeros(H.shape, dtype=np.bool_)
+    status = np.zeros(H.shape, dtype=np.int8)
     known = np.isfinite(H)
     fallback = float(H[known].mean())
     if (~known).any():
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
               bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
-              lib.ny, lib.stride, lib.cum, lib.lut, int(window), fallback, flags)
+              lib.ny, lib.stride, lib.cum, lib.lut, int(window), fallback, status)
+    flags = status == ISOLATED
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "
                     "bound / the mean known height", int(flags.sum()), window, window)
+    if return_status:
+        return out, status
     return (out, flags) if return_flags else out
 
 
 def fill_terrain(heights: np.ndarray, upper_bound: np.ndarray, library, *, window: int = 9,
                  samples: int = 100, seed: int = 0, order: str = "priority",
                  return_flags: bool = False, bound_tol_m: float = 1e-6,
-                 clamp_to_bound: bool = False):
+                 clamp_to_bound: bool = False, return_status: bool = False):
     """Fill every NaN cell of `heights` (Fill-Terrain), respecting `upper_bound` (+inf = free).
 
     library: a list of fully known height maps at the same cell size (or a PatchLibrary from
     prepare_library). Known cells are returned unchanged. With return_flags, also returns a bool
     mask of cells that had no known cell in their window and were set from the bound or the mean
-    known height instead (only possible in scan order). A bound below a known height by more than
-    bound_tol_m is an error (clip the bound up to the fused heights first).
+    known height instead (only possible in scan order). With return_status, returns instead an
+    int8 map: KNOWN (input), FEASIBLE (a non-violating patch was used, so the cell is at or
+    under its bound), VIOLATING (every drawn patch violated; the least violating one was used) or
+    ISOLATED. clamp_to_bound caps each filled cell at its bound (off by default: measured no
+    gain). A bound below a known height by more than bound_tol_m is an error (clip the bound up
+    to the fused heights first).
     """
     return _run(heights, upper_bound, library, window, samples, seed, order, True, return_flags,
-                bound_tol_m, clamp_to_bound)
+                bound_tol_m, clamp_to_bound, return_status)
 
 
 def fill_unconstrained(heights: np.ndarray, library, *, window: int = 9, samples: int = 100,
@@ -473,7 +484,7 @@ def _patches_np(library, window, seed_mix, step, samples):
 
 
 def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, seed=0,
-                       order="priority", use_bound=True):
+                       order="priority", use_bound=True, return_status=False):
     """Plain-numpy Fill-Terrain, the reference the numba kernel must match draw for draw (slow:
     for tests and the benchmark's ratio only; no input checks, no isolated-cell fallback)."""
     bound = np.asarray(upper_bound, float)
@@ -483,6 +494,7 @@ def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, 
     half = window // 2
     W = gaussian_weights(window)
     known = np.isfinite(H)
+    status = np.zeros(H.shape, np.int8)
     seed_mix = _splitmix64_np(np.uint64(seed))
 
     def pad(a, v):
@@ -514,8 +526,9 @@ def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, 
         k = np.flatnonzero(feasible)[np.argmin(s[feasible])] if feasible.any() else np.argmin(v)
         H[x, y] = h[k]
         known[x, y] = True
+        status[x, y] = FEASIBLE if feasible.any() else VIOLATING
         step += 1
-    return H
+    return (H, status) if return_status else H
 
 
 def warm_up() -> None:

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from perception.fill_terrain import (fill_constant, fill_constraints_as_heights, fill_inpaint,
+from perception.fill_terrain import (FEASIBLE, KNOWN, VIOLATING, fill_constant, fill_constraints_as_heights, fill_inpaint,
                                      fill_terrain, fill_terrain_numpy, fill_unconstrained)
 
 # -- fixtures --------------------------------------------------------------------------------------
@@ -59,6 +59,20 @@ def test_known_cells_unchanged_and_no_nan(case):
         assert np.isfinite(out).all()
         np.testing.assert_array_equal(out[known], heights[known])
     assert np.isnan(heights).sum() > 60          # the input is not modified
+
+
+@pytest.mark.parametrize("order", ["scan", "priority"])
+def test_cells_with_a_feasible_draw_are_under_the_bound(case, order):
+    heights, bound, library, truth = case
+    out, status = fill_terrain(heights, bound, library, window=5, samples=12, seed=5, order=order,
+                               return_status=True)
+    ref, ref_status = fill_terrain_numpy(heights, bound, library, window=5, samples=12, seed=5,
+                                         order=order, return_status=True)
+    np.testing.assert_array_equal(status, ref_status)
+    feasible = status == FEASIBLE
+    assert feasible.sum() > 20 and (status == VIOLATING).sum() > 0   # both cases occur
+    assert (out[feasible] <= bound[feasible] + 1e-12).all()
+    assert (status[np.isfinite(heights)] == KNOWN).all()
 
 
 def test_fill_respects_bound_when_a_feasible_patch_exists():
