@@ -79,9 +79,13 @@ class FrameStats:
 
 # -- kernels --------------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _fuse(points, var, ox, oy, cell, H, W, count, acc_w, acc_wz, acc_n, touched,
-          gate_sigma, gate_floor, gate_min_count, min_var):
-    """Fold one frame into the map. Returns (fused cells, gated cells)."""
+def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, acc_w, acc_wz, acc_wx, acc_wy,
+          acc_n, touched, gate_sigma, gate_floor, gate_min_count, min_var):
+    """Fold one frame into the map. Returns (fused cells, gated cells).
+
+    A gated measurement counts as a conflict; once a cell has had more conflicts in a row than
+    agreeing frames, its estimate (a mismatch that happened to arrive first) is replaced.
+    """
     nx, ny = H.shape
     nt = 0
     for k in range(points.shape[0]):
@@ -100,6 +104,8 @@ def _fuse(points, var, ox, oy, cell, H, W, count, acc_w, acc_wz, acc_n, touched,
         w = 1.0 / v
         acc_w[i, j] += w
         acc_wz[i, j] += w * z
+        acc_wx[i, j] += w * (x - (ox + i * cell))
+        acc_wy[i, j] += w * (y - (oy + j * cell))
         acc_n[i, j] += 1
     fused = 0
     gated = 0
@@ -107,14 +113,20 @@ def _fuse(points, var, ox, oy, cell, H, W, count, acc_w, acc_wz, acc_n, touched,
         i, j = touched[t, 0], touched[t, 1]
         n = acc_n[i, j]
         z_f = acc_wz[i, j] / acc_w[i, j]
+        dx_f = acc_wx[i, j] / acc_w[i, j]
+        dy_f = acc_wy[i, j] / acc_w[i, j]
         # neighbouring pixels share their matching error (the SGBM window), so a cell's frame
         # measurement is as uncertain as its mean point, not n times better
         v_f = max(n / acc_w[i, j], min_var)
         acc_w[i, j] = 0.0
         acc_wz[i, j] = 0.0
+        acc_wx[i, j] = 0.0
+        acc_wy[i, j] = 0.0
         acc_n[i, j] = 0
         if count[i, j] == 0:
             H[i, j] = z_f
+            MX[i, j] = dx_f
+            MY[i, j] = dy_f
             W[i, j] = 1.0 / v_f
             count[i, j] = 1
             fused += 1
@@ -124,13 +136,49 @@ def _fuse(points, var, ox, oy, cell, H, W, count, acc_w, acc_wz, acc_n, touched,
         if count[i, j] >= gate_min_count and abs(dz) > gate_floor and \
                 dz * dz > gate_sigma * gate_sigma * (v_m + v_f):
             gated += 1
+            conflict[i, j] += 1
+            if conflict[i, j] > count[i, j]:
+                H[i, j] = z_f
+                MX[i, j] = dx_f
+                MY[i, j] = dy_f
+                W[i, j] = 1.0 / v_f
+                count[i, j] = 1
+                conflict[i, j] = 0
             continue
+        conflict[i, j] = 0
         w_f = 1.0 / v_f
-        H[i, j] = (W[i, j] * H[i, j] + w_f * z_f) / (W[i, j] + w_f)
+        s = 1.0 / (W[i, j] + w_f)
+        H[i, j] = (W[i, j] * H[i, j] + w_f * z_f) * s
+        MX[i, j] = (W[i, j] * MX[i, j] + w_f * dx_f) * s
+        MY[i, j] = (W[i, j] * MY[i, j] + w_f * dy_f) * s
         W[i, j] += w_f
         count[i, j] += 1
         fused += 1
     return fused, gated
+
+
+@nb.njit(cache=True)
+def _centre_heights(H, MX, MY, count, min_count, cell):
+    """Heights at the cell centres of the confirmed cells (NaN elsewhere).
+
+    H holds the mean height of the points that fell in a cell, whose mean position (MX, MY off
+    the centre) is not the centre: on a slope seen obliquely that alone is a few mm. Move each
+    value to its centre along the local gradient (central differences of H)."""
+    nx, ny = H.shape
+    out = np.full((nx, ny), np.nan)
+    for i in range(nx):
+        for j in range(ny):
+            if count[i, j] < min_count:
+                continue
+            h = H[i, j]
+            gx = 0.0
+            gy = 0.0
+            if i > 0 and i + 1 < nx and count[i - 1, j] >= min_count and count[i + 1, j] >= min_count:
+                gx = (H[i + 1, j] - H[i - 1, j]) / (2 * cell + MX[i + 1, j] - MX[i - 1, j])
+            if j > 0 and j + 1 < ny and count[i, j - 1] >= min_count and count[i, j + 1] >= min_count:
+                gy = (H[i, j + 1] - H[i, j - 1]) / (2 * cell + MY[i, j + 1] - MY[i, j - 1])
+            out[i, j] = h - gx * MX[i, j] - gy * MY[i, j]
+    return out
 
 
 @nb.njit(cache=True)
@@ -195,7 +243,7 @@ def _map_target(H, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slop
 class HeightMap:
     """A fixed grid (board-sized or robot-centred) of fused heights and the upper bound."""
 
-    def __init__(self, shape: tuple[int, int], origin_xy, cell_m: float):
+    def __init__(self, shape: tuple[int, int], origin_xy, cell_m: float, min_count: int = 2):
         nx, ny = int(shape[0]), int(shape[1])
         if nx < 1 or ny < 1:
             raise ValueError(f"height map shape must be positive, got {shape}")
@@ -203,12 +251,20 @@ class HeightMap:
             raise ValueError(f"cell_m must be > 0, got {cell_m}")
         self.cell_m = float(cell_m)
         self.origin_xy = (float(origin_xy[0]), float(origin_xy[1]))
-        self.heights = np.full((nx, ny), np.nan)
+        # a cell is known once this many frames agree on it: a lone stereo mismatch seen by one
+        # frame only is not a height (measured: 52 mm RMSE on single-view cells, 3 mm on the rest)
+        self.min_count = int(min_count)
+        self.heights = np.full((nx, ny), np.nan)    # running estimate, including unconfirmed cells
         self.weight = np.zeros((nx, ny))           # sum of inverse variances, 1/m^2
+        self.offset_x = np.zeros((nx, ny))         # mean position of the cell's points, off its
+        self.offset_y = np.zeros((nx, ny))         # centre (m)
         self.count = np.zeros((nx, ny), np.int32)
+        self.conflict = np.zeros((nx, ny), np.int32)
         self.bound = np.full((nx, ny), np.inf)
         self._acc_w = np.zeros((nx, ny))
         self._acc_wz = np.zeros((nx, ny))
+        self._acc_wx = np.zeros((nx, ny))
+        self._acc_wy = np.zeros((nx, ny))
         self._acc_n = np.zeros((nx, ny), np.int32)
         self._touched = np.zeros((nx * ny, 2), np.int64)
 
@@ -229,7 +285,13 @@ class HeightMap:
 
     @property
     def known_cells(self) -> int:
-        return int(np.count_nonzero(self.count))
+        return int(np.count_nonzero(self.count >= self.min_count))
+
+    def estimate(self) -> np.ndarray:
+        """H[ix, iy] at the cell centres of the confirmed cells, NaN elsewhere: the map other
+        modules use."""
+        return _centre_heights(self.heights, self.offset_x, self.offset_y, self.count,
+                               self.min_count, self.cell_m)
 
     def cell_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         xy = np.asarray(xy, float)
@@ -242,7 +304,9 @@ class HeightMap:
         pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
         var = np.ascontiguousarray(np.broadcast_to(np.asarray(var_m2, np.float64), (pts.shape[0],)))
         f, g = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
-                     self.weight, self.count, self._acc_w, self._acc_wz, self._acc_n, self._touched,
+                     self.weight, self.offset_x, self.offset_y, self.count, self.conflict,
+                     self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy, self._acc_n,
+                     self._touched,
                      p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2)
         return int(f), int(g)
 
@@ -260,17 +324,17 @@ class HeightMap:
                                   np.array(self.cell_index(np.array([x_range_m[1], y_range_m[1]]))) + 1)
             i0, i1 = int(np.clip(i0, 0, nx)), int(np.clip(i1, 0, nx))
             j0, j1 = int(np.clip(j0, 0, ny)), int(np.clip(j1, 0, ny))
-        return _map_target(self.heights, self.origin_xy[0], self.origin_xy[1], self.cell_m,
+        return _map_target(self.estimate(), self.origin_xy[0], self.origin_xy[1], self.cell_m,
                            i0, i1, j0, j1, max(1, int(stride)), bool(interior_only),
                            float(max_slope))
 
     def to_npz_dict(self) -> dict:
-        return dict(heights=self.heights, variance=self.variance, count=self.count,
+        return dict(heights=self.estimate(), variance=self.variance, count=self.count,
                     bound=self.bound, origin_xy=np.array(self.origin_xy), cell_m=self.cell_m)
 
     def to_image(self, z_range_m=None) -> np.ndarray:
         """(ny, nx, 3) uint8 BGR picture, x to the right and y up; unknown cells red."""
-        H = self.heights
+        H = self.estimate()
         known = np.isfinite(H)
         lo, hi = z_range_m if z_range_m is not None else (
             (float(np.nanmin(H)), float(np.nanmax(H))) if known.any() else (0.0, 1.0))

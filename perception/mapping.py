@@ -142,8 +142,9 @@ def map_errors(hmap: HeightMap, true_heights: np.ndarray, region: np.ndarray | N
     """Height RMSE on known (visible) cells against truth, and coverage of `region` (a mask)."""
     if true_heights.shape != hmap.shape:
         raise ValueError(f"truth {true_heights.shape} and map {hmap.shape} differ in shape")
-    known = np.isfinite(hmap.heights)
-    err = (hmap.heights - true_heights)[known]
+    H = hmap.estimate()
+    known = np.isfinite(H)
+    err = (H - true_heights)[known]
     region = np.ones(hmap.shape, bool) if region is None else region
     if not err.size:
         return dict(rmse_m=float("nan"), median_abs_m=float("nan"), p95_abs_m=float("nan"),

@@ -164,10 +164,11 @@ class Rectifier:
 
 @dataclass(frozen=True)
 class StereoParams:
-    num_disparities: int = 64        # search width (multiple of 16)
+    num_disparities: int = 96        # search width (multiple of 16); nearer than f B / (min + num)
+                                     # ground is mismatched, not dropped, so cover the near field
     min_disparity: int = 16          # nearest range = f B / (min + num), farthest = f B / min
     block_size: int = 5
-    uniqueness_pct: int = 10
+    uniqueness_pct: int = 15
     lr_max_diff_px: int = 1          # left-right consistency tolerance
     speckle_window_px: int = 60
     speckle_range_px: int = 2
@@ -175,7 +176,7 @@ class StereoParams:
     texture_min_std: float = 3.0     # grey levels; flatter patches cannot be matched reliably
     min_range_m: float = 0.08
     max_range_m: float = 1.2
-    mode: str = "sgbm"               # sgbm (5 paths), 3way (faster), hh (8 paths)
+    mode: str = "hh"                 # sgbm (5 paths), 3way (faster), hh (8 paths)
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,

@@ -79,13 +79,16 @@ class PerceptionConfig:
                                     doc="lockstep: a frame's result is applied this long after capture")
     stereo_mode: str = param("hh", choices=("sgbm", "3way", "hh"),
                              doc="OpenCV SGBM variant (5 paths, 3-way, 8 paths)")
-    stereo_num_disparities: int = param(64, unit="px", lo=16, hi=256,
-                                        doc="disparity search width (multiple of 16)")
+    stereo_num_disparities: int = param(96, unit="px", lo=16, hi=256,
+                                        doc="disparity search width (multiple of 16); ground nearer "
+                                            "than f B / (min + num) is mismatched, so cover it")
     stereo_min_disparity: int = param(16, unit="px", lo=0, hi=256,
                                       doc="smallest disparity searched (sets the farthest range)")
     stereo_block_size: int = param(5, unit="px", lo=1, hi=21, doc="SGBM block size (odd)")
     stereo_lr_max_diff_px: int = param(1, unit="px", lo=0, hi=16,
                                        doc="left-right consistency tolerance")
+    stereo_uniqueness_pct: int = param(15, unit="%", lo=0, hi=100,
+                                       doc="best match must beat the second best by this margin")
     stereo_texture_min_std: float = param(3.0, unit="grey levels", lo=0.0, hi=100.0,
                                           doc="pixels whose 7x7 grey-level deviation is lower are invalid")
     disparity_sigma_px: float = param(0.25, unit="px", lo=0.01, hi=5.0,
@@ -112,6 +115,10 @@ class PerceptionConfig:
                                        doc="... and only if it is also this far off")
     bound_stride: int = param(2, lo=1, hi=64,
                               doc="every n-th fine point casts a line-of-sight ray for the upper bound")
+    icp_target_max_slope: float = param(1.5, lo=0.05, hi=100.0,
+                                        doc="map cells steeper than this (tan) are no ICP target")
+    map_min_count: int = param(2, unit="frames", lo=1, hi=100,
+                               doc="a cell is known once this many frames agree on its height")
 
 
 @dataclass(frozen=True)

@@ -223,16 +223,21 @@ def whole_frame(cfg, n_frames: int) -> None:
         depth0 = ideal.frame_at(poses[0]).depth_m
     finally:
         world.close()
+    from dataclasses import replace
+
+    from perception.stereo import StereoMatcher
+    from runtime.commands.map import stereo_params
     proc = FrameProcessor(cfg)
-    m = proc.matcher
-    sgbm = []
-    for f in frames:
-        a = time.perf_counter()
-        m.disparity(f.left, f.right)
-        sgbm.append(time.perf_counter() - a)
     w, h = cfg.camera.width, cfg.camera.height
-    print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {cfg.perception.stereo_num_disparities} "
-          f"disparities, with masks: median {_ms(sgbm)} ms")
+    for nd in sorted({64, cfg.perception.stereo_num_disparities}):
+        m = StereoMatcher(replace(stereo_params(cfg), num_disparities=nd))
+        sgbm = []
+        for f in frames:
+            a = time.perf_counter()
+            m.disparity(f.left, f.right)
+            sgbm.append(time.perf_counter() - a)
+        print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {nd} disparities, with masks: "
+              f"median {_ms(sgbm)} ms")
 
     # fusion of a full ideal frame (every pixel valid where the floor is in range)
     cp = cloud_params(cfg)

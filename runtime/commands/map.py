@@ -54,6 +54,7 @@ def stereo_params(cfg: config.Config):
     return StereoParams(num_disparities=p.stereo_num_disparities,
                         min_disparity=p.stereo_min_disparity, block_size=p.stereo_block_size,
                         lr_max_diff_px=p.stereo_lr_max_diff_px,
+                        uniqueness_pct=p.stereo_uniqueness_pct,
                         texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
                         max_range_m=c.max_range_m, mode=p.stereo_mode)
 
@@ -68,7 +69,7 @@ def mapper_params(cfg: config.Config, icp_enabled: bool = True):
     fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
                           bound_stride=p.bound_stride)
     return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
-                        jump_deg=p.jump_gate_deg)
+                        jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope)
 
 
 class FrameProcessor:
@@ -138,7 +139,8 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         crawl = CrawlParams(length_m=length_m, body_height_m=cfg.gait.body_height_m)
         t_s, true = crawl_poses(terrain.height_at, crawl)
         process = FrameProcessor(cfg)
-        hmap = HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m)
+        hmap = HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m,
+                         min_count=cfg.perception.map_min_count)
         mapper = TerrainMapper(hmap, mapper_params(cfg, icp_enabled=icp))
         frame_s, clouds_s = [], []
 
@@ -171,7 +173,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     corridor = board & (np.abs(Y) <= 0.15) & (X >= x0 + 0.25) & (X <= x1 + 0.25)
     errs = map_errors(hmap, terrain.heights, corridor)
     errs_board = map_errors(hmap, terrain.heights, board)
-    bound = np.isfinite(hmap.bound) & ~np.isfinite(hmap.heights)
+    bound = np.isfinite(hmap.bound) & ~np.isfinite(hmap.estimate())
     viol = terrain.heights[bound] - hmap.bound[bound]
 
     def med(key):
@@ -243,7 +245,7 @@ def write_artefacts(out: Path, summary: dict, art: dict) -> None:
 
 def replace_heights(hmap, heights):
     from perception.heightmap import HeightMap
-    m = HeightMap(hmap.shape, hmap.origin_xy, hmap.cell_m)
+    m = HeightMap(hmap.shape, hmap.origin_xy, hmap.cell_m, min_count=0)
     m.heights = heights
     return m
 

@@ -11,9 +11,10 @@ from perception.heightmap import FusionParams, HeightMap, MapperParams, TerrainM
 from perception.icp import transform_points
 
 
-def reference_fuse(H, W, count, pts, var, origin, cell, p):
-    """Plain numpy: per-cell frame mean (inverse-variance), then a gated Kalman update."""
-    H, W, count = H.copy(), W.copy(), count.copy()
+def reference_fuse(H, W, count, conflict, pts, var, origin, cell, p):
+    """Plain numpy: per-cell frame mean (inverse-variance), then a gated Kalman update; a cell
+    with more conflicts in a row than agreeing frames restarts from the new measurement."""
+    H, W, count, conflict = H.copy(), W.copy(), count.copy(), conflict.copy()
     i = np.floor((pts[:, 0] - origin[0]) / cell + 0.5).astype(int)
     j = np.floor((pts[:, 1] - origin[1]) / cell + 0.5).astype(int)
     ok = (i >= 0) & (i < H.shape[0]) & (j >= 0) & (j < H.shape[1])
@@ -28,34 +29,52 @@ def reference_fuse(H, W, count, pts, var, origin, cell, p):
         dz = z_f - H[a, b]
         if count[a, b] >= p.gate_min_count and abs(dz) > p.gate_floor_m and \
                 dz * dz > p.gate_sigma ** 2 * (1 / W[a, b] + v_f):
+            conflict[a, b] += 1
+            if conflict[a, b] > count[a, b]:
+                H[a, b], W[a, b], count[a, b], conflict[a, b] = z_f, 1 / v_f, 1, 0
             continue
+        conflict[a, b] = 0
         H[a, b] = (W[a, b] * H[a, b] + z_f / v_f) / (W[a, b] + 1 / v_f)
         W[a, b] += 1 / v_f
         count[a, b] += 1
-    return H, W, count
+    return H, W, count, conflict
 
 
 def test_fusion_matches_numpy_reference_over_frames():
     rng = np.random.default_rng(0)
     m = HeightMap((12, 10), (0.0, -0.02), 0.01)
     p = FusionParams(gate_floor_m=0.003)
-    ref = (m.heights.copy(), m.weight.copy(), m.count.copy())
-    for k in range(4):
+    ref = (m.heights.copy(), m.weight.copy(), m.count.copy(), m.conflict.copy())
+    for k in range(6):
         pts = np.column_stack([rng.uniform(-0.01, 0.12, 400), rng.uniform(-0.03, 0.08, 400),
                                0.02 + 0.002 * rng.standard_normal(400)])
-        if k == 3:
-            pts[:40, 2] += 0.05                   # outliers the gate must reject
+        if k >= 3:
+            pts[:40 * (k - 2), 2] += 0.05         # outliers the gate must reject, then a change
         var = rng.uniform(1e-7, 4e-6, 400)
         m.fuse(pts, var, p)
         ref = reference_fuse(*ref, pts, var, m.origin_xy, m.cell_m, p)
     np.testing.assert_allclose(m.heights, ref[0], rtol=1e-12, equal_nan=True)
     np.testing.assert_allclose(m.weight, ref[1], rtol=1e-12)
     np.testing.assert_array_equal(m.count, ref[2])
+    np.testing.assert_array_equal(m.conflict, ref[3])
+    assert m.conflict.max() >= 1
+
+
+def test_a_first_mismatch_is_replaced_by_consistent_frames():
+    m = HeightMap((1, 1), (0.0, 0.0), 0.01)
+    m.fuse(np.array([[0.0, 0.0, 0.30]]), 1e-6)          # a stereo mismatch arrives first
+    m.fuse(np.array([[0.0, 0.0, 0.30]]), 1e-6)
+    for _ in range(3):
+        m.fuse(np.array([[0.0, 0.0, 0.02]]), 1e-6)
+    assert m.heights[0, 0] == pytest.approx(0.02) and m.count[0, 0] == 1
 
 
 def test_variance_shrinks_with_frames_and_outliers_are_gated():
     m = HeightMap((3, 3), (0.0, 0.0), 0.01)
     pt = np.array([[0.0, 0.0, 0.10]])
+    m.fuse(pt, 1e-6)
+    assert m.known_cells == 0 and np.isnan(m.estimate()[0, 0])   # one frame does not confirm
+    m.heights[:], m.weight[:], m.count[:] = np.nan, 0.0, 0
     for _ in range(4):
         m.fuse(pt, 1e-6)
     assert m.variance[0, 0] == pytest.approx(0.25e-6)
@@ -64,11 +83,30 @@ def test_variance_shrinks_with_frames_and_outliers_are_gated():
     assert np.isnan(m.heights[1, 1]) and np.isinf(m.variance[1, 1])
 
 
+def test_heights_are_moved_to_the_cell_centres():
+    """Points covering only the uphill corner of each cell of a 0.4-slope plane: the raw cell mean
+    is off by slope x offset; the estimate is the plane at the centre."""
+    m = HeightMap((20, 20), (0.0, 0.0), 0.01)
+    rng = np.random.default_rng(2)
+    i, j = np.meshgrid(np.arange(20), np.arange(20), indexing="ij")
+    xy = np.column_stack([(i.ravel() + rng.uniform(0.1, 0.5, (5, 400))).ravel() * 0.01,
+                          (j.ravel() + rng.uniform(-0.5, 0.0, (5, 400))).ravel() * 0.01])
+    z = 0.4 * xy[:, 0] - 0.2 * xy[:, 1]
+    for _ in range(2):
+        m.fuse(np.column_stack([xy, z]), 1e-6)
+    truth = 0.4 * i * 0.01 - 0.2 * j * 0.01
+    inner = (slice(1, -1), slice(1, -1))
+    assert np.abs(m.heights[inner] - truth[inner]).max() > 5e-4
+    np.testing.assert_allclose(m.estimate()[inner], truth[inner], atol=2.5e-4)
+
+
 def test_map_target_normals_follow_the_slope():
     m = HeightMap((30, 20), (0.0, 0.0), 0.005)
     xs = np.arange(30) * 0.005
     m.heights[:] = 0.3 * xs[:, None]                 # slope 0.3 along x
+    m.count[:] = 2
     m.heights[10, 10] = np.nan
+    m.count[10, 10] = 0
     pts, nrm = m.target()
     n = np.array([-0.3, 0.0, 1.0]) / math.hypot(0.3, 1.0)
     np.testing.assert_allclose(nrm, np.broadcast_to(n, nrm.shape), atol=1e-9)
@@ -104,7 +142,7 @@ def test_integrate_corrects_the_guess_and_gates_jumps():
     m = HeightMap(H.shape, (0.0, 0.0), 0.005)
     m.heights[:] = H
     m.weight[:] = 1e6
-    m.count[:] = 1
+    m.count[:] = 2
     mapper = TerrainMapper(m, MapperParams(jump_m=0.03))
     T_true = np.eye(4)
     T_true[:3, 3] = (0.3, 0.25, 0.25)
@@ -125,7 +163,7 @@ def test_integrate_corrects_the_guess_and_gates_jumps():
 
 def test_first_frame_fuses_at_the_guess():
     X, Y, H = rock_grid(40, 30)
-    m = HeightMap(H.shape, (0.0, 0.0), 0.005)
+    m = HeightMap(H.shape, (0.0, 0.0), 0.005, min_count=1)
     mapper = TerrainMapper(m)
     T = np.eye(4)
     T[2, 3] = 0.3
@@ -139,7 +177,7 @@ def test_bound_from_real_camera_rays_over_a_step():
     at x = 0.20 .. 0.25 m. Behind the block the floor is hidden; the bound there is the sight
     line grazing the block's back top edge, z = 0.3 - 0.25 x / 0.25."""
     cell = 0.005
-    m = HeightMap((100, 10), (0.0, -0.0225), cell)
+    m = HeightMap((100, 10), (0.0, -0.0225), cell, min_count=1)
     intr = CameraIntrinsics(4, 400, 200.0, 200.0, 1.5, 199.5)    # a 90 deg vertical fan
     # camera looking straight down the x axis, pitched down 45 deg (OpenCV axes)
     a = math.radians(45)
