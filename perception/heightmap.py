@@ -158,7 +158,7 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, acc_w, acc_w
 
 
 @nb.njit(cache=True)
-def _centre_heights(H, MX, MY, count, min_count, cell):
+def _centre_heights(H, MX, MY, count, min_count, cell, max_slope2):
     """Heights at the cell centres of the confirmed cells (NaN elsewhere).
 
     H holds the mean height of the points that fell in a cell, whose mean position (MX, MY off
@@ -177,12 +177,16 @@ def _centre_heights(H, MX, MY, count, min_count, cell):
                 gx = (H[i + 1, j] - H[i - 1, j]) / (2 * cell + MX[i + 1, j] - MX[i - 1, j])
             if j > 0 and j + 1 < ny and count[i, j - 1] >= min_count and count[i, j + 1] >= min_count:
                 gy = (H[i, j + 1] - H[i, j - 1]) / (2 * cell + MY[i, j + 1] - MY[i, j - 1])
-            out[i, j] = h - gx * MX[i, j] - gy * MY[i, j]
+            if gx * gx + gy * gy > max_slope2:
+                # across a wall the neighbours' difference is not the slope inside the cell
+                out[i, j] = h
+            else:
+                out[i, j] = h - gx * MX[i, j] - gy * MY[i, j]
     return out
 
 
 @nb.njit(cache=True)
-def _map_target(H, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slope):
+def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slope):
     """Cell centres (x, y, H) with unit normals from central differences of H, over a window.
 
     interior_only keeps cells whose four neighbours are known (no occlusion edges, where a
@@ -229,8 +233,9 @@ def _map_target(H, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slop
             if gx * gx + gy * gy > max_slope * max_slope:
                 continue
             s = math.sqrt(gx * gx + gy * gy + 1.0)
-            pts[k, 0] = ox + i * cell
-            pts[k, 1] = oy + j * cell
+            # the cell's value is the mean height of its points, so place it at their mean position
+            pts[k, 0] = ox + i * cell + MX[i, j]
+            pts[k, 1] = oy + j * cell + MY[i, j]
             pts[k, 2] = h
             nrm[k, 0] = -gx / s
             nrm[k, 1] = -gy / s
@@ -254,6 +259,9 @@ class HeightMap:
         # a cell is known once this many frames agree on it: a lone stereo mismatch seen by one
         # frame only is not a height (measured: 52 mm RMSE on single-view cells, 3 mm on the rest)
         self.min_count = int(min_count)
+        # ICP targets at the cell centres with the raw cell means worked better in the crawl than
+        # at the points' centroids (mean final error 13 vs 18 mm over three boards)
+        self.target_at_centroids = False
         self.heights = np.full((nx, ny), np.nan)    # running estimate, including unconfirmed cells
         self.weight = np.zeros((nx, ny))           # sum of inverse variances, 1/m^2
         self.offset_x = np.zeros((nx, ny))         # mean position of the cell's points, off its
@@ -291,7 +299,7 @@ class HeightMap:
         """H[ix, iy] at the cell centres of the confirmed cells, NaN elsewhere: the map other
         modules use."""
         return _centre_heights(self.heights, self.offset_x, self.offset_y, self.count,
-                               self.min_count, self.cell_m)
+                               self.min_count, self.cell_m, 1.0)
 
     def cell_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         xy = np.asarray(xy, float)
@@ -324,7 +332,12 @@ class HeightMap:
                                   np.array(self.cell_index(np.array([x_range_m[1], y_range_m[1]]))) + 1)
             i0, i1 = int(np.clip(i0, 0, nx)), int(np.clip(i1, 0, nx))
             j0, j1 = int(np.clip(j0, 0, ny)), int(np.clip(j1, 0, ny))
-        return _map_target(self.estimate(), self.origin_xy[0], self.origin_xy[1], self.cell_m,
+        H = np.where(self.count >= self.min_count, self.heights, np.nan)
+        if self.target_at_centroids:
+            mx, my = self.offset_x, self.offset_y
+        else:
+            mx = my = np.zeros_like(H)
+        return _map_target(H, mx, my, self.origin_xy[0], self.origin_xy[1], self.cell_m,
                            i0, i1, j0, j1, max(1, int(stride)), bool(interior_only),
                            float(max_slope))
 
