@@ -76,13 +76,13 @@ def decode(block: bytes) -> bytes:
     if 0 in block:
         raise CobsError("zero byte inside a COBS block")
     if 0xFF not in block:
-        # Every code implies one zero except the last; runs of code 1 (runs of zeros in the
-        # data) are skipped in one regex step instead of one Python iteration each.
+        # Every code implies one zero except the last; long runs of code 1 (runs of zeros in
+        # the data, like an all-zero vector) are skipped in one regex step.
         parts: list = []
         p = 0
         while p < m:
             c = block[p]
-            if c == 1:
+            if c == 1 and p + 2 < m and block[p + 1] == 1 and block[p + 2] == 1:
                 mo = _NOT_ONE.search(block, p)
                 q = mo.start() if mo is not None else m
                 parts += [b""] * (q - p)

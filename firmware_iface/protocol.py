@@ -112,35 +112,47 @@ class _Layout:
         self.lo = np.concatenate([np.full(n, lo) for _, n, lo, _ in fields])
         self.hi = np.concatenate([np.full(n, hi) for _, n, _, hi in fields])
         self.byte_offsets = [4 * int(o) for o in self.offsets]
+        self.shapes = [(n,) for n in self.sizes]
         self.total = int(self.offsets[-1])
 
     def pack(self, values) -> list[bytes]:
-        arrays = []
-        for k, v in enumerate(values):
-            if type(v) is not np.ndarray:
+        try:
+            if [v.shape for v in values] != self.shapes:
+                raise AttributeError
+            a = np.concatenate(values)
+        except (AttributeError, ValueError):
+            # Not the usual 1-D float arrays: convert each, and name the one that is wrong.
+            arrays = []
+            for k, v in enumerate(values):
                 v = np.asarray(v, dtype=np.float64)
-            if v.size != self.sizes[k]:
-                raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, got {v.size}")
-            arrays.append(v.reshape(-1) if v.ndim != 1 else v)
-        a = np.concatenate(arrays)
+                if v.size != self.sizes[k]:
+                    raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, "
+                                        f"got {v.size}") from None
+                arrays.append(v.reshape(-1))
+            a = np.concatenate(arrays)
         self._check(a, ProtocolError)
         raw = a.astype("<f4").tobytes()
         b = self.byte_offsets
         return [raw[b[k]:b[k + 1]] for k in range(len(self.sizes))]
 
     def _check(self, a: np.ndarray, error: type) -> None:
-        # NaN fails both comparisons, so this is also the finiteness check.
+        # NaN propagates through min() and fails the comparison: this is also the finite check.
+        if (a - self.lo).min() >= 0.0 and (self.hi - a).min() >= 0.0:
+            return
         ok = (a >= self.lo) & (a <= self.hi)
-        if not ok.all():
-            k = int(np.searchsorted(self.offsets, int(np.argmin(ok)), side="right")) - 1
-            raise error(f"{self.names[k]}: not finite or outside the wire limits "
-                        f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
+        k = int(np.searchsorted(self.offsets, int(np.argmin(ok)), side="right")) - 1
+        raise error(f"{self.names[k]}: not finite or outside the wire limits "
+                    f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
 
     def unpack(self, bins: list) -> np.ndarray:
-        for k, v in enumerate(bins):
-            if type(v) is not bytes or len(v) != self.nbytes[k]:
-                raise SchemaError(f"{self.names[k]}: expected bin of {self.nbytes[k]} bytes")
-        a = np.frombuffer(b"".join(bins), dtype="<f4").astype(np.float64)
+        try:
+            if list(map(len, bins)) != self.nbytes:
+                raise TypeError
+            raw = b"".join(bins)          # TypeError unless every field is bin
+        except TypeError:
+            raise SchemaError(f"{'/'.join(self.names)}: expected bins of {self.nbytes} bytes") \
+                from None
+        a = np.frombuffer(raw, dtype="<f4").astype(np.float64)
         self._check(a, SchemaError)
         return a
 
@@ -192,7 +204,8 @@ def _payload(msg: Message) -> list:
         if not 0.0 <= t_s < 1.8e13:
             raise ProtocolError(f"t_s: {msg.t_s!r} is not a time the hub can send")
         q, qd, tau, ff, quat, gyro, acc = _STATE.pack(
-            (msg.q, msg.qd, msg.tau, msg.foot_force, msg.imu_quat_xyzw, msg.imu_gyro, msg.imu_accel))
+            (msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1), msg.imu_quat_xyzw,
+             msg.imu_gyro, msg.imu_accel))
         n2 = float(np.frombuffer(quat, "<f4").astype(np.float64) @ np.frombuffer(quat, "<f4"))
         if abs(n2 - 1.0) > 2 * QUAT_NORM_TOL:
             raise ProtocolError("imu_quat_xyzw: not a unit quaternion")

@@ -1,0 +1,224 @@
+"""`rockstep bench protocol`: wire-protocol speed and robustness, side by side with baselines.
+
+1. encode + decode of a 12-joint JointCommand (stand-up command and an all-zero limp one, the
+   COBS worst case), and of a RobotState; target ≤ 20 µs for the command;
+2. N mutated frames (bit flips, bursts, truncation, garbage, dropped bytes) through one decoder:
+   none accepted with wrong content, the counters add up;
+3. round trips over a real pty against `rockstep firmware-sim` in its own process: Ping→Pong
+   and JointCommand→RobotState, next to a raw byte echo on a pty; target ≤ 1 ms median.
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import random
+import select
+import subprocess
+import sys
+import time
+import timeit
+import tty
+
+import numpy as np
+
+from firmware_iface import protocol as P
+from firmware_iface.messages import Fault, JointCommand, RobotState
+
+
+def register(sub) -> None:
+    p = sub.add_parser("protocol", help="wire protocol: codec speed, mutated frames, pty round trip")
+    p.add_argument("--frames", type=int, default=1_000_000, help="mutated frames to decode")
+    p.add_argument("--pings", type=int, default=2000, help="round trips per pty measurement")
+    p.set_defaults(func=run)
+
+
+def mutate(frame: bytes, rng: random.Random) -> bytes:
+    """One random corruption of a frame: bit flips, a burst, truncation, garbage, a lost byte."""
+    b = bytearray(frame)
+    kind = rng.randrange(5)
+    if kind == 0:
+        for _ in range(rng.randint(1, 8)):
+            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+    elif kind == 1:
+        n = rng.randint(2, 32)
+        at = rng.randrange(len(b))
+        b[at:at + n] = bytes(rng.randrange(256) for _ in range(n))
+    elif kind == 2:
+        del b[rng.randrange(1, len(b)):]
+    elif kind == 3:
+        at = rng.randrange(len(b))
+        b[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
+    else:
+        del b[rng.randrange(len(b))]
+    return bytes(b)
+
+
+def _stand_command() -> JointCommand:
+    from control.standup import REST_Q
+    rng = np.random.default_rng(0)
+    return JointCommand(q=REST_Q + rng.uniform(-0.05, 0.05, 12), qd=rng.uniform(-1, 1, 12),
+                        kp=np.tile([7.5, 7.5, 6.7], 4), kd=np.full(12, 0.32),
+                        tau_ff=rng.uniform(-0.3, 0.3, 12))
+
+
+def _median_us(fn, number=2000, repeat=15, timer=time.perf_counter) -> float:
+    return float(np.median(timeit.repeat(fn, number=number, repeat=repeat, timer=timer))
+                 / number * 1e6)
+
+
+def bench_codec() -> None:
+    rng = np.random.default_rng(1)
+    state = RobotState(t_s=3.25, q=rng.uniform(-1, 1, 12), qd=rng.uniform(-1, 1, 12),
+                       tau=rng.uniform(-0.5, 0.5, 12), foot_contact=np.array([1, 1, 0, 1], bool),
+                       foot_force=rng.uniform(-1, 8, (4, 3)),
+                       imu_quat_xyzw=np.array([0.01, -0.02, 0.0, 0.9997]),
+                       imu_gyro=rng.uniform(-0.1, 0.1, 3), imu_accel=np.array([0.1, 0.0, 9.8]),
+                       faults=Fault.NONE)
+    cases = [("JointCommand (stand-up)", _stand_command()),
+             ("JointCommand (limp, zeros)", JointCommand.limp(np.zeros(12))),
+             ("RobotState", state)]
+    # CPU time (thread_time) beside wall time: on a shared machine the wall clock also counts
+    # the time this process was not scheduled.
+    print(f"codec: median of 15 × 2000 calls (load average {os.getloadavg()[0]:.1f})")
+    print(f"  {'message':28} {'bytes':>5} {'encode µs':>10} {'decode µs':>10} {'sum µs':>8} "
+          f"{'vs 20 µs':>9} {'sum, wall µs':>13}")
+    for name, msg in cases:
+        frame = P.encode(msg, 1)
+        dec = P.FrameDecoder()
+        enc_us = _median_us(lambda: P.encode(msg, 1), timer=time.thread_time)
+        dec_us = _median_us(lambda: dec.feed(frame), timer=time.thread_time)
+        wall = _median_us(lambda: P.encode(msg, 1)) + _median_us(lambda: dec.feed(frame))
+        total = enc_us + dec_us
+        print(f"  {name:28} {len(frame):5d} {enc_us:10.1f} {dec_us:10.1f} {total:8.1f} "
+              f"{total / 20.0:8.2f}x {wall:13.1f}")
+
+
+def bench_mutated(n_frames: int) -> None:
+    rng = random.Random(11)
+    nprng = np.random.default_rng(11)
+    pool = {}
+    for seq in range(1, 257):
+        if seq % 2:
+            msg = JointCommand(q=nprng.uniform(-1, 1, 12), qd=nprng.uniform(-1, 1, 12),
+                               kp=np.full(12, 7.5), kd=np.full(12, 0.32),
+                               tau_ff=nprng.uniform(-0.3, 0.3, 12))
+        else:
+            msg = RobotState(t_s=seq * 0.002, q=nprng.uniform(-1, 1, 12))
+        pool[seq] = P.encode(msg, seq)
+    frames = list(pool.values())
+    sentinel = P.encode(P.Pong(1), 0)
+    dec = P.FrameDecoder()
+    wrong = accepted = sentinels = 0
+    batch = 100
+    t_mut = t_dec = 0.0
+    t_print = time.perf_counter()
+    for start in range(0, n_frames, batch):
+        t0 = time.perf_counter()
+        chunk = b"".join(mutate(frames[rng.randrange(len(frames))], rng) for _ in range(batch))
+        t1 = time.perf_counter()
+        out = dec.feed(chunk) + dec.feed(b"\x00" + sentinel)
+        t_dec += time.perf_counter() - t1
+        t_mut += t1 - t0
+        for seq, msg in out:
+            if seq == 0:
+                sentinels += 1
+            elif P.encode(msg, seq) == pool.get(seq):
+                accepted += 1
+            else:
+                wrong += 1
+        if time.perf_counter() - t_print > 5:
+            print(f"  ... {start + batch:,} frames", flush=True)
+            t_print = time.perf_counter()
+    st = dec.stats
+    print(f"mutated frames: {n_frames:,} mutated + {sentinels:,} good sentinels, "
+          f"decode {t_dec / (n_frames + sentinels) * 1e6:.1f} µs/frame "
+          f"(mutation itself {t_mut / n_frames * 1e6:.1f} µs/frame)")
+    print(f"  accepted with WRONG content: {wrong}   accepted intact: {accepted}   "
+          f"sentinels through: {sentinels}/{n_frames // batch}")
+    print(f"  frames seen {st.frames:,} = ok {st.ok:,} + cobs {st.cobs_errors:,} + short "
+          f"{st.short:,} + crc {st.crc_errors:,} + schema {st.schema_errors:,} + oversize "
+          f"{st.oversize:,}  -> {'adds up' if st.frames == st.ok + st.rejected else 'MISMATCH'}")
+
+
+def _echo(master: int, stop) -> None:
+    while not stop.is_set():
+        r, _, _ = select.select([master], [], [], 0.05)
+        if r:
+            try:
+                os.write(master, os.read(master, 4096))
+            except OSError:
+                return
+
+
+def _stats(rtts: list[float]) -> str:
+    a = np.array(rtts) * 1e6
+    return f"median {np.median(a):7.0f} µs  p90 {np.percentile(a, 90):7.0f}  p99 {np.percentile(a, 99):7.0f}"
+
+
+def bench_pty(n: int) -> None:
+    import serial
+
+    from firmware_iface.serial_driver import SerialDriver
+
+    # Baseline: the same pty path with a process that echoes raw bytes.
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = mp.Event()
+    echo = mp.Process(target=_echo, args=(master, stop), daemon=True)
+    echo.start()
+    ser = serial.Serial(os.ttyname(slave), 1_000_000, timeout=0.1)
+    frame = P.encode(P.Ping(7), 0)
+    raw = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        ser.write(frame)
+        got = b""
+        while len(got) < len(frame):
+            got += ser.read(len(frame) - len(got))
+        raw.append(time.perf_counter() - t0)
+        time.sleep(0.0005)
+    ser.close()
+    stop.set()
+    echo.join(2)
+    os.close(master)
+    os.close(slave)
+
+    emu = subprocess.Popen([sys.executable, "-m", "runtime.cli", "--log-level", "WARNING",
+                            "firmware-sim", "--pty"], stdout=subprocess.PIPE, text=True)
+    try:
+        path = emu.stdout.readline().split()[1]
+        d = SerialDriver(path, read_timeout_s=0.1, hello_timeout_s=5.0).open()
+        pings = [d.ping(i) for i in range(n)]
+        lost = sum(p is None for p in pings)
+        d.arm()
+        s = d.read()
+        cmd = JointCommand(q=np.clip(s.q, d.limits.q_min, d.limits.q_max),
+                           kp=np.full(12, 2.0), kd=np.full(12, 0.1))
+        cmd_rtt = []
+        for _ in range(n):
+            time.sleep(0.0015)                 # like a 500 Hz loop: leave the idle stream out
+            d._pump(0.0)
+            d._fresh = False
+            t0 = time.perf_counter()
+            d.write(cmd)
+            d.read()
+            cmd_rtt.append(time.perf_counter() - t0)
+        d.close()
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    print(f"pty round trip ({n} each; emulator in its own process, physics running):")
+    print(f"  raw byte echo            {_stats(raw)}")
+    print(f"  Ping -> Pong             {_stats([p for p in pings if p is not None])}"
+          f"  ({lost} lost)")
+    print(f"  JointCommand -> State    {_stats(cmd_rtt)}")
+    print(f"  median Ping/raw ratio {np.median([p for p in pings if p]) / np.median(raw):.1f}x, "
+          f"Ping vs 1 ms target {np.median([p for p in pings if p]) / 1e-3:.2f}x")
+
+
+def run(args: argparse.Namespace) -> int:
+    bench_codec()
+    bench_mutated(args.frames)
+    bench_pty(args.pings)
+    return 0
