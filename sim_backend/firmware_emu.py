@@ -381,8 +381,6 @@ class CanFirmware:
 
     def __init__(self, core: FirmwareCore, bus, ids: cp.CanIds | None = None,
                  ranges: cp.MitRanges | None = None, faults: FaultInjection | None = None):
-        import can  # noqa: F401  (python-can only where CAN is used)
-
         self.core = core
         self.bus = bus
         self.ids = ids or cp.CanIds()

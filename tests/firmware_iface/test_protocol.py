@@ -11,6 +11,7 @@ import pytest
 from firmware_iface import cobs
 from firmware_iface import protocol as P
 from firmware_iface.messages import Fault, JointCommand, RobotState
+from runtime.benches.protocol import mutate
 
 
 def golden_messages():
@@ -82,10 +83,13 @@ def test_golden_bytes(name):
     (got_seq, got), = P.FrameDecoder().feed(bytes.fromhex(GOLDEN[name]))
     assert got_seq == seq
     if isinstance(msg, (JointCommand, RobotState)):
-        # float32 on the wire: every golden value is exactly representable except these
+        # float32 on the wire: decoded arrays equal the float32 values, and re-encode identically
         assert P.encode(got, seq) == frame
-        assert np.allclose(got.q, msg.q) and got.faults == msg.faults if isinstance(got, RobotState) \
-            else np.array_equal(got.kp, msg.kp)
+        for k, v in vars(msg).items():
+            if isinstance(v, np.ndarray):
+                assert np.array_equal(getattr(got, k), v.astype(np.float32).astype(v.dtype)), k
+        if isinstance(msg, RobotState):
+            assert got.faults == msg.faults and got.t_s == pytest.approx(msg.t_s, abs=1e-6)
     else:
         assert got == msg
 
@@ -223,26 +227,6 @@ def test_sequence_gaps_repeats_and_wraparound():
     assert P.seq_newer(0, P.SEQ_MOD - 1) and not P.seq_newer(5, 5) and P.seq_newer(3, None)
 
 
-def _mutate(frame: bytes, rng: random.Random) -> bytes:
-    b = bytearray(frame)
-    kind = rng.randrange(5)
-    if kind == 0:                                   # random bit flips
-        for _ in range(rng.randint(1, 8)):
-            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
-    elif kind == 1:                                 # a burst of random bytes
-        n = rng.randint(2, 32)
-        at = rng.randrange(len(b))
-        b[at:at + n] = bytes(rng.randrange(256) for _ in range(n))
-    elif kind == 2:                                 # truncation
-        del b[rng.randrange(1, len(b)):]
-    elif kind == 3:                                 # garbage inserted inside the frame
-        at = rng.randrange(len(b))
-        b[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
-    else:                                           # a byte dropped
-        del b[rng.randrange(len(b))]
-    return bytes(b)
-
-
 def test_1e5_mutated_frames_never_raise_never_accept_wrong_content():
     rng = random.Random(7)
     nprng = np.random.default_rng(7)
@@ -268,7 +252,7 @@ def test_1e5_mutated_frames_never_raise_never_accept_wrong_content():
     frames = list(pool.items())
     batch = 100
     for start in range(0, n_mutated, batch):
-        chunk = b"".join(_mutate(frames[rng.randrange(len(frames))][1], rng) for _ in range(batch))
+        chunk = b"".join(mutate(frames[rng.randrange(len(frames))][1], rng) for _ in range(batch))
         # The stream goes on after line noise: a delimiter and a good frame must always come through.
         for seq, msg in dec.feed(chunk) + dec.feed(b"\x00" + sentinel):
             if seq == 0:
