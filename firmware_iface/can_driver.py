@@ -75,7 +75,10 @@ class CanDriver(RobotDriver):
 
     # -- bus ------------------------------------------------------------------------------------
     def _open(self) -> None:
-        self._connect()
+        try:
+            self._connect()
+        except DriverDisconnected as e:
+            raise DriverOpenError(str(e)) from None
 
     def _connect(self) -> None:
         try:

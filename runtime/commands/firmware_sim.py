@@ -21,6 +21,9 @@ log = logging.getLogger(__name__)
 def register(sub) -> None:
     p = sub.add_parser("firmware-sim", help="emulated robot firmware on a pty (hardware-in-loop bench)")
     p.add_argument("--pty", action="store_true", help="serve the serial protocol on a new pty")
+    p.add_argument("--can", metavar="CHANNEL",
+                   help="also serve the MIT-mode actuator nodes on this CAN channel "
+                        "([driver] can_interface; socketcan vcan0 for a cross-process bench)")
     p.add_argument("--link", metavar="PATH",
                    help="also keep a symlink at PATH to the current pty (stable across --unplug)")
     p.add_argument("--config", help="TOML configuration file ([driver] watchdog_s, fault_action ...)")
@@ -37,10 +40,10 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not args.pty and not args.can:
+        raise config.ConfigError("firmware-sim: choose a transport (--pty and/or --can CHANNEL)")
     from sim_backend.firmware_emu import FaultInjection
 
-    if not args.pty:
-        raise config.ConfigError("firmware-sim: choose a transport (--pty)")
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
     cfg = config.load(args.config)
@@ -50,7 +53,16 @@ def run(args: argparse.Namespace) -> int:
                                 seed=args.seed)
     except ValueError as e:
         raise config.ConfigError(f"firmware-sim: {e}") from None
-    emu = app.build_emulator(cfg, pty_link=args.link, faults=faults)
+    bus = None
+    if args.can:
+        try:
+            import can
+            bus = can.Bus(interface=cfg.driver.can_interface, channel=args.can,
+                          receive_own_messages=False)
+        except Exception as e:  # python-can raises backend-specific errors for a missing bus
+            raise config.ConfigError(f"firmware-sim --can {args.can}: cannot open "
+                                     f"{cfg.driver.can_interface} bus: {e}") from None
+    emu = app.build_emulator(cfg, pty_link=args.link, serial=args.pty, can_bus=bus, faults=faults)
     emu.truth_every = 50
 
     def on_signal(signum, frame):
@@ -58,9 +70,12 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    print(f"pty: {emu.serial.link.path}", flush=True)
+    if emu.serial is not None:
+        print(f"pty: {emu.serial.link.path}", flush=True)
     if args.link:
         print(f"link: {args.link}", flush=True)
+    if emu.can is not None:
+        print(f"can: {cfg.driver.can_interface} {args.can}", flush=True)
     try:
         emu.run(duration_s=args.duration, unplug_at=args.unplug_at, unplug_s=args.unplug_s)
     finally:

@@ -61,6 +61,23 @@ def test_stand_up_through_serial_driver_and_emulated_firmware(tmp_path):
     assert e["faults"] & int(Fault.DISARMED)
 
 
+def test_cli_errors_name_the_problem(tmp_path):
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "runtime.cli", *args], cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
+
+    r = cli("firmware-sim")
+    assert r.returncode == 2 and "--pty" in r.stderr
+    r = cli("firmware-sim", "--pty", "--drop", "1.5")
+    assert r.returncode == 2 and "drop_p" in r.stderr
+    r = cli("run", "--sim", "--driver", "serial")
+    assert r.returncode == 2 and "contradict" in r.stderr
+    r = cli("run", "--driver", "serial", "--port", str(tmp_path / "no-such-port"))
+    assert r.returncode == 1 and "cannot open" in r.stderr
+    r = cli("run", "--driver", "serial", "--port", "x", "--clock", "sim")
+    assert r.returncode == 2 and "lockstep" in r.stderr
+
+
 class HubThread:
     def __init__(self, tmp_path):
         self.emu = app.build_emulator(config.load(None), pty_link=str(tmp_path / "hub"))
