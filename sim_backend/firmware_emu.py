@@ -520,6 +520,7 @@ class Emulator:
                 plugged_back_at = now + unplug_s
             if plugged_back_at is not None and now >= plugged_back_at:
                 self.serial.link.replug()
+                self.serial.decoder.reset()      # nothing of the old connection survives
                 plugged_back_at = None
             self._one_cycle(now)
             k += 1
