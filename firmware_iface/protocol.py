@@ -1,8 +1,8 @@
 """The serial wire protocol between rockstep and the motor hub (docs/protocol.md).
 
 A frame is COBS(payload ‖ u32 seq ‖ u32 CRC-32) followed by one 0x00 delimiter. The payload is
-a msgpack array `[type, field, ...]`; joint and sensor vectors travel as msgpack `bin` of
-little-endian float32, which is what a microcontroller can memcpy into `float[12]`.
+a msgpack array `[type, field, ...]`; a message's joint and sensor vectors travel together as
+one msgpack `bin` of little-endian float32, which a microcontroller can memcpy into a struct.
 
 `encode(msg, seq)` and `FrameDecoder.feed(chunk)` are pure: no I/O, and the decoder never raises
 on bad bytes — it counts what it threw away in `decoder.stats` and carries on at the next 0x00.
@@ -102,20 +102,19 @@ class ProtocolError(ValueError):
 
 # -- vector layouts -------------------------------------------------------------------------------
 class _Layout:
-    """The float32 vectors of one message type, checked and converted as one block."""
+    """The float32 vectors of one message type, concatenated in one msgpack bin (one memcpy
+    from a packed struct on the firmware side), checked and converted as one block."""
 
     def __init__(self, fields: list[tuple[str, int, float, float]]):
         self.names = [f[0] for f in fields]
         self.sizes = [f[1] for f in fields]
-        self.nbytes = [4 * n for n in self.sizes]
         self.offsets = np.cumsum([0] + self.sizes)
         self.lo = np.concatenate([np.full(n, lo) for _, n, lo, _ in fields])
         self.hi = np.concatenate([np.full(n, hi) for _, n, _, hi in fields])
-        self.byte_offsets = [4 * int(o) for o in self.offsets]
         self.shapes = [(n,) for n in self.sizes]
         self.total = int(self.offsets[-1])
 
-    def pack(self, values) -> list[bytes]:
+    def pack(self, values) -> bytes:
         try:
             if [v.shape for v in values] != self.shapes:
                 raise AttributeError
@@ -131,9 +130,7 @@ class _Layout:
                 arrays.append(v.reshape(-1))
             a = np.concatenate(arrays)
         self._check(a, ProtocolError)
-        raw = a.astype("<f4").tobytes()
-        b = self.byte_offsets
-        return [raw[b[k]:b[k + 1]] for k in range(len(self.sizes))]
+        return a.astype("<f4").tobytes()
 
     def _check(self, a: np.ndarray, error: type) -> None:
         # NaN propagates through min() and fails the comparison: this is also the finite check.
@@ -144,14 +141,9 @@ class _Layout:
         raise error(f"{self.names[k]}: not finite or outside the wire limits "
                     f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
 
-    def unpack(self, bins: list) -> np.ndarray:
-        try:
-            if list(map(len, bins)) != self.nbytes:
-                raise TypeError
-            raw = b"".join(bins)          # TypeError unless every field is bin
-        except TypeError:
-            raise SchemaError(f"{'/'.join(self.names)}: expected bins of {self.nbytes} bytes") \
-                from None
+    def unpack(self, raw) -> np.ndarray:
+        if type(raw) is not bytes or len(raw) != 4 * self.total:
+            raise SchemaError(f"{'‖'.join(self.names)}: expected bin of {4 * self.total} bytes")
         a = np.frombuffer(raw, dtype="<f4").astype(np.float64)
         self._check(a, SchemaError)
         return a
@@ -167,6 +159,7 @@ _STATE = _Layout([("q", N_JOINTS, -_L["q"], _L["q"]), ("qd", N_JOINTS, -_L["qd"]
                   ("imu_quat_xyzw", 4, -1.0 - QUAT_NORM_TOL, 1.0 + QUAT_NORM_TOL),
                   ("imu_gyro", 3, -_L["imu_gyro"], _L["imu_gyro"]),
                   ("imu_accel", 3, -_L["imu_accel"], _L["imu_accel"])])
+_QUAT_AT = int(_STATE.offsets[_STATE.names.index("imu_quat_xyzw")])
 
 
 # -- encoding ------------------------------------------------------------------------------------
@@ -194,7 +187,7 @@ def _check_faults(v) -> int:
 
 def _payload(msg: Message) -> list:
     if isinstance(msg, JointCommand):
-        return [T_JOINT_COMMAND, *_CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))]
+        return [T_JOINT_COMMAND, _CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))]
     if isinstance(msg, RobotState):
         contact = np.asarray(msg.foot_contact, dtype=bool).reshape(-1)
         if contact.size != N_LEGS:
@@ -203,14 +196,12 @@ def _payload(msg: Message) -> list:
         t_s = float(msg.t_s)
         if not 0.0 <= t_s < 1.8e13:
             raise ProtocolError(f"t_s: {msg.t_s!r} is not a time the hub can send")
-        q, qd, tau, ff, quat, gyro, acc = _STATE.pack(
-            (msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1), msg.imu_quat_xyzw,
-             msg.imu_gyro, msg.imu_accel))
-        n2 = float(np.frombuffer(quat, "<f4").astype(np.float64) @ np.frombuffer(quat, "<f4"))
-        if abs(n2 - 1.0) > 2 * QUAT_NORM_TOL:
+        vectors = _STATE.pack((msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1),
+                               msg.imu_quat_xyzw, msg.imu_gyro, msg.imu_accel))
+        quat = np.frombuffer(vectors, "<f4", 4, 4 * _QUAT_AT).astype(np.float64)
+        if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
             raise ProtocolError("imu_quat_xyzw: not a unit quaternion")
-        return [T_ROBOT_STATE, int(round(t_s * 1e6)), q, qd, tau, bits, ff, quat, gyro, acc,
-                _check_faults(msg.faults)]
+        return [T_ROBOT_STATE, int(round(t_s * 1e6)), vectors, bits, _check_faults(msg.faults)]
     if isinstance(msg, Hello):
         return [T_HELLO, _check_int("version", msg.version, 0, 255),
                 _check_str("role", msg.role, ROLES), _check_int("n_joints", msg.n_joints, 1, 64),
@@ -281,8 +272,8 @@ def _faults(v) -> Fault:
     return Fault(f)
 
 
-_ARITY = {T_HELLO: 6, T_PING: 2, T_PONG: 2, T_ARM: 1, T_DISARM: 1, T_JOINT_COMMAND: 6,
-          T_ROBOT_STATE: 11, T_FAULT: 3}
+_ARITY = {T_HELLO: 6, T_PING: 2, T_PONG: 2, T_ARM: 1, T_DISARM: 1, T_JOINT_COMMAND: 2,
+          T_ROBOT_STATE: 5, T_FAULT: 3}
 _CONTACT_BITS = np.array([[bool(b >> i & 1) for i in range(N_LEGS)] for b in range(1 << N_LEGS)])
 
 
@@ -298,19 +289,19 @@ def parse_payload(payload: bytes) -> Message:
     if _ARITY.get(t) != len(obj):
         raise SchemaError(f"type {t:#x}: unknown or wrong number of fields ({len(obj)})")
     if t == T_JOINT_COMMAND:
-        a = _CMD.unpack(obj[1:6]).reshape(5, N_JOINTS)
+        a = _CMD.unpack(obj[1]).reshape(5, N_JOINTS)
         return JointCommand(q=a[0], qd=a[1], kp=a[2], kd=a[3], tau_ff=a[4])
     if t == T_ROBOT_STATE:
         t_us = _int("t_us", obj[1], 0, (1 << 64) - 1)
-        bits = _int("foot_contact", obj[5], 0, (1 << N_LEGS) - 1)
-        a = _STATE.unpack([obj[2], obj[3], obj[4], obj[6], obj[7], obj[8], obj[9]])
+        a = _STATE.unpack(obj[2])
+        bits = _int("foot_contact", obj[3], 0, (1 << N_LEGS) - 1)
         quat = a[48:52]
         if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
             raise SchemaError("imu_quat_xyzw: not a unit quaternion")
         return RobotState(t_s=t_us * 1e-6, q=a[0:12], qd=a[12:24], tau=a[24:36],
                           foot_contact=_CONTACT_BITS[bits].copy(),
                           foot_force=a[36:48].reshape(N_LEGS, 3), imu_quat_xyzw=quat,
-                          imu_gyro=a[52:55], imu_accel=a[55:58], faults=_faults(obj[10]))
+                          imu_gyro=a[52:55], imu_accel=a[55:58], faults=_faults(obj[4]))
     if t == T_HELLO:
         return Hello(version=_int("version", obj[1], 0, 255), role=_str("role", obj[2], ROLES),
                      n_joints=_int("n_joints", obj[3], 1, 64),

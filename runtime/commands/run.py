@@ -4,10 +4,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from pathlib import Path
-
-import sys
 
 import numpy as np
 

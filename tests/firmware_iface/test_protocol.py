@@ -42,20 +42,19 @@ GOLDEN = {
     "disarm": "04910502010105be23110500",
     "fault": "15933042a87761746368646f67ffffffff065ff67100",
     "joint_command": (
-        "059610c430010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103803e0103c0"
-        "3e0101023f0105203fc4300101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f01"
-        "01023f0101023f0101023f0101043fc4300103f0400103f0400103d8400103f0400103f0400103d8400103f0"
-        "400103f0400103d8400103f0400103f0400105d840c4300103803e0103803e0103803e0103803e0103803e01"
-        "03803e0103803e0103803e0103803e0103803e0103803e0105803ec430010102be010102be010102be010102"
-        "be010102be010102be010102be010102be010102be010102be010102be010104be02010105be3d2acd00"),
+        "059210c4f0010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103803e0103c03e"
+        "0101023f0103203f0101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f01"
+        "01023f0101023f0101023f0103f0400103f0400103d8400103f0400103f0400103d8400103f0400103f0400103"
+        "d8400103f0400103f0400103d8400103803e0103803e0103803e0103803e0103803e0103803e0103803e010380"
+        "3e0103803e0103803e0103803e0103803e010102be010102be010102be010102be010102be010102be010102be"
+        "010102be010102be010102be010102be010104be02010105e82a434a00"),
     "robot_state": (
-        "049b20ce06bc614ec430010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103"
-        "803e0103c03e0101023f0105203fc430010380be010380be010380be010380be010380be010380be010380be"
-        "010380be010380be010380be010380be010580bec4300103803d0103803d0103803d0103803d0103803d0103"
-        "803d0103803d0103803d0103803d0103803d0103803d0106803d0dc4300101023f010102bf0103d040010102"
-        "3f010102bf0103d0400101023f010102bf0103d0400101023f010102bf0105d040c410010101010101010101"
-        "0101010113803fc40c0ad7233c0ad7a3bc8fc2f53cc40c0101010101010106c3f51c4142010201051649e655"
-        "00"),
+        "049520ce06bc614ec4e8010340bf010320bf010102bf0103c0be010380be010102be010101010101023e010380"
+        "3e0103c03e0101023f0103203f010380be010380be010380be010380be010380be010380be010380be010380be"
+        "010380be010380be010380be010380be0103803d0103803d0103803d0103803d0103803d0103803d0103803d01"
+        "03803d0103803d0103803d0103803d0103803d0101023f010102bf0103d0400101023f010102bf0103d0400101"
+        "023f010102bf0103d0400101023f010102bf0103d040010101010101010101010101010f803f0ad7233c0ad7a3"
+        "bc8fc2f53c0101010101010107c3f51c410d4201020105c93bcc6200"),
 }
 
 
@@ -164,15 +163,17 @@ def _pack_frame(obj) -> bytes:
 
 
 f32 = lambda *v: np.array(v, "<f4").tobytes()  # noqa: E731
-GOOD_VEC = f32(*[0.1] * 12)
+GOOD_BLOCK = f32(*[0.1] * 60)
 
 
 @pytest.mark.parametrize("obj", [
-    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],               # arity
-    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC[:-4]],  # short bin
-    [P.T_JOINT_COMMAND, f32(*[np.nan] * 12), GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],
-    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, f32(*[-1.0] * 12), GOOD_VEC, GOOD_VEC],  # kp < 0
-    [P.T_JOINT_COMMAND, [0.1] * 12, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],   # list not bin
+    [P.T_JOINT_COMMAND, GOOD_BLOCK, GOOD_BLOCK],                               # arity
+    [P.T_JOINT_COMMAND, GOOD_BLOCK[:-4]],                                      # short bin
+    [P.T_JOINT_COMMAND, f32(*[np.nan] + [0.1] * 59)],                          # q not finite
+    [P.T_JOINT_COMMAND, f32(*[0.1] * 24 + [-1.0] + [0.1] * 35)],               # kp < 0
+    [P.T_JOINT_COMMAND, f32(*[0.1] * 59 + [np.inf])],                          # tau_ff inf
+    [P.T_JOINT_COMMAND, [0.5] * 12],                                           # list, not bin
+    [P.T_JOINT_COMMAND, "x" * 240],                                            # str, not bin
     [0x7F],                                                                    # unknown type
     {"type": 1},                                                               # not an array
     [P.T_PING, -1], [P.T_PING, 1 << 32], [P.T_PING, 1.5], [P.T_PING, True],
@@ -193,7 +194,9 @@ def test_state_with_non_unit_quaternion_is_refused():
     with pytest.raises(P.ProtocolError):
         P.encode(st, 0)
     payload = msgpack.unpackb(P.encode_payload(golden_messages()["robot_state"][0]))
-    payload[7] = f32(0, 0, 0, 0.5)
+    block = bytearray(payload[2])
+    block[4 * 48:4 * 52] = f32(0, 0, 0, 0.5)          # the quaternion inside the vector block
+    payload[2] = bytes(block)
     dec = P.FrameDecoder()
     assert dec.feed(_pack_frame(payload)) == [] and dec.stats.schema_errors == 1
 
