@@ -159,7 +159,6 @@ _STATE = _Layout([("q", N_JOINTS, -_L["q"], _L["q"]), ("qd", N_JOINTS, -_L["qd"]
                   ("imu_quat_xyzw", 4, -1.0 - QUAT_NORM_TOL, 1.0 + QUAT_NORM_TOL),
                   ("imu_gyro", 3, -_L["imu_gyro"], _L["imu_gyro"]),
                   ("imu_accel", 3, -_L["imu_accel"], _L["imu_accel"])])
-_QUAT_AT = int(_STATE.offsets[_STATE.names.index("imu_quat_xyzw")])
 
 
 # -- encoding ------------------------------------------------------------------------------------
@@ -189,16 +188,16 @@ def _payload(msg: Message) -> list:
     if isinstance(msg, JointCommand):
         return [T_JOINT_COMMAND, _CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))]
     if isinstance(msg, RobotState):
-        contact = np.asarray(msg.foot_contact, dtype=bool).reshape(-1)
-        if contact.size != N_LEGS:
-            raise ProtocolError(f"foot_contact: expected {N_LEGS} flags, got {contact.size}")
-        bits = int(contact @ (1 << np.arange(N_LEGS)))
+        c = msg.foot_contact
+        if len(c) != N_LEGS:
+            raise ProtocolError(f"foot_contact: expected {N_LEGS} flags, got {len(c)}")
+        bits = (1 if c[0] else 0) | (2 if c[1] else 0) | (4 if c[2] else 0) | (8 if c[3] else 0)
         t_s = float(msg.t_s)
         if not 0.0 <= t_s < 1.8e13:
             raise ProtocolError(f"t_s: {msg.t_s!r} is not a time the hub can send")
-        vectors = _STATE.pack((msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1),
-                               msg.imu_quat_xyzw, msg.imu_gyro, msg.imu_accel))
-        quat = np.frombuffer(vectors, "<f4", 4, 4 * _QUAT_AT).astype(np.float64)
+        quat = np.asarray(msg.imu_quat_xyzw, dtype=np.float64)
+        vectors = _STATE.pack((msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1), quat,
+                               msg.imu_gyro, msg.imu_accel))
         if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
             raise ProtocolError("imu_quat_xyzw: not a unit quaternion")
         return [T_ROBOT_STATE, int(round(t_s * 1e6)), vectors, bits, _check_faults(msg.faults)]
@@ -265,11 +264,14 @@ def _str(name: str, v, choices=None) -> str:
     return v
 
 
+_FAULTS = {f: Fault(f) for f in range(KNOWN_FAULTS + 1) if not f & ~KNOWN_FAULTS}
+
+
 def _faults(v) -> Fault:
-    f = _int("faults", v, 0, SEQ_MOD - 1)
-    if f & ~KNOWN_FAULTS:
-        raise SchemaError(f"faults: unknown bits {f & ~KNOWN_FAULTS:#x}")
-    return Fault(f)
+    f = _FAULTS.get(v) if type(v) is int else None   # building an IntFlag costs a microsecond
+    if f is None:
+        raise SchemaError(f"faults: expected an integer made of the known bits {KNOWN_FAULTS:#x}")
+    return f
 
 
 _ARITY = {T_HELLO: 6, T_PING: 2, T_PONG: 2, T_ARM: 1, T_DISARM: 1, T_JOINT_COMMAND: 2,
@@ -409,7 +411,7 @@ class FrameDecoder:
             st.short += 1
             return
         seq, crc = TRAILER.unpack_from(body, len(body) - TRAILER.size)
-        if zlib.crc32(memoryview(body)[:-4]) != crc:
+        if zlib.crc32(body[:-4]) != crc:
             st.crc_errors += 1
             return
         try:
@@ -419,15 +421,18 @@ class FrameDecoder:
             return
         st.ok += 1
         last = self._last_seq
-        if last is not None:
-            delta = (seq - last) % SEQ_MOD
-            if delta == 0 or delta >= SEQ_MOD // 2:
+        if last is None:
+            self._last_seq = seq
+        else:
+            delta = (seq - last) & (SEQ_MOD - 1)
+            if delta == 1:
+                self._last_seq = seq
+            elif delta == 0 or delta >= SEQ_MOD // 2:
                 st.repeats += 1
-            elif delta > 1:
+            else:
                 st.seq_gaps += 1
                 st.lost += delta - 1
-        if last is None or 0 < (seq - last) % SEQ_MOD < SEQ_MOD // 2:
-            self._last_seq = seq
+                self._last_seq = seq
         out.append((seq, msg))
 
 
