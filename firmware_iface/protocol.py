@@ -1,8 +1,8 @@
 """The serial wire protocol between rockstep and the motor hub (docs/protocol.md).
 
 A frame is COBS(payload ‖ u32 seq ‖ u32 CRC-32) followed by one 0x00 delimiter. The payload is
-a msgpack array `[type, field, ...]`; joint and sensor vectors travel as msgpack `bin` of
-little-endian float32, which is what a microcontroller can memcpy into `float[12]`.
+a msgpack array `[type, field, ...]`; a message's joint and sensor vectors travel together as
+one msgpack `bin` of little-endian float32, which a microcontroller can memcpy into a struct.
 
 `encode(msg, seq)` and `FrameDecoder.feed(chunk)` are pure: no I/O, and the decoder never raises
 on bad bytes — it counts what it threw away in `decoder.stats` and carries on at the next 0x00.
@@ -102,45 +102,49 @@ class ProtocolError(ValueError):
 
 # -- vector layouts -------------------------------------------------------------------------------
 class _Layout:
-    """The float32 vectors of one message type, checked and converted as one block."""
+    """The float32 vectors of one message type, concatenated in one msgpack bin (one memcpy
+    from a packed struct on the firmware side), checked and converted as one block."""
 
     def __init__(self, fields: list[tuple[str, int, float, float]]):
         self.names = [f[0] for f in fields]
         self.sizes = [f[1] for f in fields]
-        self.nbytes = [4 * n for n in self.sizes]
         self.offsets = np.cumsum([0] + self.sizes)
         self.lo = np.concatenate([np.full(n, lo) for _, n, lo, _ in fields])
         self.hi = np.concatenate([np.full(n, hi) for _, n, _, hi in fields])
-        self.byte_offsets = [4 * int(o) for o in self.offsets]
+        self.shapes = [(n,) for n in self.sizes]
         self.total = int(self.offsets[-1])
 
-    def pack(self, values) -> list[bytes]:
-        arrays = []
-        for k, v in enumerate(values):
-            if type(v) is not np.ndarray:
+    def pack(self, values) -> bytes:
+        try:
+            if [v.shape for v in values] != self.shapes:
+                raise AttributeError
+            a = np.concatenate(values)
+        except (AttributeError, ValueError):
+            # Not the usual 1-D float arrays: convert each, and name the one that is wrong.
+            arrays = []
+            for k, v in enumerate(values):
                 v = np.asarray(v, dtype=np.float64)
-            if v.size != self.sizes[k]:
-                raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, got {v.size}")
-            arrays.append(v.reshape(-1) if v.ndim != 1 else v)
-        a = np.concatenate(arrays)
+                if v.size != self.sizes[k]:
+                    raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, "
+                                        f"got {v.size}") from None
+                arrays.append(v.reshape(-1))
+            a = np.concatenate(arrays)
         self._check(a, ProtocolError)
-        raw = a.astype("<f4").tobytes()
-        b = self.byte_offsets
-        return [raw[b[k]:b[k + 1]] for k in range(len(self.sizes))]
+        return a.astype("<f4").tobytes()
 
     def _check(self, a: np.ndarray, error: type) -> None:
-        # NaN fails both comparisons, so this is also the finiteness check.
+        # NaN propagates through min() and fails the comparison: this is also the finite check.
+        if (a - self.lo).min() >= 0.0 and (self.hi - a).min() >= 0.0:
+            return
         ok = (a >= self.lo) & (a <= self.hi)
-        if not ok.all():
-            k = int(np.searchsorted(self.offsets, int(np.argmin(ok)), side="right")) - 1
-            raise error(f"{self.names[k]}: not finite or outside the wire limits "
-                        f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
+        k = int(np.searchsorted(self.offsets, int(np.argmin(ok)), side="right")) - 1
+        raise error(f"{self.names[k]}: not finite or outside the wire limits "
+                    f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
 
-    def unpack(self, bins: list) -> np.ndarray:
-        for k, v in enumerate(bins):
-            if type(v) is not bytes or len(v) != self.nbytes[k]:
-                raise SchemaError(f"{self.names[k]}: expected bin of {self.nbytes[k]} bytes")
-        a = np.frombuffer(b"".join(bins), dtype="<f4").astype(np.float64)
+    def unpack(self, raw) -> np.ndarray:
+        if type(raw) is not bytes or len(raw) != 4 * self.total:
+            raise SchemaError(f"{'‖'.join(self.names)}: expected bin of {4 * self.total} bytes")
+        a = np.frombuffer(raw, dtype="<f4").astype(np.float64)
         self._check(a, SchemaError)
         return a
 
@@ -182,22 +186,21 @@ def _check_faults(v) -> int:
 
 def _payload(msg: Message) -> list:
     if isinstance(msg, JointCommand):
-        return [T_JOINT_COMMAND, *_CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))]
+        return [T_JOINT_COMMAND, _CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))]
     if isinstance(msg, RobotState):
-        contact = np.asarray(msg.foot_contact, dtype=bool).reshape(-1)
-        if contact.size != N_LEGS:
-            raise ProtocolError(f"foot_contact: expected {N_LEGS} flags, got {contact.size}")
-        bits = int(contact @ (1 << np.arange(N_LEGS)))
+        c = msg.foot_contact
+        if len(c) != N_LEGS:
+            raise ProtocolError(f"foot_contact: expected {N_LEGS} flags, got {len(c)}")
+        bits = (1 if c[0] else 0) | (2 if c[1] else 0) | (4 if c[2] else 0) | (8 if c[3] else 0)
         t_s = float(msg.t_s)
         if not 0.0 <= t_s < 1.8e13:
             raise ProtocolError(f"t_s: {msg.t_s!r} is not a time the hub can send")
-        q, qd, tau, ff, quat, gyro, acc = _STATE.pack(
-            (msg.q, msg.qd, msg.tau, msg.foot_force, msg.imu_quat_xyzw, msg.imu_gyro, msg.imu_accel))
-        n2 = float(np.frombuffer(quat, "<f4").astype(np.float64) @ np.frombuffer(quat, "<f4"))
-        if abs(n2 - 1.0) > 2 * QUAT_NORM_TOL:
+        quat = np.asarray(msg.imu_quat_xyzw, dtype=np.float64)
+        vectors = _STATE.pack((msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1), quat,
+                               msg.imu_gyro, msg.imu_accel))
+        if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
             raise ProtocolError("imu_quat_xyzw: not a unit quaternion")
-        return [T_ROBOT_STATE, int(round(t_s * 1e6)), q, qd, tau, bits, ff, quat, gyro, acc,
-                _check_faults(msg.faults)]
+        return [T_ROBOT_STATE, int(round(t_s * 1e6)), vectors, bits, _check_faults(msg.faults)]
     if isinstance(msg, Hello):
         return [T_HELLO, _check_int("version", msg.version, 0, 255),
                 _check_str("role", msg.role, ROLES), _check_int("n_joints", msg.n_joints, 1, 64),
@@ -261,15 +264,18 @@ def _str(name: str, v, choices=None) -> str:
     return v
 
 
+_FAULTS = {f: Fault(f) for f in range(KNOWN_FAULTS + 1) if not f & ~KNOWN_FAULTS}
+
+
 def _faults(v) -> Fault:
-    f = _int("faults", v, 0, SEQ_MOD - 1)
-    if f & ~KNOWN_FAULTS:
-        raise SchemaError(f"faults: unknown bits {f & ~KNOWN_FAULTS:#x}")
-    return Fault(f)
+    f = _FAULTS.get(v) if type(v) is int else None   # building an IntFlag costs a microsecond
+    if f is None:
+        raise SchemaError(f"faults: expected an integer made of the known bits {KNOWN_FAULTS:#x}")
+    return f
 
 
-_ARITY = {T_HELLO: 6, T_PING: 2, T_PONG: 2, T_ARM: 1, T_DISARM: 1, T_JOINT_COMMAND: 6,
-          T_ROBOT_STATE: 11, T_FAULT: 3}
+_ARITY = {T_HELLO: 6, T_PING: 2, T_PONG: 2, T_ARM: 1, T_DISARM: 1, T_JOINT_COMMAND: 2,
+          T_ROBOT_STATE: 5, T_FAULT: 3}
 _CONTACT_BITS = np.array([[bool(b >> i & 1) for i in range(N_LEGS)] for b in range(1 << N_LEGS)])
 
 
@@ -285,19 +291,19 @@ def parse_payload(payload: bytes) -> Message:
     if _ARITY.get(t) != len(obj):
         raise SchemaError(f"type {t:#x}: unknown or wrong number of fields ({len(obj)})")
     if t == T_JOINT_COMMAND:
-        a = _CMD.unpack(obj[1:6]).reshape(5, N_JOINTS)
+        a = _CMD.unpack(obj[1]).reshape(5, N_JOINTS)
         return JointCommand(q=a[0], qd=a[1], kp=a[2], kd=a[3], tau_ff=a[4])
     if t == T_ROBOT_STATE:
         t_us = _int("t_us", obj[1], 0, (1 << 64) - 1)
-        bits = _int("foot_contact", obj[5], 0, (1 << N_LEGS) - 1)
-        a = _STATE.unpack([obj[2], obj[3], obj[4], obj[6], obj[7], obj[8], obj[9]])
+        a = _STATE.unpack(obj[2])
+        bits = _int("foot_contact", obj[3], 0, (1 << N_LEGS) - 1)
         quat = a[48:52]
         if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
             raise SchemaError("imu_quat_xyzw: not a unit quaternion")
         return RobotState(t_s=t_us * 1e-6, q=a[0:12], qd=a[12:24], tau=a[24:36],
                           foot_contact=_CONTACT_BITS[bits].copy(),
                           foot_force=a[36:48].reshape(N_LEGS, 3), imu_quat_xyzw=quat,
-                          imu_gyro=a[52:55], imu_accel=a[55:58], faults=_faults(obj[10]))
+                          imu_gyro=a[52:55], imu_accel=a[55:58], faults=_faults(obj[4]))
     if t == T_HELLO:
         return Hello(version=_int("version", obj[1], 0, 255), role=_str("role", obj[2], ROLES),
                      n_joints=_int("n_joints", obj[3], 1, 64),
@@ -405,7 +411,7 @@ class FrameDecoder:
             st.short += 1
             return
         seq, crc = TRAILER.unpack_from(body, len(body) - TRAILER.size)
-        if zlib.crc32(memoryview(body)[:-4]) != crc:
+        if zlib.crc32(body[:-4]) != crc:
             st.crc_errors += 1
             return
         try:
@@ -415,15 +421,18 @@ class FrameDecoder:
             return
         st.ok += 1
         last = self._last_seq
-        if last is not None:
-            delta = (seq - last) % SEQ_MOD
-            if delta == 0 or delta >= SEQ_MOD // 2:
+        if last is None:
+            self._last_seq = seq
+        else:
+            delta = (seq - last) & (SEQ_MOD - 1)
+            if delta == 1:
+                self._last_seq = seq
+            elif delta == 0 or delta >= SEQ_MOD // 2:
                 st.repeats += 1
-            elif delta > 1:
+            else:
                 st.seq_gaps += 1
                 st.lost += delta - 1
-        if last is None or 0 < (seq - last) % SEQ_MOD < SEQ_MOD // 2:
-            self._last_seq = seq
+                self._last_seq = seq
         out.append((seq, msg))
 
 

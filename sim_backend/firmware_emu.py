@@ -381,8 +381,6 @@ class CanFirmware:
 
     def __init__(self, core: FirmwareCore, bus, ids: cp.CanIds | None = None,
                  ranges: cp.MitRanges | None = None, faults: FaultInjection | None = None):
-        import can  # noqa: F401  (python-can only where CAN is used)
-
         self.core = core
         self.bus = bus
         self.ids = ids or cp.CanIds()
@@ -522,6 +520,7 @@ class Emulator:
                 plugged_back_at = now + unplug_s
             if plugged_back_at is not None and now >= plugged_back_at:
                 self.serial.link.replug()
+                self.serial.decoder.reset()      # nothing of the old connection survives
                 plugged_back_at = None
             self._one_cycle(now)
             k += 1

@@ -11,6 +11,7 @@ import pytest
 from firmware_iface import cobs
 from firmware_iface import protocol as P
 from firmware_iface.messages import Fault, JointCommand, RobotState
+from runtime.benches.protocol import mutate
 
 
 def golden_messages():
@@ -41,20 +42,19 @@ GOLDEN = {
     "disarm": "04910502010105be23110500",
     "fault": "15933042a87761746368646f67ffffffff065ff67100",
     "joint_command": (
-        "059610c430010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103803e0103c0"
-        "3e0101023f0105203fc4300101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f01"
-        "01023f0101023f0101023f0101043fc4300103f0400103f0400103d8400103f0400103f0400103d8400103f0"
-        "400103f0400103d8400103f0400103f0400105d840c4300103803e0103803e0103803e0103803e0103803e01"
-        "03803e0103803e0103803e0103803e0103803e0103803e0105803ec430010102be010102be010102be010102"
-        "be010102be010102be010102be010102be010102be010102be010102be010104be02010105be3d2acd00"),
+        "059210c4f0010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103803e0103c03e"
+        "0101023f0103203f0101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f0101023f01"
+        "01023f0101023f0101023f0103f0400103f0400103d8400103f0400103f0400103d8400103f0400103f0400103"
+        "d8400103f0400103f0400103d8400103803e0103803e0103803e0103803e0103803e0103803e0103803e010380"
+        "3e0103803e0103803e0103803e0103803e010102be010102be010102be010102be010102be010102be010102be"
+        "010102be010102be010102be010102be010104be02010105e82a434a00"),
     "robot_state": (
-        "049b20ce06bc614ec430010340bf010320bf010102bf0103c0be010380be010102be010101010101023e0103"
-        "803e0103c03e0101023f0105203fc430010380be010380be010380be010380be010380be010380be010380be"
-        "010380be010380be010380be010380be010580bec4300103803d0103803d0103803d0103803d0103803d0103"
-        "803d0103803d0103803d0103803d0103803d0103803d0106803d0dc4300101023f010102bf0103d040010102"
-        "3f010102bf0103d0400101023f010102bf0103d0400101023f010102bf0105d040c410010101010101010101"
-        "0101010113803fc40c0ad7233c0ad7a3bc8fc2f53cc40c0101010101010106c3f51c4142010201051649e655"
-        "00"),
+        "049520ce06bc614ec4e8010340bf010320bf010102bf0103c0be010380be010102be010101010101023e010380"
+        "3e0103c03e0101023f0103203f010380be010380be010380be010380be010380be010380be010380be010380be"
+        "010380be010380be010380be010380be0103803d0103803d0103803d0103803d0103803d0103803d0103803d01"
+        "03803d0103803d0103803d0103803d0103803d0101023f010102bf0103d0400101023f010102bf0103d0400101"
+        "023f010102bf0103d0400101023f010102bf0103d040010101010101010101010101010f803f0ad7233c0ad7a3"
+        "bc8fc2f53c0101010101010107c3f51c410d4201020105c93bcc6200"),
 }
 
 
@@ -82,10 +82,13 @@ def test_golden_bytes(name):
     (got_seq, got), = P.FrameDecoder().feed(bytes.fromhex(GOLDEN[name]))
     assert got_seq == seq
     if isinstance(msg, (JointCommand, RobotState)):
-        # float32 on the wire: every golden value is exactly representable except these
+        # float32 on the wire: decoded arrays equal the float32 values, and re-encode identically
         assert P.encode(got, seq) == frame
-        assert np.allclose(got.q, msg.q) and got.faults == msg.faults if isinstance(got, RobotState) \
-            else np.array_equal(got.kp, msg.kp)
+        for k, v in vars(msg).items():
+            if isinstance(v, np.ndarray):
+                assert np.array_equal(getattr(got, k), v.astype(np.float32).astype(v.dtype)), k
+        if isinstance(msg, RobotState):
+            assert got.faults == msg.faults and got.t_s == pytest.approx(msg.t_s, abs=1e-6)
     else:
         assert got == msg
 
@@ -160,15 +163,17 @@ def _pack_frame(obj) -> bytes:
 
 
 f32 = lambda *v: np.array(v, "<f4").tobytes()  # noqa: E731
-GOOD_VEC = f32(*[0.1] * 12)
+GOOD_BLOCK = f32(*[0.1] * 60)
 
 
 @pytest.mark.parametrize("obj", [
-    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],               # arity
-    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC[:-4]],  # short bin
-    [P.T_JOINT_COMMAND, f32(*[np.nan] * 12), GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],
-    [P.T_JOINT_COMMAND, GOOD_VEC, GOOD_VEC, f32(*[-1.0] * 12), GOOD_VEC, GOOD_VEC],  # kp < 0
-    [P.T_JOINT_COMMAND, [0.1] * 12, GOOD_VEC, GOOD_VEC, GOOD_VEC, GOOD_VEC],   # list not bin
+    [P.T_JOINT_COMMAND, GOOD_BLOCK, GOOD_BLOCK],                               # arity
+    [P.T_JOINT_COMMAND, GOOD_BLOCK[:-4]],                                      # short bin
+    [P.T_JOINT_COMMAND, f32(*[np.nan] + [0.1] * 59)],                          # q not finite
+    [P.T_JOINT_COMMAND, f32(*[0.1] * 24 + [-1.0] + [0.1] * 35)],               # kp < 0
+    [P.T_JOINT_COMMAND, f32(*[0.1] * 59 + [np.inf])],                          # tau_ff inf
+    [P.T_JOINT_COMMAND, [0.5] * 12],                                           # list, not bin
+    [P.T_JOINT_COMMAND, "x" * 240],                                            # str, not bin
     [0x7F],                                                                    # unknown type
     {"type": 1},                                                               # not an array
     [P.T_PING, -1], [P.T_PING, 1 << 32], [P.T_PING, 1.5], [P.T_PING, True],
@@ -189,7 +194,9 @@ def test_state_with_non_unit_quaternion_is_refused():
     with pytest.raises(P.ProtocolError):
         P.encode(st, 0)
     payload = msgpack.unpackb(P.encode_payload(golden_messages()["robot_state"][0]))
-    payload[7] = f32(0, 0, 0, 0.5)
+    block = bytearray(payload[2])
+    block[4 * 48:4 * 52] = f32(0, 0, 0, 0.5)          # the quaternion inside the vector block
+    payload[2] = bytes(block)
     dec = P.FrameDecoder()
     assert dec.feed(_pack_frame(payload)) == [] and dec.stats.schema_errors == 1
 
@@ -223,26 +230,6 @@ def test_sequence_gaps_repeats_and_wraparound():
     assert P.seq_newer(0, P.SEQ_MOD - 1) and not P.seq_newer(5, 5) and P.seq_newer(3, None)
 
 
-def _mutate(frame: bytes, rng: random.Random) -> bytes:
-    b = bytearray(frame)
-    kind = rng.randrange(5)
-    if kind == 0:                                   # random bit flips
-        for _ in range(rng.randint(1, 8)):
-            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
-    elif kind == 1:                                 # a burst of random bytes
-        n = rng.randint(2, 32)
-        at = rng.randrange(len(b))
-        b[at:at + n] = bytes(rng.randrange(256) for _ in range(n))
-    elif kind == 2:                                 # truncation
-        del b[rng.randrange(1, len(b)):]
-    elif kind == 3:                                 # garbage inserted inside the frame
-        at = rng.randrange(len(b))
-        b[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
-    else:                                           # a byte dropped
-        del b[rng.randrange(len(b))]
-    return bytes(b)
-
-
 def test_1e5_mutated_frames_never_raise_never_accept_wrong_content():
     rng = random.Random(7)
     nprng = np.random.default_rng(7)
@@ -268,7 +255,7 @@ def test_1e5_mutated_frames_never_raise_never_accept_wrong_content():
     frames = list(pool.items())
     batch = 100
     for start in range(0, n_mutated, batch):
-        chunk = b"".join(_mutate(frames[rng.randrange(len(frames))][1], rng) for _ in range(batch))
+        chunk = b"".join(mutate(frames[rng.randrange(len(frames))][1], rng) for _ in range(batch))
         # The stream goes on after line noise: a delimiter and a good frame must always come through.
         for seq, msg in dec.feed(chunk) + dec.feed(b"\x00" + sentinel):
             if seq == 0:
