@@ -92,6 +92,7 @@ def cog_target(stance_xy: np.ndarray, desired_xy, margin_m: float) -> np.ndarray
     return project_to_triangle(desired_xy, inner)
 
 
+HIP_X_M = np.array([0.101, 0.101, -0.101, -0.101])   # hip x in the body frame, leg order
 HIP_ABOVE_LOWEST_MAX_M = 0.15   # the lowest foot must stay within the legs' reach
 HIP_ABOVE_HIGHEST_MIN_M = 0.085  # the highest foot must leave the knee room to bend
 
@@ -110,13 +111,23 @@ def body_pose_from_feet(feet_world: np.ndarray, body_height_m: float, foot_radiu
     The hips ride body_height_m above the mean contact height (within reach of the lowest foot);
     pitch matches the front-to-hind slope of the feet, limited so the legs keep their range.
     """
-    ground = feet_world[:, 2] - foot_radius_m
-    front = 0.5 * (ground[0] + ground[1])
-    hind = 0.5 * (ground[2] + ground[3])
-    dx = 0.5 * (feet_world[0, 0] + feet_world[1, 0]) - 0.5 * (feet_world[2, 0] + feet_world[3, 0])
-    pitch = -math.atan2(front - hind, max(dx, 0.05))
-    pitch = min(max(pitch, -max_pitch_rad), max_pitch_rad)
-    return float(hip_height(ground.mean(), ground.min(), ground.max(), body_height_m)), float(pitch)
+    z, pitch = body_pose_from_feet_many(np.asarray(feet_world, float)[None], body_height_m,
+                                        foot_radius_m, max_pitch_rad)
+    return float(z[0]), float(pitch[0])
+
+
+def body_pose_from_feet_many(feet_world: np.ndarray, body_height_m: float, foot_radius_m: float,
+                             max_pitch_rad: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """body_pose_from_feet for N stances at once: feet (N, 4, 3) -> z (N,), pitch (N,)."""
+    ground = feet_world[..., 2] - foot_radius_m
+    front = 0.5 * (ground[:, 0] + ground[:, 1])
+    hind = 0.5 * (ground[:, 2] + ground[:, 3])
+    dx = 0.5 * (feet_world[:, 0, 0] + feet_world[:, 1, 0]) - 0.5 * (feet_world[:, 2, 0] + feet_world[:, 3, 0])
+    pitch = np.clip(-np.arctan2(front - hind, np.maximum(dx, 0.05)), -max_pitch_rad, max_pitch_rad)
+    # each hip's own height over its foot is what the leg sees: hip z = z − hip_x · sin(pitch)
+    g = ground + HIP_X_M[None, :] * np.sin(pitch)[:, None]
+    z = hip_height(g.mean(axis=1), g.min(axis=1), g.max(axis=1), body_height_m)
+    return z, pitch
 
 
 def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n: float) -> np.ndarray:

@@ -54,10 +54,17 @@ class CrawlParams:
     reach_depth_m: float = 0.04
     reach_speed_m_s: float = 0.08
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
-    max_pitch_rad: float = 0.3
+    max_pitch_rad: float = 0.35
     goal_x_m: float = 1.6
     margin_m: float = 0.02
     margin_buffer_m: float = 0.008   # planned COG margin beyond margin_m, for tracking error
+    stride_m: float = 0.12
+    # over rough ground (height span under and ahead of the robot above rough_height_m) the
+    # crawl takes shorter, slower steps: the legs work nearer their torque limits there
+    rough_height_m: float = 0.025
+    rough_stride_m: float = 0.08
+    rough_swing_s: float = 0.4
+    rough_body_accel_m_s2: float = 0.6
 
 
 class Crawl:
@@ -98,6 +105,7 @@ class Crawl:
         self._ok = np.zeros(N_LEGS, dtype=np.bool_)
         self._feet_meas = np.zeros((N_LEGS, 3))
         self._Jm = np.zeros((N_LEGS, 3, 3))
+        self._stride, self._swing_s, self._accel = params.stride_m, params.swing_s, params.body_accel_m_s2
         self._com_gain = com_feet_gain()
         self._com_gain_leg = self._com_gain / N_LEGS
         self.est: DeadReckoning | None = None
@@ -147,7 +155,27 @@ class Crawl:
     # -- planning -------------------------------------------------------------------------------
     def _plan_job(self, feet: np.ndarray, index: int) -> Plan:
         grid = self._foothold_grid()
-        return self.planner.plan(grid, feet, index)
+        rough = self._roughness(grid, feet)
+        plan = self.planner.plan(grid, feet, index, self._gait_for(rough)[0])
+        plan.rough_m = rough
+        return plan
+
+    def _roughness(self, grid: FootholdGrid, feet: np.ndarray) -> float:
+        """Height span (m) of the terrain under and one stride ahead of the feet."""
+        c = feet[:, :2].mean(axis=0)
+        xs = np.arange(c[0] - 0.15, c[0] + 0.3, 0.01)
+        ys = np.arange(c[1] - 0.1, c[1] + 0.1001, 0.01)
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        h = grid.height_at(X.ravel(), Y.ravel())
+        h = h[np.isfinite(h)]
+        return float(h.max() - h.min()) if h.size else 0.0
+
+    def _gait_for(self, rough_m: float) -> tuple[float, float, float]:
+        """(stride, swing duration, body acceleration) for the terrain's roughness."""
+        p = self.p
+        if rough_m > p.rough_height_m:
+            return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2
+        return p.stride_m, p.swing_s, p.body_accel_m_s2
 
     def _submit_plan(self) -> None:
         feet, index = self.est.feet_world.copy(), self.seq.index
@@ -301,6 +329,8 @@ class Crawl:
             self._finish(t, f"planner: {plan.reason}")
             return
         self._plan = plan
+        self._stride, self._swing_s, self._accel = self._gait_for(plan.rough_m)
+        self.seq.swing_s = self._swing_s
         step = plan.steps[0]
         leg = seq.leg
         if step.leg != leg:
@@ -325,7 +355,7 @@ class Crawl:
         goal = np.array([goal_xy[0], goal_xy[1],
                          0.5 * (z_now + z_after), 0.5 * (pitch_now + pitch_after), self.start_yaw])
         dur = bodymod.shift_duration(self.body_vec, goal, p.shift_s, p.body_speed_m_s,
-                                     p.climb_speed_m_s, p.body_accel_m_s2)
+                                     p.climb_speed_m_s, self._accel)
         self.move = BodyMove(self.body_vec, goal, t, dur)
         self._step_after = after
         self._step_tri = tri
@@ -343,7 +373,7 @@ class Crawl:
         target[2] -= p.press_m
         top = grid.max_height_along(start[:2], target[:2], 0.02)
         apex = apex_height(top, start[2], target[2], p.step_clearance_m, self.geo.foot_radius_m)
-        self.swing = SwingPath(start, target, apex, t, p.swing_s)
+        self.swing = SwingPath(start, target, apex, t, self._swing_s)
         self.swing_pos, self.swing_vel = start, np.zeros(3)
         # During the swing the body moves, inside the same support triangle, toward the next
         # swing's support triangle (from the plan's next step), so the next shift is short.
@@ -366,12 +396,12 @@ class Crawl:
         end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw])
         # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
         d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])
-        d_max = p.body_accel_m_s2 * p.swing_s ** 2 / bodymod.MIN_JERK_PEAK_ACC
+        d_max = self._accel * self._swing_s ** 2 / bodymod.MIN_JERK_PEAK_ACC
         if d > d_max:
             f = d_max / d
             end[:2] = self.body_vec[:2] + (end[:2] - self.body_vec[:2]) * f
             end_com = com_end_feet + (end[:2] - self.body_vec[:2]) * (1.0 - self._com_gain)
-        self.move = BodyMove(self.body_vec, end, t, p.swing_s)
+        self.move = BodyMove(self.body_vec, end, t, self._swing_s)
         self.min_margin_planned = min(self.min_margin_planned, support_margin(end_com, tri))
 
     def _body_for_com(self, com_target, com_now, feet_world) -> np.ndarray:

@@ -23,7 +23,7 @@ class FootholdWeights:
     edge: float = 12.0            # per metre of drop within the edge radius
     max_slope: float = 0.3        # slope above this within the foot radius is a rim: rejected
     max_drop_m: float = 0.035     # a drop larger than this next to the foot: rejected
-    max_rise_m: float = 0.03      # terrain this much higher next to the foot would hit the shank
+    max_rise_m: float = 0.05      # a wall this much higher right next to the foot: rejected
     foot_radius_m: float = 0.01
     edge_radius_m: float = 0.02
     rough_radius_m: float = 0.015

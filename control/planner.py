@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.body import hip_height
+from control.body import body_pose_from_feet_many
 from control.footholds import FootholdGrid
 from control.kinematics import knee_positions
 
@@ -59,6 +59,7 @@ class Plan:
     compute_s: float = 0.0
     map_version: int = 0
     tier: int = 0                 # how many relaxations it took (0: none)
+    rough_m: float = 0.0          # terrain height span the caller planned this step for
 
 
 def _offsets(radius_m: float, step_m: float) -> np.ndarray:
@@ -92,11 +93,12 @@ class FootstepPlanner:
              (True, 0.5, False))
 
     def _candidates(self, grid: FootholdGrid, feet: np.ndarray, leg: int, body_td: np.ndarray,
-                    next_leg: int, tier=TIERS[0]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    next_leg: int, tier=TIERS[0], stride: float | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scored candidates for `leg`: (xyz (N, 3), cost (N,), nominal (2,)); infeasible dropped."""
         p = self.p
         wide, stride_f, shank = tier
-        stride = p.stride_m * stride_f
+        stride = p.stride_m * stride_f if stride is None else stride
         lead = 3 * stride / 8
         nominal = body_td + self.nominal[leg] + np.array([lead, 0.0])
         xy = nominal + (self.offsets_wide if wide else self.offsets)
@@ -104,27 +106,57 @@ class FootstepPlanner:
         z = grid.height_at(xy[:, 0], xy[:, 1]) + p.foot_radius_m
         d2 = ((xy - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
         cost = cost + p.kinematic_weight * d2
-        # Reachability from the body at touch-down and at this leg's next lift-off.
-        others = [j for j in range(4) if j != leg]
-        g_others = feet[others, 2] - p.foot_radius_m
-        g_cand = z - p.foot_radius_m
-        body_z = hip_height(0.25 * (g_others.sum() + g_cand), np.minimum(g_others.min(), g_cand),
-                            np.maximum(g_others.max(), g_cand), p.body_height_m)
-        feas = np.isfinite(cost)
+        # Reachability: every leg from the body pose the four feet call for at touch-down (height
+        # and pitch follow the feet), and this leg again from its next lift-off.
+        n = len(xy)
+        feet4 = np.repeat(feet[None], n, axis=0)
+        feet4[:, leg, :2] = xy
+        feet4[:, leg, 2] = z
+        body_z, pitch = body_pose_from_feet_many(feet4, p.body_height_m, p.foot_radius_m)
+        cp, sp = np.cos(pitch), np.sin(pitch)
+        affordable = np.isfinite(cost)
+        feas = np.ones(n, dtype=bool)
+        for j in range(4):
+            hx, hy = self.hips[j]
+            hip_x = body_td[0] + hx * cp
+            hip_z = body_z - hx * sp
+            dxw = feet4[:, j, 0] - hip_x
+            dzw = feet4[:, j, 2] - hip_z
+            dxb = cp * dxw - sp * dzw
+            drop = -(sp * dxw + cp * dzw)
+            dy = feet4[:, j, 1] - (body_td[1] + hy)
+            feas &= (drop >= p.min_hip_drop_m) & (dxb * dxb + dy * dy + drop * drop <= p.reach_m ** 2)
+            if j == leg:
+                feas &= np.abs(dxb) <= p.reach_x_m
         for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
             hip = body_xy + self.hips[leg]
             dx = xy[:, 0] - hip[0]
             dy = xy[:, 1] - hip[1]
             drop = body_z - z
-            feas &= (np.abs(dx) <= p.reach_x_m) & (drop >= p.min_hip_drop_m)
             feas &= dx * dx + dy * dy + drop * drop <= p.reach_m ** 2
-            if shank:
-                feas &= self._legs_clear(grid, leg, xy, z, body_xy, body_z)
+        reachable = feas.copy()
+        feas &= affordable
+        # the leg-clearance check is the costly one: only on candidates that passed the rest
+        clear = np.zeros(n, dtype=bool)
+        idx = np.flatnonzero(feas)
+        if shank and idx.size:
+            ok = np.ones(idx.size, dtype=bool)
+            for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
+                ok &= self._legs_clear(grid, leg, xy[idx], z[idx], body_xy, body_z[idx])
+            clear[idx] = ok
+            feas &= clear
+        else:
+            clear[:] = True
         # Static stability of the next swing: its support triangle holds the COG with the margin.
         if next_leg != leg:
             fixed = [j for j in range(4) if j not in (leg, next_leg)]
             r = _inradius_many(feet[fixed[0], :2], feet[fixed[1], :2], xy)
-            feas &= r >= p.margin_m + p.stability_slack_m
+            stable = r >= p.margin_m + p.stability_slack_m
+            feas &= stable
+        else:
+            stable = np.ones(n, dtype=bool)
+        self.last_counts = (n, int(affordable.sum()), int(reachable.sum()), int(clear.sum()),
+                            int(stable.sum()))
         pts = np.column_stack([xy, z])
         return pts[feas], cost[feas], nominal
 
@@ -142,7 +174,8 @@ class FootstepPlanner:
                 clear &= grid.clearance_height_at(pt[:, 0], pt[:, 1]) <= pt[:, 2] - self.p.shank_clearance_m - 0.005
         return clear
 
-    def plan(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int) -> Plan:
+    def plan(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int,
+             stride_m: float | None = None) -> Plan:
         """Plan horizon_steps footsteps starting with order[next_index] from the feet (4, 3).
 
         When nothing is found, the search widens, the stride shortens, and last the leg-clearance
@@ -150,17 +183,19 @@ class FootstepPlanner:
         """
         t0 = time.perf_counter()
         for k, tier in enumerate(self.TIERS):
-            plan = self._plan_tier(grid, feet_world, next_index, tier)
+            plan = self._plan_tier(grid, feet_world, next_index, tier,
+                                   self.p.stride_m if stride_m is None else stride_m)
             if plan.ok:
                 plan.tier = k
                 break
         plan.compute_s = time.perf_counter() - t0
         return plan
 
-    def _plan_tier(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int, tier) -> Plan:
+    def _plan_tier(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int, tier,
+                   stride_m: float) -> Plan:
         t0 = time.perf_counter()
         p = self.p
-        stride = p.stride_m * tier[1]
+        stride = stride_m * tier[1]
         feet0 = np.asarray(feet_world, float).copy()
         centre = feet0[:, :2].mean(axis=0)
         # Beam of (total cost, feet, steps).
@@ -173,7 +208,7 @@ class FootstepPlanner:
                                 centre[1] + (p.path_y_m - centre[1]) * min(1.0, 0.25 * (i + 1))])
             expanded = []
             for total, feet, steps in beam:
-                pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg, tier)
+                pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg, tier, stride)
                 if cost.size == 0:
                     continue
                 best = np.argsort(cost, kind="stable")[:p.beam_width]
@@ -184,9 +219,11 @@ class FootstepPlanner:
                                      steps + [Step(leg, pts[b].copy(), nominal, float(cost[b]))]))
             if not expanded:
                 if i == 0:
+                    n, a, r, c, st = self.last_counts
                     return Plan(False, [], f"no reachable, stable, affordable foothold for "
-                                f"leg {leg} near {np.round(body_td, 3).tolist()}",
-                                time.perf_counter() - t0, grid.version)
+                                f"leg {leg} near {np.round(body_td, 3).tolist()} (of {n} "
+                                f"candidates {a} affordable, {r} reachable, {c} leg-clear, "
+                                f"{st} stable)", time.perf_counter() - t0, grid.version)
                 break          # the far end of the horizon may be blocked; step 0 still stands
             expanded.sort(key=lambda e: e[0])
             beam = expanded[:p.beam_width]

@@ -52,10 +52,14 @@ def test_load_split_balances_force_and_moment():
 def test_body_height_and_pitch_follow_the_feet():
     feet = np.array([[0.1, 0.07, 0.06], [0.1, -0.07, 0.06], [-0.1, 0.07, 0.01], [-0.1, -0.07, 0.01]])
     z, pitch = body_pose_from_feet(feet, 0.14, 0.01)
-    # 14 cm over the mean ground would leave the low hind feet out of reach: 15 cm over the lowest
-    assert np.isclose(z, 0.0 + 0.15)
     assert pitch < -0.2          # front higher: nose up (negative pitch about +y)
-    level = feet.copy()
-    level[:, 2] = [0.03, 0.02, 0.02, 0.01]
-    z, pitch = body_pose_from_feet(level, 0.14, 0.01)
-    assert np.isclose(z, np.mean(level[:, 2]) - 0.01 + 0.14)
+    # pitched along the slope, every hip rides about 14 cm over its own foot
+    hips_z = z - np.array([0.101, 0.101, -0.101, -0.101]) * np.sin(pitch)
+    assert np.allclose(hips_z - (feet[:, 2] - 0.01), 0.14, atol=0.002)
+    # one foot in a hole: the body comes down so that foot stays within reach (15 cm)
+    hole = feet.copy()
+    hole[:, 2] = [0.07, 0.07, 0.07, 0.02]
+    z, pitch = body_pose_from_feet(hole, 0.14, 0.01)
+    hips_z = z - np.array([0.101, 0.101, -0.101, -0.101]) * np.sin(pitch)
+    assert hips_z[3] - (hole[3, 2] - 0.01) <= 0.15 + 1e-9
+    assert np.all(hips_z - (hole[:, 2] - 0.01) >= 0.085 - 1e-9)
