@@ -130,6 +130,29 @@ def body_pose_from_feet_many(feet_world: np.ndarray, body_height_m: float, foot_
     return z, pitch
 
 
+BELLY_HALF_M = (0.12, 0.04, 0.025)   # half length, half width, half height of the trunk box
+BELLY_CLEARANCE_M = 0.02
+_BX, _BY = np.meshgrid(np.linspace(-BELLY_HALF_M[0], BELLY_HALF_M[0], 13),
+                       np.linspace(-BELLY_HALF_M[1], BELLY_HALF_M[1], 5), indexing="ij")
+_BELLY_XY = np.column_stack([_BX.ravel(), _BY.ravel()])
+
+
+def belly_min_z(grid, body_xy, yaw: float, pitch) -> np.ndarray:
+    """Lowest body z (m) at which the trunk's underside clears the terrain, per pitch (N,).
+
+    grid: anything with clearance_height_at(x, y) (the foothold grid's dilated heights).
+    A point x along the body sits x·sin(pitch) lower in the world, so a nose-down body needs
+    more height over rocks ahead.
+    """
+    c, s_ = math.cos(yaw), math.sin(yaw)
+    wx = body_xy[0] + c * _BELLY_XY[:, 0] - s_ * _BELLY_XY[:, 1]
+    wy = body_xy[1] + s_ * _BELLY_XY[:, 0] + c * _BELLY_XY[:, 1]
+    h = grid.clearance_height_at(wx, wy)                          # (M,)
+    sp = np.sin(np.atleast_1d(np.asarray(pitch, float)))          # (N,)
+    need = h[None, :] + _BELLY_XY[None, :, 0] * sp[:, None]
+    return need.max(axis=1) + BELLY_HALF_M[2] + BELLY_CLEARANCE_M
+
+
 def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n: float) -> np.ndarray:
     """Vertical foot forces (4,) summing to total_n whose moments balance the COG at com_xy.
 

@@ -352,8 +352,9 @@ class Crawl:
         z_after, pitch_after = body_pose_from_feet(after, p.body_height_m, self.geo.foot_radius_m,
                                                    p.max_pitch_rad)
         goal_xy = self._body_for_com(target_com, com_now, self.feet_cmd_world)
-        goal = np.array([goal_xy[0], goal_xy[1],
-                         0.5 * (z_now + z_after), 0.5 * (pitch_now + pitch_after), self.start_yaw])
+        pitch_goal = 0.5 * (pitch_now + pitch_after)
+        z_goal = max(0.5 * (z_now + z_after), self._belly_z(goal_xy, pitch_goal))
+        goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw])
         dur = bodymod.shift_duration(self.body_vec, goal, p.shift_s, p.body_speed_m_s,
                                      p.climb_speed_m_s, self._accel)
         self.move = BodyMove(self.body_vec, goal, t, dur)
@@ -393,6 +394,7 @@ class Crawl:
         com_now = self.body_vec[:2] + self._com_offset()
         com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
         end_xy = self._body_for_com(end_com, com_end_feet, feet_end)
+        z_after = max(z_after, self._belly_z(end_xy, pitch_after))
         end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw])
         # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
         d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])
@@ -407,6 +409,10 @@ class Crawl:
     def _body_for_com(self, com_target, com_now, feet_world) -> np.ndarray:
         """Body xy that puts the COM at com_target, the feet fixed: the legs trail the body."""
         return self.body_vec[:2] + (np.asarray(com_target) - com_now) / (1.0 - self._com_gain)
+
+    def _belly_z(self, body_xy, pitch: float) -> float:
+        """Lowest body height at body_xy that keeps the trunk off the rocks (the map)."""
+        return float(bodymod.belly_min_z(self._grid, body_xy, self.start_yaw, pitch)[0])
 
     def _com_offset(self) -> np.ndarray:
         """COM minus body origin, world xy, for the commanded feet."""

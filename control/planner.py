@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.body import body_pose_from_feet_many
+from control.body import HIP_ABOVE_LOWEST_MAX_M, HIP_X_M, belly_min_z, body_pose_from_feet_many
 from control.footholds import FootholdGrid
 from control.kinematics import knee_positions
 
@@ -113,8 +113,12 @@ class FootstepPlanner:
         feet4[:, leg, :2] = xy
         feet4[:, leg, 2] = z
         body_z, pitch = body_pose_from_feet_many(feet4, p.body_height_m, p.foot_radius_m)
+        # the trunk must clear the rocks under it: lift the body if the legs allow, else reject
+        belly = belly_min_z(grid, body_td, 0.0, pitch)
+        g4 = feet4[:, :, 2] - p.foot_radius_m + HIP_X_M[None, :] * np.sin(pitch)[:, None]
+        body_z = np.maximum(body_z, belly)
         cp, sp = np.cos(pitch), np.sin(pitch)
-        affordable = np.isfinite(cost)
+        affordable = np.isfinite(cost) & (belly <= g4.min(axis=1) + HIP_ABOVE_LOWEST_MAX_M)
         feas = np.ones(n, dtype=bool)
         for j in range(4):
             hx, hy = self.hips[j]
