@@ -35,7 +35,7 @@ from numba import njit
 log = logging.getLogger(__name__)
 
 ORDERS = ("priority", "scan")
-KNOWN, FEASIBLE, VIOLATING, ISOLATED = 0, 1, 2, 3      # per-cell status of a fill
+KNOWN, FEASIBLE, VIOLATING, ISOLATED, SKIPPED = 0, 1, 2, 3, 4   # per-cell status of a fill
 _ORDER_CODE = {"scan": 0, "priority": 1}
 _MASK64 = (1 << 64) - 1
 
@@ -277,7 +277,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
     if order == 0:
         for x in range(nx):
             for y in range(ny):
-                if not known[x, y]:
+                if not known[x, y] and status[x, y] != SKIPPED:
                     r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp,
                                    W, flat, offset, lnx, lny, stride, cum, lut, window, kn_off,
                                    kn_w, kn_a, ms_off, ms_u)
@@ -296,7 +296,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
     n_missing = 0
     for x in range(nx):
         for y in range(ny):
-            if not known[x, y]:
+            if not known[x, y] and status[x, y] != SKIPPED:
                 n_missing += 1
                 c = 0
                 for dx in range(-1, 2):
@@ -309,7 +309,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
     n = 0
     for x in range(nx):
         for y in range(ny):
-            if not known[x, y]:
+            if not known[x, y] and status[x, y] != SKIPPED:
                 n = _heap_push(heap, n, (8 - count[x, y]) * N + x * ny + y)
     while n > 0:
         key, n = _heap_pop(heap, n)
@@ -331,7 +331,8 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
         for dx in range(-1, 2):
             for dy in range(-1, 2):
                 xi, yj = x + dx, y + dy
-                if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and not known[xi, yj]:
+                if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and not known[xi, yj] \
+                        and status[xi, yj] != SKIPPED:
                     count[xi, yj] += 1
                     n = _heap_push(heap, n, (8 - count[xi, yj]) * N + xi * ny + yj)
 
@@ -360,7 +361,7 @@ def _check_inputs(heights, upper_bound, bound_tol_m):
 
 
 def _run(heights, upper_bound, library, window, samples, seed, order, use_bound, return_flags,
-         bound_tol_m, clamp=False, return_status=False):
+         bound_tol_m, clamp=False, return_status=False, mask=None):
     if not (isinstance(window, (int, np.integer)) and window >= 3 and window % 2 == 1):
         raise ValueError(f"window must be an odd integer >= 3, got {window!r}")
     if not (isinstance(samples, (int, np.integer)) and samples >= 1):
@@ -374,6 +375,11 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
     out = np.ascontiguousarray(H.copy())
     status = np.zeros(H.shape, dtype=np.int8)
     known = np.isfinite(H)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != H.shape:
+            raise ValueError(f"mask shape {mask.shape} does not match heights shape {H.shape}")
+        status[~known & ~mask] = SKIPPED
     fallback = float(H[known].mean())
     if (~known).any():
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
@@ -391,7 +397,7 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
 def fill_terrain(heights: np.ndarray, upper_bound: np.ndarray, library, *, window: int = 9,
                  samples: int = 100, seed: int = 0, order: str = "priority",
                  return_flags: bool = False, bound_tol_m: float = 1e-6,
-                 clamp_to_bound: bool = False, return_status: bool = False):
+                 clamp_to_bound: bool = False, return_status: bool = False, mask=None):
     """Fill every NaN cell of `heights` (Fill-Terrain), respecting `upper_bound` (+inf = free).
 
     library: a list of fully known height maps at the same cell size (or a PatchLibrary from
@@ -402,10 +408,12 @@ def fill_terrain(heights: np.ndarray, upper_bound: np.ndarray, library, *, windo
     under its bound), VIOLATING (every drawn patch violated; the least violating one was used) or
     ISOLATED. clamp_to_bound caps each filled cell at its bound (off by default: measured no
     gain). A bound below a known height by more than bound_tol_m is an error (clip the bound up
-    to the fused heights first).
+    to the fused heights first). With `mask` (bool, same shape), only unknown cells inside the
+    mask are filled; the others stay NaN (status SKIPPED) and count as unknown in every patch
+    (onboard, the mask is the occluded cells: out-of-view cells are not invented).
     """
     return _run(heights, upper_bound, library, window, samples, seed, order, True, return_flags,
-                bound_tol_m, clamp_to_bound, return_status)
+                bound_tol_m, clamp_to_bound, return_status, mask)
 
 
 def fill_unconstrained(heights: np.ndarray, library, *, window: int = 9, samples: int = 100,
@@ -484,7 +492,7 @@ def _patches_np(library, window, seed_mix, step, samples):
 
 
 def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, seed=0,
-                       order="priority", use_bound=True, return_status=False):
+                       order="priority", use_bound=True, return_status=False, mask=None):
     """Plain-numpy Fill-Terrain, the reference the numba kernel must match draw for draw (slow:
     for tests and the benchmark's ratio only; no input checks, no isolated-cell fallback)."""
     bound = np.asarray(upper_bound, float)
@@ -495,20 +503,22 @@ def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, 
     W = gaussian_weights(window)
     known = np.isfinite(H)
     status = np.zeros(H.shape, np.int8)
+    todo = ~known if mask is None else ~known & np.asarray(mask, bool)
+    status[~known & ~todo] = SKIPPED
     seed_mix = _splitmix64_np(np.uint64(seed))
 
     def pad(a, v):
         return np.pad(a, half, constant_values=v)
 
     step = 0
-    while not known.all():
+    while todo.any():
         if order == "scan":
-            x, y = np.argwhere(~known)[0]
+            x, y = np.argwhere(todo)[0]
         else:
             kp = np.pad(known, 1).astype(int)
             cnt = sum(kp[1 + dx:1 + dx + nx, 1 + dy:1 + dy + ny]
                       for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy)
-            score = np.where(known, -1, cnt)
+            score = np.where(todo, cnt, -1)
             best = score.max()
             x, y = np.argwhere(score == best)[0]
         A = pad(np.where(known, H, 0.0), 0.0)[x:x + window, y:y + window]
@@ -526,6 +536,7 @@ def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, 
         k = np.flatnonzero(feasible)[np.argmin(s[feasible])] if feasible.any() else np.argmin(v)
         H[x, y] = h[k]
         known[x, y] = True
+        todo[x, y] = False
         status[x, y] = FEASIBLE if feasible.any() else VIOLATING
         step += 1
     return (H, status) if return_status else H

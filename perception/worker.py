@@ -191,8 +191,8 @@ class OnboardPipeline:
                 sub = _crop(occluded, self.fill_kwargs["window"])
                 Hs, Ks, Os = H[sub], known[sub], occluded[sub]
                 U = np.maximum(self.map.bound[win][sub], np.where(Ks, Hs, -np.inf))
-                out = fill_terrain(Hs, U, self.library, seed=self.seed + job.seq, **self.fill_kwargs)
-                filled[sub] = np.where(Ks | Os, out, np.nan)
+                filled[sub] = fill_terrain(Hs, U, self.library, seed=self.seed + job.seq, mask=Os,
+                                           **self.fill_kwargs)
                 filled_cells = int(Os.sum())
             tm["fill_s"] = time.perf_counter() - t1
             t1 = time.perf_counter()

@@ -128,3 +128,20 @@ def test_bad_input_is_a_clear_value_error(kwargs, message):
     window = args.pop("window", 5)
     with pytest.raises(ValueError, match=message):
         fill_terrain(args["heights"], args["upper_bound"], args["library"], window=window)
+
+
+@pytest.mark.parametrize("order", ["scan", "priority"])
+def test_mask_fills_only_its_cells_and_agrees_with_reference(case, order):
+    heights, bound, library, _ = case
+    missing = np.isnan(heights)
+    mask = np.zeros(heights.shape, bool)
+    mask[6:13, 8:15] = True                  # the occluded block; scattered holes stay unknown
+    got, status = fill_terrain(heights, bound, library, window=5, samples=12, seed=3, order=order,
+                               mask=mask, return_status=True)
+    ref = fill_terrain_numpy(heights, bound, library, window=5, samples=12, seed=3, order=order,
+                             mask=mask)
+    np.testing.assert_allclose(got, ref, atol=1e-12, equal_nan=True)
+    assert np.isfinite(got[missing & mask]).all()
+    assert np.isnan(got[missing & ~mask]).all() and (missing & ~mask).sum() > 5
+    assert (status[missing & ~mask] == 4).all()
+    np.testing.assert_array_equal(got[~missing], heights[~missing])
