@@ -237,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
     }
     (out / "table1.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [
-        f"# Table I: RMSE between the true and the predicted height or cost",
+        "# Table I: RMSE between the true and the predicted height or cost",
         "",
         f"{len(eval_seeds)} evaluation terrains (seeds {eval_seeds[0]}..{eval_seeds[-1]}), library of "
         f"{len(lib_seeds)} (seeds {lib_seeds[0]}..{lib_seeds[-1]}), {height_m * 100:.0f} cm rocks, "
@@ -251,13 +251,12 @@ def run(args: argparse.Namespace) -> int:
         s = summary[m]
         pv = PAPER.get(m, (None, None, None))
         lab = LABELS.get(m, m.replace("fill_terrain_", f"Fill-Terrain, ") + " order")
-        h = None if s["height_occluded"] is None else s["height_occluded"]
         lines.append(f"| {lab} | {_fmt(s['cost_visible'])} / {_fmt(pv[0])} | "
                      f"{_fmt(s['cost_occluded'])} / {_fmt(pv[1])} | "
-                     f"{_fmt(h, ' m')} / {_fmt(pv[2], ' m')} |")
+                     f"{_fmt(s['height_occluded'], ' m')} / {_fmt(pv[2], ' m')} |")
     lines += ["", f"Paired t-test on cost at visible points, Fill-Terrain vs {LABELS.get(next_best, next_best)}: "
               f"t = {t:.2f}, p = {p:.2g} (paper: p = 9.2e-5 vs constraints as heights).",
-              f"Fill-Terrain best on: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in wins.items()),
+              "Fill-Terrain best on: " + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in wins.items()),
               ""]
     (out / "table1.md").write_text("\n".join(lines))
     print("\n".join(lines))

@@ -128,3 +128,10 @@ def test_bad_input_is_a_clear_value_error(kwargs, message):
     window = args.pop("window", 5)
     with pytest.raises(ValueError, match=message):
         fill_terrain(args["heights"], args["upper_bound"], args["library"], window=window)
+
+
+def test_warm_up_compiles_the_kernels():
+    from perception import fill_terrain, los_bound
+
+    fill_terrain.warm_up()
+    los_bound.warm_up()
