@@ -9,16 +9,16 @@ best matches the cell's w x w neighbourhood, subject to the line-of-sight upper 
 - similarity s = sum W B (C + b - A)^2 over the known cells (B), W a Gaussian of sigma w / 6.4
   (Efros and Leung's choice);
 - violation v = sum (1 - B) max(C + b - Abar, 0)^2 over the window's missing cells, Abar the upper
-  bound. (At known cells the bound is the height itself, which the similarity already scores; the
-  literal reading of the printed formula, violation over the known cells only, lost to
-  constraints-as-heights in a trial.)
+  bound. (The printed formula weights by B, i.e. the known cells, where the bound is the height
+  itself: that only repeats an unweighted similarity and never looks at a sight line; the issue
+  reports it losing to constraints-as-heights in a trial.)
 - the cell takes C_centre + b of the most similar patch with v = 0, else of the least violating.
 Filled cells count as known for the cells after them.
 
 Fill orders: "scan" (x outer, y inner, as printed) or "priority" (Efros and Leung: the missing cell
 with the most known 8-neighbours first, ties in scan order). The random draws come from a
-counter-based generator (splitmix64 of seed, fill step and sample index), so a plain-numpy
-implementation reproduces the numba kernel draw for draw.
+counter-based generator (splitmix64 of seed, fill step and sample index, mapped onto patches by
+multiply-shift), so the plain-numpy `fill_terrain_numpy` reproduces the numba kernel draw for draw.
 
 Baselines: `fill_unconstrained` (texture synthesis without the bound), `fill_constraints_as_heights`,
 `fill_constant`, `fill_inpaint` (OpenCV Telea on float32). The "ignore missing heights" baseline
@@ -37,7 +37,6 @@ log = logging.getLogger(__name__)
 ORDERS = ("priority", "scan")
 KNOWN, FEASIBLE, VIOLATING, ISOLATED = 0, 1, 2, 3      # per-cell status of a fill
 _ORDER_CODE = {"scan": 0, "priority": 1}
-_MASK64 = (1 << 64) - 1
 
 
 @dataclass(frozen=True)
@@ -377,8 +376,9 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
     fallback = float(H[known].mean())
     if (~known).any():
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
-              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)), lib.flat, lib.offset, lib.nx,
-              lib.ny, lib.stride, lib.cum, lib.lut, int(window), fallback, status)
+              bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)),
+              lib.flat, lib.offset, lib.nx, lib.ny, lib.stride, lib.cum, lib.lut, int(window),
+              fallback, status)
     flags = status == ISOLATED
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "

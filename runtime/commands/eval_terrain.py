@@ -67,11 +67,11 @@ def _observation(seed, height_m, cell_m, cfg):
     from runtime.app import camera_intrinsics
     from perception import terrain_eval as te
     from sim_backend.camera import mount_transform
-    from sim_backend.rockgen import cache_root, rock_board
+    from sim_backend.rockgen import GENERATOR_VERSION, cache_root, rock_board
     from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, rock_course
 
     c = cfg.camera
-    key = json.dumps([OBS_VERSION, seed, height_m, cell_m, c.width, c.height, c.hfov_deg,
+    key = json.dumps([OBS_VERSION, GENERATOR_VERSION, seed, height_m, cell_m, c.width, c.height, c.hfov_deg,
                       list(c.mount_xyz_m), c.mount_pitch_deg, c.min_range_m, c.max_range_m,
                       cfg.gait.body_height_m, WALK], sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
