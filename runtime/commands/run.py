@@ -332,8 +332,12 @@ class CrossingMonitor:
         return self.body_contact
 
 
-def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None) -> dict:
-    """Stand up and crawl across the course with the true map; success, time, speed, margins."""
+def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
+                 hook=None) -> dict:
+    """Stand up and crawl across the course, with the true map (oracle) or onboard perception;
+    success, time, speed, margins, and the perception figures.
+
+    hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults)."""
     from control.kinematics import warm_kernels
     from runtime.safety import Mode
 
@@ -368,6 +372,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         def on_tick(i, state, cmd):
             if onboard is not None and state is not None:
                 onboard.on_tick(state.t_s)
+            if hook is not None and state is not None:
+                hook(state.t_s, crawl, onboard)
             if i % 50 == 0 and crawl.est is not None:
                 # evaluation only: the estimate beside the true path (Fig. 10)
                 path_est.append(crawl.est.pos.copy())

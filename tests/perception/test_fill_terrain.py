@@ -145,3 +145,10 @@ def test_mask_fills_only_its_cells_and_agrees_with_reference(case, order):
     assert np.isnan(got[missing & ~mask]).all() and (missing & ~mask).sum() > 5
     assert (status[missing & ~mask] == 4).all()
     np.testing.assert_array_equal(got[~missing], heights[~missing])
+
+
+def test_warm_up_compiles_the_kernels():
+    from perception import fill_terrain, los_bound
+
+    fill_terrain.warm_up()
+    los_bound.warm_up()
