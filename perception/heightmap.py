@@ -295,6 +295,18 @@ class HeightMap:
     def known_cells(self) -> int:
         return int(np.count_nonzero(self.count >= self.min_count))
 
+    def seed(self, heights: np.ndarray, bound: np.ndarray, sigma_m: float = 0.003) -> None:
+        """Start from a map fused before (a restarted worker resumes from the last map it sent):
+        its known cells count as confirmed with standard deviation sigma_m; the bound is kept."""
+        H = np.asarray(heights, float)
+        if H.shape != self.heights.shape or np.shape(bound) != self.heights.shape:
+            raise ValueError(f"seed maps {H.shape} do not match the map {self.heights.shape}")
+        k = np.isfinite(H)
+        self.heights[k] = H[k]
+        self.weight[k] = 1.0 / sigma_m ** 2
+        self.count[k] = np.maximum(self.count[k], self.min_count)
+        np.minimum(self.bound, bound, out=self.bound)
+
     def estimate(self) -> np.ndarray:
         """H[ix, iy] at the cell centres of the confirmed cells, NaN elsewhere: the map other
         modules use."""

@@ -93,7 +93,7 @@ class OnboardPipeline:
     def __init__(self, map_spec, *, fill: bool = True, library_path: str | None = None,
                  window: int = 9, samples: int = 100, seed: int = 0, order: str = "priority",
                  margin_m: float = 0.06, mapper_params=None, cloud_params=None,
-                 stereo_params=None):
+                 stereo_params=None, initial_map: dict | None = None):
         from perception.clouds import CloudParams
         from perception.heightmap import HeightMap, MapperParams, TerrainMapper
 
@@ -108,6 +108,11 @@ class OnboardPipeline:
         self.mapper = TerrainMapper(self.map, mapper_params or MapperParams())
         self.heights = np.full(map_spec.shape, np.nan)
         self.cost = np.full(map_spec.shape, np.nan)
+        if initial_map is not None:
+            # a restart: resume from the last maps sent, so the terrain behind the robot stays known
+            self.map.seed(initial_map["measured"], initial_map["bound"])
+            self.heights[...] = initial_map["heights"]
+            self.cost[...] = initial_map["cost"]
         self.library = None
         if fill:
             from perception.fill_terrain import prepare_library

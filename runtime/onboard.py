@@ -179,6 +179,12 @@ class OnboardPerception:
         log.error("perception worker %s at t = %.2f s: holding a four-foot stance, restarting", h, t_s)
         self.maps.ready = False           # the crawl finishes its swing and waits for a fresh map
         self._pending.clear()
+        snap = self.maps.latest()
+        if snap.version > 0:
+            # the new worker resumes from the last maps it sent (a one-off copy at restart)
+            self.worker.factory_kwargs["initial_map"] = {
+                "measured": self.maps.measured, "bound": snap.upper_bound,
+                "heights": snap.heights, "cost": snap.cost}
         self.worker.restart()
 
     def _collect(self, t_s: float) -> None:

@@ -230,3 +230,18 @@ def test_export_shapes():
     d = m.to_npz_dict()
     assert set(d) >= {"heights", "variance", "bound", "origin_xy", "cell_m"}
     warmup()
+
+
+def test_seed_resumes_from_a_previous_map():
+    from perception.heightmap import HeightMap
+    m = HeightMap((20, 30), (0.0, 0.0), 0.01)
+    H = np.full((20, 30), np.nan)
+    H[5:15, 5:25] = 0.02
+    U = np.full((20, 30), np.inf)
+    U[15:, :] = 0.05
+    m.seed(H, U)
+    assert m.known_cells == 200
+    np.testing.assert_array_equal(m.heights[5:15, 5:25], 0.02)
+    assert np.isnan(m.heights[0, 0]) and (m.bound[15:] == 0.05).all() and np.isinf(m.bound[0]).all()
+    with pytest.raises(ValueError, match="do not match"):
+        m.seed(H[:10], U)
