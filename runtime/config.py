@@ -102,7 +102,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    mode: str = param("off", choices=("off", "onboard", "no-fill", "oracle"),
+    mode: str = param("onboard", choices=("off", "onboard", "no-fill", "oracle"),
                       doc="where the terrain map comes from")
     cell_m: float = param(0.005, unit="m", lo=0.001, hi=0.05, doc="height-map cell size")
     latency_budget_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
@@ -236,7 +236,7 @@ class ControlConfig:
 @dataclass(frozen=True)
 class SimConfig:
     physics_hz: float = param(1000.0, unit="Hz", lo=200.0, hi=10_000.0, doc="physics step rate")
-    terrain: str = param("flat", choices=("flat", "rocks", "paper"),
+    terrain: str = param("paper", choices=("flat", "rocks", "paper"),
                          doc="flat ground, or a rock field between start and goal pads: quick "
                              "procedural slabs (rocks) or the paper's pybullet rock drop (paper)")
     terrain_seed: int = param(0, lo=0, doc="terrain random seed")

@@ -69,15 +69,18 @@ def run(args: argparse.Namespace) -> int:
             raise config.ConfigError("--clock sim: lockstep needs the simulated robot (--sim)")
         cfg = config.override(cfg, loop__clock="wall")
     mode = cfg.perception.mode
-    if mode != "off" and not args.sim:
-        raise config.ConfigError(f"[perception] mode: {mode!r} crossing runs on the simulated "
-                                 "robot (--sim); the robot service runs the stand-up")
+    if not args.sim:
+        if args.perception not in (None, "off"):
+            raise config.ConfigError(f"--perception {args.perception}: the crossing runs on the "
+                                     "simulated robot (--sim); on serial/CAN `run` is the stand-up")
+        log.info("driver %s: running the stand-up (the crossing needs --sim)", cfg.driver.kind)
+        mode = "off"
     if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
         raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
                                  f"got {cfg.camera.kind!r}")
     try:
         if mode != "off":
-            summary = run_crossing(cfg, duration_s=args.duration)
+            summary = run_crossing(cfg, duration_s=args.duration, figures_dir=args.report)
             print_crossing(summary)
             ok = summary["crossing"]["success"]
         else:
@@ -204,6 +207,22 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool = True):
     return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
                  lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
                  weights=weights)
+
+
+def write_figures(out: Path, terrain, map_source, onboard: bool, path_est, path_true) -> list[str]:
+    """Evaluation pictures: the map against the truth (onboard) and the path (Fig. 10)."""
+    from runtime import figures
+    out.mkdir(parents=True, exist_ok=True)
+    snap = map_source.latest()
+    written = []
+    if onboard:
+        written.append(figures.map_vs_truth(out / "map_vs_truth.png", snap.heights,
+                                            map_source.measured, terrain, snap.cell_m,
+                                            snap.origin_xy))
+    written.append(figures.path_figure(out / "path.png", terrain, np.array(path_est)[:, :2] if path_est else np.zeros((0, 2)),
+                                       np.array(path_true)[:, :2] if path_true else np.zeros((0, 2)),
+                                       snap.cell_m, snap.origin_xy, snap.heights.shape))
+    return [str(p) for p in written]
 
 
 def map_errors(snapshot, terrain, measured_heights: np.ndarray) -> dict:
@@ -333,7 +352,7 @@ class CrossingMonitor:
 
 
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
-                 hook=None) -> dict:
+                 hook=None, figures_dir: str | Path | None = None) -> dict:
     """Stand up and crawl across the course, with the true map (oracle) or onboard perception;
     success, time, speed, margins, and the perception figures.
 
@@ -443,6 +462,9 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         if onboard is not None:
             out["perception"] = {"mode": mode, **onboard.report(),
                                  **map_errors(map_source.latest(), world.terrain, map_source.measured)}
+        if figures_dir is not None:
+            out["figures"] = write_figures(Path(figures_dir), world.terrain, map_source,
+                                           onboard is not None, path_est, path_true)
         return out
     finally:
         if onboard is not None:

@@ -7,7 +7,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_run_sim_writes_summary_with_loop_and_sim_keys(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "runtime.cli", "run", "--sim", "--clock", "sim",
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "run", "--sim", "--clock", "sim", "--perception", "off",
                         "--report", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
