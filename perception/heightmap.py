@@ -410,6 +410,9 @@ class TerrainMapper:
                                            p.target_max_slope)
             n_target = tgt.shape[0]
             tm["target_s"] = time.perf_counter() - t0
+        # ICP needs enough confirmed map under this frame, not just somewhere in the map (the start
+        # footprint prior is behind the camera's first view)
+        if p.icp_enabled and n_target >= p.min_map_cells and coarse_w.shape[0] > 0:
             t1 = time.perf_counter()
             tc = TargetCloud(tgt, nrm, p.index_cell_m)
             tm["index_s"] = time.perf_counter() - t1

@@ -135,6 +135,18 @@ class OnboardPipeline:
             H[10:15, 10:15] = np.nan
             fill_terrain(H, np.full(H.shape, np.inf), self.library, seed=0, **self.fill_kwargs)
 
+    def _seed_prior(self, prior: dict) -> None:
+        """Ground known without the camera (the plane under the start footprint), where unknown."""
+        i0, i1, j0, j1 = prior["cells"]
+        a, b, c = prior["plane"]
+        s = self.spec
+        X, Y = np.meshgrid(s.origin_xy[0] + s.cell_m * np.arange(i0, i1),
+                           s.origin_xy[1] + s.cell_m * np.arange(j0, j1), indexing="ij")
+        H = np.full(s.shape, np.nan)
+        H[i0:i1, j0:j1] = a * X + b * Y + c
+        H[np.isfinite(self.map.heights)] = np.nan
+        self.map.seed(H, np.full(s.shape, np.inf), sigma_m=0.005)
+
     def _depth(self, job, depth, left, right, intr):
         if depth is not None:
             return depth
@@ -166,6 +178,7 @@ class OnboardPipeline:
         t0 = time.perf_counter()
         tm = {}
         self.frames += 1
+        prior = getattr(job, "prior", None)
         img = depth if depth is not None else left
         h, w = img.shape[:2]
         K = job.K
@@ -177,11 +190,25 @@ class OnboardPipeline:
                                    t_s=job.t_capture_s, seq=job.seq)
         tm["clouds_s"] = time.perf_counter() - t1
         T, st = self.mapper.integrate(clouds, job.pose_guess)
+        prior_cells = None
+        if prior:
+            # after the frame is fused, so the camera's cells win and ICP never aligns to the prior
+            self._seed_prior(prior)
+            prior_cells = prior["cells"]
         for k, v in st.timings_s.items():
             tm[f"map_{k}"] = v
         win = None
         if st.accepted:
             win = self._window(transform_points(T @ clouds.T_body_cam, clouds.coarse))
+        if prior_cells is not None:
+            # the prior's own cells need heights and costs too: grow the window over them
+            i0, i1, j0, j1 = prior_cells
+            m = self.margin_cells
+            if win is not None:
+                i0, i1 = min(i0, win[0].start), max(i1, win[0].stop)
+                j0, j1 = min(j0, win[1].start), max(j1, win[1].stop)
+            nx, ny = self.spec.shape
+            win = slice(max(i0 - m, 0), min(i1 + m, nx)), slice(max(j0 - m, 0), min(j1 + m, ny))
         filled_cells = 0
         if win is not None:
             H = self.map.heights[win]

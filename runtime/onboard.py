@@ -80,39 +80,30 @@ class OnboardMapSource:
         self.snapshot = MapSnapshot(nan, spec.cell_m, tuple(spec.origin_xy), cost=nan.copy(),
                                     upper_bound=np.full(spec.shape, np.inf), version=0)
         self.measured = nan.copy()
-        self.prior = None
         self.ready = False
 
     def latest(self):
         return self.snapshot
 
-    def seed_footprint(self, feet_world: np.ndarray, margin_m: float = 0.06,
-                       ahead_m: float = 0.14, foot_radius_m: float = 0.01) -> None:
+    @staticmethod
+    def footprint_prior(spec: MapSpec, feet_world: np.ndarray, margin_m: float = 0.06,
+                        ahead_m: float = 0.16, foot_radius_m: float = 0.01) -> dict:
         """The ground the robot stands on at start, from its own legs: the plane through the
         four feet, over their footprint plus `margin_m`, and `ahead_m` in front of the front
-        feet (up to where the camera's view begins). The body-mounted camera never sees under
-        the body, so without this the first steps would have no map. This assumes the robot
-        starts on level ground; it is used only where the map is unknown."""
-        s = self.spec
-        lo = (feet_world[:, :2].min(axis=0) - margin_m - s.origin_xy) / s.cell_m
-        hi = (feet_world[:, :2].max(axis=0) + np.array([ahead_m, margin_m]) - s.origin_xy) / s.cell_m
-        i0, j0 = np.maximum(np.floor(lo).astype(int), 0)
-        i1, j1 = np.minimum(np.ceil(hi).astype(int) + 1, s.shape)
+        feet (past where the camera's view begins). The body-mounted camera never sees under
+        the body, so without this the first steps would have no map. It assumes the robot
+        starts on level ground; the worker uses it only where the map is unknown."""
+        lo = (feet_world[:, :2].min(axis=0) - margin_m - spec.origin_xy) / spec.cell_m
+        hi = (feet_world[:, :2].max(axis=0) + np.array([ahead_m, margin_m]) - spec.origin_xy) / spec.cell_m
+        i0, j0 = (int(v) for v in np.maximum(np.floor(lo).astype(int), 0))
+        i1, j1 = (int(v) for v in np.minimum(np.ceil(hi).astype(int) + 1, spec.shape))
         A = np.column_stack([feet_world[:, 0], feet_world[:, 1], np.ones(len(feet_world))])
         a, b, c = np.linalg.lstsq(A, feet_world[:, 2] - foot_radius_m, rcond=None)[0]
-        xs = s.origin_xy[0] + s.cell_m * np.arange(i0, i1)
-        ys = s.origin_xy[1] + s.cell_m * np.arange(j0, j1)
-        X, Y = np.meshgrid(xs, ys, indexing="ij")
-        self.prior = (slice(i0, i1), slice(j0, j1), a * X + b * Y + c)
+        return {"cells": (i0, i1, j0, j1), "plane": (float(a), float(b), float(c))}
 
     def update(self, maps: dict) -> None:
         # copied out of shared memory: the planner thread may still read it when the slot is reused
         heights, cost = maps["heights"].copy(), maps["cost"].copy()
-        if self.prior is not None:
-            si, sj, plane = self.prior
-            unknown = np.isnan(heights[si, sj])
-            heights[si, sj][unknown] = plane[unknown]
-            cost[si, sj][unknown & np.isnan(cost[si, sj])] = 0.0     # a plane the robot stands on
         self.snapshot = self._Snapshot(heights, self.spec.cell_m,
                                        tuple(self.spec.origin_xy), cost=cost,
                                        upper_bound=maps["bound"].copy(),
@@ -153,6 +144,8 @@ class OnboardPerception:
         self.rejected = 0
         self.failures = 0
         self._next_health_s = 0.0
+        self._prior_sent = False
+        self.reject_reasons: dict[str, int] = {}
 
     def start(self) -> "OnboardPerception":
         self.worker.start()
@@ -210,6 +203,8 @@ class OnboardPerception:
         self.frames += 1
         if not res.accepted:
             self.rejected += 1
+            why = str(res.stats.get("reason", "?")).split(" (")[0]
+            self.reject_reasons[why] = self.reject_reasons.get(why, 0) + 1
         else:
             est = getattr(self.ctl, "est", None)
             if est is not None:
@@ -222,13 +217,15 @@ class OnboardPerception:
         wall0 = time.monotonic()
         frame = self.camera.grab()
         guess = self.ctl.pose_estimate()
-        if self.maps.prior is None:
+        prior = None
+        if not self._prior_sent:
             feet = self.ctl.stand_feet @ guess[:3, :3].T + guess[:3, 3]
-            self.maps.seed_footprint(feet)
-        seq = self.worker.submit(frame, guess, t_s)
+            prior = OnboardMapSource.footprint_prior(self.maps.spec, feet)
+        seq = self.worker.submit(frame, guess, t_s, prior=prior)
         if seq is None:
             return
         self.scheduler.captured(t_s)
+        self._prior_sent = True
         self._pending[seq] = (t_s, guess, wall0)
 
     # -- report ---------------------------------------------------------------------------------
@@ -236,7 +233,8 @@ class OnboardPerception:
         lat = np.array(self.latency_s) if self.latency_s else np.array([np.nan])
         stages = {k: {"p50_s": float(np.median(v)), "p95_s": float(np.percentile(v, 95))}
                   for k, v in self.stage_s.items()}
-        return {"frames": self.frames, "rejected": self.rejected, "worker_failures": self.failures,
+        return {"frames": self.frames, "rejected": self.rejected,
+                "reject_reasons": dict(self.reject_reasons), "worker_failures": self.failures,
                 "worker_restarts": self.worker.restarts,
                 "captures": self.scheduler.stats.triggered,
                 "skipped_unstable": self.scheduler.stats.skipped_unstable,

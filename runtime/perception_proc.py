@@ -74,6 +74,7 @@ class Job:
     baseline_m: float
     has_depth: bool
     has_stereo: bool
+    prior: dict | None = None       # ground known without the camera (the start footprint plane)
 
 
 @dataclass
@@ -217,7 +218,8 @@ class PerceptionWorker:
     def free(self) -> bool:
         return self.in_flight is None
 
-    def submit(self, frame: Any, pose_guess: np.ndarray, t_capture_s: float) -> int | None:
+    def submit(self, frame: Any, pose_guess: np.ndarray, t_capture_s: float,
+               prior: dict | None = None) -> int | None:
         """Copy a StereoFrame into shared memory and queue it. None when busy."""
         if not self.free:
             return None
@@ -231,7 +233,8 @@ class PerceptionWorker:
             v["right"][...] = frame.right
         self._seq += 1
         job = Job(self._seq, t_capture_s, np.asarray(pose_guess, float), frame.intrinsics.K,
-                  np.asarray(frame.T_body_cam, float), float(frame.baseline_m), has_depth, has_stereo)
+                  np.asarray(frame.T_body_cam, float), float(frame.baseline_m), has_depth, has_stereo,
+                  prior)
         try:
             self._inbox.put_nowait(job)
         except queue.Full:
