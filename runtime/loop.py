@@ -43,6 +43,7 @@ class ControlLoop:
         self.ticks = 0
         self.wall_s = 0.0
         self._stop = False
+        self._prepared = False
 
     def stop(self) -> None:
         """Ask the loop to end after the current tick (safe from a signal handler)."""
@@ -70,10 +71,17 @@ class ControlLoop:
             log.error("driver write failed: %s", e)
         return cmd
 
+    def prepare(self) -> None:
+        """Collect and freeze start-up garbage now (it can take a while), e.g. before arming the
+        motors, so that the first command follows the arm within the firmware's watchdog."""
+        if not self._prepared:
+            gc.collect()
+            gc.freeze()      # start-up objects never get scanned again
+            self._prepared = True
+
     def run(self, duration_s: float | None = None) -> TickStats:
         clock, period = self.clock, self.period_s
-        gc.collect()
-        gc.freeze()          # start-up objects never get scanned again
+        self.prepare()
         wall0 = time.perf_counter()
         t0 = clock.now()
         k = 0
@@ -113,4 +121,5 @@ class ControlLoop:
         finally:
             self.wall_s = time.perf_counter() - wall0
             gc.unfreeze()
+            self._prepared = False
         return self.stats

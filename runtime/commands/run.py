@@ -104,8 +104,6 @@ def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
     world = rig.world
     try:
         rig.driver.open()
-        if hardware:
-            rig.driver.arm()      # the operator started the run: the one explicit arm
         controller = app.build_standup(cfg)
         sup = app.build_supervisor(cfg, rig.driver)
         hold_err = []
@@ -120,6 +118,9 @@ def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
 
         loop = ControlLoop(rig.clock, rig.driver, controller, sup, cfg.loop.rate_hz,
                            cfg.loop.stats_capacity, on_tick=on_tick)
+        loop.prepare()
+        # the operator started the run: the one explicit arm, just before the first command
+        rig.driver.arm()
         sim_t0, wall0 = (world.t if world is not None else 0.0), time.perf_counter()
         loop.run(duration_s if duration_s is not None else controller.duration_s + 0.1)
         wall = time.perf_counter() - wall0

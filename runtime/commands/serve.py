@@ -136,7 +136,6 @@ class Service:
             self.notifier.status("waiting for every joint to report")
             state = wait_for_joints(rig.driver, svc.ready_timeout_s, self._check_stop)
             self.last_q = state.q.copy()
-            rig.driver.arm()      # the service was started: the one explicit arm of this run
             realtime.freeze_gc()
             self._check_stop()
             return self._serve(cfg, rig, realtime)
@@ -190,6 +189,10 @@ class Service:
         def control_thread() -> None:
             try:
                 realtime.setup_control_thread()
+                loop.prepare()
+                # the service was started: the one explicit arm of this run, just before the
+                # first command so the firmware's command watchdog never sees a gap
+                rig.driver.arm()
                 loop.run()
             except BaseException as e:  # noqa: BLE001 - reported by the main thread
                 self.thread_error = e
