@@ -227,3 +227,63 @@ def test_socketcan_vcan0_round_trip():
             assert not d.read().faults and n.emu.core.commands == 1
     finally:
         n.close()
+
+
+def test_failed_send_is_a_disconnect_and_the_bus_reopens_disarmed(nodes):
+    from firmware_iface.errors import DriverDisconnected
+
+    d = CanDriver("virtual", nodes.channel, clock=nodes.clock, read_timeout_s=0.01,
+                  reconnect_s=0.0).open()
+    try:
+        nodes.tick()
+        d.arm()
+        nodes.tick()
+        s = d.read()
+        d._bus.shutdown()                       # the interface went away under the driver
+        with pytest.raises(DriverDisconnected):
+            d.write(hold(s))
+        assert d.bus_stats.send_errors == 1 and not d.armed
+        with pytest.raises(DriverTimeout):
+            d.read()                            # reopens the bus; the nodes answer next cycle
+        nodes.tick()
+        s = d.read()                            # readings again, but disarmed
+        assert d.bus_stats.reopens == 1 and s.faults & Fault.DISARMED and s.faults & Fault.COMMS
+        n = nodes.emu.core.commands
+        d.write(hold(s))                        # a poll with exit-motor-mode, not a command
+        nodes.tick()
+        assert nodes.emu.core.commands == n and not nodes.emu.core.armed.any()
+    finally:
+        d.close()
+
+
+def test_real_time_nodes_in_a_thread():
+    """The emulator's real-time loop serving CAN, the driver on the wall clock."""
+    import threading
+
+    from runtime.clock import WallClock
+
+    channel = f"rt-{uuid.uuid4().hex[:8]}"
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    emu = app.build_emulator(config.load(None), serial=False, can_bus=bus)
+    t = threading.Thread(target=emu.run, daemon=True)
+    t.start()
+    clock = WallClock(0.0)
+    try:
+        with CanDriver("virtual", channel, clock=clock, read_timeout_s=0.05) as d:
+            d.read()
+            d.arm()
+            ok = 0
+            for k in range(100):
+                clock.sleep_until(clock.now() + 0.004)
+                try:
+                    s = d.read()
+                except DriverTimeout:
+                    continue
+                d.write(hold(s))
+                ok += 1
+            assert ok > 90 and emu.core.armed.all() and emu.core.commands > 80
+            assert s.t_s == pytest.approx(clock.now(), abs=0.05)
+    finally:
+        emu.stop()
+        t.join(5)
+        emu.close()
