@@ -22,7 +22,7 @@ from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, Robot
 
 PROTOCOL_VERSION = 1
 
-MAX_PAYLOAD = 512                       # bytes of msgpack; the largest message is about 330
+MAX_PAYLOAD = 512                       # bytes of msgpack; the largest message is 245
 TRAILER = struct.Struct("<II")          # seq, CRC-32 (IEEE 802.3, as zlib.crc32)
 MAX_BODY = MAX_PAYLOAD + TRAILER.size
 MAX_FRAME = cobs.max_encoded_len(MAX_BODY)   # without the delimiter
@@ -416,7 +416,7 @@ class FrameDecoder:
             return
         try:
             msg = parse_payload(body[:-TRAILER.size])
-        except SchemaError:
+        except Exception:  # SchemaError, or a validation bug: either way the frame is not used
             st.schema_errors += 1
             return
         st.ok += 1
