@@ -105,12 +105,13 @@ class SerialDriver(RobotDriver):
                     self._send(P.Hello(role="host", info="rockstep"))
                     next_hello = now + resend_s
                 self._pump(min(deadline, next_hello) - now)
-        except DriverDisconnected as e:
-            self._drop()
-            raise DriverOpenError(f"{self.port}: {e}") from None
         except DriverOpenError:
             self._drop()
             raise
+        except (DriverError, OSError) as e:
+            # lost again, or a write that blocked: the port is not usable yet
+            self._drop()
+            raise DriverOpenError(f"{self.port}: {e}") from None
         h = self.hub
         if h.version != P.PROTOCOL_VERSION or h.n_joints != N_JOINTS:
             self._drop()

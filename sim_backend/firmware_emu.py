@@ -473,6 +473,7 @@ class Emulator:
     truth_every: int = 0     # evaluation only: record the true body height every N cycles
     truth: list = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
+    _unplug_window: tuple | None = None
 
     @property
     def cycle_s(self) -> float:
@@ -502,6 +503,12 @@ class Emulator:
     def stop(self) -> None:
         self._stop.set()
 
+    def unplug(self, after_s: float = 0.0, for_s: float = 1.0) -> None:
+        """Pull the serial cable after_s from now, for for_s seconds. Safe from any thread: the
+        emulator's own loop does it between cycles."""
+        t = time.perf_counter() + after_s
+        self._unplug_window = (t, t + for_s)
+
     def run(self, duration_s: float | None = None, unplug_at: float | None = None,
             unplug_s: float = 1.0) -> None:
         """Real time until stop() (or duration_s): one cycle per physics step, frames answered
@@ -509,19 +516,21 @@ class Emulator:
         period = self.cycle_s
         t0 = time.perf_counter()
         k = 0
-        plugged_back_at = None
+        if unplug_at is not None:
+            self._unplug_window = (t0 + unplug_at, t0 + unplug_at + unplug_s)
         while not self._stop.is_set():
             now = time.perf_counter()
             if duration_s is not None and now - t0 >= duration_s:
                 break
-            if self.serial is not None and unplug_at is not None and now - t0 >= unplug_at:
-                self.serial.link.unplug()
-                unplug_at = None
-                plugged_back_at = now + unplug_s
-            if plugged_back_at is not None and now >= plugged_back_at:
-                self.serial.link.replug()
-                self.serial.decoder.reset()      # nothing of the old connection survives
-                plugged_back_at = None
+            window = self._unplug_window
+            if self.serial is not None and window is not None:
+                link = self.serial.link
+                if window[0] <= now < window[1] and link.connected:
+                    link.unplug()
+                elif now >= window[1]:
+                    link.replug()
+                    self.serial.decoder.reset()      # nothing of the old connection survives
+                    self._unplug_window = None
             self._one_cycle(now)
             k += 1
             deadline = t0 + k * period
@@ -543,7 +552,10 @@ class Emulator:
             if link is None or not link.connected:
                 time.sleep(remaining)
                 return
-            r, _, _ = select.select([link.fileno()], [], [], remaining)
+            try:
+                r, _, _ = select.select([link.fileno()], [], [], remaining)
+            except (OSError, ValueError):      # the pty went away under us: next cycle
+                return
             if r:
                 self.serial.poll(time.perf_counter())
 

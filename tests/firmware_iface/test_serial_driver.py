@@ -187,13 +187,7 @@ def test_unplug_raises_typed_error_loop_goes_safe_and_reconnects_disarmed(hub):
 
     d._read = spy_read
 
-    def unplug_later():
-        time.sleep(0.4)
-        hub.emu.serial.link.unplug()
-        time.sleep(0.5)
-        hub.emu.serial.link.replug()
-
-    threading.Thread(target=unplug_later, daemon=True).start()
+    hub.emu.unplug(after_s=0.4, for_s=0.5)
     loop.run(1.6)
     try:
         assert DriverDisconnected in errors

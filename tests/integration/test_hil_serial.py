@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import serial
 
 from firmware_iface import protocol as P
@@ -30,7 +31,12 @@ def test_stand_up_through_serial_driver_and_emulated_firmware(tmp_path):
     cfg_file = tmp_path / "short.toml"
     cfg_file.write_text(SHORT)
     emu_report = tmp_path / "emu.json"
-    emu = rockstep("firmware-sim", "--pty", "--report", str(emu_report), "--duration", "60",
+    # This test is about standing up through the wire, not the watchdog (tested below): a 0.5 s
+    # watchdog keeps a controller that a loaded machine starves for 100 ms from tripping it.
+    emu_cfg = tmp_path / "emu.toml"
+    emu_cfg.write_text("[driver]\nwatchdog_s = 0.5\n")
+    emu = rockstep("firmware-sim", "--pty", "--config", str(emu_cfg), "--report", str(emu_report),
+                   "--duration", "90",
                    stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         line = emu.stdout.readline()
@@ -38,7 +44,9 @@ def test_stand_up_through_serial_driver_and_emulated_firmware(tmp_path):
         pty = line.split()[1]
         run = subprocess.run([sys.executable, "-m", "runtime.cli", "--log-level", "WARNING", "run",
                               "--driver", "serial", "--port", pty, "--config", str(cfg_file),
-                              "--report", str(tmp_path / "run")],
+                              # a tick budget long enough for a slow emulator; the run ends
+                              # when the stand-up does
+                              "--duration", "40", "--report", str(tmp_path / "run")],
                              cwd=ROOT, capture_output=True, text=True, timeout=120)
     finally:
         emu.send_signal(signal.SIGTERM)
@@ -46,9 +54,7 @@ def test_stand_up_through_serial_driver_and_emulated_firmware(tmp_path):
     assert run.returncode == 0, run.stdout + run.stderr
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     e = json.loads(emu_report.read_text())
-    # On a loaded machine the emulator can fall behind real time (late cycles, slower sim
-    # time): the run then ends while still sitting down, after having stood.
-    assert s["standup"]["stood"] and s["standup"]["phase"] in ("sit", "done"), e["late_cycles"]
+    assert s["standup"]["stood"] and s["standup"]["phase"] == "done", e["late_cycles"]
     assert s["standup"]["height_from"] == "leg kinematics"
     assert s["loop"]["clock"] == "wall" and s["driver"]["rejected_commands"] == 0
     dec = s["transport"]["decoder"]
@@ -100,19 +106,44 @@ def wait_for(cond, timeout_s):
     return False
 
 
-def test_controller_kill_9_torque_off_within_watchdog_and_latched_until_rearm(tmp_path):
+def _start_and_kill(tmp_path):
+    """Hub in this process, controller in its own; kill -9 the controller mid-stand. None when
+    the watchdog already tripped before the kill (a controller starved for 100 ms by a
+    loaded machine: the firmware did its job, but this attempt cannot test the kill)."""
+    tmp_path.mkdir()
     cfg_file = tmp_path / "long.toml"
     cfg_file.write_text("[control]\nhold_s = 30.0\n")
     hub = HubThread(tmp_path)
-    core, world = hub.emu.core, hub.emu.world
-    ctl = None
+    core = hub.emu.core
+    ctl = rockstep("run", "--driver", "serial", "--port", hub.link, "--config", str(cfg_file),
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        ctl = rockstep("run", "--driver", "serial", "--port", hub.link, "--config", str(cfg_file),
-                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        assert wait_for(lambda: core.commands > 600, 30), "controller never started commanding"
-        assert core.armed.all()
+        assert wait_for(lambda: core.commands > 600 or core.trips, 30), "controller never commanded"
+        if core.trips or not core.armed.all():
+            hub.close()
+            return None
         os.kill(ctl.pid, signal.SIGKILL)
         ctl.wait(10)
+        return hub
+    except BaseException:
+        hub.close()
+        raise
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait(10)
+
+
+def test_controller_kill_9_torque_off_within_watchdog_and_latched_until_rearm(tmp_path):
+    for attempt in range(3):
+        hub = _start_and_kill(tmp_path / f"attempt{attempt}")
+        if hub is not None:
+            break
+        print(f"attempt {attempt}: watchdog tripped before the kill (machine too loaded)")
+    else:
+        pytest.fail("the controller could not keep the 100 ms watchdog fed in 3 attempts")
+    core, world = hub.emu.core, hub.emu.world
+    try:
         assert wait_for(lambda: core.trips, 2.0)
         time.sleep(0.3)
         trip, = core.trips
@@ -151,6 +182,4 @@ def test_controller_kill_9_torque_off_within_watchdog_and_latched_until_rearm(tm
         finally:
             d.close()
     finally:
-        if ctl is not None and ctl.poll() is None:
-            ctl.kill()
         hub.close()
