@@ -58,7 +58,9 @@ def test_stand_up_through_serial_driver_and_emulated_firmware(tmp_path):
     assert s["standup"]["height_from"] == "leg kinematics"
     assert s["loop"]["clock"] == "wall" and s["driver"]["rejected_commands"] == 0
     dec = s["transport"]["decoder"]
-    assert dec["ok"] > 1000 and dec["crc_errors"] == dec["cobs_errors"] == dec["schema_errors"] == 0
+    # the port is opened while the hub streams: at most the one frame cut by the open is bad
+    assert dec["ok"] > 1000 and dec["crc_errors"] + dec["cobs_errors"] <= 1, dec
+    assert dec["schema_errors"] == 0
     assert s["transport"]["link"]["stale_states"] == 0
     # The emulator's ground truth (evaluation only): the simulated body really stood up.
     assert e["true_body_height_m"]["max"] > 0.8 * 0.14
