@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from control.trajectory import min_jerk
@@ -170,6 +171,38 @@ def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n
     f = np.maximum(f, 0.0)
     s = f.sum()
     return f * (total_n / s) if s > 0 else np.full(4, total_n / 4)
+
+
+@nb.njit(cache=True)
+def load_split_kernel(cx, cy, feet_xy, weight, total_n, out):
+    """vertical_load_split for the tick (same maths, scalar code); fills out (4,)."""
+    m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+    for i in range(4):
+        w = max(weight[i], 1e-6)
+        x, y = feet_xy[i, 0], feet_xy[i, 1]
+        m00 += w
+        m01 += w * x
+        m02 += w * y
+        m11 += w * x * x
+        m12 += w * x * y
+        m22 += w * y * y
+    m00 += 1e-12
+    m11 += 1e-12
+    m22 += 1e-12
+    b0, b1, b2 = total_n, total_n * cx, total_n * cy
+    det = m00 * (m11 * m22 - m12 * m12) - m01 * (m01 * m22 - m12 * m02) + m02 * (m01 * m12 - m11 * m02)
+    l0 = (b0 * (m11 * m22 - m12 * m12) - m01 * (b1 * m22 - m12 * b2) + m02 * (b1 * m12 - m11 * b2)) / det
+    l1 = (m00 * (b1 * m22 - m12 * b2) - b0 * (m01 * m22 - m12 * m02) + m02 * (m01 * b2 - b1 * m02)) / det
+    l2 = (m00 * (m11 * b2 - b1 * m12) - m01 * (m01 * b2 - b1 * m02) + b0 * (m01 * m12 - m11 * m02)) / det
+    s = 0.0
+    for i in range(4):
+        w = max(weight[i], 1e-6)
+        f = w * (l0 + l1 * feet_xy[i, 0] + l2 * feet_xy[i, 1])
+        f = max(f, 0.0)
+        out[i] = f
+        s += f
+    for i in range(4):
+        out[i] = out[i] * (total_n / s) if s > 0 else total_n / 4
 
 
 def _det3(M: np.ndarray) -> float:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import body as bodymod
-from control.body import (BodyMove, body_pose_from_feet, cog_target, incentre, inset_triangle,
+from control.body import (BodyMove, load_split_kernel, body_pose_from_feet, cog_target, incentre, inset_triangle,
                           rotation, support_margin)
 from control.estimator import DeadReckoning
 from control.footholds import FootholdGrid, FootholdWeights, foothold_grid
@@ -107,6 +107,9 @@ class Crawl:
         self._Jm = np.zeros((N_LEGS, 3, 3))
         self._stride, self._swing_s, self._accel = params.stride_m, params.swing_s, params.body_accel_m_s2
         self._com_gain = com_feet_gain()
+        self._com_k = self._com_gain / N_LEGS          # com_body(feet) = k · Σ (feet − hips)
+        self._loads = np.ones(N_LEGS)
+        self._fz = np.zeros(N_LEGS)
         self._com_gain_leg = self._com_gain / N_LEGS
         self.est: DeadReckoning | None = None
         self.t_start: float | None = None
@@ -309,7 +312,7 @@ class Crawl:
 
     def _measured_margin(self, swing_leg: int) -> float:
         est = self.est
-        com = est.pos + est.R @ com_body(self._feet_meas, self.geo)
+        com = est.pos + est.R @ (self._com_k * self._feet_meas.sum(axis=0))
         tri = est.feet_world[[j for j in range(N_LEGS) if j != swing_leg], :2]
         return support_margin(com[:2], tri)
 
@@ -468,14 +471,14 @@ class Crawl:
         feet_b = (feet_w - bx[:3]) @ R
         vel_b = (vel_w - self.body_rate[:3]) @ R
         # weight split over the loaded feet at the desired COM
-        loads = self.load.copy()
+        loads = self._loads
+        loads[:] = self.load
         if seq.swinging:
             loads[seq.leg] = 0.0
-        com = bx[:3] + R @ com_body(feet_b, self.geo)
-        fz = bodymod.vertical_load_split(com[:2], feet_w[:, :2], loads, self.mass_kg * GRAVITY)
+        com = bx[:3] + R @ (self._com_k * feet_b.sum(axis=0))
+        load_split_kernel(com[0], com[1], feet_w, loads, self.mass_kg * GRAVITY, self._fz)
         # ground reaction is vertical in the world: express it in the measured body frame
-        Rm = est.R
-        force = np.outer(fz, Rm[2, :])
+        force = np.outer(self._fz, est.R[2, :])
         return self._joint_command(feet_b, vel_b, force)
 
     def _joint_command(self, feet_b, vel_b, force_b) -> JointCommand:

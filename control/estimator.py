@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
 
 
@@ -30,6 +31,52 @@ def yaw_of(R: np.ndarray) -> float:
 def rot_z(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@nb.njit(cache=True)
+def odometry_kernel(feet_body, R, q, stance, anchor, shank0, radius, feet_world, shank, pos, slip):
+    """Rolling feet, then the body position from the stance feet; fills feet_world, shank, pos,
+    slip. Returns the number of stance feet used (0: pos untouched)."""
+    body_roll = math.atan2(R[2, 1], R[2, 2])
+    body_pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    for i in range(4):
+        shank[i, 0] = body_roll + q[3 * i]
+        shank[i, 1] = body_pitch + q[3 * i + 1] + q[3 * i + 2]
+        if stance[i] and not math.isnan(shank0[i, 0]):
+            dx = radius * (shank[i, 1] - shank0[i, 1])
+            dy = -radius * (shank[i, 0] - shank0[i, 0])
+            feet_world[i, 0] = anchor[i, 0] + c * dx - s * dy
+            feet_world[i, 1] = anchor[i, 1] + s * dx + c * dy
+    n = 0
+    px = py = pz = 0.0
+    for i in range(4):
+        if stance[i]:
+            n += 1
+            for k in range(3):
+                r = R[k, 0] * feet_body[i, 0] + R[k, 1] * feet_body[i, 1] + R[k, 2] * feet_body[i, 2]
+                v = feet_world[i, k] - r
+                if k == 0:
+                    px += v
+                elif k == 1:
+                    py += v
+                else:
+                    pz += v
+    if n == 0:
+        return 0
+    pos[0], pos[1], pos[2] = px / n, py / n, pz / n
+    for i in range(4):
+        if stance[i]:
+            e = 0.0
+            for k in range(3):
+                r = R[k, 0] * feet_body[i, 0] + R[k, 1] * feet_body[i, 1] + R[k, 2] * feet_body[i, 2]
+                d = feet_world[i, k] - r - pos[k]
+                e += d * d
+            slip[i] = math.sqrt(e)
+        else:
+            slip[i] = 0.0
+    return n
 
 
 class DeadReckoning:
@@ -58,30 +105,14 @@ class DeadReckoning:
             self._imu_started = True
         self._apply_correction(t_s)
         self.R = R = rot_z(self._yaw_offset) @ R_imu
-        if q is not None:
-            self._roll_feet(R, q, stance)
-        rel = feet_body @ self.R.T                       # R · foot_body per leg
-        n = int(stance.sum())
-        if n == 0:
-            return
-        cand = self.feet_world - rel
-        self.pos = cand[stance].mean(axis=0)
-        self.slip_m = np.where(stance, np.linalg.norm(cand - self.pos, axis=1), 0.0)
-
-    def _roll_feet(self, R: np.ndarray, q: np.ndarray, stance: np.ndarray) -> None:
-        body_roll = math.atan2(R[2, 1], R[2, 2])
-        body_pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-        sh = self.shank
-        sh[:, 0] = body_roll + q[0::3]
-        sh[:, 1] = body_pitch + q[1::3] + q[2::3]
-        c, s = math.cos(yaw_of(R)), math.sin(yaw_of(R))
-        for i in range(4):
-            if not stance[i] or math.isnan(self.shank0[i, 0]):
-                continue
-            dx = self.radius * (sh[i, 1] - self.shank0[i, 1])
-            dy = -self.radius * (sh[i, 0] - self.shank0[i, 0])
-            self.feet_world[i, 0] = self.anchor[i, 0] + c * dx - s * dy
-            self.feet_world[i, 1] = self.anchor[i, 1] + s * dx + c * dy
+        if q is None:
+            shank0 = np.full((4, 2), np.nan)    # no joint angles: no rolling
+            q = np.zeros(12)
+        else:
+            shank0 = self.shank0
+        odometry_kernel(np.ascontiguousarray(feet_body, dtype=np.float64), R, np.asarray(q, float),
+                        np.asarray(stance, dtype=np.bool_), self.anchor, shank0, self.radius,
+                        self.feet_world, self.shank, self.pos, self.slip_m)
 
     def start_rolling(self) -> None:
         """Take the current shank angles as the reference of every foot (after the first update)."""

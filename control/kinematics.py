@@ -267,3 +267,8 @@ def warm_kernels() -> None:
     lim = np.full(12, 10.0)
     leg_command_kernel(feet, np.zeros((4, 3)), np.zeros((4, 3)), g, -lim, lim, lim, q, qd, tau,
                        J, tmp, ok)
+    from control.body import load_split_kernel
+    from control.estimator import odometry_kernel
+    load_split_kernel(0.0, 0.0, feet[:, :2].copy(), np.ones(4), 27.0, np.zeros(4))
+    odometry_kernel(feet, np.eye(3), q, np.ones(4, dtype=np.bool_), feet.copy(),
+                    np.zeros((4, 2)), 0.01, feet.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4))

@@ -57,6 +57,7 @@ def _one(job: tuple) -> dict:
             "saturated_frac": c["saturated_tick_frac"], "swing_collisions": c["swing_collisions"],
             "steps": c["steps"], "limb_contact_s": c["limb_contact_s"],
             "compute_p99_s": s["loop"]["compute_p99_s"], "compute_p50_s": s["loop"]["compute_p50_s"],
+            "cpu_p99_s": s["loop"]["controller_cpu_p99_s"], "cpu_p50_s": s["loop"]["controller_cpu_p50_s"],
             "plan_max_s": c["controller"]["plan_max_s"], "wall_s": time.perf_counter() - t0}
 
 
@@ -106,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
 def print_table(results: list[dict], heights: list[float]) -> None:
     print()
     print(f"{'height':>7} {'success':>9} {'speed cm/s':>11} {'time s':>7} {'min margin cm':>14} "
-          f"{'slip p50/max mm':>16} {'saturated %':>12} {'coll/100 steps':>15} {'compute p99 µs':>15}")
+          f"{'slip p50/max mm':>16} {'saturated %':>12} {'coll/100 steps':>15} {'compute p99 µs':>15} "
+          f"{'cpu p50/p99 µs':>15}")
     for h in heights:
         rs = [r for r in results if r["height_m"] == h]
         ok = [r for r in rs if r["success"]]
@@ -121,7 +123,8 @@ def print_table(results: list[dict], heights: list[float]) -> None:
               f"{med('slip_p50_m', full) * 1000:>8.1f}/{slip_max * 1000:<7.1f} "
               f"{med('saturated_frac', full) * 100:>12.1f} "
               f"{(100 * coll / steps if steps else float('nan')):>15.2f} "
-              f"{med('compute_p99_s', full) * 1e6:>15.0f}")
+              f"{med('compute_p99_s', full) * 1e6:>15.0f} "
+              f"{med('cpu_p50_s', full) * 1e6:>7.0f}/{med('cpu_p99_s', full) * 1e6:<7.0f}")
     fails = [r for r in results if not r["success"]]
     if fails:
         print("failures:")

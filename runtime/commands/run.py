@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -137,8 +138,14 @@ def print_summary(s: dict) -> None:
 
 
 # -- crossing (perception oracle) ------------------------------------------------------------------
-def build_crawl(cfg: config.Config, map_source, threaded_planner: bool = True):
-    """The crawl controller from the [planner], [gait] and [control] sections."""
+def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = None):
+    """The crawl controller from the [planner], [gait] and [control] sections.
+
+    Lockstep plans at the touch-down tick itself (deterministic; that tick's time is the plan's,
+    reported apart); real time plans in a worker thread so no tick waits for it.
+    """
+    if threaded_planner is None:
+        threaded_planner = cfg.loop.clock == "wall"
     from control.crawl import Crawl, CrawlParams
     from control.footholds import FootholdWeights
     from control.planner import PlannerParams
@@ -275,12 +282,43 @@ class CrossingMonitor:
         return self.body_contact
 
 
+class CpuTimed:
+    """Controller wrapper recording each step's thread CPU time: on a shared machine, wall-clock
+    compute includes the time other processes held the core; CPU time is the tick's own cost."""
+
+    def __init__(self, inner, capacity: int):
+        self.inner = inner
+        self.cpu_s = np.zeros(capacity)
+        self.n = 0
+
+    @property
+    def done(self) -> bool:
+        return self.inner.done
+
+    def step(self, state, t_s):
+        c0 = time.thread_time()
+        cmd = self.inner.step(state, t_s)
+        if self.n < self.cpu_s.size:
+            self.cpu_s[self.n] = time.thread_time() - c0
+            self.n += 1
+        return cmd
+
+    def summary(self) -> dict:
+        c = self.cpu_s[:self.n] if self.n else np.zeros(1)
+        return {"controller_cpu_p50_s": float(np.percentile(c, 50)),
+                "controller_cpu_p99_s": float(np.percentile(c, 99)),
+                "controller_cpu_max_s": float(c.max())}
+
+
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None) -> dict:
     """Stand up and crawl across the course with the true map; success, time, speed, margins."""
     from control.kinematics import warm_kernels
     from runtime.safety import Mode
 
     warm_kernels()
+    if cfg.loop.clock == "wall":
+        # the planner thread must not hold the GIL for a whole default 5 ms switch interval
+        sys.setswitchinterval(2e-4)
     rig = app.build_sim_rig(cfg, terrain=terrain)
     world = rig.world
     crawl = build_crawl(cfg, oracle_map_source(world.terrain))
@@ -295,7 +333,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:
                 loop.stop()
 
-        loop = ControlLoop(rig.clock, rig.driver, crawl, sup, cfg.loop.rate_hz,
+        timed = CpuTimed(crawl, cfg.loop.stats_capacity)
+        loop = ControlLoop(rig.clock, rig.driver, timed, sup, cfg.loop.rate_hz,
                            cfg.loop.stats_capacity, on_tick=on_tick)
         if duration_s is None:
             # generous: the course at a quarter of the vendor crawl's speed, plus the stand-up
@@ -325,7 +364,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         slips = np.array(mon.slips_m) if mon.slips_m else np.array([0.0])
         return {
             "loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz, "clock": cfg.loop.clock,
-                     **stats},
+                     **stats, **timed.summary()},
             "sim": {"realtime_factor": sim_time / wall if wall > 0 else float("inf"),
                     "sim_time_s": sim_time, "wall_s": wall, "physics_hz": cfg.sim.physics_hz,
                     "torque_saturated_steps": int(world.saturated_steps.sum()),
@@ -363,6 +402,9 @@ def print_crossing(s: dict) -> None:
           f"{lp['missed']} missed deadlines")
     print(f"        compute  p50 {lp['compute_p50_s'] * us:.0f} µs  p99 {lp['compute_p99_s'] * us:.0f} µs"
           f"  max {lp['compute_max_s'] * us:.0f} µs   (controller)")
+    print(f"        cpu      p50 {lp['controller_cpu_p50_s'] * us:.0f} µs  p99 "
+          f"{lp['controller_cpu_p99_s'] * us:.0f} µs  max {lp['controller_cpu_max_s'] * us:.0f} µs"
+          f"   (crawl controller's own CPU time per tick; max is a planning tick)")
     print(f"sim     {sim['sim_time_s']:.1f} s simulated in {sim['wall_s']:.1f} s wall "
           f"({sim['realtime_factor']:.1f}x real time), terrain {sim['terrain']}")
     print(f"cross   {'SUCCESS' if c['success'] else 'FAILED'} ({c['reason']}): {c['distance_m']:.2f} m "
