@@ -63,3 +63,16 @@ def test_body_height_and_pitch_follow_the_feet():
     hips_z = z - np.array([0.101, 0.101, -0.101, -0.101]) * np.sin(pitch)
     assert hips_z[3] - (hole[3, 2] - 0.01) <= 0.15 + 1e-9
     assert np.all(hips_z - (hole[:, 2] - 0.01) >= 0.085 - 1e-9)
+
+
+def test_load_split_kernel_agrees_with_the_numpy_reference():
+    from control.body import load_split_kernel
+    rng = np.random.default_rng(5)
+    out = np.zeros(4)
+    for _ in range(200):
+        feet = np.array([[0.1, 0.075], [0.1, -0.075], [-0.1, 0.075], [-0.1, -0.075]]) + rng.normal(0, 0.02, (4, 2))
+        w = rng.uniform(0, 1, 4)
+        w[rng.integers(4)] = 0.0
+        com = rng.uniform(-0.03, 0.03, 2)
+        load_split_kernel(com[0], com[1], feet, w, 27.0, out)
+        assert np.allclose(out, vertical_load_split(com, feet, w, 27.0), atol=1e-9)

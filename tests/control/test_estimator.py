@@ -1,0 +1,78 @@
+import math
+
+import numpy as np
+
+from control.estimator import DeadReckoning, odometry_kernel, quat_to_matrix
+from control.kinematics import HOME_Q, forward
+
+
+def _quat(roll, pitch, yaw):
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
+
+
+def test_leg_odometry_recovers_the_body_position_from_fixed_feet():
+    feet_body0 = forward(HOME_Q)
+    pos0 = np.array([0.3, -0.1, 0.14])
+    feet_world = pos0 + feet_body0
+    est = DeadReckoning(feet_world.copy())
+    stance = np.ones(4, dtype=bool)
+    est.update(feet_body0, _quat(0, 0, 0), stance)
+    assert np.allclose(est.pos, pos0, atol=1e-12)
+    # the body moves and tilts; the feet stay where they are in the world
+    R = quat_to_matrix(_quat(0.05, -0.08, 0.0))
+    pos1 = pos0 + np.array([0.02, 0.01, -0.005])
+    feet_body1 = (feet_world - pos1) @ R
+    est.update(feet_body1, _quat(0.05, -0.08, 0.0), stance)
+    assert np.allclose(est.pos, pos1, atol=1e-12)
+    assert np.all(est.slip_m < 1e-12)
+    # one foot slides 1 cm: the residual shows it
+    feet_body2 = feet_body1.copy()
+    feet_body2[2] += R.T @ np.array([0.01, 0.0, 0.0])
+    est.update(feet_body2, _quat(0.05, -0.08, 0.0), stance)
+    assert est.slip_m.max() > 0.005
+
+
+def test_odometry_kernel_agrees_with_a_numpy_reference():
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        R = quat_to_matrix(_quat(*rng.uniform(-0.2, 0.2, 3)))
+        feet_body = forward(HOME_Q + rng.uniform(-0.2, 0.2, 12))
+        q = HOME_Q + rng.uniform(-0.3, 0.3, 12)
+        stance = rng.uniform(size=4) > 0.3
+        stance[0] = True
+        anchor = rng.normal(0, 0.1, (4, 3))
+        shank0 = rng.uniform(-1, 1, (4, 2))
+        r = 0.01
+        fw, sh, pos, slip = anchor.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4)
+        odometry_kernel(feet_body, R, q, stance, anchor, shank0, r, fw, sh, pos, slip)
+        # reference: roll the stance feet, then average foot − R · foot_body
+        roll = math.atan2(R[2, 1], R[2, 2])
+        pitch = math.asin(-R[2, 0])
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        sh_ref = np.stack([roll + q[0::3], pitch + q[1::3] + q[2::3]], axis=1)
+        d = r * np.stack([sh_ref[:, 1] - shank0[:, 1], -(sh_ref[:, 0] - shank0[:, 0])], axis=1)
+        Rz = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        fw_ref = anchor.copy()
+        fw_ref[stance, :2] = anchor[stance, :2] + d[stance] @ Rz.T
+        cand = fw_ref - feet_body @ R.T
+        pos_ref = cand[stance].mean(axis=0)
+        assert np.allclose(sh, sh_ref, atol=1e-12)
+        assert np.allclose(fw, fw_ref, atol=1e-12)
+        assert np.allclose(pos, pos_ref, atol=1e-12)
+        assert np.allclose(slip[stance], np.linalg.norm(cand - pos_ref, axis=1)[stance], atol=1e-12)
+
+
+def test_a_correction_blends_in_and_moves_the_footholds_with_it():
+    feet_body = forward(HOME_Q)
+    est = DeadReckoning(np.array([0.0, 0.0, 0.14]) + feet_body)
+    stance = np.ones(4, dtype=bool)
+    est.update(feet_body, _quat(0, 0, 0), stance, t_s=0.0)
+    est.correct([0.02, -0.01, 0.0], 0.0, t_s=0.0, blend_s=0.2)
+    est.update(feet_body, _quat(0, 0, 0), stance, t_s=0.1)
+    assert np.allclose(est.pos[:2], [0.01, -0.005], atol=1e-9)      # half-way
+    est.update(feet_body, _quat(0, 0, 0), stance, t_s=0.3)
+    assert np.allclose(est.pos[:2], [0.02, -0.01], atol=1e-9)
