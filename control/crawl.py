@@ -65,6 +65,7 @@ class CrawlParams:
     rough_stride_m: float = 0.08
     rough_swing_s: float = 0.4
     rough_body_accel_m_s2: float = 0.6
+    rough_shift_s: float = 0.15
 
 
 class Crawl:
@@ -105,7 +106,8 @@ class Crawl:
         self._ok = np.zeros(N_LEGS, dtype=np.bool_)
         self._feet_meas = np.zeros((N_LEGS, 3))
         self._Jm = np.zeros((N_LEGS, 3, 3))
-        self._stride, self._swing_s, self._accel = params.stride_m, params.swing_s, params.body_accel_m_s2
+        self._stride, self._swing_s, self._accel, self._shift_s = (
+            params.stride_m, params.swing_s, params.body_accel_m_s2, params.shift_s)
         self._com_gain = com_feet_gain()
         self._com_k = self._com_gain / N_LEGS          # com_body(feet) = k · Σ (feet − hips)
         self._loads = np.ones(N_LEGS)
@@ -173,12 +175,12 @@ class Crawl:
         h = h[np.isfinite(h)]
         return float(h.max() - h.min()) if h.size else 0.0
 
-    def _gait_for(self, rough_m: float) -> tuple[float, float, float]:
-        """(stride, swing duration, body acceleration) for the terrain's roughness."""
+    def _gait_for(self, rough_m: float) -> tuple[float, float, float, float]:
+        """(stride, swing duration, body acceleration, shortest shift) for the terrain."""
         p = self.p
         if rough_m > p.rough_height_m:
-            return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2
-        return p.stride_m, p.swing_s, p.body_accel_m_s2
+            return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2, p.rough_shift_s
+        return p.stride_m, p.swing_s, p.body_accel_m_s2, p.shift_s
 
     def _submit_plan(self) -> None:
         feet, index = self.est.feet_world.copy(), self.seq.index
@@ -332,7 +334,7 @@ class Crawl:
             self._finish(t, f"planner: {plan.reason}")
             return
         self._plan = plan
-        self._stride, self._swing_s, self._accel = self._gait_for(plan.rough_m)
+        self._stride, self._swing_s, self._accel, self._shift_s = self._gait_for(plan.rough_m)
         self.seq.swing_s = self._swing_s
         step = plan.steps[0]
         leg = seq.leg
@@ -358,7 +360,7 @@ class Crawl:
         pitch_goal = 0.5 * (pitch_now + pitch_after)
         z_goal = max(0.5 * (z_now + z_after), self._belly_z(goal_xy, pitch_goal))
         goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw])
-        dur = bodymod.shift_duration(self.body_vec, goal, p.shift_s, p.body_speed_m_s,
+        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
                                      p.climb_speed_m_s, self._accel)
         self.move = BodyMove(self.body_vec, goal, t, dur)
         self._step_after = after

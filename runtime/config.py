@@ -105,7 +105,7 @@ class GaitConfig:
     leg_order: tuple = param(("HR", "FR", "HL", "FL"), length=4,
                              doc="static crawl swing order (a permutation of FL FR HL HR)")
     swing_s: float = param(0.3, unit="s", lo=0.05, hi=5.0, doc="swing duration")
-    shift_s: float = param(0.15, unit="s", lo=0.01, hi=5.0, doc="shortest COG shift before a swing")
+    shift_s: float = param(0.1, unit="s", lo=0.01, hi=5.0, doc="shortest COG shift before a swing")
     stride_m: float = param(0.12, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
     body_height_m: float = param(0.14, unit="m", lo=0.06, hi=0.2,
                                  doc="nominal hip height above the terrain under the feet")
@@ -130,6 +130,8 @@ class GaitConfig:
     rough_swing_s: float = param(0.4, unit="s", lo=0.05, hi=5.0, doc="swing duration on rough ground")
     rough_body_accel_m_s2: float = param(0.6, unit="m/s²", lo=0.05, hi=10.0,
                                          doc="peak body acceleration on rough ground")
+    rough_shift_s: float = param(0.15, unit="s", lo=0.01, hi=5.0,
+                                 doc="shortest COG shift on rough ground")
 
 
 @dataclass(frozen=True)

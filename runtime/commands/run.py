@@ -162,7 +162,8 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = 
                          margin_m=pl.stability_margin_m, stride_m=g.stride_m,
                          rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
                          rough_swing_s=g.rough_swing_s,
-                         rough_body_accel_m_s2=g.rough_body_accel_m_s2)
+                         rough_body_accel_m_s2=g.rough_body_accel_m_s2,
+                         rough_shift_s=g.rough_shift_s)
     pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
                             search_radius_m=pl.search_radius_m,
                             candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
