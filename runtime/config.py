@@ -76,9 +76,20 @@ class PerceptionConfig:
 
 @dataclass(frozen=True)
 class FillConfig:
-    window: int = param(9, unit="cells", lo=3, hi=41, doc="Fill-Terrain window w (odd)")
-    samples: int = param(100, lo=1, hi=10_000, doc="library patches drawn per missing cell (n)")
+    window: int = param(5, unit="cells", lo=3, hi=41,
+                        doc="Fill-Terrain window w (odd); 5 measured best of 5, 7, 9 on held-out terrains")
+    samples: int = param(200, lo=1, hi=10_000,
+                         doc="library patches drawn per missing cell (n); more is better, 200 "
+                             "fits a 200 x 200 fill in 100 ms")
     seed: int = param(0, lo=0, doc="random seed of the patch draws")
+    order: str = param("priority", choices=("priority", "scan"),
+                       doc="fill order: most known neighbours first (Efros-Leung) or the printed "
+                           "x-then-y scan")
+    library_terrains: int = param(10, lo=1, hi=100, doc="terrains in the Fill-Terrain library")
+    library_seed: int = param(1000, lo=0, doc="first seed of the library terrains (seeds "
+                                               "library_seed .. library_seed + library_terrains - 1)")
+    library_height_m: float = param(0.12, unit="m", lo=0.01, hi=0.5,
+                                    doc="max height difference of the library terrains")
 
 
 @dataclass(frozen=True)
@@ -150,8 +161,9 @@ class ControlConfig:
 @dataclass(frozen=True)
 class SimConfig:
     physics_hz: float = param(1000.0, unit="Hz", lo=200.0, hi=10_000.0, doc="physics step rate")
-    terrain: str = param("flat", choices=("flat", "rocks"),
-                         doc="flat ground, or a procedural rock field between start and goal pads")
+    terrain: str = param("flat", choices=("flat", "rocks", "paper"),
+                         doc="flat ground, or a rock field between start and goal pads: quick "
+                             "procedural slabs (rocks) or the paper's pybullet rock drop (paper)")
     terrain_seed: int = param(0, lo=0, doc="terrain random seed")
     terrain_height_m: float = param(0.06, unit="m", lo=0.0, hi=0.2,
                                     doc="rock field maximum height difference")
