@@ -279,6 +279,8 @@ class Crawl:
             new = seq.update(t, margin_ok=m >= p.lift_margin_frac * p.margin_m)
             if new == Phase.SWING:
                 self._start_swing(t)
+            elif new == Phase.SHIFT:
+                self._reshift(t)
             elif new == Phase.STOP:
                 self.stop_reason = seq.reason
                 self.load[:] = 1.0
@@ -368,6 +370,24 @@ class Crawl:
         self._step_target_com = target_com
         self.min_margin_planned = min(self.min_margin_planned, support_margin(target_com, tri))
         seq.begin_step(t, dur)
+
+    def _reshift(self, t: float) -> None:
+        """The measured COM fell short: move the COG to the safest point of the triangle."""
+        p = self.p
+        tri = self._step_tri
+        inner = inset_triangle(tri, p.margin_m + p.margin_buffer_m)
+        target_com = incentre(tri) if inner is None else incentre(inner)
+        # aim by the measured shortfall too: the body sits where it sits, not where it was sent
+        est = self.est
+        com_meas = (est.pos + est.R @ (self._com_k * self._feet_meas.sum(axis=0)))[:2]
+        com_des = self.body_vec[:2] + self._com_offset()
+        aim = target_com + (com_des - com_meas)
+        goal = self.body_vec.copy()
+        goal[:2] = self._body_for_com(aim, com_des, self.feet_cmd_world)
+        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
+                                     p.climb_speed_m_s, self._accel)
+        self.move = BodyMove(self.body_vec, goal, t, dur)
+        self.seq.shift_s = dur
 
     def _start_swing(self, t: float) -> None:
         p, seq, est = self.p, self.seq, self.est
@@ -520,6 +540,7 @@ class Crawl:
             "late_touchdowns": self.seq.late_touchdowns,
             "missed_touchdowns": self.seq.missed_touchdowns,
             "lift_off_timeouts": self.seq.wait_timeouts,
+            "reshifts": self.seq.reshifts_total,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,
             "plan_p50_s": float(np.nanmedian(pt)),

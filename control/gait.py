@@ -3,7 +3,8 @@
 One step of the crawl is: LOAD (the last leg's load ramps back on; the planner replans from the
 new footholds meanwhile) → SHIFT (all four feet down, the COG moves into the next support
 triangle) → UNLOAD (body still, the swing leg's load ramps off) →
-WAIT (body still, lift-off held until the measured COM margin is met) → SWING → REACH (lowering
+WAIT (body still, lift-off held until the measured COM margin is met; if it is not, the COG
+shifts again deeper into the triangle, twice at most, then the crawl stops) → SWING → REACH (lowering
 until contact, for late touch-downs) → next step's SHIFT. "Body stable" is UNLOAD and WAIT: all
 four feet down and the shift finished, the moments the capture scheduler may take a picture.
 """
@@ -41,7 +42,7 @@ def leg_indices(order) -> tuple:
 
 class Sequencer:
     def __init__(self, order, unload_s: float, swing_s: float, wait_max_s: float,
-                 reach_max_s: float):
+                 reach_max_s: float, max_reshifts: int = 2):
         self.order = leg_indices(order)
         self.unload_s = unload_s
         self.swing_s = swing_s
@@ -53,6 +54,9 @@ class Sequencer:
         self.steps = 0            # completed steps
         self.shift_s = 0.0
         self.wait_timeouts = 0
+        self.max_reshifts = max_reshifts
+        self.reshifts = 0              # in this step
+        self.reshifts_total = 0
         self.late_touchdowns = 0
         self.missed_touchdowns = 0
         self.early_touchdowns = 0
@@ -98,6 +102,7 @@ class Sequencer:
     def begin_step(self, t_s: float, shift_s: float) -> None:
         """Start a step's COG shift lasting shift_s."""
         self.shift_s = shift_s
+        self.reshifts = 0
         self._enter(Phase.SHIFT, t_s)
 
     def stop(self, t_s: float, reason: str) -> None:
@@ -122,6 +127,12 @@ class Sequencer:
             if margin_ok or dt >= self.wait_max_s:
                 if not margin_ok:
                     self.wait_timeouts += 1
+                    if self.reshifts < self.max_reshifts:
+                        # shift again (the controller aims deeper into the triangle)
+                        self.reshifts += 1
+                        self.reshifts_total += 1
+                        self._enter(Phase.SHIFT, t_s)
+                        return Phase.SHIFT
                     self.stop(t_s, "the measured COM margin was not met before lift-off")
                     return Phase.STOP
                 self._enter(Phase.SWING, t_s)

@@ -24,6 +24,8 @@ def register(sub) -> None:
                    help="maximum height differences of the rock boards (m); 0 is flat ground")
     p.add_argument("--seeds", type=int, default=10, metavar="N", help="terrain seeds 0..N-1 per height")
     p.add_argument("--seed0", type=int, default=0, metavar="S", help="first seed")
+    p.add_argument("--terrain", choices=("paper", "rocks"), default="paper",
+                   help="rock boards: the paper's generator (default) or the quick procedural slabs")
     p.add_argument("--perception", choices=("oracle",), default="oracle",
                    help="map source (only the true map for now)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
@@ -33,14 +35,13 @@ def register(sub) -> None:
 
 
 def _one(job: tuple) -> dict:
-    cfg_dict, height, seed = job
+    cfg_dict, height, seed, terrain = job
     import logging
     logging.getLogger().setLevel(logging.WARNING)
     from runtime.commands.run import run_crossing
     cfg = config.from_dict(cfg_dict)
     over = dict(sim__terrain_seed=seed, sim__terrain_height_m=height,
-                sim__terrain=("flat" if height == 0 else
-                              (cfg.sim.terrain if cfg.sim.terrain != "flat" else "rocks")))
+                sim__terrain="flat" if height == 0 else terrain)
     cfg = config.override(cfg, **over)
     t0 = time.perf_counter()
     try:
@@ -79,9 +80,10 @@ def run(args: argparse.Namespace) -> int:
         raise config.ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
     cfg = config.override(config.load(args.config), perception__mode=args.perception)
     cfg_dict = config.to_dict(cfg)
-    jobs = [(cfg_dict, h, args.seed0 + k) for h in heights for k in range(args.seeds)]
-    print(f"crossing: {len(jobs)} runs ({len(heights)} heights × {args.seeds} seeds), "
-          f"{args.jobs} in parallel, perception {args.perception}", flush=True)
+    jobs = [(cfg_dict, h, args.seed0 + k, args.terrain) for h in heights for k in range(args.seeds)]
+    print(f"crossing: {len(jobs)} runs ({len(heights)} heights × {args.seeds} seeds, "
+          f"{args.terrain} boards), {args.jobs} in parallel, perception {args.perception}",
+          flush=True)
     results = []
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")

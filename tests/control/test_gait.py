@@ -60,6 +60,8 @@ def test_lift_off_waits_for_the_margin_and_a_late_foot_reaches_down():
 def test_no_margin_no_lift_off():
     seq = Sequencer(("HR", "FR", "HL", "FL"), 0.05, 0.3, 0.5, 0.4)
     seq.begin_step(0.0, 0.1)
-    for t in np.arange(0.0, 1.0, 0.002):
+    for t in np.arange(0.0, 3.0, 0.002):
         seq.update(t, margin_ok=False)
+    # two more shifts deeper into the triangle, then it stops, never lifting the leg
+    assert seq.reshifts_total == 2
     assert seq.phase == Phase.STOP and "margin" in seq.reason
