@@ -154,10 +154,15 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
     r_edge = max(1, int(round(w.edge_radius_m / c)))
     r_foot = max(1, int(round(w.foot_radius_m / c)))
     r_rough = max(1, int(round(w.rough_radius_m / c)))
-    # Unknown cells: for clearance treat as high (local max), for footholds as forbidden.
+    # Unknown cells: forbidden as footholds; for clearance as high as they may be, the
+    # line-of-sight upper bound where there is one, else the highest known height.
     Hf = np.where(unknown, np.nan, H)
     fill_hi = np.nanmax(Hf) if np.isfinite(Hf).any() else 0.0
-    Hc = np.where(unknown, fill_hi, H)
+    hi = np.full_like(H, fill_hi)
+    if snap.upper_bound is not None:
+        ub = np.asarray(snap.upper_bound, float)
+        hi = np.where(np.isfinite(ub), np.minimum(ub, fill_hi), fill_hi)
+    Hc = np.where(unknown, hi, H)
     gx, gy = np.gradient(Hc, c)
     slope = np.hypot(gx, gy)
     slope_foot = _disc_reduce(slope, r_foot, np.maximum)

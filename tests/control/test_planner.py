@@ -54,3 +54,15 @@ def test_planner_says_so_when_no_foothold_is_reachable():
     planner = FootstepPlanner(PlannerParams(), ORDER)
     plan = planner.plan(foothold_grid(MapSnapshot(H, cell, origin)), _stand_feet(), 0)
     assert not plan.ok and "no reachable" in plan.reason
+
+
+def test_unknown_cells_are_never_footholds_and_count_high_for_clearance():
+    H, cell, origin = _flat()
+    H = H.copy()
+    H[60:70, :] = np.nan
+    ub = np.full_like(H, np.inf)
+    ub[60:65, :] = 0.02                      # seen from above: at most 2 cm there
+    H[0, 0] = 0.05                           # the highest known point
+    g = foothold_grid(MapSnapshot(H, cell, origin, upper_bound=ub))
+    assert np.isinf(g.cost[60:70]).all()
+    assert np.allclose(g.heights[60:65], 0.02) and np.allclose(g.heights[65:70], 0.05)
