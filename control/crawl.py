@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import body as bodymod
-from control.body import (BodyMove, body_pose_from_feet, cog_target, incentre, inset_triangle,
+from control.body import (BodyMove, load_split_kernel, body_pose_from_feet, cog_target, incentre, inset_triangle,
                           rotation, support_margin)
 from control.estimator import DeadReckoning
 from control.footholds import FootholdGrid, FootholdWeights, foothold_grid
@@ -65,6 +65,7 @@ class CrawlParams:
     rough_stride_m: float = 0.08
     rough_swing_s: float = 0.4
     rough_body_accel_m_s2: float = 0.6
+    rough_shift_s: float = 0.15
 
 
 class Crawl:
@@ -105,8 +106,12 @@ class Crawl:
         self._ok = np.zeros(N_LEGS, dtype=np.bool_)
         self._feet_meas = np.zeros((N_LEGS, 3))
         self._Jm = np.zeros((N_LEGS, 3, 3))
-        self._stride, self._swing_s, self._accel = params.stride_m, params.swing_s, params.body_accel_m_s2
+        self._stride, self._swing_s, self._accel, self._shift_s = (
+            params.stride_m, params.swing_s, params.body_accel_m_s2, params.shift_s)
         self._com_gain = com_feet_gain()
+        self._com_k = self._com_gain / N_LEGS          # com_body(feet) = k · Σ (feet − hips)
+        self._loads = np.ones(N_LEGS)
+        self._fz = np.zeros(N_LEGS)
         self._com_gain_leg = self._com_gain / N_LEGS
         self.est: DeadReckoning | None = None
         self.t_start: float | None = None
@@ -172,12 +177,12 @@ class Crawl:
         h = h[np.isfinite(h)]
         return float(h.max() - h.min()) if h.size else 0.0
 
-    def _gait_for(self, rough_m: float) -> tuple[float, float, float]:
-        """(stride, swing duration, body acceleration) for the terrain's roughness."""
+    def _gait_for(self, rough_m: float) -> tuple[float, float, float, float]:
+        """(stride, swing duration, body acceleration, shortest shift) for the terrain."""
         p = self.p
         if rough_m > p.rough_height_m:
-            return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2
-        return p.stride_m, p.swing_s, p.body_accel_m_s2
+            return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2, p.rough_shift_s
+        return p.stride_m, p.swing_s, p.body_accel_m_s2, p.shift_s
 
     def _submit_plan(self) -> None:
         feet, index = self.est.feet_world.copy(), self.seq.index
@@ -278,6 +283,8 @@ class Crawl:
             new = seq.update(t, margin_ok=m >= p.lift_margin_frac * p.margin_m)
             if new == Phase.SWING:
                 self._start_swing(t)
+            elif new == Phase.SHIFT:
+                self._reshift(t)
             elif new == Phase.STOP:
                 self.stop_reason = seq.reason
                 self.load[:] = 1.0
@@ -313,7 +320,7 @@ class Crawl:
 
     def _measured_margin(self, swing_leg: int) -> float:
         est = self.est
-        com = est.pos + est.R @ com_body(self._feet_meas, self.geo)
+        com = est.pos + est.R @ (self._com_k * self._feet_meas.sum(axis=0))
         tri = est.feet_world[[j for j in range(N_LEGS) if j != swing_leg], :2]
         return support_margin(com[:2], tri)
 
@@ -333,7 +340,7 @@ class Crawl:
             self._finish(t, f"planner: {plan.reason}")
             return
         self._plan = plan
-        self._stride, self._swing_s, self._accel = self._gait_for(plan.rough_m)
+        self._stride, self._swing_s, self._accel, self._shift_s = self._gait_for(plan.rough_m)
         self.seq.swing_s = self._swing_s
         step = plan.steps[0]
         leg = seq.leg
@@ -359,7 +366,7 @@ class Crawl:
         pitch_goal = 0.5 * (pitch_now + pitch_after)
         z_goal = max(0.5 * (z_now + z_after), self._belly_z(goal_xy, pitch_goal))
         goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw])
-        dur = bodymod.shift_duration(self.body_vec, goal, p.shift_s, p.body_speed_m_s,
+        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
                                      p.climb_speed_m_s, self._accel)
         self.move = BodyMove(self.body_vec, goal, t, dur)
         self._step_after = after
@@ -367,6 +374,24 @@ class Crawl:
         self._step_target_com = target_com
         self.min_margin_planned = min(self.min_margin_planned, support_margin(target_com, tri))
         seq.begin_step(t, dur)
+
+    def _reshift(self, t: float) -> None:
+        """The measured COM fell short: move the COG to the safest point of the triangle."""
+        p = self.p
+        tri = self._step_tri
+        inner = inset_triangle(tri, p.margin_m + p.margin_buffer_m)
+        target_com = incentre(tri) if inner is None else incentre(inner)
+        # aim by the measured shortfall too: the body sits where it sits, not where it was sent
+        est = self.est
+        com_meas = (est.pos + est.R @ (self._com_k * self._feet_meas.sum(axis=0)))[:2]
+        com_des = self.body_vec[:2] + self._com_offset()
+        aim = target_com + (com_des - com_meas)
+        goal = self.body_vec.copy()
+        goal[:2] = self._body_for_com(aim, com_des, self.feet_cmd_world)
+        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
+                                     p.climb_speed_m_s, self._accel)
+        self.move = BodyMove(self.body_vec, goal, t, dur)
+        self.seq.shift_s = dur
 
     def _start_swing(self, t: float) -> None:
         p, seq, est = self.p, self.seq, self.est
@@ -472,14 +497,14 @@ class Crawl:
         feet_b = (feet_w - bx[:3]) @ R
         vel_b = (vel_w - self.body_rate[:3]) @ R
         # weight split over the loaded feet at the desired COM
-        loads = self.load.copy()
+        loads = self._loads
+        loads[:] = self.load
         if seq.swinging:
             loads[seq.leg] = 0.0
-        com = bx[:3] + R @ com_body(feet_b, self.geo)
-        fz = bodymod.vertical_load_split(com[:2], feet_w[:, :2], loads, self.mass_kg * GRAVITY)
+        com = bx[:3] + R @ (self._com_k * feet_b.sum(axis=0))
+        load_split_kernel(com[0], com[1], feet_w, loads, self.mass_kg * GRAVITY, self._fz)
         # ground reaction is vertical in the world: express it in the measured body frame
-        Rm = est.R
-        force = np.outer(fz, Rm[2, :])
+        force = np.outer(self._fz, est.R[2, :])
         return self._joint_command(feet_b, vel_b, force)
 
     def _joint_command(self, feet_b, vel_b, force_b) -> JointCommand:
@@ -539,6 +564,7 @@ class Crawl:
             "late_touchdowns": self.seq.late_touchdowns,
             "missed_touchdowns": self.seq.missed_touchdowns,
             "lift_off_timeouts": self.seq.wait_timeouts,
+            "reshifts": self.seq.reshifts_total,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,
             "plan_p50_s": float(np.nanmedian(pt)),

@@ -24,6 +24,8 @@ def register(sub) -> None:
                    help="maximum height differences of the rock boards (m); 0 is flat ground")
     p.add_argument("--seeds", type=int, default=10, metavar="N", help="terrain seeds 0..N-1 per height")
     p.add_argument("--seed0", type=int, default=0, metavar="S", help="first seed")
+    p.add_argument("--terrain", choices=("paper", "rocks"), default="paper",
+                   help="rock boards: the paper's generator (default) or the quick procedural slabs")
     p.add_argument("--perception", choices=("oracle",), default="oracle",
                    help="map source (only the true map for now)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
@@ -33,14 +35,13 @@ def register(sub) -> None:
 
 
 def _one(job: tuple) -> dict:
-    cfg_dict, height, seed = job
+    cfg_dict, height, seed, terrain = job
     import logging
     logging.getLogger().setLevel(logging.WARNING)
     from runtime.commands.run import run_crossing
     cfg = config.from_dict(cfg_dict)
     over = dict(sim__terrain_seed=seed, sim__terrain_height_m=height,
-                sim__terrain=("flat" if height == 0 else
-                              (cfg.sim.terrain if cfg.sim.terrain != "flat" else "rocks")))
+                sim__terrain="flat" if height == 0 else terrain)
     cfg = config.override(cfg, **over)
     t0 = time.perf_counter()
     try:
@@ -57,6 +58,7 @@ def _one(job: tuple) -> dict:
             "saturated_frac": c["saturated_tick_frac"], "swing_collisions": c["swing_collisions"],
             "steps": c["steps"], "limb_contact_s": c["limb_contact_s"],
             "compute_p99_s": s["loop"]["compute_p99_s"], "compute_p50_s": s["loop"]["compute_p50_s"],
+            "cpu_p99_s": s["loop"]["controller_cpu_p99_s"], "cpu_p50_s": s["loop"]["controller_cpu_p50_s"],
             "plan_max_s": c["controller"]["plan_max_s"], "wall_s": time.perf_counter() - t0}
 
 
@@ -78,9 +80,10 @@ def run(args: argparse.Namespace) -> int:
         raise config.ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
     cfg = config.override(config.load(args.config), perception__mode=args.perception)
     cfg_dict = config.to_dict(cfg)
-    jobs = [(cfg_dict, h, args.seed0 + k) for h in heights for k in range(args.seeds)]
-    print(f"crossing: {len(jobs)} runs ({len(heights)} heights × {args.seeds} seeds), "
-          f"{args.jobs} in parallel, perception {args.perception}", flush=True)
+    jobs = [(cfg_dict, h, args.seed0 + k, args.terrain) for h in heights for k in range(args.seeds)]
+    print(f"crossing: {len(jobs)} runs ({len(heights)} heights × {args.seeds} seeds, "
+          f"{args.terrain} boards), {args.jobs} in parallel, perception {args.perception}",
+          flush=True)
     results = []
     t0 = time.perf_counter()
     ctx = mp.get_context("spawn")
@@ -106,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
 def print_table(results: list[dict], heights: list[float]) -> None:
     print()
     print(f"{'height':>7} {'success':>9} {'speed cm/s':>11} {'time s':>7} {'min margin cm':>14} "
-          f"{'slip p50/max mm':>16} {'saturated %':>12} {'coll/100 steps':>15} {'compute p99 µs':>15}")
+          f"{'slip p50/max mm':>16} {'saturated %':>12} {'coll/100 steps':>15} {'compute p99 µs':>15} "
+          f"{'cpu p50/p99 µs':>15}")
     for h in heights:
         rs = [r for r in results if r["height_m"] == h]
         ok = [r for r in rs if r["success"]]
@@ -121,7 +125,8 @@ def print_table(results: list[dict], heights: list[float]) -> None:
               f"{med('slip_p50_m', full) * 1000:>8.1f}/{slip_max * 1000:<7.1f} "
               f"{med('saturated_frac', full) * 100:>12.1f} "
               f"{(100 * coll / steps if steps else float('nan')):>15.2f} "
-              f"{med('compute_p99_s', full) * 1e6:>15.0f}")
+              f"{med('compute_p99_s', full) * 1e6:>15.0f} "
+              f"{med('cpu_p50_s', full) * 1e6:>7.0f}/{med('cpu_p99_s', full) * 1e6:<7.0f}")
     fails = [r for r in results if not r["success"]]
     if fails:
         print("failures:")
