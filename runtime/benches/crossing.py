@@ -10,6 +10,7 @@ import json
 import multiprocessing as mp
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,8 @@ def register(sub) -> None:
     p.add_argument("--seed0", type=int, default=0, metavar="S", help="first seed")
     p.add_argument("--terrain", choices=("paper", "rocks"), default="paper",
                    help="rock boards: the paper's generator (default) or the quick procedural slabs")
-    p.add_argument("--perception", choices=("oracle",), default="oracle",
-                   help="map source (only the true map for now)")
+    p.add_argument("--perception", default="oracle", metavar="MODE,...",
+                   help="map sources to compare: onboard, no-fill, oracle (comma-separated)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="J",
                    help="parallel runs (default: one per core)")
     p.add_argument("--report", metavar="DIR", help="write DIR/crossing.json with every run")
@@ -35,22 +36,29 @@ def register(sub) -> None:
 
 
 def _one(job: tuple) -> dict:
-    cfg_dict, height, seed, terrain = job
+    cfg_dict, height, seed, terrain, mode = job
     import logging
     logging.getLogger().setLevel(logging.WARNING)
     from runtime.commands.run import run_crossing
     cfg = config.from_dict(cfg_dict)
     over = dict(sim__terrain_seed=seed, sim__terrain_height_m=height,
-                sim__terrain="flat" if height == 0 else terrain)
+                sim__terrain="flat" if height == 0 else terrain, perception__mode=mode)
     cfg = config.override(cfg, **over)
     t0 = time.perf_counter()
     try:
         s = run_crossing(cfg)
     except Exception as e:  # a crashed run is a failed run, with its reason
-        return {"height_m": height, "seed": seed, "success": False,
+        return {"mode": mode, "height_m": height, "seed": seed, "success": False,
                 "reason": f"error: {type(e).__name__}: {e}", "wall_s": time.perf_counter() - t0}
     c = s["crossing"]
-    return {"height_m": height, "seed": seed, "success": c["success"], "reason": c["reason"],
+    extra = {}
+    if "perception" in s:
+        p = s["perception"]
+        extra = {"latency_p95_s": p["latency_p95_s"], "map_rmse_m": p["map_rmse_measured_m"],
+                 "frames": p["frames"], "rejected": p["rejected"]}
+    return {"mode": mode, "height_m": height, "seed": seed, "success": c["success"], "reason": c["reason"],
+            "rtf": s["sim"]["realtime_factor"], "final_error_m": c.get("final_position_error_m", float("nan")),
+            **extra,
             "distance_m": c["distance_m"], "time_s": c["time_s"], "speed_m_s": c["speed_m_s"],
             "min_margin_m": c["min_stability_margin_m"],
             "below_margin_frac": c["swing_ticks_below_margin_frac"],
@@ -78,29 +86,41 @@ def run(args: argparse.Namespace) -> int:
         raise config.ConfigError(f"--seeds: must be >= 1, got {args.seeds}")
     if args.jobs < 1:
         raise config.ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
-    cfg = config.override(config.load(args.config), perception__mode=args.perception)
+    modes = [m.strip() for m in args.perception.split(",") if m.strip()]
+    bad = [m for m in modes if m not in ("onboard", "no-fill", "oracle")]
+    if not modes or bad:
+        raise config.ConfigError(f"--perception: {args.perception!r}; expected a comma-separated "
+                                 "list of onboard, no-fill, oracle")
+    cfg = config.load(args.config)
+    if "onboard" in modes:
+        from runtime.onboard import library_file
+        library_file(cfg, progress=lambda m: print(m, flush=True))   # once, before the pool
     cfg_dict = config.to_dict(cfg)
-    jobs = [(cfg_dict, h, args.seed0 + k, args.terrain) for h in heights for k in range(args.seeds)]
-    print(f"crossing: {len(jobs)} runs ({len(heights)} heights × {args.seeds} seeds, "
-          f"{args.terrain} boards), {args.jobs} in parallel, perception {args.perception}",
-          flush=True)
+    jobs = [(cfg_dict, h, args.seed0 + k, args.terrain, m)
+            for m in modes for h in heights for k in range(args.seeds)]
+    print(f"crossing: {len(jobs)} runs ({len(modes)} modes × {len(heights)} heights × {args.seeds} "
+          f"seeds, {args.terrain} boards), {args.jobs} in parallel", flush=True)
     results = []
     t0 = time.perf_counter()
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(args.jobs, len(jobs))) as pool:
-        for r in pool.imap_unordered(_one, jobs):
+    # not multiprocessing.Pool: its daemonic workers could not start an onboard run's
+    # perception process
+    with ProcessPoolExecutor(min(args.jobs, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        for fut in as_completed([pool.submit(_one, j) for j in jobs]):
+            r = fut.result()
             results.append(r)
             ok = "ok  " if r["success"] else "FAIL"
             extra = (f"{r.get('distance_m', 0):.2f} m {r.get('speed_m_s', 0) * 100:.1f} cm/s"
                      if "distance_m" in r else "")
-            print(f"[{len(results):3d}/{len(jobs)}] h {r['height_m'] * 100:4.1f} cm seed {r['seed']:3d} "
+            print(f"[{len(results):3d}/{len(jobs)}] {r['mode']:8} h {r['height_m'] * 100:4.1f} cm seed {r['seed']:3d} "
                   f"{ok} {extra}  {'' if r['success'] else r['reason']}  "
                   f"({r['wall_s']:.0f} s, {time.perf_counter() - t0:.0f} s elapsed)", flush=True)
-    print_table(results, heights)
+    for m in modes:
+        print(f"\nperception {m}")
+        print_table([r for r in results if r["mode"] == m], heights)
     if args.report:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "crossing.json").write_text(json.dumps(sorted(results, key=lambda r: (r["height_m"], r["seed"])),
+        (out / "crossing.json").write_text(json.dumps(sorted(results, key=lambda r: (r["mode"], r["height_m"], r["seed"])),
                                                       indent=2) + "\n")
         print(f"report: {out / 'crossing.json'}")
     return 0
@@ -110,7 +130,7 @@ def print_table(results: list[dict], heights: list[float]) -> None:
     print()
     print(f"{'height':>7} {'success':>9} {'speed cm/s':>11} {'time s':>7} {'min margin cm':>14} "
           f"{'slip p50/max mm':>16} {'saturated %':>12} {'coll/100 steps':>15} {'compute p99 µs':>15} "
-          f"{'cpu p50/p99 µs':>15}")
+          f"{'cpu p50/p99 µs':>15} {'RTF':>5} {'pose err mm':>11} {'percep p95 ms':>13}")
     for h in heights:
         rs = [r for r in results if r["height_m"] == h]
         ok = [r for r in rs if r["success"]]
@@ -126,7 +146,9 @@ def print_table(results: list[dict], heights: list[float]) -> None:
               f"{med('saturated_frac', full) * 100:>12.1f} "
               f"{(100 * coll / steps if steps else float('nan')):>15.2f} "
               f"{med('compute_p99_s', full) * 1e6:>15.0f} "
-              f"{med('cpu_p50_s', full) * 1e6:>7.0f}/{med('cpu_p99_s', full) * 1e6:<7.0f}")
+              f"{med('cpu_p50_s', full) * 1e6:>7.0f}/{med('cpu_p99_s', full) * 1e6:<7.0f} "
+              f"{med('rtf', full):>5.1f} {med('final_error_m', full) * 1000:>11.1f} "
+              f"{(med('latency_p95_s', full) * 1000 if full and 'latency_p95_s' in full[0] else float('nan')):>13.0f}")
     fails = [r for r in results if not r["success"]]
     if fails:
         print("failures:")

@@ -420,7 +420,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             from runtime.onboard import OnboardPerception
             rig.camera.open()
             onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
-                                        lockstep=cfg.loop.clock == "sim", library=library).start()
+                                        lockstep=cfg.loop.clock == "sim", library=library)
+            onboard.start()
         crawl.warm()
         rig.driver.open()
         sup = app.build_supervisor(cfg, rig.driver)
