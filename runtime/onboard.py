@@ -126,7 +126,8 @@ def pose_correction(T_corrected: np.ndarray, T_guess: np.ndarray, c_world: np.nd
 
 class OnboardPerception:
     def __init__(self, cfg: Config, camera, controller, map_source: OnboardMapSource,
-                 lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0):
+                 lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0,
+                 telemetry=None):
         c = cfg.camera
         self.camera = camera
         self.ctl = controller
@@ -146,6 +147,7 @@ class OnboardPerception:
         self._next_health_s = 0.0
         self._prior_sent = False
         self.reject_reasons: dict[str, int] = {}
+        self.telemetry = telemetry     # a TelemetryWriter: frames and results, for replay
 
     def start(self) -> "OnboardPerception":
         self.worker.start()
@@ -212,6 +214,9 @@ class OnboardPerception:
                 est.correct(shift, yaw, t_s)
                 self.corrections.append({"t_s": t_s, "shift_m": shift.tolist(), "yaw_rad": yaw})
         self.maps.update(res.maps)
+        if self.telemetry is not None:
+            self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,
+                               accepted=res.accepted, stats=res.stats)
 
     def _capture(self, t_s: float) -> None:
         wall0 = time.monotonic()
@@ -224,6 +229,10 @@ class OnboardPerception:
         seq = self.worker.submit(frame, guess, t_s, prior=prior)
         if seq is None:
             return
+        if self.telemetry is not None:
+            self.telemetry.put("frame", t_s, seq=seq, depth=frame.depth_m, left=frame.left,
+                               right=frame.right, K=frame.intrinsics.K, T_body_cam=frame.T_body_cam,
+                               baseline_m=frame.baseline_m, pose_guess=guess, prior=prior)
         self.scheduler.captured(t_s)
         self._prior_sent = True
         self._pending[seq] = (t_s, guess, wall0)

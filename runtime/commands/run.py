@@ -30,7 +30,9 @@ def register(sub) -> None:
     p.add_argument("--terrain-seed", type=int, metavar="S", help="override [sim] terrain_seed")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: when the behaviour finishes)")
-    p.add_argument("--report", metavar="DIR", help="write DIR/summary.json")
+    p.add_argument("--report", metavar="DIR",
+                   help="write DIR/summary.json, the PNGs and (crossing) DIR/telemetry.msgpack")
+    p.add_argument("--log", metavar="FILE", help="crossing telemetry log (default DIR/telemetry.msgpack)")
     p.add_argument("--driver", choices=("sim", "serial", "can"),
                    help="override [driver] kind (sim is the same as --sim)")
     p.add_argument("--port", metavar="PATH", help="override [driver] port (serial)")
@@ -80,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
                                  f"got {cfg.camera.kind!r}")
     try:
         if mode != "off":
-            summary = run_crossing(cfg, duration_s=args.duration, figures_dir=args.report)
+            summary = run_crossing(cfg, duration_s=args.duration, figures_dir=args.report,
+                                   log_path=args.log or (Path(args.report) / "telemetry.msgpack"
+                                                         if args.report else None))
             print_crossing(summary)
             ok = summary["crossing"]["success"]
         else:
@@ -388,7 +392,8 @@ class CpuTimed:
 
 
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
-                 hook=None, figures_dir: str | Path | None = None) -> dict:
+                 hook=None, figures_dir: str | Path | None = None,
+                 log_path: str | Path | None = None) -> dict:
     """Stand up and crawl across the course, with the true map (oracle) or onboard perception;
     success, time, speed, margins, and the perception figures.
 
@@ -415,12 +420,18 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         map_source = OnboardMapSource(map_spec_for_course(cfg))
     crawl = build_crawl(cfg, map_source)
     path_est, path_true = [], []
+    telemetry = None
+    if log_path is not None:
+        from runtime.telemetry import TelemetryWriter
+        telemetry = TelemetryWriter(log_path, queue_size=1 << 15).start()
+        telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=world.terrain.name)
     try:
         if mode != "oracle":
             from runtime.onboard import OnboardPerception
             rig.camera.open()
             onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
-                                        lockstep=cfg.loop.clock == "sim", library=library)
+                                        lockstep=cfg.loop.clock == "sim", library=library,
+                                        telemetry=telemetry)
             onboard.start()
         crawl.warm()
         rig.driver.open()
@@ -437,6 +448,16 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 # evaluation only: the estimate beside the true path (Fig. 10)
                 path_est.append(crawl.est.pos.copy())
                 path_true.append(world.base_pose().pos)
+            if telemetry is not None and i % 10 == 0 and state is not None:
+                k = (loop.stats.n - 1) % loop.stats.capacity
+                telemetry.put("tick", state.t_s, phase=crawl.phase,
+                              lateness_s=float(loop.stats.lateness_s[k]),
+                              compute_s=float(loop.stats.compute_s[k]),
+                              est_pos=crawl.est.pos.copy() if crawl.est is not None else None,
+                              feet=crawl.est.feet_world.copy() if crawl.est is not None else None,
+                              stance=crawl.seq.stance_mask().copy() if crawl.est is not None else None,
+                              # evaluation only (simulation): never read by the controller
+                              true_pos=world.base_pose().pos)
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:
                 loop.stop()
 
@@ -506,10 +527,21 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         if figures_dir is not None:
             out["figures"] = write_figures(Path(figures_dir), world.terrain, map_source,
                                            onboard is not None, path_est, path_true)
+        if telemetry is not None:
+            snap = map_source.latest()
+            telemetry.put("map", world.t, heights=snap.heights, cost=snap.cost,
+                          bound=snap.upper_bound, measured=getattr(map_source, "measured", None),
+                          cell_m=snap.cell_m, origin_xy=list(snap.origin_xy))
+            telemetry.put("truth", world.t, heights=world.terrain.heights,
+                          cell_m=world.terrain.cell_m, origin_xy=list(world.terrain.origin_xy))
+            telemetry.put("summary", world.t, summary={k: v for k, v in out.items() if k != "paths"})
         return out
     finally:
         if onboard is not None:
             onboard.stop()
+        if telemetry is not None:
+            st = telemetry.close()
+            log.info("telemetry: %d records, %d dropped, %.1f MB", st.written, st.dropped, st.bytes / 1e6)
         crawl.close()
         rig.close()
 

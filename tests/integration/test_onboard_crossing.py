@@ -30,13 +30,31 @@ def reachable(root, limit=200_000):
     return out
 
 
-def test_short_onboard_crossing_on_a_6cm_board():
-    s = run_crossing(onboard_cfg())
+def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path):
+    from runtime.commands.replay import load_session, replay
+    from runtime.commands.report import write_report
+
+    log = tmp_path / "telemetry.msgpack"
+    s = run_crossing(onboard_cfg(), log_path=log, figures_dir=tmp_path)
     c, p = s["crossing"], s["perception"]
     assert c["success"], c["reason"]
     assert p["frames"] >= 10 and p["corrections"] >= 5 and p["worker_failures"] == 0
     assert p["map_rmse_measured_m"] < 0.004          # ideal depth: a few mm
     assert c["final_position_error_m"] < 0.02
+    # offline replay of the logged frames reproduces the run's poses and map exactly
+    session = load_session(log)
+    assert not session["truncated"] and len(session["frame"]) == p["frames"]
+    r = replay(session)
+    assert r["compared"] == p["frames"]
+    assert r["pose_diff_max_m"] < 1e-9 and r["map_diff_max_m"] < 1e-9 and r["map_cells_differ"] == 0
+    again = replay(session)
+    np.testing.assert_array_equal(again["heights"], r["heights"])
+    files = {f.name: f.stat().st_size for f in write_report(session, tmp_path / "report")}
+    for name in ("loop_lateness.png", "loop_compute.png", "perception_stages.png",
+                 "map_vs_truth.png", "path.png", "footholds.png"):
+        assert files[name] > 5_000, (name, files.get(name))
+    assert "success" in (tmp_path / "report" / "summary.md").read_text()
+    assert (tmp_path / "map_vs_truth.png").stat().st_size > 5_000
 
 
 def test_no_ground_truth_reaches_the_controller():
