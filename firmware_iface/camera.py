@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_iface.errors import CameraTimeout, DriverClosed
+from firmware_iface.errors import CameraTimeout
+from firmware_iface.lifecycle import Openable
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,7 @@ class StereoFrame:
     seq: int = 0
 
 
-class StereoCamera(abc.ABC):
+class StereoCamera(Openable, abc.ABC):
     """Base of every camera source; backends implement `_grab` only."""
 
     def __init__(self, timeout_s: float = 1.0):
@@ -55,26 +56,8 @@ class StereoCamera(abc.ABC):
         self.timeouts = 0
         self._is_open = False
 
-    def open(self) -> "StereoCamera":
-        if not self._is_open:
-            self._open()
-            self._is_open = True
-        return self
-
-    def close(self) -> None:
-        if self._is_open:
-            self._is_open = False
-            self._close()
-
-    def __enter__(self) -> "StereoCamera":
-        return self.open()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def grab(self, timeout_s: float | None = None) -> StereoFrame:
-        if not self._is_open:
-            raise DriverClosed(f"{type(self).__name__} is not open")
+        self._require_open()
         timeout = self.timeout_s if timeout_s is None else timeout_s
         frame = self._grab(timeout)
         if frame is None:
@@ -83,12 +66,6 @@ class StereoCamera(abc.ABC):
         self.frames += 1
         frame.seq = self.frames
         return frame
-
-    def _open(self) -> None:  # optional hook
-        pass
-
-    def _close(self) -> None:  # optional hook
-        pass
 
     @abc.abstractmethod
     def _grab(self, timeout_s: float) -> StereoFrame | None: ...

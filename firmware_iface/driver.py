@@ -14,11 +14,11 @@ import numpy as np
 
 from firmware_iface.errors import (
     CommandRejected,
-    DriverClosed,
     DriverDisconnected,
     DriverError,
     DriverTimeout,
 )
+from firmware_iface.lifecycle import Openable
 from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, JointLimits, RobotState
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,7 @@ class DriverHealth:
         return asdict(self)
 
 
-class RobotDriver(abc.ABC):
+class RobotDriver(Openable, abc.ABC):
     """Base of every robot transport (simulation, serial motor hub, CAN actuators)."""
 
     def __init__(self, limits: JointLimits | None = None, read_timeout_s: float = 0.05):
@@ -55,27 +55,6 @@ class RobotDriver(abc.ABC):
         self._is_open = False
 
     # -- public API ---------------------------------------------------------------------------
-    @property
-    def is_open(self) -> bool:
-        return self._is_open
-
-    def open(self) -> "RobotDriver":
-        if not self._is_open:
-            self._open()
-            self._is_open = True
-        return self
-
-    def close(self) -> None:
-        if self._is_open:
-            self._is_open = False
-            self._close()
-
-    def __enter__(self) -> "RobotDriver":
-        return self.open()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def arm(self) -> None:
         """Enable torque: at start-up and after a latched firmware fault. Transports without an
         arming step (the simulator) are always armed; arming is always an explicit act."""
@@ -149,10 +128,6 @@ class RobotDriver(abc.ABC):
         lo = self.limits.q_min - READING_SLACK_RAD
         hi = self.limits.q_max + READING_SLACK_RAD
         return bool(np.all((s.q >= lo) & (s.q <= hi)))
-
-    def _require_open(self) -> None:
-        if not self._is_open:
-            raise DriverClosed(f"{type(self).__name__} is not open")
 
     # -- backend hooks ------------------------------------------------------------------------
     @abc.abstractmethod
