@@ -542,7 +542,7 @@ def fill_terrain_numpy(heights, upper_bound, library, *, window=9, samples=100, 
     return (H, status) if return_status else H
 
 
-def warm_up() -> None:
+def warmup() -> None:
     """Compile (or load from the numba cache) both fill orders before any control loop starts."""
     lib = [np.zeros((12, 12))]
     H = np.zeros((8, 8))

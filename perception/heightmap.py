@@ -458,7 +458,7 @@ def warmup() -> None:
     nn_index.warmup()
     icp_mod.warmup()
     clouds_mod.warmup()
-    los_bound.warm_up()
+    los_bound.warmup()
     m = HeightMap((20, 20), (0.0, 0.0), 0.01)
     xy = np.random.default_rng(0).uniform(0, 0.19, (300, 2))
     pts = np.column_stack([xy, 0.01 * np.sin(30 * xy[:, 0])])

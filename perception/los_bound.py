@@ -115,7 +115,7 @@ def update_upper_bound(bound: np.ndarray, origin_xy, cell_m: float, cam_pos_worl
     _update(bound, float(origin_xy[0]), float(origin_xy[1]), float(cell_m), cam, pts)
 
 
-def warm_up() -> None:
+def warmup() -> None:
     """Compile (or load from the numba cache) before any control loop starts."""
     b = np.full((4, 4), np.inf)
     update_upper_bound(b, (0.0, 0.0), 0.01, np.array([0.0, 0.0, 1.0]), np.array([[0.03, 0.02, 0.0]]))

@@ -1,9 +1,9 @@
 """Compile (or load from cache) every numba kernel before a control loop starts.
 
-The registry is the tuple KERNEL_MODULES below: each listed module exposes `warmup()`, which
-calls its kernels once on small inputs of the dtypes the loop will use (numba compiles one
-specialisation per input type, so the dtypes must match). A module that adds kernels adds its
-name here; nothing else changes.
+The registry is the tuple KERNEL_MODULES below: each entry names a module and its warm-up function
+(`module` alone means `module:warmup`), which calls the module's kernels once on small inputs of
+the dtypes the loop will use (numba compiles one specialisation per input type, so the dtypes
+must match). A module that adds kernels adds its entry here; nothing else changes.
 """
 from __future__ import annotations
 
@@ -14,7 +14,11 @@ import time
 log = logging.getLogger(__name__)
 
 # Modules with numba kernels, each exposing warmup(). Keep in import order of cost (cheap first).
-KERNEL_MODULES: tuple[str, ...] = ()
+KERNEL_MODULES: tuple[str, ...] = (
+    "control.kinematics:warm_kernels",     # the crawl's per-tick kernels
+    "perception.heightmap",                # clouds, NN index, ICP, fusion, line-of-sight bound
+    "perception.fill_terrain",
+)
 
 
 class WarmupError(RuntimeError):
@@ -28,9 +32,10 @@ def warm_all(modules: tuple[str, ...] | None = None) -> dict[str, float]:
     t0 = time.perf_counter()
     for name in names:
         t = time.perf_counter()
+        mod_name, _, func = name.partition(":")
         try:
-            module = importlib.import_module(name)
-            warm = getattr(module, "warmup")
+            module = importlib.import_module(mod_name)
+            warm = getattr(module, func or "warmup")
         except (ImportError, AttributeError) as e:
             raise WarmupError(f"kernel module {name}: {e} (registered in runtime.warmup)") from e
         try:

@@ -147,8 +147,8 @@ def test_mask_fills_only_its_cells_and_agrees_with_reference(case, order):
     np.testing.assert_array_equal(got[~missing], heights[~missing])
 
 
-def test_warm_up_compiles_the_kernels():
+def test_warmup_compiles_the_kernels():
     from perception import fill_terrain, los_bound
 
-    fill_terrain.warm_up()
-    los_bound.warm_up()
+    fill_terrain.warmup()
+    los_bound.warmup()
