@@ -21,6 +21,25 @@ from runtime.stats import TickStats
 log = logging.getLogger(__name__)
 
 
+class RateLimitedLog:
+    """Logs the first occurrence at once, then at most one line per interval with the count of
+    those suppressed: an unplugged port must not flood the journal from a 500 Hz loop."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 1.0):
+        self.logger, self.interval_s = logger, interval_s
+        self._next: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def error(self, key: str, msg: str, *args) -> None:
+        now = time.monotonic()
+        if now < self._next.get(key, 0.0):
+            self._held[key] = self._held.get(key, 0) + 1
+            return
+        held = self._held.pop(key, 0)
+        self.logger.error(msg + (f" ({held} more since the last report)" if held else ""), *args)
+        self._next[key] = now + self.interval_s
+
+
 class Controller(Protocol):
     done: bool
 
@@ -44,6 +63,7 @@ class ControlLoop:
         self.wall_s = 0.0
         self._stop = False
         self._prepared = False
+        self._errors = RateLimitedLog(log)
 
     def stop(self) -> None:
         """Ask the loop to end after the current tick (safe from a signal handler)."""
@@ -68,7 +88,7 @@ class ControlLoop:
             self.driver.write(cmd)
         except DriverError as e:
             self.driver_errors += 1
-            log.error("driver write failed: %s", e)
+            self._errors.error("write", "driver write failed: %s", e)
         return cmd
 
     def prepare(self) -> None:
@@ -100,7 +120,7 @@ class ControlLoop:
                     state = None
                 except DriverError as e:
                     self.driver_errors += 1
-                    log.error("driver read failed: %s", e)
+                    self._errors.error("read", "driver read failed: %s", e)
                     state = None
                 c1 = time.perf_counter()
                 cmd = self.decide(state)

@@ -122,3 +122,22 @@ def test_loop_stats_count_ticks():
     s = stats.summary()
     assert s["ticks"] == 100 and s["missed"] == 0 and s["lateness_p99_s"] == 0.0
     assert s["compute_p50_s"] > 0
+
+
+def test_driver_errors_are_rate_limited_in_the_log(caplog):
+    import logging
+
+    from firmware_iface import DriverDisconnected
+
+    class Unplugged(ScriptedDriver):
+        def _read(self, timeout_s):
+            raise DriverDisconnected("pty closed")
+
+    drv = Unplugged([])
+    loop, sup = make_loop(drv, HoldController())
+    with caplog.at_level(logging.ERROR, logger="runtime.loop"):
+        loop.run(duration_s=200 / 500)
+    lines = [r for r in caplog.records if "driver read failed" in r.getMessage()]
+    assert loop.driver_errors == 200
+    assert 1 <= len(lines) <= 2          # lockstep: 0.4 s of sim time is a few ms of wall time
+    assert sup.mode.value == "limp" and all(np.isfinite(c.q).all() for c in drv.sent)
