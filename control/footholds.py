@@ -28,6 +28,7 @@ class FootholdWeights:
     edge_radius_m: float = 0.02
     rough_radius_m: float = 0.015
     leg_radius_m: float = 0.008   # shank radius plus a little, for shank clearance
+    relaxed_penalty: float = 1.0  # added cost of a rim/drop foothold in the last-resort grid
 
 
 @dataclass
@@ -105,6 +106,7 @@ class FootholdGrid:
     version: int = 0
     terms: dict = field(default_factory=dict)
     heights_dilated: np.ndarray | None = None   # max height within a leg's radius, for clearance
+    cost_relaxed: np.ndarray | None = None      # rims and drops allowed up to ~2× the limits
 
     def index(self, x, y):
         ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
@@ -119,8 +121,9 @@ class FootholdGrid:
         out[ins] = grid[ix[ins], iy[ins]]
         return out
 
-    def cost_at(self, x, y):
-        return self.lookup(self.cost, x, y, np.inf)
+    def cost_at(self, x, y, relaxed: bool = False):
+        grid = self.cost_relaxed if relaxed and self.cost_relaxed is not None else self.cost
+        return self.lookup(grid, x, y, np.inf)
 
     def height_at(self, x, y):
         return self.lookup(self.heights, x, y, np.nan)
@@ -178,8 +181,12 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
             + w.edge * np.maximum(drop, 0.5 * rise))
     bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | _disc_reduce(
         unknown.astype(float), r_foot, np.maximum).astype(bool)
+    # Last resort when nothing passes: rims and drops up to about twice the limits, at a price.
+    worse = (slope_foot > 2 * w.max_slope) | (drop > 1.7 * w.max_drop_m) | (
+        rise > 1.5 * w.max_rise_m) | _disc_reduce(unknown.astype(float), r_foot, np.maximum).astype(bool)
+    cost_relaxed = np.where(worse, np.inf, cost + np.where(bad, w.relaxed_penalty, 0.0))
     cost = np.where(bad, np.inf, cost)
     dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
     return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
-                        version=snap.version, heights_dilated=dil,
+                        version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,
                         terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})

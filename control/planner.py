@@ -88,21 +88,22 @@ class FootstepPlanner:
         self.nominal = np.asarray(params.nominal_xy, float)
         self.hips = np.asarray(params.hips_xy, float)
 
-    # Relaxations tried in turn when no plan is found: (wide search, stride factor, shank check).
-    TIERS = ((False, 1.0, True), (True, 1.0, True), (True, 0.5, True), (True, 1.0, False),
-             (True, 0.5, False))
+    # Relaxations tried in turn when no plan is found:
+    # (wide search, stride factor, leg-clearance check, rims and drops allowed at a price).
+    TIERS = ((False, 1.0, True, False), (True, 1.0, True, False), (True, 0.5, True, False),
+             (True, 1.0, True, True), (True, 0.5, True, True), (True, 0.5, False, True))
 
     def _candidates(self, grid: FootholdGrid, feet: np.ndarray, leg: int, body_td: np.ndarray,
                     next_leg: int, tier=TIERS[0], stride: float | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scored candidates for `leg`: (xyz (N, 3), cost (N,), nominal (2,)); infeasible dropped."""
         p = self.p
-        wide, stride_f, shank = tier
+        wide, stride_f, shank, relaxed = tier
         stride = p.stride_m * stride_f if stride is None else stride
         lead = 3 * stride / 8
         nominal = body_td + self.nominal[leg] + np.array([lead, 0.0])
         xy = nominal + (self.offsets_wide if wide else self.offsets)
-        cost = grid.cost_at(xy[:, 0], xy[:, 1])
+        cost = grid.cost_at(xy[:, 0], xy[:, 1], relaxed)
         z = grid.height_at(xy[:, 0], xy[:, 1]) + p.foot_radius_m
         d2 = ((xy - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
         cost = cost + p.kinematic_weight * d2
@@ -182,8 +183,9 @@ class FootstepPlanner:
              stride_m: float | None = None) -> Plan:
         """Plan horizon_steps footsteps starting with order[next_index] from the feet (4, 3).
 
-        When nothing is found, the search widens, the stride shortens, and last the leg-clearance
-        check is dropped; if still nothing, the plan says why (the robot then stops, stable).
+        When nothing is found, the search widens, the stride shortens, rims and drops up to about
+        twice the limits are allowed at a price, and last the leg-clearance check is dropped; if
+        still nothing, the plan says why (the robot then stops, stable).
         """
         t0 = time.perf_counter()
         for k, tier in enumerate(self.TIERS):
