@@ -3,9 +3,11 @@
 Each iteration re-associates every source point with its nearest target point (GridIndex, exact
 within `max_dist_m`) and linearises E = sum rho((R p + t - q) . n) about the source centroid,
 with the rotation columns scaled by the source's RMS radius so that the 6x6 normal matrix is
-dimensionless. A step is kept only if the robust cost does not rise (so the cost never ends above
-the initial guess and cannot limit-cycle); otherwise the damping grows. Unmatched points count
-with the cost of a residual of `max_dist_m`, so costs of different association sets compare.
+dimensionless. A step is kept only if the robust cost of the same point pairs does not rise;
+otherwise the damping grows (the cost of the pairs never ends above the guess). Comparing the same
+pairs matters: a cost that also counted unmatched points would reward poses that merely pull
+more of a partly new frame onto the known map (measured: a 0.2 deg yaw bias per frame).
+Points without a match are left out.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ class IcpParams:
     step_tol_m: float = 1e-5        # stop when the accepted step is below both tolerances ...
     step_tol_rad: float = 1e-5
     cost_rtol: float = 1e-7         # ... or the relative cost decrease is below this
+    stall_rtol: float = 1e-3        # ... or 3 re-associations in a row gain less than this
     damping: float = 1e-4           # initial Levenberg-Marquardt lambda (times diag)
     min_points: int = 30
     min_fitness: float = 0.3        # matched fraction of the source needed to call it converged
@@ -42,7 +45,7 @@ class IcpResult:
     converged: bool
     degeneracy: float               # smallest / largest eigenvalue of the scaled normal matrix
     fitness: float                  # matched fraction of the (finite) source points
-    cost: float                     # final robust cost per source point
+    cost: float                     # final robust cost per matched point
     initial_cost: float
     reason: str = ""
 
@@ -198,7 +201,6 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
     A[:, :] = 0.0
     b[:] = 0.0
     k2 = kernel * kernel
-    miss_cost = 0.5 * k2 * math.log(1.0 + max_dist * max_dist / k2)
     cost = 0.0
     matched = 0
     rss = 0.0
@@ -211,14 +213,13 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
         j, d2 = nearest(px, py, pz, tgt, start, lo, cell, nx, ny, nz, max_dist, match[i])
         match[i] = j
         if j < 0:
-            cost += miss_cost
             continue
         n0, n1, n2 = nrm[j, 0], nrm[j, 1], nrm[j, 2]
         r = (px - tgt[j, 0]) * n0 + (py - tgt[j, 1]) * n1 + (pz - tgt[j, 2]) * n2
         if d2 - r * r > max_tangent2:
             # the nearest target point is off to the side, not below: the surface under this
             # point is missing from the target (a hole, an occlusion edge), so no match
-            cost += miss_cost
+            match[i] = -1
             continue
         u = r * r / k2
         w = 1.0 / (1.0 + u)
@@ -242,8 +243,25 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
 
 
 @nb.njit(cache=True)
+def pair_cost(src, T, tgt, nrm, match, kernel):
+    """Robust cost of the given point pairs (match[i] >= 0) at pose T, without re-association."""
+    k2 = kernel * kernel
+    cost = 0.0
+    for i in range(src.shape[0]):
+        j = match[i]
+        if j < 0:
+            continue
+        x, y, z = src[i, 0], src[i, 1], src[i, 2]
+        r = ((T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3] - tgt[j, 0]) * nrm[j, 0]
+             + (T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3] - tgt[j, 1]) * nrm[j, 1]
+             + (T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3] - tgt[j, 2]) * nrm[j, 2])
+        cost += 0.5 * k2 * math.log(1.0 + r * r / k2)
+    return cost
+
+
+@nb.njit(cache=True)
 def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel, max_iter,
-         step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio):
+         step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio, stall_rtol):
     n = src.shape[0]
     centre = np.zeros(3)
     for i in range(n):
@@ -259,14 +277,13 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
 
     A = np.zeros((6, 6))
     b = np.zeros(6)
-    An = np.zeros((6, 6))
-    bn = np.zeros(6)
     T = init.copy()
     match = np.full(n, -1, np.int64)
-    match_n = np.full(n, -1, np.int64)
     cost, matched, rss = linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
                                    max_tangent2, kernel, centre, lever, A, b, match)
-    cost0 = cost
+    cost0 = cost / max(matched, 1)
+    best = cost0
+    stall = 0
     lam = lam0
     converged = False
     it = 0
@@ -289,23 +306,30 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
         if weak_ratio > 0.0:
             xi = project_out_weak(xi, A, weak_ratio)
         Tn = matmul4(se3_step(xi, centre, lever), T)
-        match_n[:] = match
-        cost_n, matched_n, rss_n = linearize(src, Tn, tgt, nrm, start, lo, cell, nx, ny, nz,
-                                             max_dist, max_tangent2, kernel, centre, lever, An,
-                                             bn, match_n)
+        cost_n = pair_cost(src, Tn, tgt, nrm, match, kernel)
         if cost_n <= cost:
             drop = (cost - cost_n) / max(cost, 1e-300)
             T = Tn
-            cost, matched, rss = cost_n, matched_n, rss_n
-            A[:, :] = An
-            b[:] = bn
-            match[:] = match_n
+            # re-associate at the accepted pose; the next comparison uses these new pairs
+            cost, matched, rss = linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
+                                           max_tangent2, kernel, centre, lever, A, b, match)
             lam = max(lam / 3.0, 1e-7)
             step_t = math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2)
             step_r = math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) / lever
             if (step_t < step_tol_m and step_r < step_tol_rad) or drop < cost_rtol:
                 converged = True
                 break
+            # re-association can trade pairs back and forth; stop once three accepted steps in a
+            # row fail to improve the best per-pair cost (so no limit cycle runs to the cap)
+            per_pair = cost / max(matched, 1)
+            if per_pair < best * (1.0 - stall_rtol):
+                best = per_pair
+                stall = 0
+            else:
+                stall += 1
+                if stall >= 3:
+                    converged = True
+                    break
         else:
             lam *= 6.0
             if lam > 1e6:
@@ -315,7 +339,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     # degeneracy of the final normal matrix (already dimensionless through the lever scaling)
     ev, _ = eigh_sym(A)
     degeneracy = ev[0] / ev[5] if ev[5] > 0 else 0.0
-    return T, cost, cost0, matched, rss, it, converged, degeneracy
+    return T, cost / max(matched, 1), cost0, matched, rss, it, converged, degeneracy
 
 
 class TargetCloud:
@@ -360,7 +384,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
     T, cost, cost0, matched, rss, it, conv, degen = _icp(
         src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
         params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations, params.step_tol_m,
-        params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio)
+        params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio, params.stall_rtol)
     n = src.shape[0]
     fitness = matched / n
     reason = ""
@@ -371,7 +395,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
     elif degen < params.min_degeneracy:
         reason = "degenerate"
     return IcpResult(T, math.sqrt(rss / matched) if matched else float("nan"), int(it), bool(conv),
-                     float(degen), float(fitness), cost / n, cost0 / n, reason)
+                     float(degen), float(fitness), cost, cost0, reason)
 
 
 @nb.njit(cache=True)

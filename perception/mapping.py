@@ -34,7 +34,7 @@ def pose(xyz, rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
 class CrawlParams:
     """A statically stable crawl seen from the body: advance, stop, take a picture, repeat."""
 
-    start_x_m: float = -0.45        # so the camera, 0.2-0.7 m ahead, sees the rock board to the end
+    start_x_m: float = -0.3          # the first frame, the map's only anchor, sees the board edge
     length_m: float = 1.5
     speed_mps: float = 0.04          # LittleDog's vendor crawl, about 4 cm/s
     frame_period_s: float = 0.5      # a picture at every stop, 2 Hz as in the paper

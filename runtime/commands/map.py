@@ -33,6 +33,9 @@ def register(sub) -> None:
     p.add_argument("--drift-seed", type=int, default=0, metavar="S", help="dead-reckoning noise seed")
     p.add_argument("--length", type=float, default=1.5, metavar="M", help="crawl length (m)")
     p.add_argument("--no-icp", action="store_true", help="fuse at the dead-reckoning guess")
+    p.add_argument("--true-poses", action="store_true",
+                   help="evaluation only: fuse at the true poses (no drift, no ICP) to separate "
+                        "stereo and fusion error from localisation error")
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument("--report", metavar="DIR", default="reports/map",
                    help="output directory (default reports/map)")
@@ -100,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
     if not 0.05 <= args.length <= 2.4:
         raise config.ConfigError(f"--length: {args.length} m is outside 0.05 .. 2.4 m")
     summary, artefacts = map_sim(cfg, drift_seed=args.drift_seed, length_m=args.length,
-                                 icp=not args.no_icp)
+                                 icp=not (args.no_icp or args.true_poses),
+                                 true_poses=args.true_poses)
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
     write_artefacts(out, summary, artefacts)
@@ -110,12 +114,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
-            progress: bool = True) -> tuple[dict, dict]:
+            progress: bool = True, true_poses: bool = False) -> tuple[dict, dict]:
     import pybullet as pb
 
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
-    from perception.mapping import CrawlParams, DriftingOdometry, crawl_poses, map_errors, run_crawl
+    from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
+                                    map_errors, run_crawl)
     from runtime.app import camera_intrinsics
     from sim_backend.camera import SimStereoCamera, mount_transform
     from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, build_course
@@ -160,7 +165,8 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                          f" ({st.reason})" if st.reason else "")
 
         wall0 = time.perf_counter()
-        run = run_crawl(true, t_s, source, mapper, DriftingOdometry(drift_seed), report)
+        drift = DriftParams(0.0, 0.0, 0.0, 0.0) if true_poses else DriftParams()
+        run = run_crawl(true, t_s, source, mapper, DriftingOdometry(drift_seed, drift), report)
         wall = time.perf_counter() - wall0
     finally:
         world.close()
@@ -183,6 +189,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     icp_stats = [st.icp for st in run.stats if st.icp is not None]
     summary = {
         "terrain": terrain.name, "stereo": c.stereo, "icp": icp, "drift_seed": drift_seed,
+        "true_poses": true_poses,
         "frames": len(run.stats), "crawl_m": float(x1 - x0),
         "rejected_frames": mapper.rejected, "unaligned_frames": mapper.unaligned,
         "map": {"rmse_visible_m": errs["rmse_m"], "median_abs_m": errs["median_abs_m"],
@@ -252,7 +259,8 @@ def replace_heights(hmap, heights):
 
 def print_summary(s: dict) -> None:
     m, p, tm = s["map"], s["pose"], s["timing_median_s"]
-    print(f"map     {s['terrain']}, {s['stereo']} stereo, {'ICP' if s['icp'] else 'no ICP'}, "
+    how = "true poses" if s.get("true_poses") else ("ICP" if s["icp"] else "no ICP")
+    print(f"map     {s['terrain']}, {s['stereo']} stereo, {how}, "
           f"{s['frames']} frames over {s['crawl_m']:.2f} m, {s['rejected_frames']} rejected")
     print(f"        height RMSE on visible cells {m['rmse_visible_m'] * 1000:.2f} mm "
           f"(median |e| {m['median_abs_m'] * 1000:.2f}, p95 {m['p95_abs_m'] * 1000:.2f} mm); "

@@ -138,9 +138,12 @@ def test_linearisation_matches_a_numpy_reference():
     np.testing.assert_allclose(b, J.T @ (w * r), rtol=1e-9, atol=1e-15)
     assert matched == ok.sum()
     assert rss == pytest.approx(np.sum(r ** 2), rel=1e-9)
-    ref_cost = 0.5 * kernel ** 2 * (np.log1p((r / kernel) ** 2).sum()
-                                    + (~ok).sum() * np.log1p((max_dist / kernel) ** 2))
+    ref_cost = 0.5 * kernel ** 2 * np.log1p((r / kernel) ** 2).sum()
     assert cost == pytest.approx(ref_cost, rel=1e-9)
+    match = np.full(len(src), -1)
+    icp_mod.linearize(src, T, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
+                      max_dist, np.inf, kernel, centre, lever, A, b, match)
+    assert icp_mod.pair_cost(src, T, idx.points, idx.normals, match, kernel) == pytest.approx(cost, rel=1e-12)
 
 
 def test_small_linear_algebra_matches_numpy():
