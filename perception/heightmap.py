@@ -53,6 +53,7 @@ class MapperParams:
     index_cell_m: float = 0.02
     target_interior_only: bool = True
     target_max_slope: float = 1.5    # tan of the steepest map cell used as an ICP target
+    target_min_count: int = 2        # ICP may use cells seen twice: the frontier is what overlaps
 
 
 @dataclass
@@ -248,7 +249,7 @@ def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, 
 class HeightMap:
     """A fixed grid (board-sized or robot-centred) of fused heights and the upper bound."""
 
-    def __init__(self, shape: tuple[int, int], origin_xy, cell_m: float, min_count: int = 2):
+    def __init__(self, shape: tuple[int, int], origin_xy, cell_m: float, min_count: int = 3):
         nx, ny = int(shape[0]), int(shape[1])
         if nx < 1 or ny < 1:
             raise ValueError(f"height map shape must be positive, got {shape}")
@@ -256,8 +257,9 @@ class HeightMap:
             raise ValueError(f"cell_m must be > 0, got {cell_m}")
         self.cell_m = float(cell_m)
         self.origin_xy = (float(origin_xy[0]), float(origin_xy[1]))
-        # a cell is known once this many frames agree on it: a lone stereo mismatch seen by one
-        # frame only is not a height (measured: 52 mm RMSE on single-view cells, 3 mm on the rest)
+        # a cell is known once this many frames agree on it: a stereo mismatch seen by one or two
+        # frames only is not a height (rendered stereo, true poses: 52 mm RMSE on single-view
+        # cells; map RMSE 3.6-7.5 mm with 2 views required, 2.6-2.9 mm with 3)
         self.min_count = int(min_count)
         # ICP targets at the cell centres with the raw cell means worked better in the crawl than
         # at the points' centroids (mean final error 13 vs 18 mm over three boards)
@@ -322,7 +324,8 @@ class HeightMap:
         update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
 
     def target(self, x_range_m=None, y_range_m=None, stride: int = 1, interior_only: bool = True,
-               max_slope: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+               max_slope: float = np.inf, min_count: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Known cells (x, y, H) and their normals inside a window (default: the whole map)."""
         nx, ny = self.shape
         if x_range_m is None:
@@ -332,7 +335,8 @@ class HeightMap:
                                   np.array(self.cell_index(np.array([x_range_m[1], y_range_m[1]]))) + 1)
             i0, i1 = int(np.clip(i0, 0, nx)), int(np.clip(i1, 0, nx))
             j0, j1 = int(np.clip(j0, 0, ny)), int(np.clip(j1, 0, ny))
-        H = np.where(self.count >= self.min_count, self.heights, np.nan)
+        mc = self.min_count if min_count is None else int(min_count)
+        H = np.where(self.count >= mc, self.heights, np.nan)
         if self.target_at_centroids:
             mx, my = self.offset_x, self.offset_y
         else:
@@ -386,16 +390,18 @@ class TerrainMapper:
         result = None
         reason = ""
         n_target = 0
-        if p.icp_enabled and self.map.known_cells >= p.min_map_cells and coarse_w.shape[0] > 0:
+        anchored = int(np.count_nonzero(self.map.count >= p.target_min_count)) >= p.min_map_cells
+        if p.icp_enabled and anchored and coarse_w.shape[0] > 0:
             lo = np.nanmin(coarse_w[:, :2], axis=0) - p.target_margin_m
             hi = np.nanmax(coarse_w[:, :2], axis=0) + p.target_margin_m
             stride = p.target_stride
             window = ((lo[0], hi[0]), (lo[1], hi[1]))
-            tgt, nrm = self.map.target(*window, stride, p.target_interior_only, p.target_max_slope)
+            tgt, nrm = self.map.target(*window, stride, p.target_interior_only, p.target_max_slope,
+                                       p.target_min_count)
             while tgt.shape[0] > p.max_target_points:
                 stride += 1
                 tgt, nrm = self.map.target(*window, stride, p.target_interior_only,
-                                           p.target_max_slope)
+                                           p.target_max_slope, p.target_min_count)
             n_target = tgt.shape[0]
             tm["target_s"] = time.perf_counter() - t0
             t1 = time.perf_counter()

@@ -195,8 +195,8 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
               centre, lever, A, b, match):
     """Robust cost, matched count and residual sum of squares at pose T; fills A (6x6), b (6).
 
-    `match` holds each source point's previous match (sorted target index, -1 for none) as a
-    search hint and receives the new one.
+    `match` holds each source point's previous match (sorted target index; -1 for none; -j-2
+    for a rejected match j, kept as a search hint) and receives the new one.
     """
     A[:, :] = 0.0
     b[:] = 0.0
@@ -210,7 +210,9 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
         px = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
         py = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
         pz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
-        j, d2 = nearest(px, py, pz, tgt, start, lo, cell, nx, ny, nz, max_dist, match[i])
+        m = match[i]
+        hint = m if m >= 0 else (-m - 2 if m < -1 else -1)
+        j, d2 = nearest(px, py, pz, tgt, start, lo, cell, nx, ny, nz, max_dist, hint)
         match[i] = j
         if j < 0:
             continue
@@ -219,7 +221,7 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
         if d2 - r * r > max_tangent2:
             # the nearest target point is off to the side, not below: the surface under this
             # point is missing from the target (a hole, an occlusion edge), so no match
-            match[i] = -1
+            match[i] = -j - 2          # no pair, but keep j as the next search hint
             continue
         u = r * r / k2
         w = 1.0 / (1.0 + u)

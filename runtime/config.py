@@ -117,7 +117,7 @@ class PerceptionConfig:
                               doc="every n-th fine point casts a line-of-sight ray for the upper bound")
     icp_target_max_slope: float = param(1.5, lo=0.05, hi=100.0,
                                         doc="map cells steeper than this (tan) are no ICP target")
-    map_min_count: int = param(2, unit="frames", lo=1, hi=100,
+    map_min_count: int = param(3, unit="frames", lo=1, hi=100,
                                doc="a cell is known once this many frames agree on its height")
 
 

@@ -92,7 +92,7 @@ def test_heights_are_moved_to_the_cell_centres():
     xy = np.column_stack([(i.ravel() + rng.uniform(0.1, 0.5, (5, 400))).ravel() * 0.01,
                           (j.ravel() + rng.uniform(-0.5, 0.0, (5, 400))).ravel() * 0.01])
     z = 0.4 * xy[:, 0] - 0.2 * xy[:, 1]
-    for _ in range(2):
+    for _ in range(3):
         m.fuse(np.column_stack([xy, z]), 1e-6)
     truth = 0.4 * i * 0.01 - 0.2 * j * 0.01
     inner = (slice(1, -1), slice(1, -1))
@@ -104,7 +104,7 @@ def test_map_target_normals_follow_the_slope():
     m = HeightMap((30, 20), (0.0, 0.0), 0.005)
     xs = np.arange(30) * 0.005
     m.heights[:] = 0.3 * xs[:, None]                 # slope 0.3 along x
-    m.count[:] = 2
+    m.count[:] = 3
     m.heights[10, 10] = np.nan
     m.count[10, 10] = 0
     pts, nrm = m.target()
@@ -142,7 +142,7 @@ def test_integrate_corrects_the_guess_and_gates_jumps():
     m = HeightMap(H.shape, (0.0, 0.0), 0.005)
     m.heights[:] = H
     m.weight[:] = 1e6
-    m.count[:] = 2
+    m.count[:] = 3
     mapper = TerrainMapper(m, MapperParams(jump_m=0.03))
     T_true = np.eye(4)
     T_true[:3, 3] = (0.3, 0.25, 0.25)
