@@ -297,6 +297,18 @@ class HeightMap:
     def known_cells(self) -> int:
         return int(np.count_nonzero(self.count >= self.min_count))
 
+    def seed(self, heights: np.ndarray, bound: np.ndarray, sigma_m: float = 0.003) -> None:
+        """Start from a map fused before (a restarted worker resumes from the last map it sent):
+        its known cells count as confirmed with standard deviation sigma_m; the bound is kept."""
+        H = np.asarray(heights, float)
+        if H.shape != self.heights.shape or np.shape(bound) != self.heights.shape:
+            raise ValueError(f"seed maps {H.shape} do not match the map {self.heights.shape}")
+        k = np.isfinite(H)
+        self.heights[k] = H[k]
+        self.weight[k] = 1.0 / sigma_m ** 2
+        self.count[k] = np.maximum(self.count[k], self.min_count)
+        np.minimum(self.bound, bound, out=self.bound)
+
     def estimate(self) -> np.ndarray:
         """H[ix, iy] at the cell centres of the confirmed cells, NaN elsewhere: the map other
         modules use."""
@@ -404,6 +416,9 @@ class TerrainMapper:
                                            p.target_max_slope, p.target_min_count)
             n_target = tgt.shape[0]
             tm["target_s"] = time.perf_counter() - t0
+        # ICP needs enough confirmed map under this frame, not just somewhere in the map (the start
+        # footprint prior is behind the camera's first view)
+        if p.icp_enabled and n_target >= p.min_map_cells and coarse_w.shape[0] > 0:
             t1 = time.perf_counter()
             tc = TargetCloud(tgt, nrm, p.index_cell_m)
             tm["index_s"] = time.perf_counter() - t1
@@ -449,7 +464,7 @@ def warmup() -> None:
     nn_index.warmup()
     icp_mod.warmup()
     clouds_mod.warmup()
-    los_bound.warm_up()
+    los_bound.warmup()
     m = HeightMap((20, 20), (0.0, 0.0), 0.01)
     xy = np.random.default_rng(0).uniform(0, 0.19, (300, 2))
     pts = np.column_stack([xy, 0.01 * np.sin(30 * xy[:, 0])])

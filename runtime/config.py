@@ -44,6 +44,36 @@ class DriverConfig:
     can_interface: str = param("socketcan", choices=("socketcan", "virtual"),
                                doc="python-can interface (kind = can)")
     can_channel: str = param("can0", doc="CAN channel (kind = can)")
+    reconnect_s: float = param(0.2, unit="s", lo=0.01, hi=10.0,
+                               doc="serial/CAN: retry a lost port this often (reconnects disarmed)")
+    hello_timeout_s: float = param(0.5, unit="s", lo=0.01, hi=10.0,
+                                   doc="serial: wait this long for the hub's Hello on connect")
+    watchdog_s: float = param(0.1, unit="s", lo=0.005, hi=2.0,
+                              doc="firmware emulator: command watchdog (only command frames feed it)")
+    fault_action: str = param("damping", choices=("damping", "off"),
+                              doc="firmware emulator: safe output after a watchdog trip or disarm")
+    damping_kd: float = param(0.1, unit="N·m·s/rad", lo=0.0, hi=2.0,
+                              doc="firmware emulator: joint damping of the safe output")
+    telemetry_hz: float = param(500.0, unit="Hz", lo=10.0, hi=10_000.0,
+                                doc="firmware emulator: RobotState stream rate while no command "
+                                    "arrives (each command is answered with a state)")
+    can_host_id: int = param(0, lo=0, hi=0x7FF, doc="CAN id the actuator nodes reply on")
+    can_joint_ids: tuple = param(tuple(range(1, 13)), length=12,
+                                 doc="CAN node id of each joint, in joint order (FL, FR, HL, HR)")
+    can_foot_ids: tuple = param((0x21, 0x22, 0x23, 0x24), length=4,
+                                doc="CAN ids of the foot force sensors, in leg order")
+    can_imu_id: int = param(0x30, lo=0, hi=0x7FD,
+                            doc="CAN id of the IMU quaternion; gyro on +1, acceleration on +2")
+    can_p_max_rad: float = param(12.5, unit="rad", lo=0.1, hi=100.0,
+                                 doc="MIT fixed-point position span ±p_max (as in the nodes' firmware)")
+    can_v_max_rads: float = param(20.0, unit="rad/s", lo=0.1, hi=500.0,
+                                  doc="MIT fixed-point velocity span ±v_max")
+    can_kp_max: float = param(50.0, unit="N·m/rad", lo=0.1, hi=5000.0,
+                              doc="MIT fixed-point stiffness span 0 .. kp_max")
+    can_kd_max: float = param(2.0, unit="N·m·s/rad", lo=0.01, hi=100.0,
+                              doc="MIT fixed-point damping span 0 .. kd_max")
+    can_t_max_nm: float = param(2.0, unit="N·m", lo=0.01, hi=200.0,
+                                doc="MIT fixed-point torque span ±t_max")
 
 
 @dataclass(frozen=True)
@@ -72,7 +102,7 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    mode: str = param("off", choices=("off", "onboard", "no-fill", "oracle"),
+    mode: str = param("onboard", choices=("off", "onboard", "no-fill", "oracle"),
                       doc="where the terrain map comes from")
     cell_m: float = param(0.005, unit="m", lo=0.001, hi=0.05, doc="height-map cell size")
     latency_budget_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
@@ -123,9 +153,20 @@ class PerceptionConfig:
 
 @dataclass(frozen=True)
 class FillConfig:
-    window: int = param(9, unit="cells", lo=3, hi=41, doc="Fill-Terrain window w (odd)")
-    samples: int = param(100, lo=1, hi=10_000, doc="library patches drawn per missing cell (n)")
+    window: int = param(5, unit="cells", lo=3, hi=41,
+                        doc="Fill-Terrain window w (odd); 5 measured best of 5, 7, 9 on held-out terrains")
+    samples: int = param(200, lo=1, hi=10_000,
+                         doc="library patches drawn per missing cell (n); more is better, 200 "
+                             "fits a 200 x 200 fill in 100 ms")
     seed: int = param(0, lo=0, doc="random seed of the patch draws")
+    order: str = param("priority", choices=("priority", "scan"),
+                       doc="fill order: most known neighbours first (Efros-Leung) or the printed "
+                           "x-then-y scan")
+    library_terrains: int = param(10, lo=1, hi=100, doc="terrains in the Fill-Terrain library")
+    library_seed: int = param(1000, lo=0, doc="first seed of the library terrains (seeds "
+                                               "library_seed .. library_seed + library_terrains - 1)")
+    library_height_m: float = param(0.12, unit="m", lo=0.01, hi=0.5,
+                                    doc="max height difference of the library terrains")
 
 
 @dataclass(frozen=True)
@@ -134,18 +175,51 @@ class PlannerConfig:
     stability_margin_m: float = param(0.02, unit="m", lo=0.0, hi=0.05,
                                       doc="COG distance inside the support triangle before a swing")
     goal_x_m: float = param(1.6, unit="m", lo=0.0, hi=20.0, doc="walking goal along world x")
+    search_radius_m: float = param(0.04, unit="m", lo=0.0, hi=0.1,
+                                   doc="footholds are searched this far around the nominal one")
+    candidate_step_m: float = param(0.005, unit="m", lo=0.001, hi=0.02,
+                                    doc="spacing of the candidate footholds")
+    kinematic_weight: float = param(0.3, lo=0.0, hi=10.0,
+                                    doc="cost added at the search radius from the nominal foothold")
+    beam_width: int = param(6, lo=1, hi=64, doc="partial plans kept per horizon step")
+    max_slope: float = param(0.3, lo=0.05, hi=2.0,
+                             doc="terrain slope within the foot radius above which a foothold is a rim")
+    max_drop_m: float = param(0.035, unit="m", lo=0.005, hi=0.2,
+                              doc="a foothold with a drop larger than this within 2 cm is rejected")
 
 
 @dataclass(frozen=True)
 class GaitConfig:
     leg_order: tuple = param(("HR", "FR", "HL", "FL"), length=4,
                              doc="static crawl swing order (a permutation of FL FR HL HR)")
-    swing_s: float = param(0.5, unit="s", lo=0.05, hi=5.0, doc="swing duration")
-    shift_s: float = param(0.6, unit="s", lo=0.05, hi=5.0, doc="COG shift duration before a swing")
-    stride_m: float = param(0.08, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
+    swing_s: float = param(0.3, unit="s", lo=0.05, hi=5.0, doc="swing duration")
+    shift_s: float = param(0.1, unit="s", lo=0.01, hi=5.0, doc="shortest COG shift before a swing")
+    stride_m: float = param(0.12, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
     body_height_m: float = param(0.14, unit="m", lo=0.06, hi=0.2,
                                  doc="nominal hip height above the terrain under the feet")
     step_height_m: float = param(0.03, unit="m", lo=0.005, hi=0.12, doc="swing clearance")
+    load_s: float = param(0.04, unit="s", lo=0.01, hi=2.0,
+                          doc="a foot's load ramps on after touch-down and off before lift-off")
+    body_speed_m_s: float = param(0.2, unit="m/s", lo=0.01, hi=1.0,
+                                  doc="COG shifts are at most this fast on average")
+    climb_speed_m_s: float = param(0.05, unit="m/s", lo=0.005, hi=1.0,
+                                   doc="body height changes are at most this fast on average")
+    lift_margin_frac: float = param(0.75, lo=0.0, hi=1.0,
+                                    doc="lift-off waits until the measured COM margin is this fraction of the margin")
+    lift_wait_s: float = param(1.0, unit="s", lo=0.0, hi=10.0,
+                               doc="longest wait for the COM margin before the crawl stops")
+    reach_depth_m: float = param(0.04, unit="m", lo=0.0, hi=0.1,
+                                 doc="a late touch-down lowers the foot at most this far below its target")
+    body_accel_m_s2: float = param(1.0, unit="m/s²", lo=0.05, hi=10.0,
+                                   doc="peak body acceleration of a COG move (the feet push it by friction)")
+    rough_height_m: float = param(0.025, unit="m", lo=0.0, hi=0.5,
+                                  doc="terrain height span around the robot above which it steps as on rough ground")
+    rough_stride_m: float = param(0.08, unit="m", lo=0.0, hi=0.2, doc="stride on rough ground")
+    rough_swing_s: float = param(0.4, unit="s", lo=0.05, hi=5.0, doc="swing duration on rough ground")
+    rough_body_accel_m_s2: float = param(0.6, unit="m/s²", lo=0.05, hi=10.0,
+                                         doc="peak body acceleration on rough ground")
+    rough_shift_s: float = param(0.15, unit="s", lo=0.01, hi=5.0,
+                                 doc="shortest COG shift on rough ground")
 
 
 @dataclass(frozen=True)
@@ -164,8 +238,9 @@ class ControlConfig:
 @dataclass(frozen=True)
 class SimConfig:
     physics_hz: float = param(1000.0, unit="Hz", lo=200.0, hi=10_000.0, doc="physics step rate")
-    terrain: str = param("flat", choices=("flat", "rocks"),
-                         doc="flat ground, or a procedural rock field between start and goal pads")
+    terrain: str = param("paper", choices=("flat", "rocks", "paper"),
+                         doc="flat ground, or a rock field between start and goal pads: quick "
+                             "procedural slabs (rocks) or the paper's pybullet rock drop (paper)")
     terrain_seed: int = param(0, lo=0, doc="terrain random seed")
     terrain_height_m: float = param(0.06, unit="m", lo=0.0, hi=0.2,
                                     doc="rock field maximum height difference")
@@ -173,6 +248,35 @@ class SimConfig:
     rotor_inertia_kgm2: float = param(1e-7, unit="kg·m²", lo=0.0, hi=1e-4,
                                       doc="motor rotor inertia, reflected through the gear ratio")
     gui: bool = param(False, doc="open the pybullet GUI (needs a display)")
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    ready_timeout_s: float = param(5.0, unit="s", lo=0.1, hi=120.0,
+                                   doc="serve: every joint must report within this after the driver opens")
+    watchdog_fraction: float = param(0.5, lo=0.1, hi=0.9,
+                                     doc="WATCHDOG=1 interval as a fraction of systemd's WatchdogSec")
+    watchdog_max_miss_ratio: float = param(0.1, lo=0.0, hi=1.0,
+                                           doc="a watchdog interval missing more than this fraction of its "
+                                               "deadlines sends no WATCHDOG=1")
+    status_period_s: float = param(1.0, unit="s", lo=0.1, hi=60.0, doc="STATUS= update period")
+    stop_timeout_s: float = param(6.0, unit="s", lo=0.5, hi=60.0,
+                                  doc="SIGTERM to limp at the latest (keep below the unit's TimeoutStopSec)")
+    rt_priority: int = param(80, lo=0, hi=99,
+                             doc="SCHED_FIFO priority of the control thread; 0 keeps the normal scheduler")
+    loop_cpu: int = param(1, lo=-1, hi=1023, doc="CPU core of the control thread; -1 does not pin")
+    worker_cpu: int = param(0, lo=-1, hi=1023,
+                            doc="CPU core of the perception worker and other threads; -1: every core but loop_cpu")
+    mlock: bool = param(True, doc="lock all memory (mlockall) so the loop never page-faults")
+    gc_freeze: bool = param(True, doc="collect and freeze the garbage collector after warm-up")
+    timer_slack_ns: int = param(1, unit="ns", lo=0, hi=10_000_000,
+                                doc="control thread timer slack; 0 leaves the kernel default (50 µs)")
+    telemetry_dir: str = param("", doc="telemetry files; empty: $STATE_DIRECTORY, else ~/.local/state/rockstep")
+    telemetry_hz: float = param(50.0, unit="Hz", lo=0.0, hi=2000.0,
+                                doc="telemetry records per second (decimated loop ticks); 0 turns it off")
+    telemetry_max_bytes: int = param(16 << 20, unit="B", lo=4096, hi=1 << 32,
+                                     doc="a telemetry file rotates when it would grow beyond this")
+    telemetry_keep: int = param(8, unit="files", lo=1, hi=1000, doc="rotated telemetry files kept")
 
 
 @dataclass(frozen=True)
@@ -186,6 +290,7 @@ class Config:
     gait: GaitConfig = field(default_factory=GaitConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
 
 
 SECTIONS: dict[str, type] = {f.name: f.default_factory for f in fields(Config)}  # type: ignore[misc]

@@ -21,6 +21,25 @@ from runtime.stats import TickStats
 log = logging.getLogger(__name__)
 
 
+class RateLimitedLog:
+    """Logs the first occurrence at once, then at most one line per interval with the count of
+    those suppressed: an unplugged port must not flood the journal from a 500 Hz loop."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 1.0):
+        self.logger, self.interval_s = logger, interval_s
+        self._next: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def error(self, key: str, msg: str, *args) -> None:
+        now = time.monotonic()
+        if now < self._next.get(key, 0.0):
+            self._held[key] = self._held.get(key, 0) + 1
+            return
+        held = self._held.pop(key, 0)
+        self.logger.error(msg + (f" ({held} more since the last report)" if held else ""), *args)
+        self._next[key] = now + self.interval_s
+
+
 class Controller(Protocol):
     done: bool
 
@@ -43,6 +62,8 @@ class ControlLoop:
         self.ticks = 0
         self.wall_s = 0.0
         self._stop = False
+        self._prepared = False
+        self._errors = RateLimitedLog(log)
 
     def stop(self) -> None:
         """Ask the loop to end after the current tick (safe from a signal handler)."""
@@ -67,13 +88,20 @@ class ControlLoop:
             self.driver.write(cmd)
         except DriverError as e:
             self.driver_errors += 1
-            log.error("driver write failed: %s", e)
+            self._errors.error("write", "driver write failed: %s", e)
         return cmd
+
+    def prepare(self) -> None:
+        """Collect and freeze start-up garbage now (it can take a while), e.g. before arming the
+        motors, so that the first command follows the arm within the firmware's watchdog."""
+        if not self._prepared:
+            gc.collect()
+            gc.freeze()      # start-up objects never get scanned again
+            self._prepared = True
 
     def run(self, duration_s: float | None = None) -> TickStats:
         clock, period = self.clock, self.period_s
-        gc.collect()
-        gc.freeze()          # start-up objects never get scanned again
+        self.prepare()
         wall0 = time.perf_counter()
         t0 = clock.now()
         k = 0
@@ -92,7 +120,7 @@ class ControlLoop:
                     state = None
                 except DriverError as e:
                     self.driver_errors += 1
-                    log.error("driver read failed: %s", e)
+                    self._errors.error("read", "driver read failed: %s", e)
                     state = None
                 c1 = time.perf_counter()
                 cmd = self.decide(state)
@@ -113,4 +141,5 @@ class ControlLoop:
         finally:
             self.wall_s = time.perf_counter() - wall0
             gc.unfreeze()
+            self._prepared = False
         return self.stats

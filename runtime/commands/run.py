@@ -4,11 +4,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from firmware_iface.errors import DriverError
 from runtime import app, config
 from runtime.loop import ControlLoop
 
@@ -16,38 +18,93 @@ log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
-    p = sub.add_parser("run", help="run the controller (stand up, hold, sit down)")
+    p = sub.add_parser("run", help="run the controller: stand-up demo, or crawl across the course")
     p.add_argument("--sim", action="store_true", help="drive the pybullet simulated robot")
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument("--clock", choices=("sim", "wall"), help="override [loop] clock")
+    p.add_argument("--perception", choices=("off", "onboard", "no-fill", "oracle"),
+                   help="override [perception] mode: off = stand-up demo, oracle = crawl across "
+                        "the course with the true map (never the true pose)")
+    p.add_argument("--terrain-height-m", type=float, metavar="H",
+                   help="override [sim] terrain_height_m; H > 0 on a flat config selects 'rocks'")
+    p.add_argument("--terrain-seed", type=int, metavar="S", help="override [sim] terrain_seed")
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (default: when the behaviour finishes)")
-    p.add_argument("--report", metavar="DIR", help="write DIR/summary.json")
+    p.add_argument("--report", metavar="DIR",
+                   help="write DIR/summary.json, the PNGs and (crossing) DIR/telemetry.msgpack")
+    p.add_argument("--log", metavar="FILE", help="crossing telemetry log (default DIR/telemetry.msgpack)")
+    p.add_argument("--driver", choices=("sim", "serial", "can"),
+                   help="override [driver] kind (sim is the same as --sim)")
+    p.add_argument("--port", metavar="PATH", help="override [driver] port (serial)")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config.load(args.config)
+def apply_overrides(cfg: config.Config, args: argparse.Namespace) -> config.Config:
+    """Command-line flags as validated config overrides."""
+    over = {}
+    if args.sim and args.driver not in (None, "sim"):
+        raise config.ConfigError(f"--sim and --driver {args.driver} contradict each other")
+    if args.driver or args.sim:
+        over["driver__kind"] = "sim" if args.sim else args.driver
+    if args.port:
+        over["driver__port"] = args.port
     if args.clock:
-        cfg = config.override(cfg, loop__clock=args.clock)
+        over["loop__clock"] = args.clock
+    if args.perception:
+        over["perception__mode"] = args.perception
+    if args.terrain_seed is not None:
+        over["sim__terrain_seed"] = args.terrain_seed
+    if args.terrain_height_m is not None:
+        over["sim__terrain_height_m"] = args.terrain_height_m
+        if args.terrain_height_m > 0 and cfg.sim.terrain == "flat":
+            over["sim__terrain"] = "rocks"
+    return config.override(cfg, **over) if over else cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = apply_overrides(config.load(args.config), args)
+    args.sim = cfg.driver.kind == "sim"
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
-    if not args.sim and cfg.driver.kind == "sim":
-        raise config.ConfigError("[driver] kind: 'sim' needs --sim (or choose serial or can)")
     if not args.sim:
-        raise config.ConfigError(f"[driver] kind: {cfg.driver.kind!r} is not available in this build")
-    summary = run_standup(cfg, duration_s=args.duration)
-    print_summary(summary)
+        if args.clock == "sim":
+            raise config.ConfigError("--clock sim: lockstep needs the simulated robot (--sim)")
+        cfg = config.override(cfg, loop__clock="wall")
+    mode = cfg.perception.mode
+    if not args.sim:
+        if args.perception not in (None, "off"):
+            raise config.ConfigError(f"--perception {args.perception}: the crossing runs on the "
+                                     "simulated robot (--sim); on serial/CAN `run` is the stand-up")
+        log.info("driver %s: running the stand-up (the crossing needs --sim)", cfg.driver.kind)
+        mode = "off"
+    if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
+        raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
+                                 f"got {cfg.camera.kind!r}")
+    try:
+        if mode != "off":
+            summary = run_crossing(cfg, duration_s=args.duration, figures_dir=args.report,
+                                   log_path=args.log or (Path(args.report) / "telemetry.msgpack"
+                                                         if args.report else None))
+            print_crossing(summary)
+            ok = summary["crossing"]["success"]
+        else:
+            summary = run_standup(cfg, duration_s=args.duration)
+            print_summary(summary)
+            ok = summary["standup"]["stood"]
+    except DriverError as e:
+        print(f"rockstep: driver: {e}", file=sys.stderr)
+        return 1
     if args.report:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         print(f"report: {out / 'summary.json'}")
-    return 0 if summary["standup"]["stood"] else 1
+    return 0 if ok else 1
 
 
 def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
-    rig = app.build_sim_rig(cfg)
+    hardware = cfg.driver.kind != "sim"
+    rig = app.build_hw_rig(cfg) if hardware else app.build_sim_rig(cfg)
     world = rig.world
     try:
         rig.driver.open()
@@ -60,38 +117,53 @@ def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
             # evaluation only: joint tracking and the true body height while holding the stand
             if controller.phase == "hold" and state is not None:
                 hold_err.append(float(np.abs(state.q - cmd.q).max()))
-                hold_height.append(float(world.base_pose().pos[2]))
+                hold_height.append(float(world.base_pose().pos[2]) if world is not None
+                                   else _height_from_legs(state.q))
 
         loop = ControlLoop(rig.clock, rig.driver, controller, sup, cfg.loop.rate_hz,
                            cfg.loop.stats_capacity, on_tick=on_tick)
-        sim_t0, wall0 = world.t, time.perf_counter()
+        loop.prepare()
+        # the operator started the run: the one explicit arm, just before the first command
+        rig.driver.arm()
+        sim_t0, wall0 = (world.t if world is not None else 0.0), time.perf_counter()
         loop.run(duration_s if duration_s is not None else controller.duration_s + 0.1)
         wall = time.perf_counter() - wall0
-        sim_time = world.t - sim_t0
+        sim_time = world.t - sim_t0 if world is not None else wall
         stats = loop.stats.summary()
         err = np.array(hold_err) if hold_err else np.array([np.nan])
         height = np.array(hold_height) if hold_height else np.array([np.nan])
         stood = bool(hold_err) and float(np.median(height)) > 0.8 * cfg.gait.body_height_m
-        return {
+        out = {
             "loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz, "clock": cfg.loop.clock,
                      **stats},
-            "sim": {"realtime_factor": sim_time / wall if wall > 0 else float("inf"),
-                    "sim_time_s": sim_time, "wall_s": wall, "physics_hz": cfg.sim.physics_hz,
-                    "torque_saturated_steps": int(world.saturated_steps.sum())},
             "driver": rig.driver.health.as_dict(),
             "safety": {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults},
             "standup": {"stood": stood, "phase": controller.phase,
                         "hold_joint_error_max_rad": float(np.nanmax(err)),
                         "hold_joint_error_p50_rad": float(np.nanmedian(err)),
                         "hold_body_height_m": float(np.nanmedian(height)),
-                        "unreachable_targets": controller.unreachable},
+                        "unreachable_targets": controller.unreachable,
+                        "height_from": "sim truth" if world is not None else "leg kinematics"},
         }
+        if world is not None:
+            out["sim"] = {"realtime_factor": sim_time / wall if wall > 0 else float("inf"),
+                          "sim_time_s": sim_time, "wall_s": wall, "physics_hz": cfg.sim.physics_hz,
+                          "torque_saturated_steps": int(world.saturated_steps.sum())}
+        else:
+            out["transport"] = rig.driver.stats()
+        return out
     finally:
         rig.close()
 
 
+def _height_from_legs(q: np.ndarray) -> float:
+    """Hip height above the stance feet from joint angles alone (no ground truth on hardware)."""
+    from control.kinematics import LITTLEDOG, forward
+    return float(-forward(q, LITTLEDOG)[:, 2].mean() + LITTLEDOG.foot_radius_m)
+
+
 def print_summary(s: dict) -> None:
-    lp, sim, st = s["loop"], s["sim"], s["standup"]
+    lp, sim, st = s["loop"], s.get("sim"), s["standup"]
     us = 1e6
     print(f"loop    {lp['rate_hz']:.0f} Hz ({lp['clock']} clock), {lp['ticks']} ticks, "
           f"{lp['missed']} missed deadlines")
@@ -100,8 +172,397 @@ def print_summary(s: dict) -> None:
     print(f"        compute  p50 {lp['compute_p50_s'] * us:.0f} µs  p99 {lp['compute_p99_s'] * us:.0f} µs"
           f"  max {lp['compute_max_s'] * us:.0f} µs   (controller)")
     print(f"        driver   p50 {lp['io_p50_s'] * us:.0f} µs  p99 {lp['io_p99_s'] * us:.0f} µs   (read + write)")
-    print(f"sim     {sim['sim_time_s']:.2f} s simulated in {sim['wall_s']:.2f} s wall "
-          f"({sim['realtime_factor']:.1f}x real time), {sim['torque_saturated_steps']} saturated joint-steps")
+    if sim is not None:
+        print(f"sim     {sim['sim_time_s']:.2f} s simulated in {sim['wall_s']:.2f} s wall "
+              f"({sim['realtime_factor']:.1f}x real time), {sim['torque_saturated_steps']} saturated joint-steps")
+    else:
+        print(f"driver  {s['driver']}")
     print(f"stand   {'stood' if st['stood'] else 'FAILED to stand'}: body height "
           f"{st['hold_body_height_m'] * 100:.1f} cm, hold joint error max "
           f"{st['hold_joint_error_max_rad']:.4f} rad; safety {s['safety']['mode']}")
+
+
+# -- crossing (perception oracle) ------------------------------------------------------------------
+def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = None):
+    """The crawl controller from the [planner], [gait] and [control] sections.
+
+    Lockstep plans at the touch-down tick itself (deterministic; that tick's time is the plan's,
+    reported apart); real time plans in a worker thread so no tick waits for it.
+    """
+    if threaded_planner is None:
+        threaded_planner = cfg.loop.clock == "wall"
+    from control.crawl import Crawl, CrawlParams
+    from control.footholds import FootholdWeights
+    from control.planner import PlannerParams
+    from firmware_iface.messages import JointLimits
+    from firmware_iface.robot import BODY
+
+    pl, g, c = cfg.planner, cfg.gait, cfg.control
+    params = CrawlParams(body_height_m=g.body_height_m, stand_s=c.stand_s, swing_s=g.swing_s,
+                         shift_s=g.shift_s, load_s=g.load_s, body_speed_m_s=g.body_speed_m_s,
+                         climb_speed_m_s=g.climb_speed_m_s, body_accel_m_s2=g.body_accel_m_s2,
+                         step_clearance_m=g.step_height_m,
+                         wait_max_s=g.lift_wait_s, lift_margin_frac=g.lift_margin_frac,
+                         reach_depth_m=g.reach_depth_m, goal_x_m=pl.goal_x_m,
+                         margin_m=pl.stability_margin_m, stride_m=g.stride_m,
+                         rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
+                         rough_swing_s=g.rough_swing_s,
+                         rough_body_accel_m_s2=g.rough_body_accel_m_s2,
+                         rough_shift_s=g.rough_shift_s)
+    pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
+                            search_radius_m=pl.search_radius_m,
+                            candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
+                            kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
+                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m)
+    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m)
+    lim = JointLimits.littledog()
+    return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
+                 lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
+                 weights=weights)
+
+
+def write_figures(out: Path, terrain, map_source, onboard: bool, path_est, path_true) -> list[str]:
+    """Evaluation pictures: the map against the truth (onboard) and the path (Fig. 10)."""
+    from runtime import figures
+    out.mkdir(parents=True, exist_ok=True)
+    snap = map_source.latest()
+    written = []
+    if onboard:
+        written.append(figures.map_vs_truth(out / "map_vs_truth.png", snap.heights,
+                                            map_source.measured, terrain, snap.cell_m,
+                                            snap.origin_xy))
+    written.append(figures.path_figure(out / "path.png", terrain, np.array(path_est)[:, :2] if path_est else np.zeros((0, 2)),
+                                       np.array(path_true)[:, :2] if path_true else np.zeros((0, 2)),
+                                       snap.cell_m, snap.origin_xy, snap.heights.shape))
+    return [str(p) for p in written]
+
+
+def map_errors(snapshot, terrain, measured_heights: np.ndarray) -> dict:
+    """Evaluation only: the map against the true terrain, on measured cells and on all known
+    (measured or filled) cells."""
+    ox, oy = snapshot.origin_xy
+    nx, ny = snapshot.heights.shape
+    X, Y = np.meshgrid(ox + snapshot.cell_m * np.arange(nx), oy + snapshot.cell_m * np.arange(ny),
+                       indexing="ij")
+    truth = terrain.height_at(X, Y)
+
+    def rms(H):
+        m = np.isfinite(H)
+        return (float(np.sqrt(np.mean((H[m] - truth[m]) ** 2))) if m.any() else float("nan")), int(m.sum())
+
+    rmse_meas, n_meas = rms(measured_heights)
+    rmse_known, n_known = rms(snapshot.heights)
+    return {"map_cells_measured": n_meas, "map_rmse_measured_m": rmse_meas,
+            "map_cells_known": n_known, "map_rmse_known_m": rmse_known}
+
+
+def oracle_map_source(terrain):
+    """The true map as a map source; terrain cost from perception.costmap when it is available."""
+    from control.footholds import MapSnapshot, StaticMapSource
+    cost = None
+    try:
+        from perception.costmap import cost_map
+    except ImportError:
+        log.info("perception.costmap not available: foothold terms only")
+    else:
+        cost = cost_map(terrain.heights, terrain.cell_m)
+    return StaticMapSource(MapSnapshot(np.asarray(terrain.heights, float), terrain.cell_m,
+                                       tuple(terrain.origin_xy), cost=cost, version=1))
+
+
+class CrossingMonitor:
+    """Evaluation only (ground truth): slips per stance, true COM margin on swing ticks,
+    saturated ticks, body contact and tilt. It never feeds anything back to the controller."""
+
+    def __init__(self, world, crawl, tau_max: np.ndarray, contact_every: int = 10):
+        from control.kinematics import com_body, forward
+        self._fk, self._com = forward, com_body
+        self.world, self.crawl, self.tau_max = world, crawl, tau_max
+        self.contact_every = contact_every
+        from firmware_iface.robot import BODY
+        bx, by, bz = BODY.size_m
+        gx, gy = np.meshgrid(np.linspace(-bx / 2, bx / 2, 9), np.linspace(-by / 2, by / 2, 3))
+        # points of the body box's bottom face and lower edges, body frame
+        self.box_pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -bz / 2)])
+        self.limb_contact_ticks = 0
+        self.ticks = 0
+        self.walk_ticks = 0
+        self.saturated_ticks = 0
+        self.body_contact = False
+        self.max_tilt_rad = 0.0
+        self.stance_start = [None] * 4
+        self.stance_max = np.zeros(4)
+        self.slips_m: list[float] = []
+        self.true_margin_min = np.inf
+        self.true_margin_ticks_below = 0
+        self.swing_ticks = 0
+        self.t_walk0 = None
+        self.x_walk0 = None
+        self.t_stop = None
+        self.x_end = 0.0
+
+    def __call__(self, i, state, cmd) -> bool:
+        """Per tick; returns True when the run should end (a fall)."""
+        from runtime.safety import tilt_rad
+        from control.body import support_margin
+        w, crawl = self.world, self.crawl
+        self.ticks += 1
+        base = w.base_pose()
+        self.x_end = float(base.pos[0])
+        roll, pitch = tilt_rad(base.quat_xyzw)
+        self.max_tilt_rad = max(self.max_tilt_rad, abs(roll), abs(pitch))
+        if i % self.contact_every == 0 and w.body_contact():
+            # the trunk itself on the terrain is a fall; a shank brushing a rock is counted
+            pts = base.pos + self.box_pts @ base.matrix[:3, :3].T
+            ground = w.terrain.height_at(pts[:, 0], pts[:, 1])
+            if np.any(ground > pts[:, 2] - 0.002):
+                self.body_contact = True
+            else:
+                self.limb_contact_ticks += self.contact_every
+        if crawl.est is None or state is None:
+            return self.body_contact
+        if self.t_walk0 is None:
+            self.t_walk0, self.x_walk0 = w.t, float(base.pos[0])
+        if crawl.seq.phase.value != "stop":
+            self.walk_ticks += 1
+            if np.any(np.abs(w.tau) >= self.tau_max * 0.999):
+                self.saturated_ticks += 1
+        elif self.t_stop is None:
+            self.t_stop = w.t
+        R = base.matrix[:3, :3]
+        feet_b = self._fk(state.q)
+        feet = base.pos + feet_b @ R.T
+        stance = crawl.seq.stance_mask()
+        # A ball foot rolls as its shank turns; slip is what the contact point moved beyond that.
+        yaw = np.arctan2(R[1, 0], R[0, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        shank_x = roll + state.q[0::3]
+        shank_y = pitch + state.q[1::3] + state.q[2::3]
+        r = crawl.geo.foot_radius_m
+        for leg in range(4):
+            if stance[leg]:
+                if self.stance_start[leg] is None:
+                    self.stance_start[leg] = (feet[leg].copy(), shank_x[leg], shank_y[leg])
+                    self.stance_max[leg] = 0.0
+                p0, ax0, ay0 = self.stance_start[leg]
+                dx, dy = r * (shank_y[leg] - ay0), -r * (shank_x[leg] - ax0)
+                roll_xy = np.array([cy * dx - sy * dy, sy * dx + cy * dy])
+                d = float(np.hypot(*(feet[leg, :2] - p0[:2] - roll_xy)))
+                self.stance_max[leg] = max(self.stance_max[leg], d)
+            elif self.stance_start[leg] is not None:
+                self.slips_m.append(float(self.stance_max[leg]))
+                self.stance_start[leg] = None
+        if crawl.seq.swinging:
+            self.swing_ticks += 1
+            leg = crawl.seq.leg
+            com = base.pos + R @ self._com(feet_b)
+            m = support_margin(com[:2], feet[[j for j in range(4) if j != leg], :2])
+            self.true_margin_min = min(self.true_margin_min, m)
+            if m < crawl.p.margin_m:
+                self.true_margin_ticks_below += 1
+        return self.body_contact
+
+
+class CpuTimed:
+    """Controller wrapper recording each step's thread CPU time: on a shared machine, wall-clock
+    compute includes the time other processes held the core; CPU time is the tick's own cost."""
+
+    def __init__(self, inner, capacity: int):
+        self.inner = inner
+        self.cpu_s = np.zeros(capacity)
+        self.n = 0
+
+    @property
+    def done(self) -> bool:
+        return self.inner.done
+
+    def step(self, state, t_s):
+        c0 = time.thread_time()
+        cmd = self.inner.step(state, t_s)
+        if self.n < self.cpu_s.size:
+            self.cpu_s[self.n] = time.thread_time() - c0
+            self.n += 1
+        return cmd
+
+    def summary(self) -> dict:
+        c = self.cpu_s[:self.n] if self.n else np.zeros(1)
+        return {"controller_cpu_p50_s": float(np.percentile(c, 50)),
+                "controller_cpu_p99_s": float(np.percentile(c, 99)),
+                "controller_cpu_max_s": float(c.max())}
+
+
+def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
+                 hook=None, figures_dir: str | Path | None = None,
+                 log_path: str | Path | None = None) -> dict:
+    """Stand up and crawl across the course, with the true map (oracle) or onboard perception;
+    success, time, speed, margins, and the perception figures.
+
+    hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults)."""
+    from control.kinematics import warm_kernels
+    from runtime.safety import Mode
+
+    warm_kernels()
+    if cfg.loop.clock == "wall":
+        # the planner thread must not hold the GIL for a whole default 5 ms switch interval
+        sys.setswitchinterval(2e-4)
+    mode = cfg.perception.mode
+    library = None
+    if mode == "onboard":
+        from runtime.onboard import library_file
+        library = library_file(cfg, progress=log.info)
+    rig = app.build_sim_rig(cfg, terrain=terrain)
+    world = rig.world
+    onboard = None
+    if mode == "oracle":
+        map_source = oracle_map_source(world.terrain)
+    else:
+        from runtime.onboard import OnboardMapSource, map_spec_for_course
+        map_source = OnboardMapSource(map_spec_for_course(cfg))
+    crawl = build_crawl(cfg, map_source)
+    path_est, path_true = [], []
+    telemetry = None
+    if log_path is not None:
+        from runtime.telemetry import TelemetryWriter
+        telemetry = TelemetryWriter(log_path, queue_size=1 << 15).start()
+        telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=world.terrain.name)
+    try:
+        if mode != "oracle":
+            from runtime.onboard import OnboardPerception
+            rig.camera.open()
+            onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
+                                        lockstep=cfg.loop.clock == "sim", library=library,
+                                        telemetry=telemetry)
+            onboard.start()
+        crawl.warm()
+        rig.driver.open()
+        sup = app.build_supervisor(cfg, rig.driver)
+        mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
+        loop = None
+
+        def on_tick(i, state, cmd):
+            if onboard is not None and state is not None:
+                onboard.on_tick(state.t_s)
+            if hook is not None and state is not None:
+                hook(state.t_s, crawl, onboard)
+            if i % 50 == 0 and crawl.est is not None:
+                # evaluation only: the estimate beside the true path (Fig. 10)
+                path_est.append(crawl.est.pos.copy())
+                path_true.append(world.base_pose().pos)
+            if telemetry is not None and i % 10 == 0 and state is not None:
+                k = (loop.stats.n - 1) % loop.stats.capacity
+                telemetry.put("tick", state.t_s, phase=crawl.phase,
+                              lateness_s=float(loop.stats.lateness_s[k]),
+                              compute_s=float(loop.stats.compute_s[k]),
+                              est_pos=crawl.est.pos.copy() if crawl.est is not None else None,
+                              feet=crawl.est.feet_world.copy() if crawl.est is not None else None,
+                              stance=crawl.seq.stance_mask().copy() if crawl.est is not None else None,
+                              # evaluation only (simulation): never read by the controller
+                              true_pos=world.base_pose().pos)
+            if mon(i, state, cmd) or sup.mode == Mode.LIMP:
+                loop.stop()
+
+        timed = CpuTimed(crawl, cfg.loop.stats_capacity)
+        loop = ControlLoop(rig.clock, rig.driver, timed, sup, cfg.loop.rate_hz,
+                           cfg.loop.stats_capacity, on_tick=on_tick)
+        if duration_s is None:
+            # generous: the course at a quarter of the vendor crawl's speed, plus the stand-up
+            duration_s = cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
+        sim_t0, wall0 = world.t, time.perf_counter()
+        loop.run(duration_s)
+        wall = time.perf_counter() - wall0
+        sim_time = world.t - sim_t0
+        stats = loop.stats.summary()
+        rep = crawl.report()
+        fell = mon.body_contact or sup.mode == Mode.LIMP or \
+            mon.max_tilt_rad > np.radians(cfg.control.max_tilt_deg)
+        t_end = mon.t_stop if mon.t_stop is not None else world.t
+        walk_s = (t_end - mon.t_walk0) if mon.t_walk0 is not None else 0.0
+        dist = mon.x_end - (mon.x_walk0 if mon.x_walk0 is not None else 0.0)
+        reached = mon.x_end >= cfg.planner.goal_x_m - 0.05
+        success = bool(reached and not fell and rep["reached_goal_estimate"])
+        if success:
+            reason = "goal reached"
+        elif fell:
+            reason = ("body touched the terrain" if mon.body_contact else
+                      f"fall: {sup.reason}" if sup.mode == Mode.LIMP else "body tilt beyond the limit")
+        elif rep["stop_reason"]:
+            reason = f"stopped: {rep['stop_reason']}"
+        else:
+            reason = "timeout before the goal"
+        slips = np.array(mon.slips_m) if mon.slips_m else np.array([0.0])
+        out = {
+            "loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz, "clock": cfg.loop.clock,
+                     **stats, **timed.summary()},
+            "sim": {"realtime_factor": sim_time / wall if wall > 0 else float("inf"),
+                    "sim_time_s": sim_time, "wall_s": wall, "physics_hz": cfg.sim.physics_hz,
+                    "torque_saturated_steps": int(world.saturated_steps.sum()),
+                    "terrain": world.terrain.name},
+            "driver": rig.driver.health.as_dict(),
+            "safety": {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults},
+            "crossing": {
+                "success": success, "reason": reason,
+                "terrain_height_m": cfg.sim.terrain_height_m if cfg.sim.terrain != "flat" else 0.0,
+                "terrain_seed": cfg.sim.terrain_seed,
+                "time_s": walk_s, "distance_m": dist,
+                "speed_m_s": dist / walk_s if walk_s > 0 else 0.0,
+                "min_stability_margin_m": float(mon.true_margin_min),
+                "swing_ticks_below_margin_frac": mon.true_margin_ticks_below / max(mon.swing_ticks, 1),
+                "slip_per_stance_p50_m": float(np.median(slips)),
+                "slip_per_stance_max_m": float(slips.max()),
+                "stances": len(mon.slips_m),
+                "saturated_tick_frac": mon.saturated_ticks / max(mon.walk_ticks, 1),
+                "swing_collisions": rep["swing_collisions"],
+                "limb_contact_s": mon.limb_contact_ticks / cfg.loop.rate_hz,
+                "steps": rep["steps"],
+                "max_tilt_deg": float(np.degrees(mon.max_tilt_rad)),
+                "controller": rep,
+            },
+        }
+        out["crossing"]["final_position_error_m"] = float(
+            np.linalg.norm(path_est[-1][:2] - path_true[-1][:2])) if path_est else float("nan")
+        out["paths"] = {"estimated": np.array(path_est).tolist(), "true": np.array(path_true).tolist()}
+        if onboard is not None:
+            out["perception"] = {"mode": mode, **onboard.report(),
+                                 **map_errors(map_source.latest(), world.terrain, map_source.measured)}
+        if figures_dir is not None:
+            out["figures"] = write_figures(Path(figures_dir), world.terrain, map_source,
+                                           onboard is not None, path_est, path_true)
+        if telemetry is not None:
+            snap = map_source.latest()
+            telemetry.put("map", world.t, heights=snap.heights, cost=snap.cost,
+                          bound=snap.upper_bound, measured=getattr(map_source, "measured", None),
+                          cell_m=snap.cell_m, origin_xy=list(snap.origin_xy))
+            telemetry.put("truth", world.t, heights=world.terrain.heights,
+                          cell_m=world.terrain.cell_m, origin_xy=list(world.terrain.origin_xy))
+            telemetry.put("summary", world.t, summary={k: v for k, v in out.items() if k != "paths"})
+        return out
+    finally:
+        if onboard is not None:
+            onboard.stop()
+        if telemetry is not None:
+            st = telemetry.close()
+            log.info("telemetry: %d records, %d dropped, %.1f MB", st.written, st.dropped, st.bytes / 1e6)
+        crawl.close()
+        rig.close()
+
+
+def print_crossing(s: dict) -> None:
+    lp, sim, c = s["loop"], s["sim"], s["crossing"]
+    us = 1e6
+    print(f"loop    {lp['rate_hz']:.0f} Hz ({lp['clock']} clock), {lp['ticks']} ticks, "
+          f"{lp['missed']} missed deadlines")
+    print(f"        compute  p50 {lp['compute_p50_s'] * us:.0f} µs  p99 {lp['compute_p99_s'] * us:.0f} µs"
+          f"  max {lp['compute_max_s'] * us:.0f} µs   (controller)")
+    print(f"        cpu      p50 {lp['controller_cpu_p50_s'] * us:.0f} µs  p99 "
+          f"{lp['controller_cpu_p99_s'] * us:.0f} µs  max {lp['controller_cpu_max_s'] * us:.0f} µs"
+          f"   (crawl controller's own CPU time per tick; max is a planning tick)")
+    print(f"sim     {sim['sim_time_s']:.1f} s simulated in {sim['wall_s']:.1f} s wall "
+          f"({sim['realtime_factor']:.1f}x real time), terrain {sim['terrain']}")
+    print(f"cross   {'SUCCESS' if c['success'] else 'FAILED'} ({c['reason']}): {c['distance_m']:.2f} m "
+          f"in {c['time_s']:.1f} s = {c['speed_m_s'] * 100:.1f} cm/s, {c['steps']} steps")
+    print(f"        min COM margin on swing ticks {c['min_stability_margin_m'] * 100:.1f} cm "
+          f"({c['swing_ticks_below_margin_frac'] * 100:.1f} % of swing ticks below the margin), "
+          f"slip per stance p50 {c['slip_per_stance_p50_m'] * 1000:.1f} mm max "
+          f"{c['slip_per_stance_max_m'] * 1000:.1f} mm")
+    print(f"        saturated ticks {c['saturated_tick_frac'] * 100:.1f} %, swing collisions "
+          f"{c['swing_collisions']}, limb-terrain contact {c['limb_contact_s']:.1f} s, max tilt {c['max_tilt_deg']:.1f}°; safety {s['safety']['mode']}")

@@ -1,0 +1,150 @@
+"""Body pose estimate by dead reckoning: IMU orientation plus leg odometry over the stance feet.
+
+Each stance foot's contact point is assumed fixed where it touched down (world frame); the ball
+foot rolls on it as the shank turns, so its centre moves by r · (Δθ_y, −Δθ_x) for a shank
+rotation Δθ (world, approximated by body tilt plus hip roll and pitch + knee). The body position
+is the mean over stance feet of foot_centre_world − R · foot_body(q). A touch-down stores the new foot's world
+position from the current estimate. An external correction (ICP, next issue) is a rigid transform
+of the estimate's world frame, blended in over a short time so the trajectories never jump; the
+stored footholds move with it, so the controller's world stays self-consistent.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+
+def quat_to_matrix(q_xyzw) -> np.ndarray:
+    x, y, z, w = (float(v) for v in q_xyzw)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def yaw_of(R: np.ndarray) -> float:
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@nb.njit(cache=True)
+def odometry_kernel(feet_body, R, q, stance, anchor, shank0, radius, feet_world, shank, pos, slip):
+    """Rolling feet, then the body position from the stance feet; fills feet_world, shank, pos,
+    slip. Returns the number of stance feet used (0: pos untouched)."""
+    body_roll = math.atan2(R[2, 1], R[2, 2])
+    body_pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    for i in range(4):
+        shank[i, 0] = body_roll + q[3 * i]
+        shank[i, 1] = body_pitch + q[3 * i + 1] + q[3 * i + 2]
+        if stance[i] and not math.isnan(shank0[i, 0]):
+            dx = radius * (shank[i, 1] - shank0[i, 1])
+            dy = -radius * (shank[i, 0] - shank0[i, 0])
+            feet_world[i, 0] = anchor[i, 0] + c * dx - s * dy
+            feet_world[i, 1] = anchor[i, 1] + s * dx + c * dy
+    n = 0
+    px = py = pz = 0.0
+    for i in range(4):
+        if stance[i]:
+            n += 1
+            for k in range(3):
+                r = R[k, 0] * feet_body[i, 0] + R[k, 1] * feet_body[i, 1] + R[k, 2] * feet_body[i, 2]
+                v = feet_world[i, k] - r
+                if k == 0:
+                    px += v
+                elif k == 1:
+                    py += v
+                else:
+                    pz += v
+    if n == 0:
+        return 0
+    pos[0], pos[1], pos[2] = px / n, py / n, pz / n
+    for i in range(4):
+        if stance[i]:
+            e = 0.0
+            for k in range(3):
+                r = R[k, 0] * feet_body[i, 0] + R[k, 1] * feet_body[i, 1] + R[k, 2] * feet_body[i, 2]
+                d = feet_world[i, k] - r - pos[k]
+                e += d * d
+            slip[i] = math.sqrt(e)
+        else:
+            slip[i] = 0.0
+    return n
+
+
+class DeadReckoning:
+    def __init__(self, feet_world: np.ndarray, yaw0: float = 0.0, foot_radius_m: float = 0.01):
+        self.feet_world = np.asarray(feet_world, float).copy()     # (4, 3) foot centres
+        self.anchor = self.feet_world.copy()     # foot centre at touch-down (before rolling)
+        self.shank0 = np.full((4, 2), np.nan)    # shank angles (about x, about y) at touch-down
+        self.shank = np.zeros((4, 2))
+        self.radius = foot_radius_m
+        self.pos = np.zeros(3)
+        self.R = np.eye(3)
+        self._yaw_offset = 0.0       # IMU yaw → estimate yaw (set at start and by corrections)
+        self._yaw0 = yaw0
+        self._imu_started = False
+        self.slip_m = np.zeros(4)    # leg-odometry residual per stance foot (a slip indicator)
+        self._corr_from: np.ndarray | None = None   # pending correction (dx, dy, dz, dyaw)
+        self._corr_t0 = 0.0
+        self._corr_s = 0.0
+        self._corr_done = np.zeros(4)
+
+    def update(self, feet_body: np.ndarray, quat_xyzw, stance: np.ndarray, t_s: float = 0.0,
+               q: np.ndarray | None = None) -> None:
+        R_imu = quat_to_matrix(quat_xyzw)
+        if not self._imu_started:
+            self._yaw_offset = self._yaw0 - yaw_of(R_imu)
+            self._imu_started = True
+        self._apply_correction(t_s)
+        self.R = R = rot_z(self._yaw_offset) @ R_imu
+        if q is None:
+            shank0 = np.full((4, 2), np.nan)    # no joint angles: no rolling
+            q = np.zeros(12)
+        else:
+            shank0 = self.shank0
+        odometry_kernel(np.ascontiguousarray(feet_body, dtype=np.float64), R, np.asarray(q, float),
+                        np.asarray(stance, dtype=np.bool_), self.anchor, shank0, self.radius,
+                        self.feet_world, self.shank, self.pos, self.slip_m)
+
+    def start_rolling(self) -> None:
+        """Take the current shank angles as the reference of every foot (after the first update)."""
+        self.anchor = self.feet_world.copy()
+        self.shank0 = self.shank.copy()
+
+    def touchdown(self, leg: int, foot_body: np.ndarray) -> np.ndarray:
+        """Store where a foot landed (world, from the current estimate) and return it."""
+        self.feet_world[leg] = self.pos + self.R @ foot_body
+        self.anchor[leg] = self.feet_world[leg]
+        self.shank0[leg] = self.shank[leg]
+        return self.feet_world[leg].copy()
+
+    def correct(self, dxyz, dyaw: float, t_s: float, blend_s: float = 0.2) -> None:
+        """Blend in a correction of the world frame: a shift dxyz (3,) and a yaw dyaw (rad)."""
+        self._corr_from = np.array([dxyz[0], dxyz[1], dxyz[2], dyaw], float)
+        self._corr_t0 = t_s
+        self._corr_s = max(blend_s, 1e-6)
+        self._corr_done = np.zeros(4)
+
+    def _apply_correction(self, t_s: float) -> None:
+        if self._corr_from is None:
+            return
+        frac = min(1.0, (t_s - self._corr_t0) / self._corr_s)
+        want = self._corr_from * frac
+        step = want - self._corr_done
+        self._corr_done = want
+        # rotate the stored footholds about the current body position, then shift them
+        c = self.pos.copy()
+        Rz = rot_z(step[3])
+        self.feet_world = (self.feet_world - c) @ Rz.T + c + step[:3]
+        self.anchor = (self.anchor - c) @ Rz.T + c + step[:3]
+        self._yaw_offset += step[3]
+        if frac >= 1.0:
+            self._corr_from = None

@@ -1,0 +1,99 @@
+"""The whole onboard system in lockstep: camera → worker → map → planner, and its failures."""
+import gc
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from runtime import config
+from runtime.commands.run import run_crossing
+
+
+def onboard_cfg(goal_x_m=0.9, **over):
+    return config.override(config.load(None), perception__mode="onboard", sim__terrain="rocks",
+                           sim__terrain_height_m=0.06, sim__terrain_seed=3, planner__goal_x_m=goal_x_m,
+                           fill__library_terrains=3, **over)
+
+
+def reachable(root, limit=200_000):
+    """Every object reachable from root through references (modules and classes excluded)."""
+    import types
+    seen, stack, out = set(), [root], []
+    while stack and len(out) < limit:
+        o = stack.pop()
+        if id(o) in seen or isinstance(o, (types.ModuleType, type, types.FunctionType)):
+            continue
+        seen.add(id(o))
+        out.append(o)
+        stack.extend(gc.get_referents(o))
+    return out
+
+
+def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path):
+    from runtime.commands.replay import load_session, replay
+    from runtime.commands.report import write_report
+
+    log = tmp_path / "telemetry.msgpack"
+    s = run_crossing(onboard_cfg(), log_path=log, figures_dir=tmp_path)
+    c, p = s["crossing"], s["perception"]
+    assert c["success"], c["reason"]
+    assert p["frames"] >= 10 and p["corrections"] >= 5 and p["worker_failures"] == 0
+    assert p["map_rmse_measured_m"] < 0.004          # ideal depth: a few mm
+    assert c["final_position_error_m"] < 0.02
+    # offline replay of the logged frames reproduces the run's poses and map exactly
+    session = load_session(log)
+    assert not session["truncated"] and len(session["frame"]) == p["frames"]
+    r = replay(session)
+    assert r["compared"] == p["frames"]
+    assert r["pose_diff_max_m"] < 1e-9 and r["map_diff_max_m"] < 1e-9 and r["map_cells_differ"] == 0
+    again = replay(session)
+    np.testing.assert_array_equal(again["heights"], r["heights"])
+    files = {f.name: f.stat().st_size for f in write_report(session, tmp_path / "report")}
+    for name in ("loop_lateness.png", "loop_compute.png", "perception_stages.png",
+                 "map_vs_truth.png", "path.png", "footholds.png"):
+        assert files[name] > 5_000, (name, files.get(name))
+    assert "success" in (tmp_path / "report" / "summary.md").read_text()
+    assert (tmp_path / "map_vs_truth.png").stat().st_size > 5_000
+
+
+def test_no_ground_truth_reaches_the_controller():
+    from sim_backend.camera import SimStereoCamera
+    from sim_backend.terrain import Terrain
+    from sim_backend.world import BasePose, SimWorld
+    truth_types = (SimWorld, Terrain, BasePose, SimStereoCamera)
+    found = {}
+
+    def hook(t_s, crawl, onboard):
+        if t_s >= 8.0 and not found:
+            objs = reachable(crawl)
+            found["n"] = len(objs)
+            found["truth"] = [type(o).__name__ for o in objs if isinstance(o, truth_types)]
+            found["map"] = type(crawl.map_source).__name__
+
+    run_crossing(onboard_cfg(), duration_s=8.5, hook=hook)
+    assert found["n"] > 100 and found["map"] == "OnboardMapSource"
+    assert found["truth"] == []
+
+
+def test_killed_worker_robot_holds_worker_restarts_walking_resumes():
+    events = {}
+
+    def hook(t_s, crawl, onboard):
+        if "kill_t" not in events and crawl.seq.steps >= 4:
+            events["kill_t"], events["steps_at_kill"] = t_s, crawl.seq.steps
+            os.kill(onboard.worker.pid, signal.SIGKILL)
+        elif "kill_t" in events and "ready_t" not in events and onboard.maps.ready \
+                and onboard.worker.restarts >= 1:
+            events["ready_t"], events["steps_at_ready"] = t_s, crawl.seq.steps
+            events["max_steps_while_down"] = crawl.seq.steps
+
+    s = run_crossing(onboard_cfg(goal_x_m=0.6), hook=hook)
+    p, c = s["perception"], s["crossing"]
+    assert p["worker_failures"] == 1 and p["worker_restarts"] == 1
+    assert events["ready_t"] > events["kill_t"]
+    # while the map was gone the robot at most finished the step it was in, then held
+    assert events["steps_at_ready"] - events["steps_at_kill"] <= 1
+    assert c["steps"] > events["steps_at_ready"] + 2          # and walked on afterwards
+    assert c["success"], c["reason"]
+    assert s["safety"]["mode"] == "run"
