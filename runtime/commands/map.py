@@ -29,6 +29,7 @@ def register(sub) -> None:
     p.add_argument("--sim", action="store_true", help="use the pybullet world (required)")
     p.add_argument("--terrain-seed", type=int, default=None, metavar="N",
                    help="rock board seed (default: [sim] terrain_seed)")
+    p.add_argument("--terrain", choices=("rocks", "paper"), help="override [sim] terrain")
     p.add_argument("--stereo", choices=("ideal", "rendered"), help="override [camera] stereo")
     p.add_argument("--drift-seed", type=int, default=0, metavar="S", help="dead-reckoning noise seed")
     p.add_argument("--length", type=float, default=1.5, metavar="M", help="crawl length (m)")
@@ -98,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
         raise config.ConfigError("map: only --sim is available (the real robot maps while walking)")
     if args.stereo:
         cfg = config.override(cfg, camera__stereo=args.stereo)
+    if args.terrain:
+        cfg = config.override(cfg, sim__terrain=args.terrain)
     if args.terrain_seed is not None:
         cfg = config.override(cfg, sim__terrain_seed=args.terrain_seed)
     if not 0.05 <= args.length <= 2.4:
