@@ -130,6 +130,11 @@ class SimWorld:
         self._prev_lin_vel = np.zeros(3)
         self.lin_acc = np.zeros(3)
 
+    def park_robot_out_of_view(self) -> None:
+        """Move the robot far below the terrain (camera-only runs carry the camera by pose)."""
+        pb.resetBasePositionAndOrientation(self.robot, [0, 0, -5], [0, 0, 0, 1],
+                                           physicsClientId=self.client)
+
     def rest_height(self, q: np.ndarray, x: float = 0.0, y: float = 0.0) -> float:
         """Body height at which the robot, in joint pose q, rests on the terrain at (x, y)."""
         c = self.client

@@ -196,8 +196,6 @@ def run(args: argparse.Namespace) -> int:
 
 def whole_frame(cfg, n_frames: int) -> None:
     """SGBM, clouds, ICP, fusion and bound on rendered frames of the simulated crawl."""
-    import pybullet as pb
-
     from perception.clouds import clouds_from_depth
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.icp import transform_points
@@ -212,8 +210,7 @@ def whole_frame(cfg, n_frames: int) -> None:
     terrain = build_course("rocks", s.terrain_seed, s.terrain_height_m, cfg.perception.cell_m)
     world = SimWorld(terrain)
     try:
-        pb.resetBasePositionAndOrientation(world.robot, [0, 0, -5], [0, 0, 0, 1],
-                                           physicsClientId=world.client)
+        world.park_robot_out_of_view()
         cam = SimStereoCamera(world, camera_intrinsics(cfg), mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
                               baseline_m=c.baseline_m, min_range_m=c.min_range_m,
                               max_range_m=c.max_range_m, mode="rendered")

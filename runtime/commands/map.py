@@ -118,8 +118,6 @@ def run(args: argparse.Namespace) -> int:
 
 def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
             progress: bool = True, true_poses: bool = False) -> tuple[dict, dict]:
-    import pybullet as pb
-
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
@@ -138,8 +136,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     world = SimWorld(terrain, physics_hz=s.physics_hz)
     try:
         # only the camera is carried: park the robot out of sight
-        pb.resetBasePositionAndOrientation(world.robot, [0, 0, -5], [0, 0, 0, 1],
-                                           physicsClientId=world.client)
+        world.park_robot_out_of_view()
         camera = SimStereoCamera(world, camera_intrinsics(cfg),
                                  mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
                                  baseline_m=c.baseline_m, min_range_m=c.min_range_m,
