@@ -168,7 +168,7 @@ class OnboardPerception:
 
     def _check_health(self, t_s: float) -> None:
         h = self.worker.health()
-        if h == "ok":
+        if h in ("ok", "starting"):
             return
         self.failures += 1
         log.error("perception worker %s at t = %.2f s: holding a four-foot stance, restarting", h, t_s)
@@ -180,7 +180,9 @@ class OnboardPerception:
             self.worker.factory_kwargs["initial_map"] = {
                 "measured": self.maps.measured, "bound": snap.upper_bound,
                 "heights": snap.heights, "cost": snap.cost}
-        self.worker.restart()
+        # in real time the loop keeps ticking while the new worker spawns and warms up; in
+        # lockstep the restart is waited for, so the run stays reproducible
+        self.worker.restart(wait=self.lockstep)
 
     def _collect(self, t_s: float) -> None:
         if self.worker.in_flight is None:

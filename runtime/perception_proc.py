@@ -155,21 +155,26 @@ class PerceptionWorker:
         self.latest: Result | None = None
 
     # -- life cycle ---------------------------------------------------------------------------
-    def start(self) -> "PerceptionWorker":
+    def _spawn(self) -> None:
         ctx = self._ctx
         self._inbox, self._outbox = ctx.Queue(maxsize=2), ctx.Queue()
         self._heartbeat = ctx.Value("d", time.monotonic(), lock=False)
-        ready = ctx.Event()
+        self._ready = ctx.Event()
+        self._spawned_at = time.monotonic()
         self._proc = ctx.Process(
             target=_worker_main, name="rockstep-perception", daemon=True,
             args=(self.factory, self.factory_kwargs, self.frame_spec, self.map_spec,
                   self._frame_shm.name, [s.name for s in self._result_shm], self._inbox,
-                  self._outbox, self._heartbeat, ready))
+                  self._outbox, self._heartbeat, self._ready))
         self._proc.start()
-        if not ready.wait(self.start_timeout_s):
+        self.in_flight = None
+
+    def start(self) -> "PerceptionWorker":
+        """Start the process and wait until its pipeline is warm."""
+        self._spawn()
+        if not self._ready.wait(self.start_timeout_s):
             self._kill()
             raise RuntimeError(f"perception worker did not start within {self.start_timeout_s} s")
-        self.in_flight = None
         log.info("perception worker up (pid %d)", self._proc.pid)
         return self
 
@@ -178,11 +183,16 @@ class PerceptionWorker:
             self._proc.kill()
             self._proc.join(5)
 
-    def restart(self) -> None:
+    def restart(self, wait: bool = True) -> None:
+        """Kill and start again. wait=False returns at once (a real-time loop must not stall for
+        the spawn and warm-up): health() says 'starting' and nothing is accepted until it is up."""
         log.warning("restarting the perception worker")
         self._kill()
         self.restarts += 1
-        self.start()
+        if wait:
+            self.start()
+        else:
+            self._spawn()
 
     def stop(self) -> None:
         if self._proc is not None:
@@ -206,9 +216,13 @@ class PerceptionWorker:
         return self._proc.pid if self._proc is not None else None
 
     def health(self) -> str:
-        """'ok', 'dead' (process gone) or 'hung' (busy and no heartbeat within the timeout)."""
+        """'ok', 'starting', 'dead' (process gone, or not up within the start timeout) or 'hung'
+        (busy and no heartbeat within the timeout)."""
         if self._proc is None or not self._proc.is_alive():
             return "dead"
+        if not self._ready.is_set():
+            starting = time.monotonic() - self._spawned_at < self.start_timeout_s
+            return "starting" if starting else "dead"
         if self.in_flight is not None and time.monotonic() - self._heartbeat.value > self.hang_timeout_s:
             return "hung"
         return "ok"
@@ -216,7 +230,7 @@ class PerceptionWorker:
     # -- frames and results -------------------------------------------------------------------
     @property
     def free(self) -> bool:
-        return self.in_flight is None
+        return self.in_flight is None and self._proc is not None and self._ready.is_set()
 
     def submit(self, frame: Any, pose_guess: np.ndarray, t_capture_s: float,
                prior: dict | None = None) -> int | None:

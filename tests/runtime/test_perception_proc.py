@@ -81,3 +81,17 @@ def test_hung_worker_is_detected(worker):
         os.kill(worker.pid, signal.SIGCONT)
     worker.restart()
     assert worker.health() == "ok"
+
+
+def test_restart_without_waiting_reports_starting_then_ok(worker):
+    t0 = time.monotonic()
+    worker.restart(wait=False)
+    assert time.monotonic() - t0 < 1.0                   # the loop is not stalled by the spawn
+    assert worker.health() == "starting" and not worker.free
+    assert worker.submit(flat_frame(), pose_at(0.5), 0.0) is None
+    deadline = time.monotonic() + 60
+    while worker.health() == "starting" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert worker.health() == "ok" and worker.free
+    assert worker.submit(flat_frame(), pose_at(0.5), 1.0) is not None
+    assert worker.wait(10.0) is not None
