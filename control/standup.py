@@ -12,19 +12,12 @@ import numpy as np
 from control.kinematics import LITTLEDOG, LegGeometry, forward, inverse, stance_torques
 from control.statics import leg_gravity_torques
 from control.trajectory import blend
-from firmware_iface.messages import N_JOINTS, N_LEGS, JointCommand
+from firmware_iface.messages import N_LEGS, JointCommand
 
 GRAVITY = 9.81
 
 # Crouched rest pose: legs folded, body low, weight on the feet. Front/hind mirrored.
 REST_Q = np.array([0.1, 2.3, -3.0, -0.1, 2.3, -3.0, 0.1, -2.3, 3.0, -0.1, -2.3, 3.0])
-
-
-def stand_feet(body_height_m: float, geo: LegGeometry = LITTLEDOG,
-               foot_x_m: float = 0.08, foot_y_m: float = 0.074) -> np.ndarray:
-    """Nominal standing foot positions (4, 3) in the body frame for a hip height above ground."""
-    z = -(body_height_m - geo.foot_radius_m)
-    return np.stack([geo.sx * foot_x_m, geo.sy * foot_y_m, np.full(N_LEGS, z)], axis=1)
 
 
 def gains(kp3, kd3) -> tuple[np.ndarray, np.ndarray]:

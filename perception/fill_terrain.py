@@ -258,6 +258,16 @@ def _heap_pop(heap, n):
 
 
 @njit(cache=True)
+def _set_isolated(H, known, U, x, y, fallback_level, use_bound):
+    """No known cell in the window: take the mean known height, capped by the bound."""
+    h = fallback_level
+    if use_bound and U[x, y] < h:
+        h = U[x, y]
+    H[x, y] = h
+    known[x, y] = True
+
+
+@njit(cache=True)
 def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, stride, cum,
           lut, window, fallback_level, status):
     nx, ny = H.shape
@@ -281,11 +291,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                                    W, flat, offset, lnx, lny, stride, cum, lut, window, kn_off,
                                    kn_w, kn_a, ms_off, ms_u)
                     if r == ISOLATED:
-                        h = fallback_level
-                        if use_bound and U[x, y] < h:
-                            h = U[x, y]
-                        H[x, y] = h
-                        known[x, y] = True
+                        _set_isolated(H, known, U, x, y, fallback_level, use_bound)
                     status[x, y] = r
                     step += 1
         return
@@ -320,11 +326,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                        flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
                        ms_off, ms_u)
         if r == ISOLATED:
-            h = fallback_level
-            if use_bound and U[x, y] < h:
-                h = U[x, y]
-            H[x, y] = h
-            known[x, y] = True
+            _set_isolated(H, known, U, x, y, fallback_level, use_bound)
         status[x, y] = r
         step += 1
         for dx in range(-1, 2):

@@ -58,7 +58,7 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
     z = world.rest_height(REST_Q, *spawn_xy)
     world.reset_robot(REST_Q, (spawn_xy[0], spawn_xy[1], z))
     realtime = cfg.loop.clock == "wall"
-    driver = SimDriver(world, realtime=realtime, read_timeout_s=cfg.driver.read_timeout_s)
+    driver = SimDriver(world, read_timeout_s=cfg.driver.read_timeout_s)
     camera = None
     if cfg.camera.kind == "sim":
         c = cfg.camera

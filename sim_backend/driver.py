@@ -19,11 +19,10 @@ MAX_CATCHUP_STEPS = 50      # real-time mode: never step more than this per read
 
 
 class SimDriver(RobotDriver):
-    def __init__(self, world: SimWorld, realtime: bool = False, read_timeout_s: float = 0.05,
+    def __init__(self, world: SimWorld, read_timeout_s: float = 0.05,
                  limits: JointLimits | None = None):
         super().__init__(limits or world.limits, read_timeout_s)
         self.world = world
-        self.realtime = realtime
         self._t0_wall = 0.0
         self._t0_sim = 0.0
 
