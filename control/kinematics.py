@@ -211,12 +211,14 @@ def ik_kernel(feet, g, q, ok):
 
 
 @nb.njit(cache=True)
-def leg_command_kernel(feet, feet_vel, force, g, q_min, q_max, tau_max, q, qd, tau, J, tmp_feet,
-                       ok):
+def leg_command_kernel(feet, feet_vel, force, g, q_min, q_max, tau_max, hip_motor_max, q, qd, tau,
+                       J, tmp_feet, ok):
     """IK, joint velocity from the Jacobian and τ = −Jᵀ f, clamped to limits.
 
-    feet, feet_vel, force: (4, 3) body frame (force = ground reaction on the foot). Fills q, qd,
-    tau (12,) and ok (4,); returns how many joint values were clamped (limits or torque).
+    feet, feet_vel, force: (4, 3) body frame (force = ground reaction on the foot). Torques are
+    clamped per joint to tau_max and, when hip_motor_max > 0, to the hip's differential motor
+    pair (roll = a − b, pitch = a + b, |a|, |b| ≤ hip_motor_max). Fills q, qd, tau (12,) and
+    ok (4,); returns how many joint values were clamped (limits or torque).
     """
     ik_kernel(feet, g, q, ok)
     clamped = 0
@@ -254,6 +256,15 @@ def leg_command_kernel(feet, feet_vel, force, g, q_min, q_max, tau_max, q, qd, t
                 t = -lim
                 clamped += 1
             tau[3 * i + j] = t
+        if hip_motor_max > 0.0:
+            r, p = tau[3 * i], tau[3 * i + 1]
+            a, b = 0.5 * (p + r), 0.5 * (p - r)
+            ac = min(max(a, -hip_motor_max), hip_motor_max)
+            bc = min(max(b, -hip_motor_max), hip_motor_max)
+            if ac != a or bc != b:
+                tau[3 * i] = ac - bc
+                tau[3 * i + 1] = ac + bc
+                clamped += 1
     return clamped
 
 
@@ -265,7 +276,7 @@ def warm_kernels() -> None:
     J, tmp = np.zeros((4, 3, 3)), np.zeros((4, 3))
     ok = np.zeros(4, dtype=np.bool_)
     lim = np.full(12, 10.0)
-    leg_command_kernel(feet, np.zeros((4, 3)), np.zeros((4, 3)), g, -lim, lim, lim, q, qd, tau,
+    leg_command_kernel(feet, np.zeros((4, 3)), np.zeros((4, 3)), g, -lim, lim, lim, 0.7, q, qd, tau,
                        J, tmp, ok)
     from control.body import load_split_kernel
     from control.estimator import odometry_kernel

@@ -81,6 +81,30 @@ class JointLimits:
     qd_max: np.ndarray
     kp_max: np.ndarray
     kd_max: np.ndarray
+    # LittleDog's hip roll and pitch share a differential pair of motors: roll = a − b and
+    # pitch = a + b with each motor |a|, |b| ≤ hip_motor_tau_max (joint scale). Pitch alone can
+    # draw on both motors; tau_max then bounds each joint on its own. 0: independent joints.
+    hip_motor_tau_max: float = 0.0
+
+    def clip_torque(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The torques the motors can give for `tau` (12,): (clipped copy, saturated mask).
+
+        Each motor saturates on its own (current limits), so a saturated hip keeps the share
+        of its roll/pitch that the unsaturated motor still carries."""
+        tau = np.asarray(tau, float)
+        out = np.clip(tau, -self.tau_max, self.tau_max)
+        sat = out != tau
+        m = self.hip_motor_tau_max
+        if m > 0.0:
+            r, p = out[0::3], out[1::3]
+            a, b = 0.5 * (p + r), 0.5 * (p - r)
+            ac, bc = np.clip(a, -m, m), np.clip(b, -m, m)
+            hit = (ac != a) | (bc != b)
+            if hit.any():
+                out[0::3], out[1::3] = ac - bc, ac + bc
+                sat[0::3] |= hit
+                sat[1::3] |= hit
+        return out, sat
 
     @classmethod
     def littledog(cls) -> "JointLimits":
@@ -94,7 +118,9 @@ class JointLimits:
             for r in (roll, front_pitch if front else hind_pitch, front_knee if front else hind_knee):
                 lo.append(r[0])
                 hi.append(r[1])
-        tau = np.tile([0.7, 0.7, 1.0], N_LEGS)
+        # hip motors about 0.7 N·m each (joint scale) in a differential pair: roll or pitch alone
+        # up to 1.4 N·m, |roll| + |pitch| ≤ 1.4 N·m; knee about 1 N·m
+        tau = np.tile([1.4, 1.4, 1.0], N_LEGS)
         return cls(q_min=np.array(lo), q_max=np.array(hi), tau_max=tau,
                    qd_max=np.full(N_JOINTS, 20.0), kp_max=np.full(N_JOINTS, 50.0),
-                   kd_max=np.full(N_JOINTS, 2.0))
+                   kd_max=np.full(N_JOINTS, 2.0), hip_motor_tau_max=0.7)

@@ -157,7 +157,7 @@ def _crawl_kernel():
     J, tmp, ok = np.zeros((4, 3, 3)), np.zeros((4, 3)), np.zeros(4, np.bool_)
     lim = np.full(12, 10.0)
     z = np.zeros((4, 3))
-    return lambda: leg_command_kernel(feet, z, z, g, -lim, lim, lim, q, qd, tau, J, tmp, ok)
+    return lambda: leg_command_kernel(feet, z, z, g, -lim, lim, lim, 0.7, q, qd, tau, J, tmp, ok)
 
 
 CALIBRATION = Figure("calibration", _calibration, 200, "fixed numpy + interpreter workload")

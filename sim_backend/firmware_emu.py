@@ -110,7 +110,7 @@ class FirmwareCore:
         qd = np.clip(cmd.qd, -lim.qd_max, lim.qd_max)
         kp = np.clip(cmd.kp, 0.0, lim.kp_max)
         kd = np.clip(cmd.kd, 0.0, lim.kd_max)
-        tau_ff = np.clip(cmd.tau_ff, -lim.tau_max, lim.tau_max)
+        tau_ff = lim.clip_torque(cmd.tau_ff)[0]
         if ((q != cmd.q) | (qd != cmd.qd) | (kp != cmd.kp) | (kd != cmd.kd)
                 | (tau_ff != cmd.tau_ff))[sel].any():
             self.clamped += 1

@@ -64,6 +64,7 @@ class SimWorld:
         self.tau_ff = np.zeros(N_JOINTS)
         self.tau = np.zeros(N_JOINTS)
         self.saturated_steps = np.zeros(N_JOINTS, dtype=np.int64)
+        self.saturated_now = np.zeros(N_JOINTS, dtype=bool)   # per joint, last physics step
         self._prev_lin_vel = np.zeros(3)
         self.lin_acc = np.zeros(3)
 
@@ -183,14 +184,13 @@ class SimWorld:
     def step(self, n: int = 1) -> None:
         """Advance n physics steps with the servo applying its PD torque before each."""
         c = self.client
-        tau_max = self.limits.tau_max
+        clip = self.limits.clip_torque
         for _ in range(n):
             q, qd = self.joint_state()
-            tau = self.kp * (self.q_d - q) + self.kd * (self.qd_d - qd) + self.tau_ff
-            sat = np.abs(tau) > tau_max
+            tau, sat = clip(self.kp * (self.q_d - q) + self.kd * (self.qd_d - qd) + self.tau_ff)
+            self.saturated_now = sat
             if sat.any():
                 self.saturated_steps += sat
-                tau = np.clip(tau, -tau_max, tau_max)
             self.tau = tau
             pb.setJointMotorControlArray(self.robot, self.joint_ids, pb.TORQUE_CONTROL,
                                          forces=tau.tolist(), physicsClientId=c)

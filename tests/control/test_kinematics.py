@@ -59,14 +59,34 @@ def test_leg_command_kernel_gives_ik_velocity_and_clamped_gravity_torque():
     force = np.tile([0.0, 0.0, 6.7], (4, 1))
     q, qd, tau = np.zeros(12), np.zeros(12), np.zeros(12)
     J, tmp, ok = np.zeros((4, 3, 3)), np.zeros((4, 3)), np.zeros(4, dtype=np.bool_)
-    n = leg_command_kernel(feet, vel, force, g, lim.q_min, lim.q_max, lim.tau_max, q, qd, tau, J, tmp, ok)
+    n = leg_command_kernel(feet, vel, force, g, lim.q_min, lim.q_max, lim.tau_max, lim.hip_motor_tau_max,
+                           q, qd, tau, J, tmp, ok)
     assert n == 0 and ok.all()
     assert np.allclose(q, HOME_Q, atol=1e-12)
     assert np.allclose(np.einsum("lij,lj->li", jacobian(q), qd.reshape(4, 3)), vel, atol=1e-12)
     assert np.allclose(tau, stance_torques(q, force), atol=1e-12)
     # a force far beyond the motors is clamped to the torque limit and counted
-    n = leg_command_kernel(feet, vel, force * 50, g, lim.q_min, lim.q_max, lim.tau_max, q, qd, tau, J, tmp, ok)
+    n = leg_command_kernel(feet, vel, force * 50, g, lim.q_min, lim.q_max, lim.tau_max,
+                           lim.hip_motor_tau_max, q, qd, tau, J, tmp, ok)
     assert n > 0 and (np.abs(tau) <= lim.tau_max + 1e-12).all()
+    # the hips' differential pair: each motor within its limit, and the kernel agrees with the
+    # limits' own (numpy) clip of the unclamped torques
+    m = lim.hip_motor_tau_max
+    a, b = 0.5 * (tau[1::3] + tau[0::3]), 0.5 * (tau[1::3] - tau[0::3])
+    assert (np.abs(a) <= m + 1e-12).all() and (np.abs(b) <= m + 1e-12).all()
+    ref, sat = lim.clip_torque(stance_torques(q, force * 50))
+    assert np.allclose(tau, ref, atol=1e-12) and sat.any()
+
+
+def test_hip_pitch_draws_on_both_motors_when_roll_is_unloaded():
+    lim = JointLimits.littledog()
+    tau = np.zeros(12)
+    tau[1], tau[3], tau[4], tau[2] = 1.3, 0.5, 1.2, 1.5       # FL pitch alone; FR roll + pitch
+    out, sat = lim.clip_torque(tau)
+    assert out[1] == 1.3 and not sat[:2].any()                  # both FL motors at 0.65
+    assert out[2] == 1.0 and sat[2]                             # the knee has its own limit
+    # FR: a = 0.85, b = 0.35 → a saturates at 0.7: roll 0.35, pitch 1.05
+    assert np.allclose(out[3:5], [0.35, 1.05]) and sat[3] and sat[4]
 
 
 def test_com_moves_with_the_body_less_the_trailing_legs():
