@@ -138,7 +138,13 @@ _BX, _BY = np.meshgrid(np.linspace(-BELLY_HALF_M[0], BELLY_HALF_M[0], 13),
 _BELLY_XY = np.column_stack([_BX.ravel(), _BY.ravel()])
 
 
-def belly_min_z(grid, body_xy, yaw: float, pitch) -> np.ndarray:
+def reach_max_z(feet_world: np.ndarray, pitch: float, foot_radius_m: float) -> float:
+    """Highest body z at which the lowest hip (with pitch) still reaches its foot on the ground."""
+    g = np.asarray(feet_world, float)[:, 2] - foot_radius_m + HIP_X_M * math.sin(pitch)
+    return float(g.min() + HIP_ABOVE_LOWEST_MAX_M)
+
+
+def belly_min_z(grid, body_xy, yaw: float, pitch, clearance_m: float = BELLY_CLEARANCE_M) -> np.ndarray:
     """Lowest body z (m) at which the trunk's underside clears the terrain, per pitch (N,).
 
     grid: anything with clearance_height_at(x, y) (the foothold grid's dilated heights).
@@ -151,7 +157,7 @@ def belly_min_z(grid, body_xy, yaw: float, pitch) -> np.ndarray:
     h = grid.clearance_height_at(wx, wy)                          # (M,)
     sp = np.sin(np.atleast_1d(np.asarray(pitch, float)))          # (N,)
     need = h[None, :] + _BELLY_XY[None, :, 0] * sp[:, None]
-    return need.max(axis=1) + BELLY_HALF_M[2] + BELLY_CLEARANCE_M
+    return need.max(axis=1) + BELLY_HALF_M[2] + clearance_m
 
 
 def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n: float) -> np.ndarray:

@@ -26,7 +26,7 @@ from control.footholds import FootholdGrid, FootholdWeights, foothold_grid
 from control.gait import FOUR_FEET, Phase, Sequencer
 from control.kinematics import (LITTLEDOG, com_body, com_feet_gain, fk_jac_kernel, forward, geometry_array,
                                 leg_command_kernel, warm_kernels)
-from control.planner import FootstepPlanner, Plan, PlannerParams
+from control.planner import FootstepPlanner, Plan, PlannerParams, choose_route_y
 from control.standup import REST_Q, gains
 from control.swing import SwingPath, apex_height
 from control.trajectory import min_jerk
@@ -53,6 +53,12 @@ class CrawlParams:
     lift_margin_frac: float = 0.75   # lift-off needs this fraction of the margin, measured
     reach_depth_m: float = 0.04
     reach_speed_m_s: float = 0.08
+    # lift-off also waits until the three stance feet have felt ground this long without a break
+    stance_contact_s: float = 0.04
+    # a swing whose measured COM margin collapses below this (the body tipping toward the swing
+    # corner) is abandoned: the foot goes straight down, fast, where it is
+    abort_margin_m: float = 0.004
+    abort_speed_m_s: float = 0.25
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
     max_pitch_rad: float = 0.35
     goal_x_m: float = 1.6
@@ -74,7 +80,8 @@ class Crawl:
     def __init__(self, params: CrawlParams, planner_params: PlannerParams, order, map_source,
                  mass_kg: float, kp3, kd3, q_min, q_max, tau_max,
                  start_xy=(0.0, 0.0), start_yaw: float = 0.0, threaded_planner: bool = True,
-                 weights: FootholdWeights = FootholdWeights()):
+                 weights: FootholdWeights = FootholdWeights(), hip_motor_max: float = 0.0,
+                 route: bool = True):
         self.p = params
         self.geo = LITTLEDOG
         self.g = geometry_array(self.geo)
@@ -87,6 +94,9 @@ class Crawl:
         self.kp, self.kd = gains(kp3, kd3)
         self.q_min, self.q_max = np.asarray(q_min, float), np.asarray(q_max, float)
         self.tau_max = np.asarray(tau_max, float)
+        self.hip_motor_max = float(hip_motor_max)     # the hips' differential pair, 0: none
+        self.route = route                 # choose the body path's lateral corridor ahead
+        self.route_y = float(start_xy[1])
         self.start_xy = np.asarray(start_xy, float)
         self.start_yaw = start_yaw
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if threaded_planner else None
@@ -141,6 +151,11 @@ class Crawl:
         self.stop_reason = ""
         self.reached_goal = False
         self.margin_now = math.nan
+        self._no_contact_t = np.full(N_LEGS, -math.inf)   # last tick each foot felt no ground
+        self.aborted_swings = 0
+        self.contact_wait_ticks = 0     # lift-off held: a stance foot without ground
+        self._reach_speed = params.reach_speed_m_s
+        self._reach_depth = params.reach_depth_m
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -163,7 +178,10 @@ class Crawl:
     def _plan_job(self, feet: np.ndarray, index: int) -> Plan:
         grid = self._foothold_grid()
         rough = self._roughness(grid, feet)
-        plan = self.planner.plan(grid, feet, index, self._gait_for(rough)[0])
+        if self.route:
+            centre = feet[:, :2].mean(axis=0)
+            self.route_y, _ = choose_route_y(grid, centre, self.route_y, float(self.start_xy[1]))
+        plan = self.planner.plan(grid, feet, index, self._gait_for(rough)[0], self.route_y)
         plan.rough_m = rough
         return plan
 
@@ -209,6 +227,7 @@ class Crawl:
         if self.seq.phase == Phase.STAND and self.est is None:
             return self._stand(state, t)
         est = self.est
+        self._no_contact_t[~state.foot_contact] = t
         stance = self.seq.stance_mask()
         est.update(self._feet_meas, state.imu_quat_xyzw, stance, t, state.q)
         self._advance(state, t)
@@ -280,7 +299,11 @@ class Crawl:
             self._follow_body(t)
             self.load[seq.leg] = 0.0
             m = self._measured_margin(seq.leg)
-            new = seq.update(t, margin_ok=m >= p.lift_margin_frac * p.margin_m)
+            others = [j for j in range(N_LEGS) if j != seq.leg]
+            grounded = bool((t - self._no_contact_t[others] >= p.stance_contact_s).all())
+            if not grounded:
+                self.contact_wait_ticks += 1
+            new = seq.update(t, margin_ok=grounded and m >= p.lift_margin_frac * p.margin_m)
             if new == Phase.SWING:
                 self._start_swing(t)
             elif new == Phase.SHIFT:
@@ -302,11 +325,14 @@ class Crawl:
                 else:
                     self._collision_latched = False
             else:
-                depth = min(p.reach_depth_m, p.reach_speed_m_s * seq.elapsed(t))
+                depth = min(self._reach_depth, self._reach_speed * seq.elapsed(t))
                 self.swing_pos = self.reach_from - np.array([0.0, 0.0, depth])
-                self.swing_vel = np.array([0.0, 0.0, -p.reach_speed_m_s])
+                self.swing_vel = np.array([0.0, 0.0, -self._reach_speed])
                 descending = True
             m = self._measured_margin(leg)
+            if ph == Phase.SWING and m < p.abort_margin_m and self.swing.phase(t) < 0.7:
+                self._abort_swing(t)
+                return
             self.margin_now = m
             self.swing_ticks += 1
             self.min_margin_swing = min(self.min_margin_swing, m)
@@ -315,8 +341,25 @@ class Crawl:
             new = seq.update(t, contact=contact, swing_descending=descending)
             if new == Phase.REACH:
                 self.reach_from = self.swing.target.copy()
+                self._reach_speed, self._reach_depth = p.reach_speed_m_s, p.reach_depth_m
+                seq.reach_max_s = self._reach_depth / self._reach_speed
             elif new == Phase.LOAD:
                 self._touchdown(leg, t)
+
+    def _abort_swing(self, t: float) -> None:
+        """The body tips toward the swing corner: put the swing foot down where it is, fast,
+        onto whatever the map shows under it (the next plan starts from wherever it lands)."""
+        p = self.p
+        self.aborted_swings += 1
+        self.reach_from = self.swing_pos.copy()
+        ground = self._grid.height_at(np.array([self.swing_pos[0]]), np.array([self.swing_pos[1]]))[0]
+        above = self.swing_pos[2] - (ground + self.geo.foot_radius_m) if np.isfinite(ground) else 0.0
+        self._reach_speed = p.abort_speed_m_s
+        self._reach_depth = max(p.reach_depth_m, above + 0.02)
+        self.seq.reach_max_s = self._reach_depth / self._reach_speed
+        self.seq.abort_swing(t)
+        log.info("swing of leg %d abandoned at t = %.2f s: measured COM margin below %.1f cm",
+                 self.seq.leg, t, 100 * p.abort_margin_m)
 
     def _measured_margin(self, swing_leg: int) -> float:
         est = self.est
@@ -364,7 +407,10 @@ class Crawl:
                                                    p.max_pitch_rad)
         goal_xy = self._body_for_com(target_com, com_now, self.feet_cmd_world)
         pitch_goal = 0.5 * (pitch_now + pitch_after)
-        z_goal = max(0.5 * (z_now + z_after), self._belly_z(goal_xy, pitch_goal))
+        z_goal = max(0.5 * (z_now + z_after), min(
+            self._belly_z(goal_xy, pitch_goal),
+            min(bodymod.reach_max_z(feet, pitch_goal, self.geo.foot_radius_m),
+                bodymod.reach_max_z(after, pitch_goal, self.geo.foot_radius_m))))
         goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw])
         dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
                                      p.climb_speed_m_s, self._accel)
@@ -423,7 +469,8 @@ class Crawl:
         com_now = self.body_vec[:2] + self._com_offset()
         com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
         end_xy = self._body_for_com(end_com, com_end_feet, feet_end)
-        z_after = max(z_after, self._belly_z(end_xy, pitch_after))
+        z_after = max(z_after, min(self._belly_z(end_xy, pitch_after),
+                                   bodymod.reach_max_z(self._step_after, pitch_after, self.geo.foot_radius_m)))
         end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw])
         # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
         d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])
@@ -510,7 +557,8 @@ class Crawl:
     def _joint_command(self, feet_b, vel_b, force_b) -> JointCommand:
         n = leg_command_kernel(np.ascontiguousarray(feet_b), np.ascontiguousarray(vel_b),
                                np.ascontiguousarray(force_b), self.g, self.q_min, self.q_max,
-                               self.tau_max, self._q, self._qd, self._tau, self._J, self._tmp,
+                               self.tau_max, self.hip_motor_max, self._q, self._qd, self._tau,
+                               self._J, self._tmp,
                                self._ok)
         self.clamped += n
         if not self._ok.all():
@@ -565,6 +613,9 @@ class Crawl:
             "missed_touchdowns": self.seq.missed_touchdowns,
             "lift_off_timeouts": self.seq.wait_timeouts,
             "reshifts": self.seq.reshifts_total,
+            "aborted_swings": self.aborted_swings,
+            "contact_wait_ticks": self.contact_wait_ticks,
+            "odometry_reanchors": self.est.reanchors if self.est is not None else 0,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,
             "plan_p50_s": float(np.nanmedian(pt)),

@@ -3,8 +3,9 @@
 Each stance foot's contact point is assumed fixed where it touched down (world frame); the ball
 foot rolls on it as the shank turns, so its centre moves by r · (Δθ_y, −Δθ_x) for a shank
 rotation Δθ (world, approximated by body tilt plus hip roll and pitch + knee). The body position
-is the mean over stance feet of foot_centre_world − R · foot_body(q). A touch-down stores the new foot's world
-position from the current estimate. An external correction (ICP, next issue) is a rigid transform
+is the mean over stance feet of foot_centre_world − R · foot_body(q); a foot that slid (its
+residual beyond a threshold) leaves the mean and is re-anchored where it is. A touch-down stores
+the new foot's world position from the current estimate. An external correction (ICP, next issue) is a rigid transform
 of the estimate's world frame, blended in over a short time so the trajectories never jump; the
 stored footholds move with it, so the controller's world stays self-consistent.
 """
@@ -80,7 +81,8 @@ def odometry_kernel(feet_body, R, q, stance, anchor, shank0, radius, feet_world,
 
 
 class DeadReckoning:
-    def __init__(self, feet_world: np.ndarray, yaw0: float = 0.0, foot_radius_m: float = 0.01):
+    def __init__(self, feet_world: np.ndarray, yaw0: float = 0.0, foot_radius_m: float = 0.01,
+                 slip_reanchor_m: float = 0.005):
         self.feet_world = np.asarray(feet_world, float).copy()     # (4, 3) foot centres
         self.anchor = self.feet_world.copy()     # foot centre at touch-down (before rolling)
         self.shank0 = np.full((4, 2), np.nan)    # shank angles (about x, about y) at touch-down
@@ -92,6 +94,11 @@ class DeadReckoning:
         self._yaw0 = yaw0
         self._imu_started = False
         self.slip_m = np.zeros(4)    # leg-odometry residual per stance foot (a slip indicator)
+        # A stance foot whose residual exceeds this (with at least two others down) has slipped:
+        # it is dropped from the estimate and re-anchored where it now is, so one sliding foot
+        # does not drag the body estimate along with it.
+        self.slip_reanchor_m = slip_reanchor_m
+        self.reanchors = 0
         self._corr_from: np.ndarray | None = None   # pending correction (dx, dy, dz, dyaw)
         self._corr_t0 = 0.0
         self._corr_s = 0.0
@@ -110,9 +117,23 @@ class DeadReckoning:
             q = np.zeros(12)
         else:
             shank0 = self.shank0
-        odometry_kernel(np.ascontiguousarray(feet_body, dtype=np.float64), R, np.asarray(q, float),
-                        np.asarray(stance, dtype=np.bool_), self.anchor, shank0, self.radius,
-                        self.feet_world, self.shank, self.pos, self.slip_m)
+        feet_body = np.ascontiguousarray(feet_body, dtype=np.float64)
+        q = np.asarray(q, float)
+        stance = np.asarray(stance, dtype=np.bool_)
+        n = odometry_kernel(feet_body, R, q, stance, self.anchor, shank0, self.radius,
+                            self.feet_world, self.shank, self.pos, self.slip_m)
+        if n >= 3 and self.slip_m.max() > self.slip_reanchor_m:
+            leg = int(np.argmax(self.slip_m))
+            slipped = float(self.slip_m[leg])
+            keep = stance.copy()
+            keep[leg] = False
+            odometry_kernel(feet_body, R, q, keep, self.anchor, shank0, self.radius,
+                            self.feet_world, self.shank, self.pos, self.slip_m)
+            self.feet_world[leg] = self.pos + R @ feet_body[leg]
+            self.anchor[leg] = self.feet_world[leg]
+            self.shank0[leg] = self.shank[leg]
+            self.slip_m[leg] = slipped        # reported, as the residual that set it apart
+            self.reanchors += 1
 
     def start_rolling(self) -> None:
         """Take the current shank angles as the reference of every foot (after the first update)."""

@@ -105,6 +105,11 @@ class Sequencer:
         self.reshifts = 0
         self._enter(Phase.SHIFT, t_s)
 
+    def abort_swing(self, t_s: float) -> None:
+        """Give up the swing's path: lower the foot until contact (REACH)."""
+        if self.phase == Phase.SWING:
+            self._enter(Phase.REACH, t_s)
+
     def stop(self, t_s: float, reason: str) -> None:
         self.reason = reason
         self._enter(Phase.STOP, t_s)

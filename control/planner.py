@@ -16,9 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.body import HIP_ABOVE_LOWEST_MAX_M, HIP_X_M, belly_min_z, body_pose_from_feet_many
+from control.body import (BELLY_CLEARANCE_M, HIP_ABOVE_LOWEST_MAX_M, HIP_X_M, belly_min_z,
+                          body_pose_from_feet_many)
 from control.footholds import FootholdGrid
 from control.kinematics import knee_positions
+
+
+RELAXED_BELLY_CLEARANCE_M = 0.008
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,54 @@ def _inradius_many(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return 2 * area / np.maximum(ab + ac + bc, 1e-12)
 
 
+@dataclass(frozen=True)
+class RouteParams:
+    """The lateral route of the body path: which corridor ahead has the most footholds."""
+    max_offset_m: float = 0.15         # the body path stays this close to the course centre line
+    offset_step_m: float = 0.025
+    look_ahead_m: float = (0.05, 0.35)  # x range ahead of the body scored
+    foot_band_y_m: float = 0.075       # feet ride this far either side of the path
+    foot_band_half_m: float = 0.03
+    belly_rise_m: float = 0.08         # rock under the trunk this much above the feet costs
+    centre_weight: float = 0.1         # cost of the full offset from the centre line
+    change_weight: float = 0.15        # cost per 10 cm of change from the current route
+
+
+def choose_route_y(grid: FootholdGrid, body_xy, y_now: float, centre_y_m: float = 0.0,
+                   p: RouteParams = RouteParams()) -> tuple[float, float]:
+    """Lateral offset (world y) of the body path over the next stretch, and its cost.
+
+    Each candidate corridor is scored by the share of cells in its two foot bands where no foot
+    may stand (+inf foothold cost), plus rock under the trunk that rises well above the foot
+    bands (the belly would have to ride high), plus small costs for leaving the centre line
+    and for changing route (hysteresis)."""
+    ys = centre_y_m + np.round(np.arange(-p.max_offset_m, p.max_offset_m + 1e-9, p.offset_step_m), 9)
+    xs = body_xy[0] + np.arange(p.look_ahead_m[0], p.look_ahead_m[1], grid.cell_m * 2)
+    band = np.arange(-p.foot_band_half_m, p.foot_band_half_m + 1e-9, grid.cell_m * 2)
+    trunk = np.arange(-0.04, 0.0401, grid.cell_m * 2)
+    X, B = np.meshgrid(xs, band, indexing="ij")
+    Xt, T = np.meshgrid(xs, trunk, indexing="ij")
+    best_y, best_c = y_now, np.inf
+    for y in ys:
+        blocked = 0.0
+        feet_h = []
+        for side in (-1.0, 1.0):
+            yy = y + side * p.foot_band_y_m + B
+            c = grid.cost_at(X.ravel(), yy.ravel())
+            blocked += 0.5 * float(np.mean(~np.isfinite(c)))
+            feet_h.append(grid.height_at(X.ravel(), yy.ravel()).reshape(X.shape))
+        # per x: the lower foot band's median against the highest rock under the trunk
+        ground = np.nanmedian(np.minimum(*feet_h), axis=1)
+        top = grid.clearance_height_at(Xt.ravel(), (y + T).ravel()).reshape(Xt.shape).max(axis=1)
+        rise = np.nan_to_num(top - ground, nan=0.0)
+        belly = float(np.mean(np.maximum(rise - p.belly_rise_m, 0.0))) / 0.02
+        cost = (blocked + belly + p.centre_weight * abs(y - centre_y_m) / p.max_offset_m
+                + p.change_weight * abs(y - y_now) / 0.1)
+        if cost < best_c:
+            best_y, best_c = float(y), cost
+    return best_y, best_c
+
+
 class FootstepPlanner:
     def __init__(self, params: PlannerParams, order: tuple):
         self.p = params
@@ -115,7 +167,10 @@ class FootstepPlanner:
         feet4[:, leg, 2] = z
         body_z, pitch = body_pose_from_feet_many(feet4, p.body_height_m, p.foot_radius_m)
         # the trunk must clear the rocks under it: lift the body if the legs allow, else reject
-        belly = belly_min_z(grid, body_td, 0.0, pitch)
+        # the last-resort tiers accept a trunk closer to the rocks (the crawl then keeps the
+        # body within the legs' reach rather than at the full clearance)
+        belly = belly_min_z(grid, body_td, 0.0, pitch,
+                            RELAXED_BELLY_CLEARANCE_M if relaxed else BELLY_CLEARANCE_M)
         g4 = feet4[:, :, 2] - p.foot_radius_m + HIP_X_M[None, :] * np.sin(pitch)[:, None]
         body_z = np.maximum(body_z, belly)
         cp, sp = np.cos(pitch), np.sin(pitch)
@@ -180,7 +235,7 @@ class FootstepPlanner:
         return clear
 
     def plan(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int,
-             stride_m: float | None = None) -> Plan:
+             stride_m: float | None = None, path_y_m: float | None = None) -> Plan:
         """Plan horizon_steps footsteps starting with order[next_index] from the feet (4, 3).
 
         When nothing is found, the search widens, the stride shortens, rims and drops up to about
@@ -190,7 +245,8 @@ class FootstepPlanner:
         t0 = time.perf_counter()
         for k, tier in enumerate(self.TIERS):
             plan = self._plan_tier(grid, feet_world, next_index, tier,
-                                   self.p.stride_m if stride_m is None else stride_m)
+                                   self.p.stride_m if stride_m is None else stride_m,
+                                   self.p.path_y_m if path_y_m is None else path_y_m)
             if plan.ok:
                 plan.tier = k
                 break
@@ -198,7 +254,7 @@ class FootstepPlanner:
         return plan
 
     def _plan_tier(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int, tier,
-                   stride_m: float) -> Plan:
+                   stride_m: float, path_y_m: float) -> Plan:
         t0 = time.perf_counter()
         p = self.p
         stride = stride_m * tier[1]
@@ -211,7 +267,7 @@ class FootstepPlanner:
             leg = self.order[k]
             next_leg = self.order[(k + 1) % 4]
             body_td = np.array([centre[0] + (i + 1) * stride / 4,
-                                centre[1] + (p.path_y_m - centre[1]) * min(1.0, 0.25 * (i + 1))])
+                                centre[1] + (path_y_m - centre[1]) * min(1.0, 0.25 * (i + 1))])
             expanded = []
             for total, feet, steps in beam:
                 pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg, tier, stride)

@@ -218,7 +218,7 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = 
     lim = JointLimits.littledog()
     return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
                  lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
-                 weights=weights)
+                 weights=weights, hip_motor_max=lim.hip_motor_tau_max)
 
 
 def write_figures(out: Path, terrain, map_source, onboard: bool, path_est, path_true) -> list[str]:
@@ -325,7 +325,7 @@ class CrossingMonitor:
             self.t_walk0, self.x_walk0 = w.t, float(base.pos[0])
         if crawl.seq.phase.value != "stop":
             self.walk_ticks += 1
-            if np.any(np.abs(w.tau) >= self.tau_max * 0.999):
+            if w.saturated_now.any():
                 self.saturated_ticks += 1
         elif self.t_stop is None:
             self.t_stop = w.t

@@ -76,3 +76,20 @@ def test_a_correction_blends_in_and_moves_the_footholds_with_it():
     assert np.allclose(est.pos[:2], [0.01, -0.005], atol=1e-9)      # half-way
     est.update(feet_body, _quat(0, 0, 0), stance, t_s=0.3)
     assert np.allclose(est.pos[:2], [0.02, -0.01], atol=1e-9)
+
+
+def test_a_sliding_stance_foot_is_re_anchored_and_does_not_drag_the_estimate():
+    feet_body0 = forward(HOME_Q)
+    pos0 = np.array([0.3, -0.1, 0.14])
+    feet_world = pos0 + feet_body0
+    est = DeadReckoning(feet_world.copy())
+    stance = np.ones(4, dtype=bool)
+    est.update(feet_body0, _quat(0, 0, 0), stance)
+    # the body stays put while the hind-left foot slides 3 cm backward and 1 cm down, in 1 mm steps
+    slid = feet_world.copy()
+    for k in range(1, 31):
+        slid[2] = feet_world[2] + np.array([-0.001 * k, 0.0, -0.001 * k / 3])
+        est.update(slid - pos0, _quat(0, 0, 0), stance)
+    assert est.reanchors >= 4
+    assert np.linalg.norm(est.pos - pos0) < 0.003        # the mean alone would be off 7.9 mm
+    assert np.linalg.norm(est.feet_world[2] - slid[2]) < 0.006

@@ -66,3 +66,20 @@ def test_unknown_cells_are_never_footholds_and_count_high_for_clearance():
     g = foothold_grid(MapSnapshot(H, cell, origin, upper_bound=ub))
     assert np.isinf(g.cost[60:70]).all()
     assert np.allclose(g.heights[60:65], 0.02) and np.allclose(g.heights[65:70], 0.05)
+
+
+def test_the_route_leaves_a_corridor_of_crevices_for_firm_ground_beside_it():
+    from control.planner import choose_route_y
+    H, cell, origin = _flat()
+    xs = origin[0] + cell * np.arange(H.shape[0])
+    ys = origin[1] + cell * np.arange(H.shape[1])
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    # crevices every 3 cm ahead of the robot, where its left feet would go on the centre line
+    Hc = H.copy()
+    Hc[(X > 0.1) & (np.mod(X, 0.03) < 0.01) & (Y > 0.0) & (Y < 0.12)] = -0.05
+    grid = foothold_grid(MapSnapshot(Hc, cell, origin, version=1))
+    y, cost = choose_route_y(grid, np.array([0.0, 0.0]), 0.0)
+    assert y < -0.04 and np.isfinite(cost)     # the corridor moves right, off the crevices
+    # on open flat ground it keeps to the centre line
+    y0, _ = choose_route_y(foothold_grid(MapSnapshot(H, cell, origin, version=2)), np.array([0.0, 0.0]), 0.0)
+    assert y0 == 0.0
