@@ -28,6 +28,7 @@ MAX_BODY = MAX_PAYLOAD + TRAILER.size
 MAX_FRAME = cobs.max_encoded_len(MAX_BODY)   # without the delimiter
 DELIMITER = b"\x00"
 SEQ_MOD = 1 << 32
+CRC_RESIDUE = 0x2144DF1C                # zlib.crc32(data + crc32(data) as u32 LE), any data
 
 # Message type ids: the first element of every payload array.
 T_HELLO, T_PING, T_PONG, T_ARM, T_DISARM = 0x01, 0x02, 0x03, 0x04, 0x05
@@ -100,6 +101,10 @@ class ProtocolError(ValueError):
     """A message cannot be encoded (wrong shape, non-finite or out-of-range field)."""
 
 
+_F32 = np.dtype("<f4")     # dtype objects, not strings: numpy parses a string on every call
+_F64 = np.dtype(np.float64)
+
+
 # -- vector layouts -------------------------------------------------------------------------------
 class _Layout:
     """The float32 vectors of one message type, concatenated in one msgpack bin (one memcpy
@@ -111,40 +116,51 @@ class _Layout:
         self.offsets = np.cumsum([0] + self.sizes)
         self.lo = np.concatenate([np.full(n, lo) for _, n, lo, _ in fields])
         self.hi = np.concatenate([np.full(n, hi) for _, n, _, hi in fields])
-        self.shapes = [(n,) for n in self.sizes]
         self.total = int(self.offsets[-1])
 
     def pack(self, values) -> bytes:
         try:
-            if [v.shape for v in values] != self.shapes:
-                raise AttributeError
-            a = np.concatenate(values)
-        except (AttributeError, ValueError):
-            # Not the usual 1-D float arrays: convert each, and name the one that is wrong.
-            arrays = []
-            for k, v in enumerate(values):
-                v = np.asarray(v, dtype=np.float64)
-                if v.size != self.sizes[k]:
-                    raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, "
-                                        f"got {v.size}") from None
-                arrays.append(v.reshape(-1))
-            a = np.concatenate(arrays)
+            # The usual case, 1-D float64 arrays of the right sizes, in five numpy calls.
+            if list(map(len, values)) == self.sizes:
+                a = np.concatenate(values)
+                if a.ndim == 1 and a.dtype is _F64 and self._within(a):
+                    return a.astype(_F32).tobytes()
+        except (TypeError, ValueError):
+            pass
+        # Not the usual 1-D float arrays, or a value is out of range: convert each, and name
+        # the one that is wrong.
+        arrays = []
+        for k, v in enumerate(values):
+            v = np.asarray(v, dtype=np.float64)
+            if v.size != self.sizes[k]:
+                raise ProtocolError(f"{self.names[k]}: expected {self.sizes[k]} values, "
+                                    f"got {v.size}") from None
+            arrays.append(v.reshape(-1))
+        a = np.concatenate(arrays)
         self._check(a, ProtocolError)
-        return a.astype("<f4").tobytes()
+        return a.astype(_F32).tobytes()
+
+    def _within(self, a: np.ndarray) -> bool:
+        # argmin stops at the first NaN, so the comparison that follows is also the finite
+        # check; it costs a fifth of min().
+        d = a - self.lo
+        if d[d.argmin()] >= 0.0:
+            d = self.hi - a
+            return bool(d[d.argmin()] >= 0.0)
+        return False
 
     def _check(self, a: np.ndarray, error: type) -> None:
-        # NaN propagates through min() and fails the comparison: this is also the finite check.
-        if (a - self.lo).min() >= 0.0 and (self.hi - a).min() >= 0.0:
+        if self._within(a):
             return
         ok = (a >= self.lo) & (a <= self.hi)
         k = int(np.searchsorted(self.offsets, int(np.argmin(ok)), side="right")) - 1
         raise error(f"{self.names[k]}: not finite or outside the wire limits "
                     f"[{self.lo[self.offsets[k]]:g}, {self.hi[self.offsets[k]]:g}]")
 
-    def unpack(self, raw) -> np.ndarray:
-        if type(raw) is not bytes or len(raw) != 4 * self.total:
+    def unpack(self, raw, offset: int = 0) -> np.ndarray:
+        if type(raw) is not bytes or len(raw) != offset + 4 * self.total:
             raise SchemaError(f"{'‖'.join(self.names)}: expected bin of {4 * self.total} bytes")
-        a = np.frombuffer(raw, dtype="<f4").astype(np.float64)
+        a = np.frombuffer(raw, _F32, offset=offset).astype(_F64)
         self._check(a, SchemaError)
         return a
 
@@ -159,6 +175,21 @@ _STATE = _Layout([("q", N_JOINTS, -_L["q"], _L["q"]), ("qd", N_JOINTS, -_L["qd"]
                   ("imu_quat_xyzw", 4, -1.0 - QUAT_NORM_TOL, 1.0 + QUAT_NORM_TOL),
                   ("imu_gyro", 3, -_L["imu_gyro"], _L["imu_gyro"]),
                   ("imu_accel", 3, -_L["imu_accel"], _L["imu_accel"])])
+
+
+# A JointCommand payload is msgpack [T_JOINT_COMMAND, bin of fixed length]: always these bytes
+# followed by the vector block, so both sides can skip msgpack for it (any other encoding of
+# the same array still goes through msgpack when decoding).
+_CMD_BIN = 4 * _CMD.total
+_CMD_HEAD = msgpack.packb([T_JOINT_COMMAND, bytes(_CMD_BIN)], use_bin_type=True)[:-_CMD_BIN]
+_CMD_PAYLOAD_LEN = len(_CMD_HEAD) + _CMD_BIN
+
+
+def _unit_quaternion(quat: np.ndarray) -> bool:
+    """|q|² within 2·QUAT_NORM_TOL of 1, for a checked finite 4-vector (in Python floats: a
+    numpy dot product of four numbers costs three times as much)."""
+    x, y, z, w = quat.tolist()
+    return abs(x * x + y * y + z * z + w * w - 1.0) <= 2 * QUAT_NORM_TOL
 
 
 # -- encoding ------------------------------------------------------------------------------------
@@ -195,10 +226,10 @@ def _payload(msg: Message) -> list:
         t_s = float(msg.t_s)
         if not 0.0 <= t_s < 1.8e13:
             raise ProtocolError(f"t_s: {msg.t_s!r} is not a time the hub can send")
-        quat = np.asarray(msg.imu_quat_xyzw, dtype=np.float64)
-        vectors = _STATE.pack((msg.q, msg.qd, msg.tau, np.reshape(msg.foot_force, -1), quat,
-                               msg.imu_gyro, msg.imu_accel))
-        if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
+        quat = np.asarray(msg.imu_quat_xyzw, dtype=np.float64).reshape(-1)
+        vectors = _STATE.pack((msg.q, msg.qd, msg.tau, np.asarray(msg.foot_force).reshape(-1),
+                               quat, msg.imu_gyro, msg.imu_accel))
+        if not _unit_quaternion(quat):
             raise ProtocolError("imu_quat_xyzw: not a unit quaternion")
         return [T_ROBOT_STATE, int(round(t_s * 1e6)), vectors, bits, _check_faults(msg.faults)]
     if isinstance(msg, Hello):
@@ -220,6 +251,8 @@ def _payload(msg: Message) -> list:
 
 def encode_payload(msg: Message) -> bytes:
     """The msgpack payload of a message; every field checked as strictly as the decoder will."""
+    if type(msg) is JointCommand:
+        return _CMD_HEAD + _CMD.pack((msg.q, msg.qd, msg.kp, msg.kd, msg.tau_ff))
     return msgpack.packb(_payload(msg), use_bin_type=True)
 
 
@@ -281,6 +314,10 @@ _CONTACT_BITS = np.array([[bool(b >> i & 1) for i in range(N_LEGS)] for b in ran
 
 def parse_payload(payload: bytes) -> Message:
     """msgpack payload to a validated message. Raises SchemaError on anything else."""
+    if (type(payload) is bytes and len(payload) == _CMD_PAYLOAD_LEN
+            and payload.startswith(_CMD_HEAD)):
+        a = _CMD.unpack(payload, len(_CMD_HEAD)).reshape(5, N_JOINTS)
+        return JointCommand(q=a[0], qd=a[1], kp=a[2], kd=a[3], tau_ff=a[4])
     try:
         obj = _unpack(payload)
     except Exception as e:  # msgpack raises several unrelated types on garbage
@@ -298,7 +335,7 @@ def parse_payload(payload: bytes) -> Message:
         a = _STATE.unpack(obj[2])
         bits = _int("foot_contact", obj[3], 0, (1 << N_LEGS) - 1)
         quat = a[48:52]
-        if abs(float(quat @ quat) - 1.0) > 2 * QUAT_NORM_TOL:
+        if not _unit_quaternion(quat):
             raise SchemaError("imu_quat_xyzw: not a unit quaternion")
         return RobotState(t_s=t_us * 1e-6, q=a[0:12], qd=a[12:24], tau=a[24:36],
                           foot_contact=_CONTACT_BITS[bits].copy(),
@@ -380,14 +417,14 @@ class FrameDecoder:
         pieces = (bytes(self._buf) + bytes(chunk)).split(DELIMITER) if self._buf else \
             bytes(chunk).split(DELIMITER)
         tail = pieces.pop()
-        for i, piece in enumerate(pieces):
-            if i == 0 and self._skipping:
-                self._skipping = False     # the rest of an oversize frame, already counted
-                continue
-            if not piece:
-                continue
-            self._one(piece, out)
-        self._buf.clear()
+        if self._skipping:
+            self._skipping = False
+            pieces[0] = b""                # the rest of an oversize frame, already counted
+        for piece in pieces:
+            if piece:
+                self._one(piece, out)
+        if self._buf:
+            self._buf.clear()
         if len(tail) > self.max_frame:
             st.frames += 1
             st.oversize += 1
@@ -410,10 +447,12 @@ class FrameDecoder:
         if len(body) < TRAILER.size + 1:
             st.short += 1
             return
-        seq, crc = TRAILER.unpack_from(body, len(body) - TRAILER.size)
-        if zlib.crc32(body[:-4]) != crc:
+        # CRC-32 over data followed by its own CRC (little-endian) is a constant, and equals
+        # it only if that CRC is right: no slice, no unpack.
+        if zlib.crc32(body) != CRC_RESIDUE:
             st.crc_errors += 1
             return
+        seq = _SEQ.unpack_from(body, len(body) - TRAILER.size)[0]
         try:
             msg = parse_payload(body[:-TRAILER.size])
         except Exception:  # SchemaError, or a validation bug: either way the frame is not used

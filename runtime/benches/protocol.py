@@ -1,7 +1,8 @@
 """`rockstep bench protocol`: wire-protocol speed and robustness, side by side with baselines.
 
 1. encode + decode of a 12-joint JointCommand (stand-up command and an all-zero limp one, the
-   COBS worst case), and of a RobotState; target ≤ 20 µs for the command;
+   COBS worst case), and of a RobotState; target ≤ 20 µs for the command; then the COBS layer
+   alone on the same frames, next to the textbook byte loop (cobs.reference_*);
 2. N mutated frames (bit flips, bursts, truncation, garbage, dropped bytes) through one decoder:
    none accepted with wrong content, the counters add up;
 3. round trips over a real pty against `rockstep firmware-sim` in its own process: Ping→Pong
@@ -22,6 +23,7 @@ import tty
 
 import numpy as np
 
+from firmware_iface import cobs
 from firmware_iface import protocol as P
 from firmware_iface.messages import Fault, JointCommand, RobotState
 
@@ -67,7 +69,7 @@ def _median_us(fn, number=2000, repeat=15, timer=time.perf_counter) -> float:
                  / number * 1e6)
 
 
-def bench_codec() -> None:
+def _codec_cases() -> list[tuple[str, object]]:
     rng = np.random.default_rng(1)
     state = RobotState(t_s=3.25, q=rng.uniform(-1, 1, 12), qd=rng.uniform(-1, 1, 12),
                        tau=rng.uniform(-0.5, 0.5, 12), foot_contact=np.array([1, 1, 0, 1], bool),
@@ -75,9 +77,16 @@ def bench_codec() -> None:
                        imu_quat_xyzw=np.array([0.01, -0.02, 0.0, 0.9997]),
                        imu_gyro=rng.uniform(-0.1, 0.1, 3), imu_accel=np.array([0.1, 0.0, 9.8]),
                        faults=Fault.NONE)
-    cases = [("JointCommand (stand-up)", _stand_command()),
-             ("JointCommand (limp, zeros)", JointCommand.limp(np.zeros(12))),
-             ("RobotState", state)]
+    # After 2³² µs (72 min) of hub uptime the timestamp needs a uint64: a 255-byte body, past
+    # the 254-byte COBS block, where 0xFF codes become possible.
+    late = RobotState(**{**vars(state), "t_s": 5000.0})
+    return [("JointCommand (stand-up)", _stand_command()),
+            ("JointCommand (limp, zeros)", JointCommand.limp(np.zeros(12))),
+            ("RobotState", state), ("RobotState (t > 72 min)", late)]
+
+
+def bench_codec() -> None:
+    cases = _codec_cases()
     # CPU time (thread_time) beside wall time: on a shared machine the wall clock also counts
     # the time this process was not scheduled.
     print(f"codec: median of 15 × 2000 calls (load average {os.getloadavg()[0]:.1f})")
@@ -92,6 +101,18 @@ def bench_codec() -> None:
         total = enc_us + dec_us
         print(f"  {name:28} {len(frame):5d} {enc_us:10.1f} {dec_us:10.1f} {total:8.1f} "
               f"{total / 20.0:8.2f}x {wall:13.1f}")
+    print("COBS alone on those frames: textbook byte loop vs firmware_iface.cobs, CPU µs")
+    print(f"  {'message':28} {'zeros':>5} {'encode ref':>10} {'fast':>6} {'ratio':>6} "
+          f"{'decode ref':>10} {'fast':>6} {'ratio':>6}")
+    for name, msg in cases:
+        block = P.encode(msg, 1)[:-1]
+        body = cobs.decode(block)
+        assert cobs.reference_encode(body) == block and cobs.reference_decode(block) == body
+        us = [_median_us(fn, number=500, timer=time.thread_time)
+              for fn in (lambda: cobs.reference_encode(body), lambda: cobs.encode(body),
+                         lambda: cobs.reference_decode(block), lambda: cobs.decode(block))]
+        print(f"  {name:28} {body.count(0):5d} {us[0]:10.1f} {us[1]:6.1f} {us[0] / us[1]:5.1f}x "
+              f"{us[2]:10.1f} {us[3]:6.1f} {us[2] / us[3]:5.1f}x")
 
 
 def bench_mutated(n_frames: int) -> None:

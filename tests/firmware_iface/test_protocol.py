@@ -99,6 +99,7 @@ def test_golden_frame_structure_by_hand():
     head = payload + struct.pack("<I", 1)
     body = head + struct.pack("<I", zlib.crc32(head))
     assert P.encode(P.Arm(), 1) == cobs.encode(body) + b"\x00"
+    assert zlib.crc32(body) == P.CRC_RESIDUE      # what the decoder checks instead of slicing
     assert msgpack.unpackb(payload) == [P.T_ARM]
 
 
@@ -129,6 +130,54 @@ def test_cobs_round_trip_random_and_both_encoder_paths():
             assert fast is None or fast == enc
 
 
+def _cobs_inputs(rng: random.Random):
+    """Random blocks of the kinds frames hold: sparse and dense zeros, runs of zeros (a limp
+    command), and non-zero runs at and around the 254-byte block limit."""
+    for n in list(range(0, 40)) + list(range(40, 600, 13)) + [252, 253, 254, 255, 256, 508, 509]:
+        for p0 in (0.0, 0.01, 0.1, 0.5, 0.9, 1.0):
+            yield bytes(0 if rng.random() < p0 else rng.randint(1, 255) for _ in range(n))
+    for run in (253, 254, 255, 508, 509):
+        nz = bytes(rng.randint(1, 255) for _ in range(run))
+        for pre, post in ((b"", b""), (b"\x00", b""), (b"", b"\x00"), (b"\x00\x00", b"\x01\x00")):
+            yield pre + nz + post
+    yield bytes(3000)          # longer than any frame: no fixed-size scratch buffer may leak
+    yield b"\x07" * 3000 + bytes(1500) + b"\x07"
+    for _ in range(300):       # runs of 0x00 and of 0x01 (code 1 in COBS, or just data)
+        chunks = []
+        for _ in range(rng.randint(1, 8)):
+            k = rng.choice((1, 2, 5, 23, 24, 25, 60, 300))
+            chunks.append(rng.choice((bytes(k), b"\x01" * k,
+                                      bytes(rng.randint(1, 255) for _ in range(k)))))
+        yield b"".join(chunks)
+    for _ in range(200):       # runs of zeros between non-zero runs, like float32 vectors
+        yield b"".join(bytes(rng.choice((0, rng.randint(1, 255))) for _ in range(rng.randint(1, 8)))
+                       * rng.randint(1, 40) for _ in range(rng.randint(1, 6)))
+
+
+def test_fast_cobs_agrees_with_the_reference_byte_loop():
+    rng = random.Random(5)
+    for data in _cobs_inputs(rng):
+        enc = cobs.encode(data)
+        assert enc == cobs.reference_encode(data), data.hex()
+        assert cobs.decode(enc) == data == cobs.reference_decode(enc)
+        # Corrupted blocks: the same verdict, and the same bytes when both accept.
+        for _ in range(3):
+            bad = bytearray(enc)
+            if bad:
+                bad[rng.randrange(len(bad))] = rng.randrange(256)
+            if rng.random() < 0.3:
+                del bad[rng.randrange(len(bad) + 1):]
+            try:
+                ref = cobs.reference_decode(bytes(bad))
+            except cobs.CobsError:
+                ref = None
+            try:
+                got = cobs.decode(bytes(bad))
+            except cobs.CobsError:
+                got = None
+            assert got == ref, bytes(bad).hex()
+
+
 @pytest.mark.parametrize("bad", [b"", b"\x00", b"\x05\x11", b"\x02\x11\x00"])
 def test_cobs_rejects_invalid_blocks(bad):
     with pytest.raises(cobs.CobsError):
@@ -147,6 +196,21 @@ def test_round_trip_every_type_and_float32_exactness():
     for msg, _ in golden_messages().values():
         (_, back), = P.FrameDecoder().feed(P.encode(msg, 1))
         assert type(back) is type(msg)
+
+
+def test_joint_command_without_msgpack_matches_msgpack():
+    """The decoder reads the canonical JointCommand payload directly; other msgpack spellings of
+    the same array (bin 16 header, type id as uint8) decode to the same message, and the
+    encoder's bytes are what msgpack packs."""
+    cmd, _ = golden_messages()["joint_command"]
+    payload = P.encode_payload(cmd)
+    block = msgpack.unpackb(payload)[1]
+    assert payload == msgpack.packb([P.T_JOINT_COMMAND, block], use_bin_type=True)
+    fast = P.parse_payload(payload)
+    for other in (b"\x92\x10\xc5\x00\xf0" + block, b"\x92\xcc\x10\xc4\xf0" + block):
+        assert same(P.parse_payload(other), fast)
+    with pytest.raises(P.SchemaError):
+        P.parse_payload(payload[:-4] + np.float32(np.nan).tobytes())
 
 
 @pytest.mark.parametrize("field, value", [
