@@ -4,7 +4,7 @@ that 0x00 can delimit frames on a byte stream.
 Canonical COBS: a block of 254 non-zero bytes is coded 0xFF and carries no implied zero; the
 final block never gets a trailing empty code. `encode` and `decode` are pure and do their per-byte
 work in C (bytes.split/join, bytearray, numpy); Python only loops once per zero byte, or not at
-all for long zero runs, which keeps a 12-joint frame around a microsecond each way.
+all for long zero runs, which keeps a 12-joint frame at one to two microseconds each way.
 `reference_encode` / `reference_decode` are the textbook byte loops, kept as the definition the
 fast ones are tested against and as the benchmark's baseline.
 """

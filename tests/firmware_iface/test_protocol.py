@@ -138,7 +138,8 @@ def _cobs_inputs(rng: random.Random):
             yield bytes(0 if rng.random() < p0 else rng.randint(1, 255) for _ in range(n))
     for run in (253, 254, 255, 508, 509):
         nz = bytes(rng.randint(1, 255) for _ in range(run))
-        for pre, post in ((b"", b""), (b"\x00", b""), (b"", b"\x00"), (b"\x00\x00", b"\x01\x00")):
+        for pre, post in ((b"", b""), (b"\x00", b""), (b"", b"\x00"), (b"\x00\x00", b"\x01\x00"),
+                          (bytes(60), b""), (b"", bytes(60))):     # zero-heavy and a long run
             yield pre + nz + post
     yield bytes(3000)          # longer than any frame: no fixed-size scratch buffer may leak
     yield b"\x07" * 3000 + bytes(1500) + b"\x07"
@@ -211,6 +212,20 @@ def test_joint_command_without_msgpack_matches_msgpack():
         assert same(P.parse_payload(other), fast)
     with pytest.raises(P.SchemaError):
         P.parse_payload(payload[:-4] + np.float32(np.nan).tobytes())
+
+
+def test_encode_takes_any_array_like_and_names_a_wrong_size():
+    """Lists, float32, int and column arrays encode as the float64 vectors do (the slow path);
+    a vector of the wrong size, 2-D or a scalar is refused by name."""
+    cmd, _ = golden_messages()["joint_command"]
+    frame = P.encode(cmd, 3)
+    for convert in (list, lambda v: v.astype(np.float32), lambda v: v.reshape(12, 1)):
+        assert P.encode(JointCommand(**{k: convert(v) for k, v in vars(cmd).items()}), 3) == frame
+    assert P.encode(JointCommand(kp=np.arange(12)), 0) == \
+        P.encode(JointCommand(kp=np.arange(12.0)), 0)
+    for bad in (np.zeros(11), np.zeros((12, 2)), 0.5):
+        with pytest.raises(P.ProtocolError, match="tau_ff"):
+            P.encode(JointCommand(tau_ff=bad), 0)
 
 
 @pytest.mark.parametrize("field, value", [
