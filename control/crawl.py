@@ -59,6 +59,10 @@ class CrawlParams:
     # corner) is abandoned: the foot goes straight down, fast, where it is
     abort_margin_m: float = 0.004
     abort_speed_m_s: float = 0.25
+    # a stance foot without ground this long is lowered until it finds it, at most seat_depth_m
+    seat_after_s: float = 0.03
+    seat_speed_m_s: float = 0.05
+    seat_depth_m: float = 0.03
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
     max_pitch_rad: float = 0.35
     goal_x_m: float = 1.6
@@ -155,6 +159,11 @@ class Crawl:
         self.aborted_swings = 0
         self.contact_wait_ticks = 0     # lift-off held: a stance foot without ground
         self._reach_speed = params.reach_speed_m_s
+        self._contact_t = np.zeros(N_LEGS)             # last tick each foot felt ground
+        self._lost = np.zeros(N_LEGS, dtype=bool)      # stance feet without ground, being seated
+        self._seat_dz = np.zeros(N_LEGS)
+        self._t_prev: float | None = None
+        self.lost_feet = 0
         self._reach_depth = params.reach_depth_m
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -227,11 +236,38 @@ class Crawl:
         if self.seq.phase == Phase.STAND and self.est is None:
             return self._stand(state, t)
         est = self.est
-        self._no_contact_t[~state.foot_contact] = t
+        contact = state.foot_contact
+        self._no_contact_t[~contact] = t
+        self._contact_t[contact] = t
         stance = self.seq.stance_mask()
-        est.update(self._feet_meas, state.imu_quat_xyzw, stance, t, state.q)
+        self._seat_feet(stance, contact, t)
+        est.update(self._feet_meas, state.imu_quat_xyzw, stance & ~self._lost, t, state.q)
         self._advance(state, t)
         return self._command(t)
+
+    def _seat_feet(self, stance: np.ndarray, contact: np.ndarray, t: float) -> None:
+        """A stance foot that lost the ground (slid off a rim, or the body rocked off it) no
+        longer anchors the odometry, and its setpoint goes down until it feels ground again;
+        there it is re-anchored. The leg unloading for its swing is left alone."""
+        p = self.p
+        unloading = self.seq.phase in (Phase.UNLOAD, Phase.WAIT)
+        dt = t - self._t_prev if self._t_prev is not None else 0.0
+        self._t_prev = t
+        for j in range(N_LEGS):
+            if not stance[j] or (unloading and j == self.seq.leg):
+                self._lost[j] = False
+                self._seat_dz[j] = 0.0
+                continue
+            if self._lost[j]:
+                if contact[j]:
+                    self.est.touchdown(j, self._feet_meas[j])
+                    self._lost[j] = False
+                    self._seat_dz[j] = 0.0
+                else:
+                    self._seat_dz[j] = min(self._seat_dz[j] + p.seat_speed_m_s * dt, p.seat_depth_m)
+            elif t - self._contact_t[j] >= p.seat_after_s:
+                self._lost[j] = True
+                self.lost_feet += 1
 
     def _stand(self, state: RobotState, t: float) -> JointCommand:
         p = self.p
@@ -535,6 +571,7 @@ class Crawl:
                 self.done = True
         feet_w = self.feet_cmd_world
         feet_w[:] = est.feet_world
+        feet_w[:, 2] -= self._seat_dz
         vel_w = np.zeros((N_LEGS, 3))
         if seq.swinging:
             feet_w[seq.leg] = self.swing_pos
@@ -615,6 +652,7 @@ class Crawl:
             "reshifts": self.seq.reshifts_total,
             "aborted_swings": self.aborted_swings,
             "contact_wait_ticks": self.contact_wait_ticks,
+            "lost_stance_feet": self.lost_feet,
             "odometry_reanchors": self.est.reanchors if self.est is not None else 0,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,

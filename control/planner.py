@@ -188,11 +188,12 @@ class FootstepPlanner:
             feas &= (drop >= p.min_hip_drop_m) & (dxb * dxb + dy * dy + drop * drop <= p.reach_m ** 2)
             if j == leg:
                 feas &= np.abs(dxb) <= p.reach_x_m
+        hip_z = body_z - self.hips[leg, 0] * sp        # the hip rides lower nose-down (front)
         for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
             hip = body_xy + self.hips[leg]
             dx = xy[:, 0] - hip[0]
             dy = xy[:, 1] - hip[1]
-            drop = body_z - z
+            drop = hip_z - z
             feas &= dx * dx + dy * dy + drop * drop <= p.reach_m ** 2
         reachable = feas.copy()
         feas &= affordable
