@@ -1,18 +1,19 @@
 """Stand-up behaviour: from the crouched rest pose to standing, hold, and back down.
 
 Feet move vertically in the body frame along minimum-jerk profiles; joint targets come from IK,
-joint velocity feed-forward from the same IK one millisecond ahead, and stance legs carry the
-body weight as feed-forward torque (τ = −Jᵀ f with f = m g / 4 per foot, plus the torque that
-holds each leg's own links up).
+joint velocity feed-forward from the Jacobian, and stance legs carry the body weight as
+feed-forward torque (τ = −Jᵀ f with f = m g / 4 per foot, plus the torque that holds each leg's
+own links up), within the motors' limits. Per tick this runs on the crawl's numba kernels
+(control.kinematics, control.statics), whose numpy references the tests hold them to.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from control.kinematics import LITTLEDOG, LegGeometry, forward, inverse, stance_torques
-from control.statics import leg_gravity_torques
+from control.kinematics import LITTLEDOG, LegGeometry, forward, geometry_array, leg_command_kernel
+from control.statics import leg_gravity_kernel, link_masses
 from control.trajectory import blend
-from firmware_iface.messages import N_LEGS, JointCommand
+from firmware_iface.messages import N_LEGS, JointCommand, JointLimits
 
 GRAVITY = 9.81
 
@@ -34,8 +35,20 @@ class StandUp:
 
     def __init__(self, body_height_m: float, stand_s: float, hold_s: float, sit_s: float,
                  kp3, kd3, mass_kg: float, gravity_comp: bool = True,
-                 geo: LegGeometry = LITTLEDOG):
+                 geo: LegGeometry = LITTLEDOG, limits: JointLimits | None = None):
         self.geo = geo
+        self.g = geometry_array(geo)
+        self.limits = JointLimits.littledog() if limits is None else limits
+        self._m = link_masses()
+        self._force = np.zeros((N_LEGS, 3))
+        self._J, self._tmp = np.zeros((N_LEGS, 3, 3)), np.zeros((N_LEGS, 3))
+        self._ok = np.zeros(N_LEGS, dtype=np.bool_)
+        self.clamped = 0
+        # compiled (or loaded from numba's cache) here, before any loop runs this controller
+        from control.kinematics import warm_kernels
+        from control.statics import warmup
+        warm_kernels()
+        warmup()
         self.rest_feet = forward(REST_Q, geo)
         # Rise straight up: feet keep the rest pose's footprint, so nothing slides under friction.
         self.stand_feet = self.rest_feet.copy()
@@ -97,17 +110,19 @@ class StandUp:
             self.t_start = t_s
         t = t_s - self.t_start
         feet, feet_vel = self._feet(t)
-        q, ok = inverse(feet, self.geo)
-        self.unreachable += int((~ok).sum())
-        h = 1e-3
-        q_ahead, _ = inverse(feet + feet_vel * h, self.geo)
-        qd = (q_ahead - q) / h
-        f = np.zeros((N_LEGS, 3))
-        f[:, 2] = self.weight_per_foot_n
-        tau_ff = stance_torques(q, f, self.geo)
+        lim = self.limits
+        q, qd, tau = np.empty(12), np.empty(12), np.empty(12)
+        self._force[:, 2] = self.weight_per_foot_n
+        self.clamped += leg_command_kernel(np.ascontiguousarray(feet, dtype=np.float64),
+                                           np.ascontiguousarray(feet_vel, dtype=np.float64),
+                                           self._force, self.g, lim.q_min, lim.q_max, lim.tau_max,
+                                           lim.hip_motor_tau_max, q, qd, tau, self._J, self._tmp,
+                                           self._ok)
+        self.unreachable += int(N_LEGS - self._ok.sum())
         if self.weight_per_foot_n:
-            tau_ff = tau_ff + leg_gravity_torques(q, self.geo)
-        return JointCommand(q=q, qd=qd, kp=self.kp.copy(), kd=self.kd.copy(), tau_ff=tau_ff)
+            leg_gravity_kernel(q, self.g, self._m, tau)
+            np.clip(tau, -lim.tau_max, lim.tau_max, out=tau)
+        return JointCommand(q=q, qd=qd, kp=self.kp.copy(), kd=self.kd.copy(), tau_ff=tau)
 
     @property
     def duration_s(self) -> float:
