@@ -29,6 +29,9 @@ class FootholdWeights:
     rough_radius_m: float = 0.015
     leg_radius_m: float = 0.008   # shank radius plus a little, for shank clearance
     relaxed_penalty: float = 1.0  # added cost of a rim/drop foothold in the last-resort grid
+    # The no-fill ablation: unknown cells are left out of every feature (slope, drops, walls,
+    # roughness, clearance) instead of counting as obstacles; they are still never footholds.
+    ignore_missing: bool = False
 
 
 @dataclass
@@ -161,11 +164,14 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
     # line-of-sight upper bound where there is one, else the highest known height.
     Hf = np.where(unknown, np.nan, H)
     fill_hi = np.nanmax(Hf) if np.isfinite(Hf).any() else 0.0
-    hi = np.full_like(H, fill_hi)
-    if snap.upper_bound is not None:
-        ub = np.asarray(snap.upper_bound, float)
-        hi = np.where(np.isfinite(ub), np.minimum(ub, fill_hi), fill_hi)
-    Hc = np.where(unknown, hi, H)
+    if w.ignore_missing:
+        return _foothold_grid_ignoring_missing(snap, H, unknown, w)
+    else:
+        hi = np.full_like(H, fill_hi)
+        if snap.upper_bound is not None:
+            ub = np.asarray(snap.upper_bound, float)
+            hi = np.where(np.isfinite(ub), np.minimum(ub, fill_hi), fill_hi)
+        Hc = np.where(unknown, hi, H)
     gx, gy = np.gradient(Hc, c)
     slope = np.hypot(gx, gy)
     slope_foot = _disc_reduce(slope, r_foot, np.maximum)
@@ -186,6 +192,46 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
         rise > 1.5 * w.max_rise_m) | _disc_reduce(unknown.astype(float), r_foot, np.maximum).astype(bool)
     cost_relaxed = np.where(worse, np.inf, cost + np.where(bad, w.relaxed_penalty, 0.0))
     cost = np.where(bad, np.inf, cost)
+    dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
+    return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
+                        version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,
+                        terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})
+
+
+def _foothold_grid_ignoring_missing(snap: MapSnapshot, H: np.ndarray, unknown: np.ndarray,
+                                    w: FootholdWeights) -> FootholdGrid:
+    """foothold_grid for the no-fill ablation: every feature over the known cells only (NaN-
+    ignoring reductions), as if the unknown ones were not there; they stay non-footholds, and
+    for clearance they count as high as their known neighbours."""
+    c = snap.cell_m
+    r_edge = max(1, int(round(w.edge_radius_m / c)))
+    r_foot = max(1, int(round(w.foot_radius_m / c)))
+    r_rough = max(1, int(round(w.rough_radius_m / c)))
+    Hn = np.where(unknown, np.nan, H)
+    with np.errstate(invalid="ignore"):
+        gx, gy = np.gradient(Hn, c)
+        slope = np.nan_to_num(np.hypot(gx, gy), nan=0.0)
+    slope_foot = _disc_reduce(slope, r_foot, np.maximum)
+    hmin = _disc_reduce(Hn, r_edge, np.fmin)
+    hmax = _disc_reduce(Hn, r_edge, np.fmax)
+    drop = np.nan_to_num(np.maximum(Hn - hmin, 0.0), nan=0.0)
+    rise = np.nan_to_num(np.maximum(hmax - Hn, 0.0), nan=0.0)
+    known = (~unknown).astype(float)
+    Hz = np.where(unknown, 0.0, H)
+    n = np.maximum(_box_mean(known, r_rough), 1e-9)
+    mean = _box_mean(Hz, r_rough) / n
+    rough = np.sqrt(np.maximum(_box_mean(Hz * Hz, r_rough) / n - mean * mean, 0.0))
+    terrain = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=0.0)
+    cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
+            + w.edge * np.maximum(drop, 0.5 * rise))
+    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | unknown
+    worse = (slope_foot > 2 * w.max_slope) | (drop > 1.7 * w.max_drop_m) | (
+        rise > 1.5 * w.max_rise_m) | unknown
+    cost_relaxed = np.where(worse, np.inf, cost + np.where(bad, w.relaxed_penalty, 0.0))
+    cost = np.where(bad, np.inf, cost)
+    near = _disc_reduce(Hn, 2 * r_edge, np.fmax)
+    lowest = float(np.nanmin(Hn)) if (~unknown).any() else 0.0
+    Hc = np.where(unknown, np.where(np.isfinite(near), near, lowest), H)
     dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
     return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
                         version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,

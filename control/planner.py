@@ -120,7 +120,11 @@ def choose_route_y(grid: FootholdGrid, body_xy, y_now: float, centre_y_m: float 
             blocked += 0.5 * float(np.mean(~np.isfinite(c)))
             feet_h.append(grid.height_at(X.ravel(), yy.ravel()).reshape(X.shape))
         # per x: the lower foot band's median against the highest rock under the trunk
-        ground = np.nanmedian(np.minimum(*feet_h), axis=1)
+        low = np.minimum(*feet_h)
+        seen = np.isfinite(low).any(axis=1)
+        ground = np.full(len(xs), np.nan)
+        if seen.any():
+            ground[seen] = np.nanmedian(low[seen], axis=1)
         top = grid.clearance_height_at(Xt.ravel(), (y + T).ravel()).reshape(Xt.shape).max(axis=1)
         rise = np.nan_to_num(top - ground, nan=0.0)
         belly = float(np.mean(np.maximum(rise - p.belly_rise_m, 0.0))) / 0.02

@@ -214,7 +214,10 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = 
                             candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
                             kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
                             body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m)
-    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m)
+    # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
+    # features too, not only out of the perception cost map
+    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m,
+                              ignore_missing=cfg.perception.mode == "no-fill")
     lim = JointLimits.littledog()
     return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
                  lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,

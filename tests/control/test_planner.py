@@ -83,3 +83,26 @@ def test_the_route_leaves_a_corridor_of_crevices_for_firm_ground_beside_it():
     # on open flat ground it keeps to the centre line
     y0, _ = choose_route_y(foothold_grid(MapSnapshot(H, cell, origin, version=2)), np.array([0.0, 0.0]), 0.0)
     assert y0 == 0.0
+
+
+def test_the_no_fill_grid_ignores_unknown_cells_but_never_steps_on_them():
+    from control.footholds import FootholdWeights
+    rng = np.random.default_rng(5)
+    H = np.cumsum(np.cumsum(rng.normal(0, 0.0004, (80, 60)), 0), 1) * 0.3
+    snap = MapSnapshot(H, 0.005, (0.0, 0.0), version=1)
+    full = foothold_grid(snap)
+    ign = foothold_grid(snap, FootholdWeights(ignore_missing=True))
+    # with nothing unknown both are the same grid
+    assert np.array_equal(np.isfinite(full.cost), np.isfinite(ign.cost))
+    fin = np.isfinite(full.cost)
+    assert np.allclose(full.cost[fin], ign.cost[fin], atol=1e-9)
+    assert np.allclose(full.heights, ign.heights) and np.allclose(full.heights_dilated, ign.heights_dilated)
+    # an occluded strip (unknown) across flat ground
+    Hf = np.zeros((80, 60))
+    Hf[40:43, :] = np.nan
+    flat = MapSnapshot(Hf, 0.005, (0.0, 0.0), version=2)
+    aware = foothold_grid(flat)
+    blind = foothold_grid(flat, FootholdWeights(ignore_missing=True))
+    assert np.isinf(aware.cost[38:45, 30]).all()          # unknown: kept clear of, with the foot radius
+    assert np.isinf(blind.cost[40:43, 30]).all()          # never a foothold itself ...
+    assert np.isfinite(blind.cost[[38, 39, 43, 44], 30]).all()   # ... but its edge looks like firm ground
