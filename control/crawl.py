@@ -253,6 +253,8 @@ class Crawl:
         unloading = self.seq.phase in (Phase.UNLOAD, Phase.WAIT)
         dt = t - self._t_prev if self._t_prev is not None else 0.0
         self._t_prev = t
+        if not self._lost.any() and (t - self._contact_t[stance] < p.seat_after_s).all():
+            return                       # every stance foot on the ground: the usual tick
         for j in range(N_LEGS):
             if not stance[j] or (unloading and j == self.seq.leg):
                 self._lost[j] = False
