@@ -8,6 +8,13 @@ otherwise the damping grows (the cost of the pairs never ends above the guess). 
 pairs matters: a cost that also counted unmatched points would reward poses that merely pull
 more of a partly new frame onto the known map (measured: a 0.2 deg yaw bias per frame).
 Points without a match are left out.
+
+Coarse to fine: far from the answer every search is long and every pair provisional, so the
+first steps use every `coarse_every`-th source point until a step is below `coarse_step_*`;
+then all points, and the stop rule only applies to them. A step below the step tolerance ends
+the run on the pairs it was computed from (re-associating after so small a move would only
+confirm the stop). On the benchmark this halves the time (5 instead of 4 iterations, but only
+one of them over all 3000 points) at the same error.
 """
 from __future__ import annotations
 
@@ -35,6 +42,10 @@ class IcpParams:
     min_fitness: float = 0.3        # matched fraction of the source needed to call it converged
     min_degeneracy: float = 1e-3    # below this the result is flagged degenerate (not failed)
     weak_ratio: float = 1e-3        # steps along eigen-directions this weak are dropped
+    coarse_every: int = 4           # the first steps use every k-th source point (1: all) ...
+    coarse_min_points: int = 200    # ... if that leaves this many, until a step is below:
+    coarse_step_m: float = 1e-4
+    coarse_step_rad: float = 1e-4
 
 
 @dataclass
@@ -245,10 +256,13 @@ def linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tange
 
 
 @nb.njit(cache=True)
-def pair_cost(src, T, tgt, nrm, match, kernel):
-    """Robust cost of the given point pairs (match[i] >= 0) at pose T, without re-association."""
+def pair_stats(src, T, tgt, nrm, match, kernel):
+    """Robust cost, pair count and residual sum of squares of the given point pairs
+    (match[i] >= 0) at pose T, without re-association."""
     k2 = kernel * kernel
     cost = 0.0
+    matched = 0
+    rss = 0.0
     for i in range(src.shape[0]):
         j = match[i]
         if j < 0:
@@ -258,12 +272,21 @@ def pair_cost(src, T, tgt, nrm, match, kernel):
              + (T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3] - tgt[j, 1]) * nrm[j, 1]
              + (T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3] - tgt[j, 2]) * nrm[j, 2])
         cost += 0.5 * k2 * math.log(1.0 + r * r / k2)
-    return cost
+        matched += 1
+        rss += r * r
+    return cost, matched, rss
 
 
 @nb.njit(cache=True)
-def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel, max_iter,
-         step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio, stall_rtol):
+def pair_cost(src, T, tgt, nrm, match, kernel):
+    """Robust cost of the given point pairs (match[i] >= 0) at pose T, without re-association."""
+    return pair_stats(src, T, tgt, nrm, match, kernel)[0]
+
+
+@nb.njit(cache=True)
+def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel,
+         max_iter, step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio, stall_rtol, coarse_every,
+         coarse_min_points, coarse_step_m, coarse_step_rad):
     n = src.shape[0]
     centre = np.zeros(3)
     for i in range(n):
@@ -281,8 +304,13 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     b = np.zeros(6)
     T = init.copy()
     match = np.full(n, -1, np.int64)
-    cost, matched, rss = linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
-                                   max_tangent2, kernel, centre, lever, A, b, match)
+    # coarse to fine: far from the answer every point's search is long and its pair is
+    # provisional, so the first steps use every k-th point; the stop rule applies to all points
+    coarse = coarse_every > 1 and n // coarse_every >= coarse_min_points
+    cur = src[::coarse_every].copy() if coarse else src
+    match_cur = np.full(cur.shape[0], -1, np.int64) if coarse else match
+    cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
+                                   max_tangent2, kernel, centre, lever, A, b, match_cur)
     cost0 = cost / max(matched, 1)
     best = cost0
     stall = 0
@@ -291,6 +319,19 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     it = 0
     M = np.empty((6, 6))
     while it < max_iter:
+        if coarse and (matched < 6 or lam > 1e6 or stall >= 3):
+            # the subsample is done (or too thin): continue with every point from here
+            coarse = False
+            for i in range(match_cur.shape[0]):
+                match[i * coarse_every] = match_cur[i]
+            cur = src
+            match_cur = match
+            cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz,
+                                           max_dist, max_tangent2, kernel, centre, lever, A, b,
+                                           match_cur)
+            best = cost / max(matched, 1)
+            stall = 0
+            lam = max(lam0, min(lam, 1.0))
         it += 1
         if matched < 6:
             break
@@ -308,19 +349,26 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
         if weak_ratio > 0.0:
             xi = project_out_weak(xi, A, weak_ratio)
         Tn = matmul4(se3_step(xi, centre, lever), T)
-        cost_n = pair_cost(src, Tn, tgt, nrm, match, kernel)
+        cost_n = pair_cost(cur, Tn, tgt, nrm, match_cur, kernel)
         if cost_n <= cost:
             drop = (cost - cost_n) / max(cost, 1e-300)
             T = Tn
-            # re-associate at the accepted pose; the next comparison uses these new pairs
-            cost, matched, rss = linearize(src, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
-                                           max_tangent2, kernel, centre, lever, A, b, match)
-            lam = max(lam / 3.0, 1e-7)
             step_t = math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2)
             step_r = math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) / lever
-            if (step_t < step_tol_m and step_r < step_tol_rad) or drop < cost_rtol:
+            if coarse and ((step_t < coarse_step_m and step_r < coarse_step_rad) or drop < cost_rtol):
+                stall = 3                  # hand over to all points at the top of the loop
+                continue
+            if not coarse and ((step_t < step_tol_m and step_r < step_tol_rad) or drop < cost_rtol):
+                # a step this small cannot change the pairs (they move by the step): finish on
+                # them rather than pay for a re-association that would only confirm the stop
+                cost, matched, rss = pair_stats(cur, T, tgt, nrm, match_cur, kernel)
                 converged = True
                 break
+            # re-associate at the accepted pose; the next comparison uses these new pairs
+            cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz,
+                                           max_dist, max_tangent2, kernel, centre, lever, A, b,
+                                           match_cur)
+            lam = max(lam / 3.0, 1e-7)
             # re-association can trade pairs back and forth; stop once three accepted steps in a
             # row fail to improve the best per-pair cost (so no limit cycle runs to the cap)
             per_pair = cost / max(matched, 1)
@@ -329,19 +377,39 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
                 stall = 0
             else:
                 stall += 1
-                if stall >= 3:
+                if stall >= 3 and not coarse:
                     converged = True
                     break
         else:
             lam *= 6.0
-            if lam > 1e6:
+            if lam > 1e6 and not coarse:
                 # no descent direction left at any damping: a (local) minimum
                 converged = True
                 break
     # degeneracy of the final normal matrix (already dimensionless through the lever scaling)
     ev, _ = eigh_sym(A)
     degeneracy = ev[0] / ev[5] if ev[5] > 0 else 0.0
-    return T, cost / max(matched, 1), cost0, matched, rss, it, converged, degeneracy
+    return (T, cost / max(matched, 1), cost0, matched, cur.shape[0], rss, it, converged,
+            degeneracy)
+
+
+@nb.njit(cache=True)
+def _finite_rows(P):
+    """P itself if every row is finite, else a C-contiguous copy of its finite rows."""
+    n = P.shape[0]
+    m = 0
+    for i in range(n):
+        if np.isfinite(P[i, 0]) and np.isfinite(P[i, 1]) and np.isfinite(P[i, 2]):
+            m += 1
+    if m == n:
+        return P
+    out = np.empty((m, 3))
+    k = 0
+    for i in range(n):
+        if np.isfinite(P[i, 0]) and np.isfinite(P[i, 1]) and np.isfinite(P[i, 2]):
+            out[k] = P[i]
+            k += 1
+    return out
 
 
 class TargetCloud:
@@ -377,18 +445,18 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
             raise ValueError("icp_point_to_plane: give target and target_normals, or a TargetCloud")
         tc = TargetCloud(target, target_normals, index_cell_m)
     idx = tc.index
-    src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
-    src = np.ascontiguousarray(src[np.isfinite(src).all(axis=1)])
+    src = _finite_rows(np.ascontiguousarray(np.asarray(source, dtype=np.float64).reshape(-1, 3)))
     if src.shape[0] < params.min_points:
         return _failed(init, f"too few source points ({src.shape[0]})")
     if len(idx) < params.min_points:
         return _failed(init, f"too few target points ({len(idx)})")
-    T, cost, cost0, matched, rss, it, conv, degen = _icp(
+    T, cost, cost0, matched, n_used, rss, it, conv, degen = _icp(
         src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
-        params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations, params.step_tol_m,
-        params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio, params.stall_rtol)
-    n = src.shape[0]
-    fitness = matched / n
+        params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations,
+        params.step_tol_m, params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio,
+        params.stall_rtol, params.coarse_every, params.coarse_min_points, params.coarse_step_m,
+        params.coarse_step_rad)
+    fitness = matched / n_used
     reason = ""
     if not conv:
         reason = "iteration cap" if it >= params.max_iterations else "no solution"
