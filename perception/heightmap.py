@@ -42,7 +42,10 @@ class FusionParams:
 @dataclass(frozen=True)
 class MapperParams:
     fusion: FusionParams = FusionParams()
-    icp: IcpParams = IcpParams()
+    # frame-to-map ICP: the guess is a prior, so directions the view barely constrains (a flat
+    # pad: x, y, yaw) stay with dead reckoning instead of following stereo noise
+    icp: IcpParams = IcpParams(kernel_m=0.005, weak_ratio=0.0, prior_sigma_m=0.003,
+                               prior_sigma_rad=math.radians(0.3), residual_sigma_m=0.003)
     icp_enabled: bool = True
     jump_m: float = 0.05             # a larger ICP correction rejects the frame
     jump_deg: float = 5.0
@@ -54,6 +57,13 @@ class MapperParams:
     target_interior_only: bool = True
     target_max_slope: float = 1.5    # tan of the steepest map cell used as an ICP target
     target_min_count: int = 2        # ICP may use cells seen twice: the frontier is what overlaps
+    # Normals from central differences of a stereo map are noisy (1-3 mm heights 10 mm apart:
+    # 10-20 deg on a flat pad), and noisy normals invent x/y constraints on flat ground. Where
+    # the map is flat-ish, fit a plane over target_normal_radius cells instead, leaving out
+    # cells across a step steeper than target_fit_step_slope; steeper cells keep their own.
+    target_normal_radius: int = 2
+    target_fit_max_slope: float = 0.3
+    target_fit_step_slope: float = 0.6
 
 
 @dataclass
@@ -187,7 +197,49 @@ def _centre_heights(H, MX, MY, count, min_count, cell, max_slope2):
 
 
 @nb.njit(cache=True)
-def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slope):
+def _plane_slope(H, i, j, r, cell, max_slope, gx0, gy0):
+    """Least-squares slope of the known cells within r cells of (i, j) that can lie on one
+    surface with it (no step steeper than max_slope between them); (gx0, gy0) if too few."""
+    nx, ny = H.shape
+    h0 = H[i, j]
+    n = 0
+    sx = sy = sh = sxx = sxy = syy = sxh = syh = 0.0
+    for a in range(max(i - r, 0), min(i + r + 1, nx)):
+        for b in range(max(j - r, 0), min(j + r + 1, ny)):
+            h = H[a, b]
+            if not np.isfinite(h):
+                continue
+            dx = (a - i) * cell
+            dy = (b - j) * cell
+            dh = h - h0
+            if abs(dh) > max_slope * math.sqrt(dx * dx + dy * dy) + 0.5 * cell:
+                continue
+            n += 1
+            sx += dx
+            sy += dy
+            sh += dh
+            sxx += dx * dx
+            sxy += dx * dy
+            syy += dy * dy
+            sxh += dx * dh
+            syh += dy * dh
+    if n < 6:
+        return gx0, gy0
+    # centred normal equations of dh = c + gx dx + gy dy
+    cxx = sxx - sx * sx / n
+    cxy = sxy - sx * sy / n
+    cyy = syy - sy * sy / n
+    cxh = sxh - sx * sh / n
+    cyh = syh - sy * sh / n
+    det = cxx * cyy - cxy * cxy
+    if det <= 1e-6 * (cxx * cyy + 1e-300):
+        return gx0, gy0
+    return (cyy * cxh - cxy * cyh) / det, (cxx * cyh - cxy * cxh) / det
+
+
+@nb.njit(cache=True)
+def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slope,
+                normal_radius, fit_max_slope, fit_step_slope):
     """Cell centres (x, y, H) with unit normals from central differences of H, over a window.
 
     interior_only keeps cells whose four neighbours are known (no occlusion edges, where a
@@ -233,6 +285,8 @@ def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, 
                 continue
             if gx * gx + gy * gy > max_slope * max_slope:
                 continue
+            if normal_radius > 0 and gx * gx + gy * gy < fit_max_slope * fit_max_slope:
+                gx, gy = _plane_slope(H, i, j, normal_radius, cell, fit_step_slope, gx, gy)
             s = math.sqrt(gx * gx + gy * gy + 1.0)
             # the cell's value is the mean height of its points, so place it at their mean position
             pts[k, 0] = ox + i * cell + MX[i, j]
@@ -336,7 +390,8 @@ class HeightMap:
         update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
 
     def target(self, x_range_m=None, y_range_m=None, stride: int = 1, interior_only: bool = True,
-               max_slope: float = np.inf, min_count: int | None = None
+               max_slope: float = np.inf, min_count: int | None = None, normal_radius: int = 0,
+               fit_max_slope: float = np.inf, fit_step_slope: float = np.inf
                ) -> tuple[np.ndarray, np.ndarray]:
         """Known cells (x, y, H) and their normals inside a window (default: the whole map)."""
         nx, ny = self.shape
@@ -355,7 +410,8 @@ class HeightMap:
             mx = my = np.zeros_like(H)
         return _map_target(H, mx, my, self.origin_xy[0], self.origin_xy[1], self.cell_m,
                            i0, i1, j0, j1, max(1, int(stride)), bool(interior_only),
-                           float(max_slope))
+                           float(max_slope), int(normal_radius), float(fit_max_slope),
+                           float(fit_step_slope))
 
     def to_npz_dict(self) -> dict:
         return dict(heights=self.estimate(), variance=self.variance, count=self.count,
@@ -409,11 +465,14 @@ class TerrainMapper:
             stride = p.target_stride
             window = ((lo[0], hi[0]), (lo[1], hi[1]))
             tgt, nrm = self.map.target(*window, stride, p.target_interior_only, p.target_max_slope,
-                                       p.target_min_count)
+                                       p.target_min_count, p.target_normal_radius,
+                                       p.target_fit_max_slope, p.target_fit_step_slope)
             while tgt.shape[0] > p.max_target_points:
                 stride += 1
                 tgt, nrm = self.map.target(*window, stride, p.target_interior_only,
-                                           p.target_max_slope, p.target_min_count)
+                                           p.target_max_slope, p.target_min_count,
+                                           p.target_normal_radius, p.target_fit_max_slope,
+                                           p.target_fit_step_slope)
             n_target = tgt.shape[0]
             tm["target_s"] = time.perf_counter() - t0
         # ICP needs enough confirmed map under this frame, not just somewhere in the map (the start

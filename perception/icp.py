@@ -46,6 +46,9 @@ class IcpParams:
     coarse_min_points: int = 200    # ... if that leaves this many, until a step is below:
     coarse_step_m: float = 1e-4
     coarse_step_rad: float = 1e-4
+    prior_sigma_m: float = 0.0      # > 0: the guess is a prior with these standard deviations
+    prior_sigma_rad: float = 0.0
+    residual_sigma_m: float = 0.001  # ... weighed against point residuals of this deviation
 
 
 @dataclass
@@ -284,9 +287,17 @@ def pair_cost(src, T, tgt, nrm, match, kernel):
 
 
 @nb.njit(cache=True)
+def _prior(lp, x):
+    s = 0.0
+    for p in range(6):
+        s += 0.5 * lp[p] * x[p] * x[p]
+    return s
+
+
+@nb.njit(cache=True)
 def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel,
          max_iter, step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio, stall_rtol, coarse_every,
-         coarse_min_points, coarse_step_m, coarse_step_rad):
+         coarse_min_points, coarse_step_m, coarse_step_rad, prior_t_info, prior_r_info):
     n = src.shape[0]
     centre = np.zeros(3)
     for i in range(n):
@@ -312,12 +323,21 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
                                    max_tangent2, kernel, centre, lever, A, b, match_cur)
     cost0 = cost / max(matched, 1)
+    # the guess as a prior: information per scaled coordinate (rotation * lever, translation),
+    # in units of one point's residual; scaled with the share of points in use
+    xt = np.zeros(6)                   # correction so far, scaled coordinates
+    lp = np.empty(6)
+    frac = cur.shape[0] / n
+    for p in range(3):
+        lp[p] = frac * prior_r_info / (lever * lever)
+        lp[p + 3] = frac * prior_t_info
     best = cost0
     stall = 0
     lam = lam0
     converged = False
     it = 0
     M = np.empty((6, 6))
+    rhs = np.empty(6)
     while it < max_iter:
         if coarse and (matched < 6 or lam > 1e6 or stall >= 3):
             # the subsample is done (or too thin): continue with every point from here
@@ -329,7 +349,10 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
             cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz,
                                            max_dist, max_tangent2, kernel, centre, lever, A, b,
                                            match_cur)
-            best = cost / max(matched, 1)
+            for p in range(6):
+                lp[p] /= frac
+            frac = 1.0
+            best = (cost + _prior(lp, xt)) / max(matched, 1)
             stall = 0
             lam = max(lam0, min(lam, 1.0))
         it += 1
@@ -342,17 +365,26 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
             for q in range(6):
                 M[p, q] = A[p, q]
             # Marquardt scaling with a floor, so unconstrained axes are damped too
-            M[p, p] += lam * max(A[p, p], 1e-6 * dmax) + 1e-12 * dmax + 1e-300
-        xi = solve_spd6(M, -b)
+            M[p, p] += lam * max(A[p, p], 1e-6 * dmax) + 1e-12 * dmax + 1e-300 + lp[p]
+            rhs[p] = -b[p] - lp[p] * xt[p]
+        xi = solve_spd6(M, rhs)
         if not np.isfinite(xi).all():
             break
         if weak_ratio > 0.0:
             xi = project_out_weak(xi, A, weak_ratio)
         Tn = matmul4(se3_step(xi, centre, lever), T)
         cost_n = pair_cost(cur, Tn, tgt, nrm, match_cur, kernel)
-        if cost_n <= cost:
-            drop = (cost - cost_n) / max(cost, 1e-300)
+        e_old = cost + _prior(lp, xt)
+        for p in range(6):
+            xi[p] += xt[p]                 # xi is now the total correction if accepted
+        e_new = cost_n + _prior(lp, xi)
+        for p in range(6):
+            xi[p] -= xt[p]
+        if e_new <= e_old:
+            drop = (e_old - e_new) / max(e_old, 1e-300)
             T = Tn
+            for p in range(6):
+                xt[p] += xi[p]
             step_t = math.sqrt(xi[3] ** 2 + xi[4] ** 2 + xi[5] ** 2)
             step_r = math.sqrt(xi[0] ** 2 + xi[1] ** 2 + xi[2] ** 2) / lever
             if coarse and ((step_t < coarse_step_m and step_r < coarse_step_rad) or drop < cost_rtol):
@@ -371,7 +403,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
             lam = max(lam / 3.0, 1e-7)
             # re-association can trade pairs back and forth; stop once three accepted steps in a
             # row fail to improve the best per-pair cost (so no limit cycle runs to the cap)
-            per_pair = cost / max(matched, 1)
+            per_pair = (cost + _prior(lp, xt)) / max(matched, 1)
             if per_pair < best * (1.0 - stall_rtol):
                 best = per_pair
                 stall = 0
@@ -422,6 +454,13 @@ class TargetCloud:
         return len(self.index)
 
 
+def _prior_info(p: IcpParams) -> tuple[float, float]:
+    """Information of the guess per scaled coordinate, relative to one point's residual."""
+    if p.prior_sigma_m <= 0 or p.prior_sigma_rad <= 0:
+        return 0.0, 0.0
+    return (p.residual_sigma_m / p.prior_sigma_m) ** 2, (p.residual_sigma_m / p.prior_sigma_rad) ** 2
+
+
 def _failed(init, reason, fitness=0.0) -> IcpResult:
     return IcpResult(np.array(init, dtype=np.float64), float("nan"), 0, False, 0.0, fitness,
                      float("nan"), float("nan"), reason)
@@ -455,7 +494,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
         params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations,
         params.step_tol_m, params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio,
         params.stall_rtol, params.coarse_every, params.coarse_min_points, params.coarse_step_m,
-        params.coarse_step_rad)
+        params.coarse_step_rad, *_prior_info(params))
     fitness = matched / n_used
     reason = ""
     if not conv:

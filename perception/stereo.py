@@ -177,6 +177,8 @@ class StereoParams:
     min_range_m: float = 0.08
     max_range_m: float = 1.2
     mode: str = "hh"                 # sgbm (5 paths), 3way (faster), hh (8 paths)
+    edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
+    edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -217,7 +219,23 @@ class StereoMatcher:
         disp = raw.astype(np.float32) / 16.0
         bad = (raw <= (self.p.min_disparity - 1) * 16) | ~self.texture_mask(l8)
         disp[bad] = np.nan
+        if self.p.edge_max_jump_px > 0:
+            disp[self.edge_mask(disp)] = np.nan
         return disp
+
+    def edge_mask(self, disp: np.ndarray) -> np.ndarray:
+        """Pixels near a depth discontinuity or an invalid region.
+
+        SGBM's window straddles an occlusion edge and gives the background pixels beside a rock
+        the rock's disparity (foreground fattening), always on the same side of the rock in the
+        left image: a sideways shift of the rock's outline that ICP turns into lateral and yaw
+        drift. Removing a window's width around every jump and hole removes it."""
+        ok = np.isfinite(disp)
+        k = np.ones((self.p.edge_window_px, self.p.edge_window_px), np.uint8)
+        hi = cv2.dilate(np.where(ok, disp, -1e6).astype(np.float32), k)
+        lo = -cv2.dilate(np.where(ok, -disp, -1e6).astype(np.float32), k)
+        rim = cv2.dilate((~ok).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        return ok & ((hi - lo > self.p.edge_max_jump_px) | rim)
 
     def depth(self, left: np.ndarray, right: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
         """(H, W) float32 depth along the optical axis, NaN where invalid or out of range."""

@@ -131,10 +131,11 @@ class PerceptionConfig:
     icp_max_dist_m: float = param(0.05, unit="m", lo=0.001, hi=1.0, doc="ICP association radius")
     icp_max_tangent_m: float = param(0.01, unit="m", lo=0.001, hi=1.0,
                                      doc="ICP match must lie this close to the point's normal line")
-    icp_kernel_m: float = param(0.01, unit="m", lo=1e-4, hi=0.5, doc="ICP Cauchy kernel scale")
+    icp_kernel_m: float = param(0.005, unit="m", lo=1e-4, hi=0.5, doc="ICP Cauchy kernel scale")
     icp_max_iterations: int = param(30, lo=1, hi=500, doc="ICP iteration cap")
-    icp_weak_ratio: float = param(1e-3, lo=0.0, hi=0.5,
-                                  doc="ICP ignores directions constrained this weakly (eigenvalue ratio)")
+    icp_weak_ratio: float = param(0.0, lo=0.0, hi=0.5,
+                                  doc="ICP ignores directions constrained this weakly (eigenvalue "
+                                      "ratio); 0: the guess prior alone holds them")
     jump_gate_m: float = param(0.05, unit="m", lo=0.001, hi=1.0,
                                doc="a frame whose ICP correction moves more is rejected")
     jump_gate_deg: float = param(5.0, unit="deg", lo=0.1, hi=90.0,
@@ -149,6 +150,20 @@ class PerceptionConfig:
                                         doc="map cells steeper than this (tan) are no ICP target")
     map_min_count: int = param(3, unit="frames", lo=1, hi=100,
                                doc="a cell is known once this many frames agree on its height")
+    icp_prior_sigma_m: float = param(0.003, unit="m", lo=0.0, hi=1.0,
+                                     doc="map ICP treats the dead-reckoning guess as a prior with "
+                                         "this translation deviation (0: no prior)")
+    icp_prior_sigma_deg: float = param(0.3, unit="deg", lo=0.0, hi=90.0,
+                                       doc="... and this rotation deviation")
+    icp_residual_sigma_m: float = param(0.003, unit="m", lo=1e-5, hi=1.0,
+                                        doc="effective point residual deviation the prior is weighed "
+                                            "against (stereo errors are correlated, so above the rmse)")
+    icp_target_normal_radius: int = param(2, unit="cells", lo=0, hi=10,
+                                          doc="map ICP target normals from a plane fit over this "
+                                              "radius where the map is flat (0: central differences)")
+    stereo_edge_max_jump_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
+                                           doc="pixels within 5 px of a larger disparity jump, or "
+                                               "next to an invalid pixel, are dropped (0: kept)")
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,8 @@ def stereo_params(cfg: config.Config):
                         lr_max_diff_px=p.stereo_lr_max_diff_px,
                         uniqueness_pct=p.stereo_uniqueness_pct,
                         texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
-                        max_range_m=c.max_range_m, mode=p.stereo_mode)
+                        max_range_m=c.max_range_m, mode=p.stereo_mode,
+                        edge_max_jump_px=p.stereo_edge_max_jump_px)
 
 
 def mapper_params(cfg: config.Config, icp_enabled: bool = True):
@@ -69,11 +70,14 @@ def mapper_params(cfg: config.Config, icp_enabled: bool = True):
     p = cfg.perception
     icp = IcpParams(max_dist_m=p.icp_max_dist_m, max_tangent_m=p.icp_max_tangent_m,
                     kernel_m=p.icp_kernel_m, max_iterations=p.icp_max_iterations,
-                    weak_ratio=p.icp_weak_ratio)
+                    weak_ratio=p.icp_weak_ratio, prior_sigma_m=p.icp_prior_sigma_m,
+                    prior_sigma_rad=math.radians(p.icp_prior_sigma_deg),
+                    residual_sigma_m=p.icp_residual_sigma_m)
     fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
                           bound_stride=p.bound_stride)
     return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
-                        jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope)
+                        jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope,
+                        target_normal_radius=p.icp_target_normal_radius)
 
 
 class FrameProcessor:

@@ -245,3 +245,20 @@ def test_seed_resumes_from_a_previous_map():
     assert np.isnan(m.heights[0, 0]) and (m.bound[15:] == 0.05).all() and np.isinf(m.bound[0]).all()
     with pytest.raises(ValueError, match="do not match"):
         m.seed(H[:10], U)
+
+
+def test_plane_fit_normals_are_quieter_on_a_noisy_flat_map_and_keep_steps():
+    rng = np.random.default_rng(4)
+    m = HeightMap((60, 60), (0.0, 0.0), 0.005)
+    m.heights[:] = 0.001 * rng.standard_normal((60, 60))     # a flat pad seen by stereo
+    m.heights[40:, :] += 0.03                                  # and a 3 cm step at i = 40
+    m.count[:] = 3
+    _, n_cd = m.target()
+    p, n_fit = m.target(normal_radius=2, fit_max_slope=0.3, fit_step_slope=0.6)
+    flat = (p[:, 0] < 0.17) | (p[:, 0] > 0.22)
+    tilt = lambda n: np.degrees(np.arccos(np.clip(n[:, 2], -1, 1)))
+    assert np.median(tilt(n_fit[flat])) < 0.3 * np.median(tilt(n_cd[flat]))
+    # cells on the upper level right at the step fit only their own level (a fit across the
+    # 3 cm step would tilt them by tens of degrees)
+    top_edge = (np.abs(p[:, 0] - 0.205) < 1e-6)
+    assert top_edge.any() and np.median(tilt(n_fit[top_edge])) < 5.0

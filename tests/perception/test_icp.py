@@ -183,3 +183,35 @@ def test_bad_input_reports_failure_not_a_pose():
 
 def test_warmup_runs():
     icp_mod.warmup()
+
+
+def test_guess_prior_holds_unconstrained_directions_and_yields_to_constrained_ones():
+    prior = IcpParams(weak_ratio=0.0, prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3),
+                      residual_sigma_m=0.003)
+    # a bare plane: x, y and yaw have no data, so they stay exactly at the guess
+    rng = np.random.default_rng(8)
+    g = np.arange(100) * 0.005
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    tgt = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    nrm = np.tile([0.0, 0.0, 1.0], (X.size, 1))
+    src = np.column_stack([rng.uniform(0.1, 0.4, (2000, 2)), 1e-4 * rng.standard_normal(2000)])
+    init = np.eye(4)
+    init[:3, :3] = rotation([0.3, 1.0, 0.2], math.radians(0.5))
+    init[:3, 3] = (0.004, -0.003, 0.006)
+    r = icp_point_to_plane(src, tgt, nrm, init, prior)
+    moved, guess = transform_points(r.transform, src), transform_points(init, src)
+    assert np.abs(moved[:, 2]).max() < 1e-3                    # height, roll, pitch: the data
+    assert np.abs(moved[:, :2] - guess[:, :2]).max() < 2e-4    # x, y, yaw: the guess
+    # rock terrain constrains all six: a 3 mm / 0.3 deg guess error (the prior's own size) is
+    # still removed to within a small fraction
+    tgt, nrm, src_true = scene(n_source=2000)
+    tc = TargetCloud(tgt, nrm, 0.02)
+    errs = []
+    for k in range(5):
+        T = offset(np.random.default_rng(20 + k), src_true.mean(axis=0), 0.003, 0.3)
+        r = icp_point_to_plane(transform_points(np.linalg.inv(T), src_true), tc, init=np.eye(4),
+                               params=prior)
+        assert r.converged
+        errs.append(pose_error(r.transform, T))
+    errs = np.array(errs)
+    assert errs[:, 0].max() < 0.3e-3 and math.degrees(errs[:, 1].max()) < 0.03

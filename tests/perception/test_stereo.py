@@ -208,3 +208,18 @@ def test_sim_camera_rendered_pair_gives_metric_depth():
         assert np.nanmedian(np.abs(z_world)) < 1e-5
     finally:
         world.close()
+
+
+def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
+    d = np.full((40, 60), 30.0, np.float32)
+    d[:, 30:] = 45.0                                  # a rock's edge: a 15 px jump at u = 30
+    d[10, 10] = np.nan                                # a hole
+    m = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5))
+    bad = m.edge_mask(d)
+    assert bad[20, 28:32].all()                       # within the 5 px window of the jump
+    assert not bad[20, 20:27].any() and not bad[20, 34:].any()
+    assert bad[9:12, 9:12].sum() == 8 and not bad[10, 10]   # the rim of the hole (it is NaN anyway)
+    # ground seen by the crawl camera changes by at most 0.3 px per pixel (20 .. 94 px over
+    # 240 rows): kept; 5 px windows of a slope of 0.5 px/px or more count as an edge
+    ground = np.tile(np.linspace(20, 38, 60, dtype=np.float32), (40, 1))
+    assert not m.edge_mask(ground).any()
