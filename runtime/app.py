@@ -62,13 +62,35 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
     camera = None
     if cfg.camera.kind == "sim":
         c = cfg.camera
-        camera = SimStereoCamera(world, camera_intrinsics(cfg),
-                                 mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
-                                 baseline_m=c.baseline_m, min_range_m=c.min_range_m,
-                                 max_range_m=c.max_range_m)
+        kwargs = dict(baseline_m=c.baseline_m, min_range_m=c.min_range_m,
+                      max_range_m=c.max_range_m, mode=c.stereo)
+        T_body_cam = mount_transform(c.mount_xyz_m, c.mount_pitch_deg)
+        if async_capture(cfg):
+            # pybullet renders holding the GIL: the camera gets a process (and a client) of its own
+            from sim_backend.camera_proc import SimCameraProcess
+            camera = SimCameraProcess(world, camera_intrinsics(cfg), T_body_cam,
+                                      timeout_s=c.timeout_s, **kwargs)
+        else:
+            camera = SimStereoCamera(world, camera_intrinsics(cfg), T_body_cam, **kwargs)
     clock: Clock = (WallClock(cfg.loop.spin_s, idle=driver.catch_up) if realtime
                     else SimClock(1.0 / cfg.loop.rate_hz, driver.advance))
     return Rig(clock=clock, driver=driver, camera=camera, world=world)
+
+
+def async_capture(cfg: Config) -> bool:
+    """[perception] capture resolved: off the control thread?"""
+    mode = cfg.perception.capture
+    return mode == "async" or (mode == "auto" and cfg.loop.clock == "wall")
+
+
+def build_capture(cfg: Config, camera: StereoCamera):
+    """The capture source OnboardPerception triggers and polls (runtime.capture protocol)."""
+    from runtime.capture import InlineCapture, ThreadedCapture
+    if hasattr(camera, "trigger"):           # asynchronous by itself (the sim render process)
+        return camera
+    if async_capture(cfg):
+        return ThreadedCapture(camera)
+    return InlineCapture(camera)
 
 
 def build_rig(cfg: Config) -> Rig:

@@ -149,6 +149,10 @@ class PerceptionConfig:
                                         doc="map cells steeper than this (tan) are no ICP target")
     map_min_count: int = param(3, unit="frames", lo=1, hi=100,
                                doc="a cell is known once this many frames agree on its height")
+    capture: str = param("auto", choices=("auto", "inline", "async"),
+                         doc="camera capture: async = off the control thread (sim: a render "
+                             "process; opencv: a grab thread), inline = grab in the tick; auto = "
+                             "async on the wall clock, inline in lockstep")
 
 
 @dataclass(frozen=True)

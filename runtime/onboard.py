@@ -2,9 +2,11 @@
 planner reads, and ICP corrections of the dead-reckoning estimate.
 
 Called once per tick after the command went out (`on_tick`), so it never adds to the tick's
-compute; it never blocks on the worker in wall-clock mode. In lockstep, a frame captured at sim
-time t has its result applied at t + [perception] latency_budget_s, waiting in wall time if the
-worker is not done, so runs are reproducible and honest about latency.
+compute; in wall-clock mode it never blocks on the camera or the worker: a capture is triggered
+in one tick and its frame handed to the worker in a later one, and a result costs a swap of
+views, not a copy. In lockstep, a frame captured at sim time t has its result applied at
+t + [perception] latency_budget_s, waiting in wall time if the camera or the worker is not done,
+so runs are reproducible and honest about latency.
 
 Only driver and camera data reach the controller this way: frames, the controller's own pose
 estimate, and what the worker computes from them.
@@ -18,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_iface.errors import CameraError
+from runtime.capture import InlineCapture
 from runtime.config import Config
 from runtime.perception_proc import FrameSpec, MapSpec, PerceptionWorker
 from runtime.scheduler import CaptureScheduler
@@ -102,14 +106,24 @@ class OnboardMapSource:
         return {"cells": (i0, i1, j0, j1), "plane": (float(a), float(b), float(c))}
 
     def update(self, maps: dict) -> None:
-        # copied out of shared memory: the planner thread may still read it when the slot is reused
-        heights, cost = maps["heights"].copy(), maps["cost"].copy()
-        self.snapshot = self._Snapshot(heights, self.spec.cell_m,
-                                       tuple(self.spec.origin_xy), cost=cost,
-                                       upper_bound=maps["bound"].copy(),
+        """Take a result's maps as they are (read-only views of a worker result slot): no copy in
+        the tick. The worker never writes a slot while a view of it is alive, so a planner still
+        reading the previous snapshot keeps a consistent map."""
+        self.snapshot = self._Snapshot(maps["heights"], self.spec.cell_m,
+                                       tuple(self.spec.origin_xy), cost=maps["cost"],
+                                       upper_bound=maps["bound"],
                                        version=self.snapshot.version + 1)
-        self.measured = maps["measured"].copy()
+        self.measured = maps["measured"]
         self.ready = True
+
+    def detach(self) -> None:
+        """Own copies of the current maps (before the shared memory goes away)."""
+        s = self.snapshot
+        self.snapshot = self._Snapshot(np.array(s.heights), s.cell_m, s.origin_xy,
+                                       cost=None if s.cost is None else np.array(s.cost),
+                                       upper_bound=None if s.upper_bound is None else np.array(s.upper_bound),
+                                       version=s.version)
+        self.measured = np.array(self.measured)
 
 
 def pose_correction(T_corrected: np.ndarray, T_guess: np.ndarray, c_world: np.ndarray):
@@ -125,48 +139,85 @@ def pose_correction(T_corrected: np.ndarray, T_guess: np.ndarray, c_world: np.nd
 
 
 class OnboardPerception:
+    """The capture scheduler, the camera capture and the perception worker, driven per tick.
+
+    `capture` is a capture source (runtime.capture protocol); None grabs `camera` inline."""
+
     def __init__(self, cfg: Config, camera, controller, map_source: OnboardMapSource,
                  lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0,
-                 telemetry=None):
+                 telemetry=None, capture=None):
         c = cfg.camera
         self.camera = camera
+        self.capture = capture if capture is not None else InlineCapture(camera)
         self.ctl = controller
         self.maps = map_source
         self.lockstep = lockstep
         self.budget_s = cfg.perception.latency_budget_s
+        self.camera_timeout_s = c.timeout_s
         self.scheduler = CaptureScheduler(0.5)
         self.worker = PerceptionWorker(FrameSpec(c.height, c.width), map_source.spec, PIPELINE,
                                        pipeline_kwargs(cfg, library), hang_timeout_s=hang_timeout_s)
-        self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall submit)
+        self._capturing: tuple | None = None     # (t_capture, pose_guess, wall trigger, prior)
+        self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall trigger)
         self.latency_s: list[float] = []
+        self.camera_s: list[float] = []          # trigger → frame in the worker's slot, wall
         self.stage_s: dict[str, list] = {}
         self.corrections: list[dict] = []
         self.frames = 0
         self.rejected = 0
         self.failures = 0
+        self.camera_errors = 0
+        self.frames_dropped = 0
         self._next_health_s = 0.0
         self._prior_sent = False
         self.reject_reasons: dict[str, int] = {}
         self.telemetry = telemetry     # a TelemetryWriter: frames and results, for replay
+        # wall time of each on_tick, and what happened in it (preallocated: no growth per tick)
+        n = cfg.loop.stats_capacity
+        self.hook_s = np.zeros(n)
+        self.hook_kind = np.zeros(n, np.uint8)   # bit 1: trigger, 2: frame handed over, 4: result
+        self.hooks = 0
+        self._kind = 0
 
     def start(self) -> "OnboardPerception":
         self.worker.start()
+        self.capture.attach(*self.worker.frame_slot)
         return self
 
     def stop(self) -> None:
+        self.maps.detach()
+        self.worker.latest = None
+        close = getattr(self.capture, "close", None)
+        if close is not None and self.capture is not self.camera:
+            close()
         self.worker.stop()
 
     # -- per tick -------------------------------------------------------------------------------
     def on_tick(self, t_s: float) -> None:
+        w0 = time.perf_counter()
+        self._kind = 0
         if t_s >= self._next_health_s:
             self._next_health_s = t_s + 0.1
             self._check_health(t_s)
+        self._deliver(t_s)
         self._collect(t_s)
         body_stable = bool(self.ctl.stable)
-        if self.scheduler.should_capture(t_s, body_stable, self.worker.free):
-            self._capture(t_s)
+        free = self.worker.free and self._capturing is None and not self.capture.busy
+        if self.scheduler.should_capture(t_s, body_stable, free):
+            self._trigger(t_s)
+            self._deliver(t_s)            # an inline capture is ready at once
+        k = self.hooks % self.hook_s.size
+        self.hook_s[k] = time.perf_counter() - w0
+        self.hook_kind[k] = self._kind
+        self.hooks += 1
 
     def _check_health(self, t_s: float) -> None:
+        cam = getattr(self.capture, "health", None)
+        if cam is not None and cam() == "dead":
+            self.camera_errors += 1
+            log.error("camera capture process dead at t = %.2f s: restarting it", t_s)
+            self._capturing = None
+            self.capture.restart(wait=self.lockstep)
         h = self.worker.health()
         if h in ("ok", "starting"):
             return
@@ -176,13 +227,65 @@ class OnboardPerception:
         self._pending.clear()
         snap = self.maps.latest()
         if snap.version > 0:
-            # the new worker resumes from the last maps it sent (a one-off copy at restart)
+            # the new worker resumes from the last maps it sent (a one-off copy at restart; own
+            # arrays, so that they do not hold a result slot)
             self.worker.factory_kwargs["initial_map"] = {
-                "measured": self.maps.measured, "bound": snap.upper_bound,
-                "heights": snap.heights, "cost": snap.cost}
+                "measured": np.array(self.maps.measured), "bound": np.array(snap.upper_bound),
+                "heights": np.array(snap.heights), "cost": np.array(snap.cost)}
         # in real time the loop keeps ticking while the new worker spawns and warms up; in
         # lockstep the restart is waited for, so the run stays reproducible
         self.worker.restart(wait=self.lockstep)
+
+    def _trigger(self, t_s: float) -> None:
+        wall0 = time.monotonic()
+        guess = self.ctl.pose_estimate()       # the estimate at the trigger, as the frame's pose
+        try:
+            if not self.capture.trigger(t_s):
+                return
+        except CameraError as e:
+            self.camera_errors += 1
+            log.error("camera capture failed at t = %.2f s: %s", t_s, e)
+            return
+        prior = None
+        if not self._prior_sent:
+            feet = self.ctl.stand_feet @ guess[:3, :3].T + guess[:3, 3]
+            prior = OnboardMapSource.footprint_prior(self.maps.spec, feet)
+        self.scheduler.captured(t_s)
+        self._capturing = (t_s, guess, wall0, prior)
+        self._kind |= 1
+
+    def _deliver(self, t_s: float) -> None:
+        """Hand a triggered frame that has arrived in the slot to the worker (no copy)."""
+        if self._capturing is None:
+            return
+        t_cap, guess, wall0, prior = self._capturing
+        try:
+            if self.lockstep and t_s + 1e-9 >= t_cap + self.budget_s:
+                frame = self.capture.wait(self.camera_timeout_s)     # its result is due now
+            else:
+                frame = self.capture.poll()
+        except CameraError as e:
+            self.camera_errors += 1
+            self._capturing = None
+            log.error("camera capture triggered at t = %.2f s failed: %s", t_cap, e)
+            return
+        if frame is None:
+            return
+        self._capturing = None
+        self.camera_s.append(time.monotonic() - wall0)
+        seq = self.worker.submit(frame, guess, t_cap, prior=prior, in_slot=True)
+        if seq is None:                       # the worker went away meanwhile (restarting)
+            self.frames_dropped += 1
+            return
+        self._kind |= 2
+        if self.telemetry is not None:
+            # own copies: the slot is reused by the next capture, the writer encodes later
+            cp = lambda a: None if a is None else np.array(a)  # noqa: E731
+            self.telemetry.put("frame", t_cap, seq=seq, depth=cp(frame.depth_m), left=cp(frame.left),
+                               right=cp(frame.right), K=frame.intrinsics.K, T_body_cam=frame.T_body_cam,
+                               baseline_m=frame.baseline_m, pose_guess=guess, prior=prior)
+        self._prior_sent = True
+        self._pending[seq] = (t_cap, guess, wall0)
 
     def _collect(self, t_s: float) -> None:
         if self.worker.in_flight is None:
@@ -199,8 +302,9 @@ class OnboardPerception:
             res = self.worker.poll()
         if res is None:
             return
+        self._kind |= 4
         t_cap, guess, wall0 = self._pending.pop(res.seq)
-        self.latency_s.append(res.t_done_wall_s - wall0)      # capture → cost map, wall time
+        self.latency_s.append(res.t_done_wall_s - wall0)      # trigger → cost map, wall time
         for k, v in res.stats.items():
             if k.endswith("_s"):
                 self.stage_s.setdefault(k, []).append(v)
@@ -220,24 +324,20 @@ class OnboardPerception:
             self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,
                                accepted=res.accepted, stats=res.stats)
 
-    def _capture(self, t_s: float) -> None:
-        wall0 = time.monotonic()
-        frame = self.camera.grab()
-        guess = self.ctl.pose_estimate()
-        prior = None
-        if not self._prior_sent:
-            feet = self.ctl.stand_feet @ guess[:3, :3].T + guess[:3, 3]
-            prior = OnboardMapSource.footprint_prior(self.maps.spec, feet)
-        seq = self.worker.submit(frame, guess, t_s, prior=prior)
-        if seq is None:
-            return
-        if self.telemetry is not None:
-            self.telemetry.put("frame", t_s, seq=seq, depth=frame.depth_m, left=frame.left,
-                               right=frame.right, K=frame.intrinsics.K, T_body_cam=frame.T_body_cam,
-                               baseline_m=frame.baseline_m, pose_guess=guess, prior=prior)
-        self.scheduler.captured(t_s)
-        self._prior_sent = True
-        self._pending[seq] = (t_s, guess, wall0)
+    def hook_summary(self) -> dict:
+        """Wall time of on_tick (µs-level figures): all ticks, result ticks, trigger ticks."""
+        n = min(self.hooks, self.hook_s.size)
+        h, kind = self.hook_s[:n], self.hook_kind[:n]
+
+        def stats(mask):
+            v = h[mask] if n else np.zeros(0)
+            if v.size == 0:
+                return {"n": 0, "p50_s": float("nan"), "p99_s": float("nan"), "max_s": float("nan")}
+            return {"n": int(v.size), "p50_s": float(np.median(v)), "p99_s": float(np.percentile(v, 99)),
+                    "max_s": float(v.max())}
+        return {"all": stats(np.ones(n, bool)), "result": stats((kind & 4) > 0),
+                "trigger": stats((kind & 1) > 0), "handover": stats((kind & 2) > 0),
+                "quiet": stats(kind == 0)}
 
     # -- report ---------------------------------------------------------------------------------
     def report(self) -> dict:
@@ -251,4 +351,8 @@ class OnboardPerception:
                 "skipped_unstable": self.scheduler.stats.skipped_unstable,
                 "skipped_busy": self.scheduler.stats.skipped_busy,
                 "latency_p50_s": float(np.nanmedian(lat)), "latency_p95_s": float(np.nanpercentile(lat, 95)),
-                "stages": stages, "corrections": len(self.corrections)}
+                "camera_p50_s": float(np.median(self.camera_s)) if self.camera_s else float("nan"),
+                "camera_p95_s": float(np.percentile(self.camera_s, 95)) if self.camera_s else float("nan"),
+                "camera_errors": self.camera_errors, "frames_dropped": self.frames_dropped,
+                "capture": type(self.capture).__name__,
+                "stages": stages, "corrections": len(self.corrections), "hook": self.hook_summary()}

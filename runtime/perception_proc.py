@@ -1,14 +1,17 @@
 """The perception worker process and its shared-memory transport.
 
 The control loop hands a frame to a separate (spawned) process and gets maps and a pose
-correction back, without pickling images: frames go through one shared-memory frame slot, maps
-come back through two alternating result slots, and only small metadata travels on queues.
-The loop never blocks on the worker in wall-clock mode (`poll`); in lockstep it waits for a
-frame's result at capture time + latency budget (`wait`). A worker that dies or stops beating
-its heartbeat is detected (`health`) and can be restarted; the shared memory survives it.
+correction back, without pickling images: frames go through one shared-memory frame slot (a
+camera may render straight into it), maps come back through three result slots, and only small
+metadata travels on queues. The loop never blocks on the worker in wall-clock mode (`poll`); in
+lockstep it waits for a frame's result at capture time + latency budget (`wait`). A worker that
+dies or stops beating its heartbeat is detected (`health`) and can be restarted; the shared
+memory survives it.
 
-Slot reuse is safe by protocol: only one frame is in flight, and the worker writes result k+2
-into the slot of result k only after the loop has polled result k+1 and submitted frame k+2.
+Slot reuse is safe by protocol: only one frame is in flight. A result's maps are handed out as
+fresh read-only views of its slot, and the loop names the slot each job writes into: one whose
+earlier views are all gone (weak references), so the planner can keep reading a map it took
+while newer results arrive, and taking a result copies nothing.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import logging
 import multiprocessing as mp
 import queue
 import time
+import weakref
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
 from typing import Any
@@ -26,6 +30,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 MAP_LAYERS = ("heights", "bound", "cost", "measured")   # measured: fused heights before filling
+RESULT_SLOTS = 3    # the current map, one the planner may still be reading, one being written
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,12 @@ class FrameSpec:
     def nbytes(self) -> int:
         px = self.height * self.width
         return px * 4 + 2 * px     # depth float32 + left/right uint8
+
+    @property
+    def offsets(self) -> dict:
+        """Byte offsets of the layers in the slot (for a camera writing into it)."""
+        px = self.height * self.width
+        return {"depth": 0, "left": px * 4, "right": px * 5}
 
 
 @dataclass(frozen=True)
@@ -51,10 +62,10 @@ class MapSpec:
 
 
 def frame_views(buf, spec: FrameSpec) -> dict[str, np.ndarray]:
-    h, w = spec.height, spec.width
-    depth = np.ndarray((h, w), np.float32, buffer=buf, offset=0)
-    left = np.ndarray((h, w), np.uint8, buffer=buf, offset=h * w * 4)
-    right = np.ndarray((h, w), np.uint8, buffer=buf, offset=h * w * 5)
+    h, w, off = spec.height, spec.width, spec.offsets
+    depth = np.ndarray((h, w), np.float32, buffer=buf, offset=off["depth"])
+    left = np.ndarray((h, w), np.uint8, buffer=buf, offset=off["left"])
+    right = np.ndarray((h, w), np.uint8, buffer=buf, offset=off["right"])
     return {"depth": depth, "left": left, "right": right}
 
 
@@ -75,6 +86,7 @@ class Job:
     has_depth: bool
     has_stereo: bool
     prior: dict | None = None       # ground known without the camera (the start footprint plane)
+    out_slot: int = 0               # result slot to write the maps into (chosen by the loop)
 
 
 @dataclass
@@ -83,7 +95,7 @@ class Result:
     t_capture_s: float
     pose: np.ndarray                # 4×4 corrected world ← body at capture time
     accepted: bool                  # False: ICP rejected (jump gate, degenerate): ignore the pose
-    maps: dict = field(default_factory=dict)    # views into shared memory: heights, bound, cost
+    maps: dict = field(default_factory=dict)    # read-only views into shared memory: heights, bound, cost
     stats: dict = field(default_factory=dict)   # stage timings (s) and counters
     t_done_wall_s: float = 0.0
 
@@ -106,7 +118,6 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
         pipeline.warmup()
     heartbeat.value = time.monotonic()
     ready.set()
-    slot = 0
     while True:
         heartbeat.value = time.monotonic()
         try:
@@ -120,14 +131,14 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
         out = pipeline.process(job, depth=frame["depth"] if job.has_depth else None,
                                left=frame["left"] if job.has_stereo else None,
                                right=frame["right"] if job.has_stereo else None)
-        dst = results[slot]
+        dst = results[job.out_slot]
         for name in MAP_LAYERS:
             dst[name][...] = out.maps[name]
         stats = dict(out.stats)
         stats["worker_total_s"] = time.perf_counter() - t0
-        outbox.put((job.seq, job.t_capture_s, out.pose, out.accepted, slot, stats, time.monotonic()))
+        outbox.put((job.seq, job.t_capture_s, out.pose, out.accepted, job.out_slot, stats,
+                    time.monotonic()))
         heartbeat.value = time.monotonic()
-        slot = 1 - slot
     for s in [fshm, *rshm]:
         s.close()
 
@@ -144,9 +155,10 @@ class PerceptionWorker:
         self._ctx = mp.get_context("spawn")
         self._frame_shm = shared_memory.SharedMemory(create=True, size=frame_spec.nbytes)
         self._result_shm = [shared_memory.SharedMemory(create=True, size=map_spec.nbytes)
-                            for _ in range(2)]
+                            for _ in range(RESULT_SLOTS)]
         self._frames = frame_views(self._frame_shm.buf, frame_spec)
-        self._results = [map_views(s.buf, map_spec) for s in self._result_shm]
+        self._leases: list[list] = [[] for _ in range(RESULT_SLOTS)]   # weakrefs to handed-out views
+        self._last_slot = -1
         self._proc = None
         self._seq = 0
         self.in_flight: int | None = None
@@ -204,8 +216,13 @@ class PerceptionWorker:
                 self._proc.join(3)
             self._kill()
             self._proc = None
+        self._frames = None
+        self.latest = None
         for s in [self._frame_shm, *self._result_shm]:
-            s.close()
+            try:
+                s.close()
+            except BufferError:      # a caller still holds views of a map: the OS frees it at exit
+                log.debug("shared memory %s still viewed at stop", s.name)
             try:
                 s.unlink()
             except FileNotFoundError:
@@ -229,26 +246,41 @@ class PerceptionWorker:
 
     # -- frames and results -------------------------------------------------------------------
     @property
+    def frame_slot(self) -> tuple[str, dict]:
+        """(shared-memory name, byte offsets) of the frame slot, for a camera to render into."""
+        return self._frame_shm.name, self.frame_spec.offsets
+
+    def _free_result_slot(self) -> int | None:
+        """A result slot none of whose handed-out views is alive any more (oldest first)."""
+        for k in range(1, RESULT_SLOTS + 1):
+            slot = (self._last_slot + k) % RESULT_SLOTS
+            if all(r() is None for r in self._leases[slot]):
+                return slot
+        return None
+
+    @property
     def free(self) -> bool:
-        return self.in_flight is None and self._proc is not None and self._ready.is_set()
+        return (self.in_flight is None and self._proc is not None and self._ready.is_set()
+                and self._free_result_slot() is not None)
 
     def submit(self, frame: Any, pose_guess: np.ndarray, t_capture_s: float,
-               prior: dict | None = None) -> int | None:
-        """Copy a StereoFrame into shared memory and queue it. None when busy."""
+               prior: dict | None = None, in_slot: bool = False) -> int | None:
+        """Queue a StereoFrame, copied into shared memory unless in_slot (a capture wrote it
+        into `frame_slot` already). None when busy."""
         if not self.free:
             return None
         v = self._frames
         has_depth = frame.depth_m is not None
         has_stereo = frame.left is not None and frame.right is not None
-        if has_depth:
+        if has_depth and not in_slot:
             v["depth"][...] = frame.depth_m
-        if has_stereo:
+        if has_stereo and not in_slot:
             v["left"][...] = frame.left
             v["right"][...] = frame.right
         self._seq += 1
         job = Job(self._seq, t_capture_s, np.asarray(pose_guess, float), frame.intrinsics.K,
                   np.asarray(frame.T_body_cam, float), float(frame.baseline_m), has_depth, has_stereo,
-                  prior)
+                  prior, out_slot=self._free_result_slot())
         try:
             self._inbox.put_nowait(job)
         except queue.Full:
@@ -260,7 +292,12 @@ class PerceptionWorker:
         seq, t_cap, pose, accepted, slot, stats, t_done = item
         self.in_flight = None
         self.results += 1
-        self.latest = Result(seq, t_cap, pose, accepted, self._results[slot], stats, t_done)
+        maps = map_views(self._result_shm[slot].buf, self.map_spec)
+        for a in maps.values():
+            a.flags.writeable = False
+        self._leases[slot] = [weakref.ref(a) for a in maps.values()]
+        self._last_slot = slot
+        self.latest = Result(seq, t_cap, pose, accepted, maps, stats, t_done)
         return self.latest
 
     def poll(self) -> Result | None:

@@ -431,7 +431,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             rig.camera.open()
             onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
                                         lockstep=cfg.loop.clock == "sim", library=library,
-                                        telemetry=telemetry)
+                                        telemetry=telemetry, capture=app.build_capture(cfg, rig.camera))
             onboard.start()
         crawl.warm()
         rig.driver.open()

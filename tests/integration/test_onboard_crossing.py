@@ -57,11 +57,15 @@ def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path):
     assert (tmp_path / "map_vs_truth.png").stat().st_size > 5_000
 
 
-def test_no_ground_truth_reaches_the_controller():
+def test_no_ground_truth_reaches_the_controller_and_the_render_process_changes_nothing():
+    """With the camera in its own render process (which holds the world to read the true pose
+    at each trigger), nothing of the truth is reachable from the controller; and lockstep runs
+    with the render process and with the inline camera are identical."""
     from sim_backend.camera import SimStereoCamera
+    from sim_backend.camera_proc import SimCameraProcess
     from sim_backend.terrain import Terrain
     from sim_backend.world import BasePose, SimWorld
-    truth_types = (SimWorld, Terrain, BasePose, SimStereoCamera)
+    truth_types = (SimWorld, Terrain, BasePose, SimStereoCamera, SimCameraProcess)
     found = {}
 
     def hook(t_s, crawl, onboard):
@@ -70,10 +74,16 @@ def test_no_ground_truth_reaches_the_controller():
             found["n"] = len(objs)
             found["truth"] = [type(o).__name__ for o in objs if isinstance(o, truth_types)]
             found["map"] = type(crawl.map_source).__name__
+            found["capture"] = type(onboard.capture).__name__
 
-    run_crossing(onboard_cfg(), duration_s=8.5, hook=hook)
+    s_async = run_crossing(onboard_cfg(perception__capture="async"), duration_s=8.5, hook=hook)
     assert found["n"] > 100 and found["map"] == "OnboardMapSource"
+    assert found["capture"] == "SimCameraProcess"
     assert found["truth"] == []
+    s_inline = run_crossing(onboard_cfg(perception__capture="inline"), duration_s=8.5)
+    assert s_inline["perception"]["capture"] == "InlineCapture"
+    assert s_async["perception"]["frames"] == s_inline["perception"]["frames"] >= 3
+    assert s_async["paths"] == s_inline["paths"]             # estimated and true, bit for bit
 
 
 def test_killed_worker_robot_holds_worker_restarts_walking_resumes():

@@ -95,3 +95,52 @@ def test_restart_without_waiting_reports_starting_then_ok(worker):
     assert worker.health() == "ok" and worker.free
     assert worker.submit(flat_frame(), pose_at(0.5), 1.0) is not None
     assert worker.wait(10.0) is not None
+
+
+def test_a_map_still_held_is_never_overwritten_and_results_cost_no_copy(worker):
+    """The worker writes each result into a slot no live view points at, so a planner may keep
+    reading an older map while newer results arrive; taking a result hands out views."""
+    held = []
+    for k, z in enumerate((0.5, 0.45, 0.40, 0.35, 0.30)):
+        assert worker.submit(flat_frame(z_m=z), pose_at(z + 0.1 * (k == 0)), float(k)) is not None
+        r = worker.wait(10.0)
+        h = r.maps["heights"]
+        assert not h.flags.writeable and not h.flags.owndata      # a view of shared memory
+        if k == 0:
+            held.append((h, np.array(h)))        # a reader keeping the first map all along
+    first, at_the_time = held[0]
+    np.testing.assert_array_equal(first, at_the_time)      # 4 newer results later: unchanged
+    assert np.nanmax(first) > 0.05                          # the first frame's (offset) ground
+    # with the first map and the newest map held, one slot is left, and the worker is free
+    newest = r.maps
+    assert worker.free
+    assert worker.submit(flat_frame(), pose_at(0.5), 9.0) is not None
+    r2 = worker.wait(10.0)
+    assert r2 is not None
+    # now three slots are viewed (first, newest, r2): no slot to write into, so not free
+    worker.latest = None
+    assert not worker.free and worker.submit(flat_frame(), pose_at(0.5), 10.0) is None
+    del newest, r, h          # the newest map is let go
+    assert worker.free
+    held.clear()
+    del first, r2
+
+
+def test_frame_already_in_the_slot_is_not_copied(worker):
+    from runtime.capture import slot_views
+    from multiprocessing import shared_memory
+    name, offsets = worker.frame_slot
+    shm = shared_memory.SharedMemory(name=name)
+    try:
+        v = slot_views(shm.buf, offsets, (60, 80))
+        v["depth"][...] = 0.5
+        f = flat_frame(z_m=9.0)            # arrays that are NOT what the slot holds
+        seq = worker.submit(f, pose_at(0.5), 0.0, in_slot=True)
+        r = worker.wait(10.0)
+        assert r.seq == seq
+        h = r.maps["heights"]
+        assert np.abs(h[np.isfinite(h)]).max() < 1e-6       # the slot's 0.5 m, not 9 m
+        v = None
+        r = h = None
+    finally:
+        shm.close()

@@ -1,0 +1,111 @@
+"""`rockstep bench loop-perception`: does onboard perception disturb the real-time loop?
+
+Wall-clock crossings of the same course, one after another in one command: the oracle map
+(perception off) and onboard perception with each capture path, side by side: missed deadlines,
+lateness, tick compute, the perception hook's own time per tick (all ticks, and the ticks where
+a result arrived) and capture → cost map latency. The load average is printed beside each row.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+from pathlib import Path
+
+from runtime import config
+
+
+def register(sub) -> None:
+    p = sub.add_parser("loop-perception",
+                       help="wall-clock crossing: loop timing with perception off (oracle) vs onboard")
+    p.add_argument("--config", help="TOML configuration file")
+    p.add_argument("--goal-x-m", type=float, default=0.7, metavar="X", help="course length (goal x, m)")
+    p.add_argument("--terrain-height-m", type=float, default=0.06, metavar="H")
+    p.add_argument("--terrain-seed", type=int, default=0, metavar="S")
+    p.add_argument("--runs", default="oracle,onboard:async", metavar="MODE[:CAPTURE],...",
+                   help="rows in order, e.g. oracle,onboard:inline,onboard:async")
+    p.add_argument("--repeat", type=int, default=1, metavar="N", help="run the row list N times")
+    p.add_argument("--json", metavar="FILE", help="write every row")
+    p.set_defaults(func=run)
+
+
+def _rows(text: str) -> list[tuple[str, str]]:
+    rows = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        mode, _, capture = item.partition(":")
+        if mode not in ("oracle", "onboard", "no-fill") or capture not in ("", "inline", "async", "auto"):
+            raise config.ConfigError(f"--runs: {item!r}: expected oracle, onboard[:inline|async] "
+                                     "or no-fill[:inline|async]")
+        rows.append((mode, capture or "auto"))
+    if not rows:
+        raise config.ConfigError("--runs: nothing to run")
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    from runtime.commands.run import run_crossing
+    from runtime.onboard import library_file
+
+    rows = _rows(args.runs)
+    if args.repeat < 1:
+        raise config.ConfigError(f"--repeat: must be >= 1, got {args.repeat}")
+    base = config.override(config.load(args.config), loop__clock="wall", sim__terrain="rocks",
+                           sim__terrain_height_m=args.terrain_height_m,
+                           sim__terrain_seed=args.terrain_seed, planner__goal_x_m=args.goal_x_m)
+    library_file(base, progress=lambda m: print(m, flush=True))
+    logging.getLogger().setLevel(logging.WARNING)
+    us, ms = 1e6, 1e3
+    results = []
+    head = (f"{'perception':10} {'capture':8} {'ok':>3} {'ticks':>6} {'missed':>6} "
+            f"{'late p50/p99 µs':>16} {'compute p50/p99 µs':>19} {'cpu p99 µs':>10} "
+            f"{'hook p99/max µs':>16} {'result-tick hook p50/max µs':>28} {'cap→cost p50/p95 ms':>20} "
+            f"{'camera p50 ms':>13} {'load':>5}")
+    lines = []
+    for rep in range(args.repeat):
+        for mode, capture in rows:
+            load = os.getloadavg()[0]
+            print(f"[{rep + 1}/{args.repeat}] {mode} ({capture}), load {load:.2f} ...", flush=True)
+            cfg = config.override(base, perception__mode=mode, perception__capture=capture)
+            s = run_crossing(cfg)
+            lp, c = s["loop"], s["crossing"]
+            p = s.get("perception")
+            row = {"mode": mode, "capture": capture if p else "-", "load_1min": load,
+                   "success": c["success"], "reason": c["reason"], "ticks": lp["ticks"],
+                   "missed": lp["missed"], "lateness_p50_s": lp["lateness_p50_s"],
+                   "lateness_p99_s": lp["lateness_p99_s"], "compute_p50_s": lp["compute_p50_s"],
+                   "compute_p99_s": lp["compute_p99_s"], "cpu_p99_s": lp["controller_cpu_p99_s"]}
+            if p:
+                h = p["hook"]
+                row.update(hook_p99_s=h["all"]["p99_s"], hook_max_s=h["all"]["max_s"],
+                           result_hook_p50_s=h["result"]["p50_s"], result_hook_max_s=h["result"]["max_s"],
+                           latency_p50_s=p["latency_p50_s"], latency_p95_s=p["latency_p95_s"],
+                           camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"])
+            results.append(row)
+            f = lambda k, scale=us: (f"{row[k] * scale:.0f}" if k in row else "-")  # noqa: E731
+            line = (f"{mode:10} {row['capture']:8} {'yes' if row['success'] else 'no':>3} "
+                    f"{row['ticks']:>6} {row['missed']:>6} "
+                    f"{f('lateness_p50_s') + '/' + f('lateness_p99_s'):>16} "
+                    f"{f('compute_p50_s') + '/' + f('compute_p99_s'):>19} {f('cpu_p99_s'):>10} "
+                    f"{f('hook_p99_s') + '/' + f('hook_max_s'):>16} "
+                    f"{f('result_hook_p50_s') + '/' + f('result_hook_max_s'):>28} "
+                    f"{f('latency_p50_s', ms) + '/' + f('latency_p95_s', ms):>20} "
+                    f"{f('camera_p50_s', ms):>13} {load:>5.2f}")
+            lines.append(line)
+            print(head)
+            print(line, flush=True)
+    print()
+    print(head)
+    for line in lines:
+        print(line)
+    ref = [r for r in results if r["mode"] == "oracle"]
+    if ref:
+        ref_p99 = sorted(r["compute_p99_s"] for r in ref)[len(ref) // 2]
+        for r in results:
+            if r["mode"] != "oracle":
+                print(f"{r['mode']} ({r['capture']}): compute p99 / oracle = "
+                      f"{r['compute_p99_s'] / ref_p99:.2f}, missed {r['missed']} vs "
+                      f"{sorted(x['missed'] for x in ref)[len(ref) // 2]}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0

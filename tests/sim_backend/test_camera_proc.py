@@ -1,0 +1,102 @@
+"""The camera render process gives exactly the in-process camera's frames, off the control thread."""
+import math
+import os
+import signal
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+import pytest
+
+from firmware_iface.camera import CameraIntrinsics
+from firmware_iface.errors import CameraError
+
+W, H = 160, 120
+
+
+@pytest.fixture(scope="module")
+def world():
+    from control.standup import REST_Q
+    from sim_backend.terrain import build_course
+    from sim_backend.world import SimWorld
+    w = SimWorld(build_course("rocks", 1, 0.04, 0.01))
+    q = np.array(REST_Q, float)
+    q[1] -= 0.9          # FL hip pitched forward: its leg is in the camera's view
+    w.reset_robot(q, (0.0, 0.0, w.rest_height(REST_Q) + 0.02))
+    w.step(20)
+    yield w
+    w.close()
+
+
+def slot(nbytes):
+    shm = shared_memory.SharedMemory(create=True, size=nbytes)
+    return shm, {"depth": 0, "left": W * H * 4, "right": W * H * 5}
+
+
+@pytest.mark.parametrize("mode", ["ideal", "rendered"])
+def test_process_frames_equal_the_in_process_camera_and_the_tick_does_not_wait(world, mode):
+    from sim_backend.camera import SimStereoCamera, mount_transform
+    from sim_backend.camera_proc import SimCameraProcess
+    intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+    T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
+    shm, offsets = slot(W * H * 6)
+    proc = SimCameraProcess(world, intr, T_bc, mode=mode, timeout_s=5.0)
+    try:
+        with proc:
+            proc.attach(shm.name, offsets)
+            inline = SimStereoCamera(world, intr, T_bc, mode=mode).open()
+            ref = inline.grab()
+            assert proc.trigger(1.25)
+            assert proc.poll() is None              # the trigger returns before the render is done
+            assert not proc.trigger(1.3)            # one capture in flight
+            frame = proc.wait()
+            assert frame.t_s == 1.25 and proc.frames == 1 and not proc.busy
+            if mode == "ideal":
+                assert frame.left is None
+                # the robot's own leg is in the picture, in both
+                assert np.isnan(ref.depth_m).mean() < 0.5 and np.nanmin(ref.depth_m) < 0.12
+                np.testing.assert_array_equal(frame.depth_m, ref.depth_m)
+                # rendered straight into the slot
+                np.testing.assert_array_equal(np.ndarray((H, W), np.float32, buffer=shm.buf), ref.depth_m)
+            else:
+                assert frame.depth_m is None
+                np.testing.assert_array_equal(frame.left, ref.left)
+                np.testing.assert_array_equal(frame.right, ref.right)
+            frame = None
+            if mode == "ideal":
+                # a dead renderer is reported, and comes back after a restart
+                os.kill(proc.pid, signal.SIGKILL)
+                proc._proc.join(5)
+                assert proc.health() == "dead"
+                assert not proc.trigger(2.0)
+                proc.restart(wait=True)
+                assert proc.trigger(2.0)
+                again = proc.wait()
+                np.testing.assert_array_equal(again.depth_m, ref.depth_m)
+                assert proc.restarts == 1
+                again = None
+    finally:
+        shm.close()
+        shm.unlink()
+
+
+def test_render_process_death_mid_capture_raises_camera_error(world):
+    from sim_backend.camera import mount_transform
+    from sim_backend.camera_proc import SimCameraProcess
+    intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+    shm, offsets = slot(W * H * 6)
+    proc = SimCameraProcess(world, intr, mount_transform((0.13, 0.0, 0.03), 40.0), timeout_s=5.0)
+    try:
+        with proc:
+            proc.attach(shm.name, offsets)
+            proc._req_w.send(("stall",))           # not a frame: the renderer dies on it
+            assert proc.trigger(0.0)
+            with pytest.raises(CameraError):
+                deadline = time.monotonic() + 10
+                while time.monotonic() < deadline:
+                    proc.poll()
+                    time.sleep(0.01)
+            assert not proc.busy
+    finally:
+        shm.close()
+        shm.unlink()
