@@ -69,7 +69,8 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
             # pybullet renders holding the GIL: the camera gets a process (and a client) of its own
             from sim_backend.camera_proc import SimCameraProcess
             camera = SimCameraProcess(world, camera_intrinsics(cfg), T_body_cam,
-                                      timeout_s=c.timeout_s, **kwargs)
+                                      timeout_s=c.timeout_s, nice=cfg.perception.helper_nice,
+                                      **kwargs)
         else:
             camera = SimStereoCamera(world, camera_intrinsics(cfg), T_body_cam, **kwargs)
     clock: Clock = (WallClock(cfg.loop.spin_s, idle=driver.catch_up) if realtime

@@ -156,7 +156,8 @@ class OnboardPerception:
         self.camera_timeout_s = c.timeout_s
         self.scheduler = CaptureScheduler(0.5)
         self.worker = PerceptionWorker(FrameSpec(c.height, c.width), map_source.spec, PIPELINE,
-                                       pipeline_kwargs(cfg, library), hang_timeout_s=hang_timeout_s)
+                                       pipeline_kwargs(cfg, library), hang_timeout_s=hang_timeout_s,
+                                       nice=cfg.perception.helper_nice)
         self._capturing: tuple | None = None     # (t_capture, pose_guess, wall trigger, prior)
         self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall trigger)
         self.latency_s: list[float] = []

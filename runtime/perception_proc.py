@@ -18,6 +18,7 @@ from __future__ import annotations
 import importlib
 import logging
 import multiprocessing as mp
+import os
 import queue
 import time
 import weakref
@@ -106,9 +107,14 @@ def _load_factory(path: str):
 
 
 def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec, map_spec: MapSpec,
-                 frame_shm: str, result_shms: list[str], inbox, outbox, heartbeat, ready) -> None:
+                 frame_shm: str, result_shms: list[str], inbox, outbox, heartbeat, ready,
+                 nice: int = 0) -> None:
     """Entry point of the spawned process."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s perception: %(message)s")
+    if nice > 0:
+        # below the control loop: woken by a frame, the worker must not preempt the loop's
+        # process on a shared core (on the robot the loop runs SCHED_FIFO anyway)
+        os.nice(nice)
     fshm = shared_memory.SharedMemory(name=frame_shm)
     rshm = [shared_memory.SharedMemory(name=n) for n in result_shms]
     frames = frame_views(fshm.buf, frame_spec)
@@ -148,10 +154,11 @@ class PerceptionWorker:
 
     def __init__(self, frame_spec: FrameSpec, map_spec: MapSpec, factory: str,
                  factory_kwargs: dict | None = None, hang_timeout_s: float = 2.0,
-                 start_timeout_s: float = 60.0):
+                 start_timeout_s: float = 60.0, nice: int = 0):
         self.frame_spec, self.map_spec = frame_spec, map_spec
         self.factory, self.factory_kwargs = factory, dict(factory_kwargs or {})
         self.hang_timeout_s, self.start_timeout_s = hang_timeout_s, start_timeout_s
+        self.nice = nice
         self._ctx = mp.get_context("spawn")
         self._frame_shm = shared_memory.SharedMemory(create=True, size=frame_spec.nbytes)
         self._result_shm = [shared_memory.SharedMemory(create=True, size=map_spec.nbytes)
@@ -177,7 +184,7 @@ class PerceptionWorker:
             target=_worker_main, name="rockstep-perception", daemon=True,
             args=(self.factory, self.factory_kwargs, self.frame_spec, self.map_spec,
                   self._frame_shm.name, [s.name for s in self._result_shm], self._inbox,
-                  self._outbox, self._heartbeat, self._ready))
+                  self._outbox, self._heartbeat, self._ready, self.nice))
         self._proc.start()
         self.in_flight = None
 

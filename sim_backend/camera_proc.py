@@ -36,13 +36,22 @@ def slot_views(buf, offsets: dict, shape: tuple) -> dict:
             for name, dtype in FRAME_LAYERS}
 
 
-def _render_main(terrain, limits, camera_kwargs: dict, conn_req, conn_done, ready) -> None:
+def _render_main(terrain_shm: str, terrain_meta: dict, limits, camera_kwargs: dict, conn_req,
+                 conn_done, ready, nice: int = 0) -> None:
     """Entry point of the render process."""
+    import os
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s camera: %(message)s")
+    if nice > 0:
+        os.nice(nice)        # a simulated sensor: it must not preempt the control loop's process
     from sim_backend.camera import SimStereoCamera
+    from sim_backend.terrain import Terrain
     from sim_backend.world import BasePose, SimWorld
 
-    world = SimWorld(terrain, limits=limits)
+    tshm = shared_memory.SharedMemory(name=terrain_shm)
+    heights = np.array(np.ndarray(terrain_meta["shape"], np.float64, buffer=tshm.buf))
+    tshm.close()
+    world = SimWorld(Terrain(heights, terrain_meta["cell_m"], terrain_meta["origin_xy"],
+                             terrain_meta["name"]), limits=limits)
     cam = SimStereoCamera(world, **camera_kwargs)
     K = cam.intrinsics
     shape = (K.height, K.width)
@@ -91,13 +100,16 @@ class SimCameraProcess(Openable):
 
     def __init__(self, world, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
-                 mode: str = "ideal", timeout_s: float = 1.0, start_timeout_s: float = 60.0):
+                 mode: str = "ideal", timeout_s: float = 1.0, start_timeout_s: float = 60.0,
+                 nice: int = 0):
         self._world = world            # ground truth: read at the trigger, sent to the renderer only
         self.intrinsics = intrinsics
         self.T_body_cam = np.asarray(T_body_cam, float)
         self.baseline_m = float(baseline_m)
         self.mode = mode
         self.timeout_s, self.start_timeout_s = timeout_s, start_timeout_s
+        self.nice = nice
+        self._terrain_shm = None
         self._camera_kwargs = dict(intrinsics=intrinsics, T_body_cam=self.T_body_cam,
                                    baseline_m=baseline_m, min_range_m=min_range_m,
                                    max_range_m=max_range_m, mode=mode)
@@ -120,10 +132,19 @@ class SimCameraProcess(Openable):
         self._done_r, self._done_w = ctx.Pipe(duplex=False)
         self._ready = ctx.Event()
         self._spawned_at = time.monotonic()
-        w = self._world
+        t = self._world.terrain
+        if self._terrain_shm is None:
+            # the terrain goes by shared memory: pickled, it would make a restart from the tick
+            # write a megabyte into the new process's pipe while the loop waits
+            H = np.ascontiguousarray(t.heights, np.float64)
+            self._terrain_shm = shared_memory.SharedMemory(create=True, size=max(H.nbytes, 1))
+            np.ndarray(H.shape, np.float64, buffer=self._terrain_shm.buf)[...] = H
+        meta = {"shape": tuple(t.heights.shape), "cell_m": t.cell_m,
+                "origin_xy": tuple(t.origin_xy), "name": t.name}
         self._proc = ctx.Process(target=_render_main, name="rockstep-camera", daemon=True,
-                                 args=(w.terrain, w.limits, self._camera_kwargs, self._req_r,
-                                       self._done_w, self._ready))
+                                 args=(self._terrain_shm.name, meta, self._world.limits,
+                                       self._camera_kwargs, self._req_r, self._done_w,
+                                       self._ready, self.nice))
         self._proc.start()
         self._in_flight = None
         if self._target is not None:
@@ -155,6 +176,10 @@ class SimCameraProcess(Openable):
         if self._shm is not None:
             self._shm.close()
             self._shm = None
+        if self._terrain_shm is not None:
+            self._terrain_shm.close()
+            self._terrain_shm.unlink()
+            self._terrain_shm = None
 
     def restart(self, wait: bool = False) -> None:
         """Kill and start again; wait=False returns at once (triggers are refused until it is up)."""

@@ -23,21 +23,24 @@ def register(sub) -> None:
     p.add_argument("--goal-x-m", type=float, default=0.7, metavar="X", help="course length (goal x, m)")
     p.add_argument("--terrain-height-m", type=float, default=0.06, metavar="H")
     p.add_argument("--terrain-seed", type=int, default=0, metavar="S")
-    p.add_argument("--runs", default="oracle,onboard:async", metavar="MODE[:CAPTURE],...",
-                   help="rows in order, e.g. oracle,onboard:inline,onboard:async")
+    p.add_argument("--runs", default="oracle,onboard:async", metavar="MODE[:CAPTURE[:NICE]],...",
+                   help="rows in order, e.g. oracle,onboard:inline,onboard:async:0 (NICE overrides "
+                        "[perception] helper_nice)")
     p.add_argument("--repeat", type=int, default=1, metavar="N", help="run the row list N times")
     p.add_argument("--json", metavar="FILE", help="write every row")
     p.set_defaults(func=run)
 
 
-def _rows(text: str) -> list[tuple[str, str]]:
+def _rows(text: str) -> list[tuple[str, str, int | None]]:
     rows = []
     for item in (t.strip() for t in text.split(",") if t.strip()):
-        mode, _, capture = item.partition(":")
-        if mode not in ("oracle", "onboard", "no-fill") or capture not in ("", "inline", "async", "auto"):
-            raise config.ConfigError(f"--runs: {item!r}: expected oracle, onboard[:inline|async] "
-                                     "or no-fill[:inline|async]")
-        rows.append((mode, capture or "auto"))
+        mode, _, rest = item.partition(":")
+        capture, _, nice = rest.partition(":")
+        if mode not in ("oracle", "onboard", "no-fill") or capture not in ("", "inline", "async", "auto") \
+                or not (nice == "" or nice.isdigit() and int(nice) <= 19):
+            raise config.ConfigError(f"--runs: {item!r}: expected oracle or onboard|no-fill"
+                                     "[:inline|async[:NICE 0..19]]")
+        rows.append((mode, capture or "auto", int(nice) if nice else None))
     if not rows:
         raise config.ConfigError("--runs: nothing to run")
     return rows
@@ -57,20 +60,22 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger().setLevel(logging.WARNING)
     us, ms = 1e6, 1e3
     results = []
-    head = (f"{'perception':10} {'capture':8} {'ok':>3} {'ticks':>6} {'missed':>6} "
+    head = (f"{'perception':10} {'capt/nice':9} {'ok':>3} {'ticks':>6} {'missed':>6} "
             f"{'late p50/p99 µs':>16} {'compute p50/p99 µs':>19} {'cpu p99 µs':>10} "
             f"{'hook p99/max µs':>16} {'result-tick hook p50/max µs':>28} {'cap→cost p50/p95 ms':>20} "
             f"{'camera p50 ms':>13} {'load':>5}")
     lines = []
     for rep in range(args.repeat):
-        for mode, capture in rows:
+        for mode, capture, nice in rows:
             load = os.getloadavg()[0]
             print(f"[{rep + 1}/{args.repeat}] {mode} ({capture}), load {load:.2f} ...", flush=True)
-            cfg = config.override(base, perception__mode=mode, perception__capture=capture)
+            over = {} if nice is None else {"perception__helper_nice": nice}
+            cfg = config.override(base, perception__mode=mode, perception__capture=capture, **over)
+            nice = cfg.perception.helper_nice
             s = run_crossing(cfg)
             lp, c = s["loop"], s["crossing"]
             p = s.get("perception")
-            row = {"mode": mode, "capture": capture if p else "-", "load_1min": load,
+            row = {"mode": mode, "capture": f"{capture}/{nice}" if p else "-", "load_1min": load,
                    "success": c["success"], "reason": c["reason"], "ticks": lp["ticks"],
                    "missed": lp["missed"], "lateness_p50_s": lp["lateness_p50_s"],
                    "lateness_p99_s": lp["lateness_p99_s"], "compute_p50_s": lp["compute_p50_s"],
@@ -83,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
                            camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"])
             results.append(row)
             f = lambda k, scale=us: (f"{row[k] * scale:.0f}" if k in row else "-")  # noqa: E731
-            line = (f"{mode:10} {row['capture']:8} {'yes' if row['success'] else 'no':>3} "
+            line = (f"{mode:10} {row['capture']:9} {'yes' if row['success'] else 'no':>3} "
                     f"{row['ticks']:>6} {row['missed']:>6} "
                     f"{f('lateness_p50_s') + '/' + f('lateness_p99_s'):>16} "
                     f"{f('compute_p50_s') + '/' + f('compute_p99_s'):>19} {f('cpu_p99_s'):>10} "

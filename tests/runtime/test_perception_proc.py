@@ -24,7 +24,7 @@ def flat_frame(h=60, w=80, z_m=0.5, t=0.0):
 @pytest.fixture
 def worker():
     spec = MapSpec((100, 100), 0.01, (-0.5, -0.5))
-    w = PerceptionWorker(FrameSpec(60, 80), spec, FACTORY, hang_timeout_s=0.5).start()
+    w = PerceptionWorker(FrameSpec(60, 80), spec, FACTORY, hang_timeout_s=0.5, nice=2).start()
     yield w
     w.stop()
 
@@ -47,6 +47,10 @@ def test_round_trip_through_shared_memory(worker):
     assert np.abs(h[seen]).max() < 1e-6          # flat ground at z = 0 from 0.5 m up
     assert np.isinf(r.maps["bound"]).all()
     assert r.stats["points"] > 1000 and r.stats["worker_total_s"] > 0
+
+
+def test_worker_runs_below_the_loop_priority(worker):
+    assert os.getpriority(os.PRIO_PROCESS, worker.pid) == min(os.getpriority(os.PRIO_PROCESS, 0) + 2, 19)
 
 
 def test_poll_never_blocks(worker):

@@ -40,10 +40,12 @@ def test_process_frames_equal_the_in_process_camera_and_the_tick_does_not_wait(w
     intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
     T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
     shm, offsets = slot(W * H * 6)
-    proc = SimCameraProcess(world, intr, T_bc, mode=mode, timeout_s=5.0)
+    proc = SimCameraProcess(world, intr, T_bc, mode=mode, timeout_s=5.0, nice=3)
     try:
         with proc:
             proc.attach(shm.name, offsets)
+            # below the control loop's priority
+            assert os.getpriority(os.PRIO_PROCESS, proc.pid) == min(os.getpriority(os.PRIO_PROCESS, 0) + 3, 19)
             inline = SimStereoCamera(world, intr, T_bc, mode=mode).open()
             ref = inline.grab()
             assert proc.trigger(1.25)
