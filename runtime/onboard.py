@@ -226,16 +226,11 @@ class OnboardPerception:
         log.error("perception worker %s at t = %.2f s: holding a four-foot stance, restarting", h, t_s)
         self.maps.ready = False           # the crawl finishes its swing and waits for a fresh map
         self._pending.clear()
-        snap = self.maps.latest()
-        if snap.version > 0:
-            # the new worker resumes from the last maps it sent (a one-off copy at restart; own
-            # arrays, so that they do not hold a result slot)
-            self.worker.factory_kwargs["initial_map"] = {
-                "measured": np.array(self.maps.measured), "bound": np.array(snap.upper_bound),
-                "heights": np.array(snap.heights), "cost": np.array(snap.cost)}
-        # in real time the loop keeps ticking while the new worker spawns and warms up; in
-        # lockstep the restart is waited for, so the run stays reproducible
-        self.worker.restart(wait=self.lockstep)
+        # the new worker resumes from the last maps it sent, which the map source still shows
+        # (read from their result slot by the new process). In real time the loop keeps
+        # ticking while it spawns and warms up; in lockstep the restart is waited for, so the
+        # run stays reproducible
+        self.worker.restart(wait=self.lockstep, resume=self.maps.latest().version > 0)
 
     def _trigger(self, t_s: float) -> None:
         wall0 = time.monotonic()

@@ -108,7 +108,7 @@ def _load_factory(path: str):
 
 def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec, map_spec: MapSpec,
                  frame_shm: str, result_shms: list[str], inbox, outbox, heartbeat, ready,
-                 nice: int = 0) -> None:
+                 nice: int = 0, initial_slot: int | None = None) -> None:
     """Entry point of the spawned process."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s perception: %(message)s")
     if nice > 0:
@@ -119,6 +119,11 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
     rshm = [shared_memory.SharedMemory(name=n) for n in result_shms]
     frames = frame_views(fshm.buf, frame_spec)
     results = [map_views(s.buf, map_spec) for s in rshm]
+    if initial_slot is not None:
+        # a restarted worker resumes from the maps its predecessor sent last (the loop keeps
+        # that slot leased while it shows them, so it is intact)
+        factory_kwargs = dict(factory_kwargs, initial_map={
+            name: np.array(a) for name, a in results[initial_slot].items()})
     pipeline = _load_factory(factory_path)(map_spec=map_spec, **factory_kwargs)
     if hasattr(pipeline, "warmup"):
         pipeline.warmup()
@@ -159,6 +164,7 @@ class PerceptionWorker:
         self.factory, self.factory_kwargs = factory, dict(factory_kwargs or {})
         self.hang_timeout_s, self.start_timeout_s = hang_timeout_s, start_timeout_s
         self.nice = nice
+        self._initial_slot: int | None = None
         self._ctx = mp.get_context("spawn")
         self._frame_shm = shared_memory.SharedMemory(create=True, size=frame_spec.nbytes)
         self._result_shm = [shared_memory.SharedMemory(create=True, size=map_spec.nbytes)
@@ -184,7 +190,7 @@ class PerceptionWorker:
             target=_worker_main, name="rockstep-perception", daemon=True,
             args=(self.factory, self.factory_kwargs, self.frame_spec, self.map_spec,
                   self._frame_shm.name, [s.name for s in self._result_shm], self._inbox,
-                  self._outbox, self._heartbeat, self._ready, self.nice))
+                  self._outbox, self._heartbeat, self._ready, self.nice, self._initial_slot))
         self._proc.start()
         self.in_flight = None
 
@@ -202,12 +208,15 @@ class PerceptionWorker:
             self._proc.kill()
             self._proc.join(5)
 
-    def restart(self, wait: bool = True) -> None:
+    def restart(self, wait: bool = True, resume: bool = False) -> None:
         """Kill and start again. wait=False returns at once (a real-time loop must not stall for
-        the spawn and warm-up): health() says 'starting' and nothing is accepted until it is up."""
+        the spawn and warm-up): health() says 'starting' and nothing is accepted until it is up.
+        resume: the new pipeline starts from the newest result's maps, read from its slot (the
+        caller must still hold that result's views), so nothing large is pickled at the spawn."""
         log.warning("restarting the perception worker")
         self._kill()
         self.restarts += 1
+        self._initial_slot = self._last_slot if resume and self._last_slot >= 0 else None
         if wait:
             self.start()
         else:
