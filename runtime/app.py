@@ -70,12 +70,21 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
             from sim_backend.camera_proc import SimCameraProcess
             camera = SimCameraProcess(world, camera_intrinsics(cfg), T_body_cam,
                                       timeout_s=c.timeout_s, nice=cfg.perception.helper_nice,
-                                      **kwargs)
+                                      cpus=cpu_placement(cfg)[1], **kwargs)
         else:
             camera = SimStereoCamera(world, camera_intrinsics(cfg), T_body_cam, **kwargs)
     clock: Clock = (WallClock(cfg.loop.spin_s, idle=driver.catch_up) if realtime
                     else SimClock(1.0 / cfg.loop.rate_hz, driver.advance))
     return Rig(clock=clock, driver=driver, camera=camera, world=world)
+
+
+def cpu_placement(cfg: Config) -> tuple[set | None, set | None]:
+    """(control process cores, helper process cores) on the wall clock, from [service] loop_cpu
+    and worker_cpu as the service uses them; (None, None) in lockstep or where they do not fit."""
+    if cfg.loop.clock != "wall":
+        return None, None
+    from runtime.rt import RealTime
+    return RealTime(cfg.service).cpus()
 
 
 def async_capture(cfg: Config) -> bool:

@@ -145,7 +145,7 @@ class OnboardPerception:
 
     def __init__(self, cfg: Config, camera, controller, map_source: OnboardMapSource,
                  lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0,
-                 telemetry=None, capture=None):
+                 telemetry=None, capture=None, helper_cpus: set | None = None):
         c = cfg.camera
         self.camera = camera
         self.capture = capture if capture is not None else InlineCapture(camera)
@@ -157,7 +157,7 @@ class OnboardPerception:
         self.scheduler = CaptureScheduler(0.5)
         self.worker = PerceptionWorker(FrameSpec(c.height, c.width), map_source.spec, PIPELINE,
                                        pipeline_kwargs(cfg, library), hang_timeout_s=hang_timeout_s,
-                                       nice=cfg.perception.helper_nice)
+                                       nice=cfg.perception.helper_nice, cpus=helper_cpus)
         self._capturing: tuple | None = None     # (t_capture, pose_guess, wall trigger, prior)
         self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall trigger)
         self.latency_s: list[float] = []

@@ -108,13 +108,15 @@ def _load_factory(path: str):
 
 def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec, map_spec: MapSpec,
                  frame_shm: str, result_shms: list[str], inbox, outbox, heartbeat, ready,
-                 nice: int = 0, initial_slot: int | None = None) -> None:
+                 nice: int = 0, initial_slot: int | None = None, cpus: set | None = None) -> None:
     """Entry point of the spawned process."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s perception: %(message)s")
     if nice > 0:
         # below the control loop: woken by a frame, the worker must not preempt the loop's
         # process on a shared core (on the robot the loop runs SCHED_FIFO anyway)
         os.nice(nice)
+    if cpus:
+        os.sched_setaffinity(0, cpus)     # off the control loop's core
     fshm = shared_memory.SharedMemory(name=frame_shm)
     rshm = [shared_memory.SharedMemory(name=n) for n in result_shms]
     frames = frame_views(fshm.buf, frame_spec)
@@ -159,11 +161,11 @@ class PerceptionWorker:
 
     def __init__(self, frame_spec: FrameSpec, map_spec: MapSpec, factory: str,
                  factory_kwargs: dict | None = None, hang_timeout_s: float = 2.0,
-                 start_timeout_s: float = 60.0, nice: int = 0):
+                 start_timeout_s: float = 60.0, nice: int = 0, cpus: set | None = None):
         self.frame_spec, self.map_spec = frame_spec, map_spec
         self.factory, self.factory_kwargs = factory, dict(factory_kwargs or {})
         self.hang_timeout_s, self.start_timeout_s = hang_timeout_s, start_timeout_s
-        self.nice = nice
+        self.nice, self.cpus = nice, cpus
         self._initial_slot: int | None = None
         self._ctx = mp.get_context("spawn")
         self._frame_shm = shared_memory.SharedMemory(create=True, size=frame_spec.nbytes)
@@ -190,7 +192,7 @@ class PerceptionWorker:
             target=_worker_main, name="rockstep-perception", daemon=True,
             args=(self.factory, self.factory_kwargs, self.frame_spec, self.map_spec,
                   self._frame_shm.name, [s.name for s in self._result_shm], self._inbox,
-                  self._outbox, self._heartbeat, self._ready, self.nice, self._initial_slot))
+                  self._outbox, self._heartbeat, self._ready, self.nice, self._initial_slot, self.cpus))
         self._proc.start()
         self.in_flight = None
 

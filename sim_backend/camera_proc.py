@@ -37,12 +37,14 @@ def slot_views(buf, offsets: dict, shape: tuple) -> dict:
 
 
 def _render_main(terrain_shm: str, terrain_meta: dict, limits, camera_kwargs: dict, conn_req,
-                 conn_done, ready, nice: int = 0) -> None:
+                 conn_done, ready, nice: int = 0, cpus: set | None = None) -> None:
     """Entry point of the render process."""
     import os
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s camera: %(message)s")
     if nice > 0:
         os.nice(nice)        # a simulated sensor: it must not preempt the control loop's process
+    if cpus:
+        os.sched_setaffinity(0, cpus)     # off the control loop's core
     from sim_backend.camera import SimStereoCamera
     from sim_backend.terrain import Terrain
     from sim_backend.world import BasePose, SimWorld
@@ -101,14 +103,14 @@ class SimCameraProcess(Openable):
     def __init__(self, world, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
                  mode: str = "ideal", timeout_s: float = 1.0, start_timeout_s: float = 60.0,
-                 nice: int = 0):
+                 nice: int = 0, cpus: set | None = None):
         self._world = world            # ground truth: read at the trigger, sent to the renderer only
         self.intrinsics = intrinsics
         self.T_body_cam = np.asarray(T_body_cam, float)
         self.baseline_m = float(baseline_m)
         self.mode = mode
         self.timeout_s, self.start_timeout_s = timeout_s, start_timeout_s
-        self.nice = nice
+        self.nice, self.cpus = nice, cpus
         self._terrain_shm = None
         self._camera_kwargs = dict(intrinsics=intrinsics, T_body_cam=self.T_body_cam,
                                    baseline_m=baseline_m, min_range_m=min_range_m,
@@ -144,7 +146,7 @@ class SimCameraProcess(Openable):
         self._proc = ctx.Process(target=_render_main, name="rockstep-camera", daemon=True,
                                  args=(self._terrain_shm.name, meta, self._world.limits,
                                        self._camera_kwargs, self._req_r, self._done_w,
-                                       self._ready, self.nice))
+                                       self._ready, self.nice, self.cpus))
         self._proc.start()
         self._in_flight = None
         if self._target is not None:

@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
                 row.update(hook_p99_s=h["all"]["p99_s"], hook_max_s=h["all"]["max_s"],
                            result_hook_p50_s=h["result"]["p50_s"], result_hook_max_s=h["result"]["max_s"],
                            latency_p50_s=p["latency_p50_s"], latency_p95_s=p["latency_p95_s"],
-                           camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"])
+                           camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"],
+                           hook=h)
             results.append(row)
             f = lambda k, scale=us: (f"{row[k] * scale:.0f}" if k in row else "-")  # noqa: E731
             line = (f"{mode:10} {row['capture']:9} {'yes' if row['success'] else 'no':>3} "
@@ -99,6 +100,10 @@ def run(args: argparse.Namespace) -> int:
             lines.append(line)
             print(head)
             print(line, flush=True)
+            if p:
+                print("    perception hook per tick kind, n p50/p99/max µs: " + "  ".join(
+                    f"{k} {v['n']} {v['p50_s'] * us:.0f}/{v['p99_s'] * us:.0f}/{v['max_s'] * us:.0f}"
+                    for k, v in h.items() if v["n"]), flush=True)
     print()
     print(head)
     for line in lines:

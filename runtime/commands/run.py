@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -391,6 +393,26 @@ class CpuTimed:
                 "controller_cpu_max_s": float(c.max())}
 
 
+@contextlib.contextmanager
+def on_cores(cpus: set | None):
+    """Run the block with this thread (and the threads it starts, the planner's) on `cpus`,
+    apart from the perception helpers, as the service places its control thread."""
+    if not cpus:
+        yield
+        return
+    saved = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError as e:
+        log.warning("control loop not pinned to cores %s: %s", sorted(cpus), e.strerror)
+        yield
+        return
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, saved)
+
+
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
                  hook=None, figures_dir: str | Path | None = None,
                  log_path: str | Path | None = None) -> dict:
@@ -431,7 +453,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             rig.camera.open()
             onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
                                         lockstep=cfg.loop.clock == "sim", library=library,
-                                        telemetry=telemetry, capture=app.build_capture(cfg, rig.camera))
+                                        telemetry=telemetry, capture=app.build_capture(cfg, rig.camera),
+                                        helper_cpus=app.cpu_placement(cfg)[1])
             onboard.start()
         crawl.warm()
         rig.driver.open()
@@ -468,7 +491,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             # generous: the course at a quarter of the vendor crawl's speed, plus the stand-up
             duration_s = cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
         sim_t0, wall0 = world.t, time.perf_counter()
-        loop.run(duration_s)
+        with on_cores(app.cpu_placement(cfg)[0]):
+            loop.run(duration_s)
         wall = time.perf_counter() - wall0
         sim_time = world.t - sim_t0
         stats = loop.stats.summary()

@@ -53,6 +53,20 @@ def test_worker_runs_below_the_loop_priority(worker):
     assert os.getpriority(os.PRIO_PROCESS, worker.pid) == min(os.getpriority(os.PRIO_PROCESS, 0) + 2, 19)
 
 
+def test_worker_on_the_helper_cores_and_the_loop_on_its_own():
+    from runtime.commands.run import on_cores
+    cores = sorted(os.sched_getaffinity(0))
+    spec = MapSpec((10, 10), 0.01, (0.0, 0.0))
+    w = PerceptionWorker(FrameSpec(60, 80), spec, FACTORY, cpus={cores[0]}).start()
+    try:
+        assert os.sched_getaffinity(w.pid) == {cores[0]}
+        with on_cores({cores[-1]}):
+            assert os.sched_getaffinity(0) == {cores[-1]}
+        assert sorted(os.sched_getaffinity(0)) == cores          # restored after the loop
+    finally:
+        w.stop()
+
+
 def test_poll_never_blocks(worker):
     worker.submit(flat_frame(), pose_at(0.5), 0.0)
     t0 = time.perf_counter()
