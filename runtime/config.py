@@ -153,9 +153,11 @@ class PerceptionConfig:
                          doc="camera capture: async = off the control thread (sim: a render "
                              "process; opencv: a grab thread), inline = grab in the tick; auto = "
                              "async on the wall clock, inline in lockstep")
-    helper_nice: int = param(10, lo=0, hi=19,
+    helper_nice: int = param(0, lo=0, hi=19,
                              doc="niceness of the perception worker and the sim camera's render "
-                                 "process, so that they yield a shared core to the control loop")
+                                 "process; raise it when they share the control loop's core "
+                                 "([service] loop_cpu / worker_cpu = -1), where it keeps a woken "
+                                 "helper from preempting the loop")
 
 
 @dataclass(frozen=True)

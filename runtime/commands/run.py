@@ -394,23 +394,33 @@ class CpuTimed:
 
 
 @contextlib.contextmanager
-def on_cores(cpus: set | None):
+def on_cores(cpus: set | None, fifo_priority: int = 0):
     """Run the block with this thread (and the threads it starts, the planner's) on `cpus`,
-    apart from the perception helpers, as the service places its control thread."""
-    if not cpus:
-        yield
-        return
-    saved = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, cpus)
-    except OSError as e:
-        log.warning("control loop not pinned to cores %s: %s", sorted(cpus), e.strerror)
-        yield
-        return
+    apart from the perception helpers, and at SCHED_FIFO `fifo_priority` (0: not), as the
+    service sets up its control thread; both are undone afterwards. Steps that are not
+    permitted are skipped with a warning."""
+    saved = os.sched_getaffinity(0) if cpus else None
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except OSError as e:
+            log.warning("control loop not pinned to cores %s: %s", sorted(cpus), e.strerror)
+            saved = None
+    fifo = False
+    if fifo_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(fifo_priority))
+            fifo = True
+        except OSError as e:
+            log.warning("control loop not SCHED_FIFO %d: %s", fifo_priority, e.strerror)
     try:
         yield
     finally:
-        os.sched_setaffinity(0, saved)
+        if fifo:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if saved is not None:
+            os.sched_setaffinity(0, saved)
 
 
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
@@ -491,7 +501,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             # generous: the course at a quarter of the vendor crawl's speed, plus the stand-up
             duration_s = cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
         sim_t0, wall0 = world.t, time.perf_counter()
-        with on_cores(app.cpu_placement(cfg)[0]):
+        with on_cores(app.cpu_placement(cfg)[0],
+                      cfg.service.rt_priority if cfg.loop.clock == "wall" else 0):
             loop.run(duration_s)
         wall = time.perf_counter() - wall0
         sim_time = world.t - sim_t0

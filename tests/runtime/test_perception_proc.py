@@ -60,9 +60,13 @@ def test_worker_on_the_helper_cores_and_the_loop_on_its_own():
     w = PerceptionWorker(FrameSpec(60, 80), spec, FACTORY, cpus={cores[0]}).start()
     try:
         assert os.sched_getaffinity(w.pid) == {cores[0]}
-        with on_cores({cores[-1]}):
+        with on_cores({cores[-1]}, fifo_priority=10):
             assert os.sched_getaffinity(0) == {cores[-1]}
+            policy = os.sched_getscheduler(0)
+            # SCHED_FIFO where permitted (a warning otherwise)
+            assert policy in (os.SCHED_FIFO, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.SCHED_OTHER)
         assert sorted(os.sched_getaffinity(0)) == cores          # restored after the loop
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
     finally:
         w.stop()
 
