@@ -164,6 +164,15 @@ class PerceptionConfig:
     stereo_edge_max_jump_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
                                            doc="pixels within 5 px of a larger disparity jump, or "
                                                "next to an invalid pixel, are dropped (0: kept)")
+    capture: str = param("auto", choices=("auto", "inline", "async"),
+                         doc="camera capture: async = off the control thread (sim: a render "
+                             "process; opencv: a grab thread), inline = grab in the tick; auto = "
+                             "async on the wall clock, inline in lockstep")
+    helper_nice: int = param(0, lo=0, hi=19,
+                             doc="niceness of the perception worker and the sim camera's render "
+                                 "process; raise it when they share the control loop's core "
+                                 "([service] loop_cpu / worker_cpu = -1), where it keeps a woken "
+                                 "helper from preempting the loop")
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -394,6 +396,36 @@ class CpuTimed:
                 "controller_cpu_max_s": float(c.max())}
 
 
+@contextlib.contextmanager
+def on_cores(cpus: set | None, fifo_priority: int = 0):
+    """Run the block with this thread (and the threads it starts, the planner's) on `cpus`,
+    apart from the perception helpers, and at SCHED_FIFO `fifo_priority` (0: not), as the
+    service sets up its control thread; both are undone afterwards. Steps that are not
+    permitted are skipped with a warning."""
+    saved = os.sched_getaffinity(0) if cpus else None
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except OSError as e:
+            log.warning("control loop not pinned to cores %s: %s", sorted(cpus), e.strerror)
+            saved = None
+    fifo = False
+    if fifo_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(fifo_priority))
+            fifo = True
+        except OSError as e:
+            log.warning("control loop not SCHED_FIFO %d: %s", fifo_priority, e.strerror)
+    try:
+        yield
+    finally:
+        if fifo:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if saved is not None:
+            os.sched_setaffinity(0, saved)
+
+
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
                  hook=None, figures_dir: str | Path | None = None,
                  log_path: str | Path | None = None) -> dict:
@@ -434,7 +466,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             rig.camera.open()
             onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
                                         lockstep=cfg.loop.clock == "sim", library=library,
-                                        telemetry=telemetry)
+                                        telemetry=telemetry, capture=app.build_capture(cfg, rig.camera),
+                                        helper_cpus=app.cpu_placement(cfg)[1])
             onboard.start()
         crawl.warm()
         rig.driver.open()
@@ -444,7 +477,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
 
         def on_tick(i, state, cmd):
             if onboard is not None and state is not None:
-                onboard.on_tick(state.t_s)
+                onboard.on_tick(state.t_s, bool(state.foot_contact.all()))
             if hook is not None and state is not None:
                 hook(state.t_s, crawl, onboard)
             if i % 50 == 0 and crawl.est is not None:
@@ -471,7 +504,9 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             # generous: the course at a quarter of the vendor crawl's speed, plus the stand-up
             duration_s = cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
         sim_t0, wall0 = world.t, time.perf_counter()
-        loop.run(duration_s)
+        with on_cores(app.cpu_placement(cfg)[0],
+                      cfg.service.rt_priority if cfg.loop.clock == "wall" else 0):
+            loop.run(duration_s)
         wall = time.perf_counter() - wall0
         sim_time = world.t - sim_t0
         stats = loop.stats.summary()
