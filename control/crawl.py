@@ -164,6 +164,7 @@ class Crawl:
         self._seat_dz = np.zeros(N_LEGS)
         self._t_prev: float | None = None
         self.lost_feet = 0
+        self._holding = False          # loaded on four feet, waiting for a (fresh) map
         self._reach_depth = params.reach_depth_m
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -322,7 +323,10 @@ class Crawl:
             leg = seq.last_leg
             s = min(1.0, seq.elapsed(t) / p.load_s)
             self.load[leg] = max(self.load[leg], s) if seq.steps > 0 else 1.0
-            if seq.ready_for_step(t) and self._map_ready():
+            ready = seq.ready_for_step(t)
+            # loaded on four feet and held for want of a map: as stable as a finished shift
+            self._holding = ready and not self._map_ready()
+            if ready and not self._holding:
                 self.load[:] = 1.0
                 self._start_step(t)
         elif ph == Phase.SHIFT:
@@ -616,7 +620,7 @@ class Crawl:
         """Body still on four feet: a COG shift finished, or standing before the walk."""
         if self.est is None:
             return self._standing_still
-        return self.seq.stable
+        return self.seq.stable or (self._holding and self.seq.phase == Phase.LOAD)
 
     def _map_ready(self) -> bool:
         # an onboard map source is not ready before its first map or after a worker failure
