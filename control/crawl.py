@@ -63,6 +63,9 @@ class CrawlParams:
     seat_after_s: float = 0.03
     seat_speed_m_s: float = 0.05
     seat_depth_m: float = 0.03
+    # stepping about without getting anywhere is a stop too, with its reason
+    progress_steps: int = 16
+    progress_m: float = 0.01
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
     max_pitch_rad: float = 0.35
     goal_x_m: float = 1.6
@@ -165,6 +168,7 @@ class Crawl:
         self._t_prev: float | None = None
         self.lost_feet = 0
         self._holding = False          # loaded on four feet, waiting for a (fresh) map
+        self._best_x, self._best_step = -math.inf, 0
         self._reach_depth = params.reach_depth_m
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -418,6 +422,12 @@ class Crawl:
         if est.pos[0] >= p.goal_x_m:
             self._finish(t, "goal reached")
             self.reached_goal = True
+            return
+        if est.pos[0] > self._best_x + p.progress_m:
+            self._best_x, self._best_step = float(est.pos[0]), seq.steps
+        elif seq.steps - self._best_step >= p.progress_steps:
+            self._finish(t, f"no progress: {p.progress_steps} steps without gaining "
+                            f"{100 * p.progress_m:.0f} cm (the footholds ahead are out of reach)")
             return
         plan = self._take_plan()
         if not plan.ok:

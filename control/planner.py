@@ -146,11 +146,11 @@ class FootstepPlanner:
 
     # Relaxations tried in turn when no plan is found:
     # (wide search, stride factor, leg-clearance check, rims and drops allowed at a price).
-    # Last, a stride of 0: the body stays over the feet's centroid for the horizon, so a leg left
-    # behind (it could not step up onto a rock) stays within reach and can follow next.
+    # (A last tier with a stride of 0, the body held over the feet, was tried: it rescued no
+    # oracle run on 12 cm boards and made two onboard runs step in place until the time limit;
+    # a stop that says why is the better answer.)
     TIERS = ((False, 1.0, True, False), (True, 1.0, True, False), (True, 0.5, True, False),
-             (True, 1.0, True, True), (True, 0.5, True, True), (True, 0.5, False, True),
-             (True, 0.0, False, True))
+             (True, 1.0, True, True), (True, 0.5, True, True), (True, 0.5, False, True))
 
     def _candidates(self, grid: FootholdGrid, feet: np.ndarray, leg: int, body_td: np.ndarray,
                     next_leg: int, tier=TIERS[0], stride: float | None = None
