@@ -627,7 +627,8 @@ class Crawl:
 
     @property
     def stable(self) -> bool:
-        """Body still on four feet: a COG shift finished, or standing before the walk."""
+        """Body still on four feet: a COG shift finished, standing before the walk, or loaded
+        and held for want of a map (after a perception worker failure)."""
         if self.est is None:
             return self._standing_still
         return self.seq.stable or (self._holding and self.seq.phase == Phase.LOAD)
