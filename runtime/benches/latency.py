@@ -68,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
 
     scale = 0.05 if args.smoke else 1.0
     rounds = 1 if args.smoke else args.rounds
+    if args.against and args.write_baseline:
+        from runtime.config import ConfigError
+        raise ConfigError("--write-baseline stores a run of this tree alone; run it without --against")
     if args.against:
         root = Path(__file__).resolve().parents[2]
         with tempfile.TemporaryDirectory(prefix="rockstep-rev-") as tmp:
