@@ -1,5 +1,8 @@
-"""Open/close life cycle shared by drivers and cameras: idempotent, and a context manager."""
+"""Open/close life cycle shared by drivers and cameras: idempotent, and a context manager; and
+helper processes that end with the process that started them."""
 from __future__ import annotations
+
+import signal
 
 from firmware_iface.errors import DriverClosed
 
@@ -39,3 +42,14 @@ class Openable:
 
     def _close(self) -> None:
         pass
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> bool:
+    """Have the kernel send `sig` to this process when its parent dies (Linux PR_SET_PDEATHSIG),
+    so a helper process (perception worker, camera renderer, bench run) never outlives a
+    controller that was killed. Returns False where the call is not available."""
+    import ctypes
+    try:
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(sig)) == 0
+    except (OSError, AttributeError):
+        return False

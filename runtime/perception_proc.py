@@ -110,6 +110,8 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
                  frame_shm: str, result_shms: list[str], inbox, outbox, heartbeat, ready,
                  nice: int = 0, initial_slot: int | None = None, cpus: set | None = None) -> None:
     """Entry point of the spawned process."""
+    from firmware_iface.lifecycle import die_with_parent
+    die_with_parent()            # a killed controller takes its worker with it
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s perception: %(message)s")
     if nice > 0:
         # below the control loop: woken by a frame, the worker must not preempt the loop's

@@ -40,6 +40,9 @@ def _render_main(terrain_shm: str, terrain_meta: dict, limits, camera_kwargs: di
                  conn_done, ready, nice: int = 0, cpus: set | None = None) -> None:
     """Entry point of the render process."""
     import os
+
+    from firmware_iface.lifecycle import die_with_parent
+    die_with_parent()            # a killed controller takes its camera process with it
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s camera: %(message)s")
     if nice > 0:
         os.nice(nice)        # a simulated sensor: it must not preempt the control loop's process

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_iface.lifecycle import die_with_parent
 from runtime import config
 
 
@@ -104,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     # not multiprocessing.Pool: its daemonic workers could not start an onboard run's
     # perception process
-    with ProcessPoolExecutor(min(args.jobs, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(min(args.jobs, len(jobs)), mp_context=mp.get_context("spawn"),
+                             initializer=die_with_parent) as pool:
         for fut in as_completed([pool.submit(_one, j) for j in jobs]):
             r = fut.result()
             results.append(r)
