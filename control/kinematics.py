@@ -158,18 +158,25 @@ def geometry_array(geo: LegGeometry = LITTLEDOG) -> np.ndarray:
 
 
 @nb.njit(cache=True)
+def _leg_plane(q, g, i):
+    """Leg i's chain in its rolled plane: (pitch offset d, cos and sin of roll, knee x, z,
+    foot x, z), x forward and z down the leg from the hip pitch joint."""
+    sx = 1.0 if i < 2 else -1.0
+    sy = 1.0 if i % 2 == 0 else -1.0
+    d, L1, L2, beta = sy * g[2], g[3], g[4], sx * g[5]
+    q0, q1, q2 = q[3 * i], q[3 * i + 1], q[3 * i + 2]
+    b = q1 + q2 + beta
+    kx, kz = -L1 * np.sin(q1), -L1 * np.cos(q1)
+    return d, np.cos(q0), np.sin(q0), kx, kz, kx - L2 * np.sin(b), kz - L2 * np.cos(b)
+
+
+@nb.njit(cache=True)
 def fk_jac_kernel(q, g, feet, J):
     """Feet (4, 3) and Jacobians (4, 3, 3) in the body frame for q (12,); fills the outputs."""
     for i in range(4):
-        sx = 1.0 if i < 2 else -1.0
-        sy = 1.0 if i % 2 == 0 else -1.0
-        hx, hy = sx * g[0], sy * g[1]
-        d, L1, L2, beta = sy * g[2], g[3], g[4], sx * g[5]
-        q0, q1, q2 = q[3 * i], q[3 * i + 1], q[3 * i + 2]
-        c0, s0 = np.cos(q0), np.sin(q0)
-        b = q1 + q2 + beta
-        kx, kz = -L1 * np.sin(q1), -L1 * np.cos(q1)
-        fx, fz = kx - L2 * np.sin(b), kz - L2 * np.cos(b)
+        hx = (1.0 if i < 2 else -1.0) * g[0]
+        hy = (1.0 if i % 2 == 0 else -1.0) * g[1]
+        d, c0, s0, kx, kz, fx, fz = _leg_plane(q, g, i)
         # foot relative to the hip roll joint, rolled
         vx, vy, vz = fx, c0 * d - s0 * fz, s0 * d + c0 * fz
         feet[i, 0], feet[i, 1], feet[i, 2] = hx + vx, hy + vy, vz
@@ -268,6 +275,33 @@ def leg_command_kernel(feet, feet_vel, force, g, q_min, q_max, tau_max, hip_moto
     return clamped
 
 
+def link_masses(body: BodyParams = BODY) -> np.ndarray:
+    """(hip, upper, lower + foot) masses (kg), as leg_gravity_kernel takes them."""
+    return np.array([body.hip_mass_kg, body.upper_mass_kg, body.lower_mass_kg + body.foot_mass_kg])
+
+
+@nb.njit(cache=True)
+def leg_gravity_kernel(q, g, m, tau):
+    """Adds to tau (12,) the torques holding each leg's links up, body level (the per-tick form
+    of control.statics.leg_gravity_torques; m from link_masses)."""
+    G = 9.81
+    for i in range(4):
+        d, c0, s0, kx, kz, fx, fz = _leg_plane(q, g, i)
+        # joint origins relative to the hip roll joint (x and y are what the moments need)
+        py = c0 * d
+        ky = c0 * d - s0 * kz
+        fy = c0 * d - s0 * fz
+        hip_cy, up_cx, up_cy = 0.5 * py, 0.5 * kx, 0.5 * (py + ky)
+        lo_cx, lo_cy = 0.5 * (kx + fx), 0.5 * (ky + fy)
+        # moments of the masses below each joint: roll needs y about the hip, pitch and knee x
+        by_roll = m[0] * hip_cy + m[1] * up_cy + m[2] * lo_cy
+        bx_pitch = m[1] * up_cx + m[2] * lo_cx
+        bx_knee = m[2] * (lo_cx - kx)
+        tau[3 * i] += G * by_roll
+        tau[3 * i + 1] += -G * c0 * bx_pitch
+        tau[3 * i + 2] += -G * c0 * bx_knee
+
+
 def warm_kernels() -> None:
     """Compile (or load from cache) every per-tick kernel, before any control loop starts."""
     g = geometry_array()
@@ -278,6 +312,7 @@ def warm_kernels() -> None:
     lim = np.full(12, 10.0)
     leg_command_kernel(feet, np.zeros((4, 3)), np.zeros((4, 3)), g, -lim, lim, lim, 0.7, q, qd, tau,
                        J, tmp, ok)
+    leg_gravity_kernel(q, g, link_masses(), tau)
     from control.body import load_split_kernel
     from control.estimator import odometry_kernel
     load_split_kernel(0.0, 0.0, feet[:, :2].copy(), np.ones(4), 27.0, np.zeros(4))

@@ -4,14 +4,14 @@ Feet move vertically in the body frame along minimum-jerk profiles; joint target
 joint velocity feed-forward from the Jacobian, and stance legs carry the body weight as
 feed-forward torque (τ = −Jᵀ f with f = m g / 4 per foot, plus the torque that holds each leg's
 own links up), within the motors' limits. Per tick this runs on the crawl's numba kernels
-(control.kinematics, control.statics), whose numpy references the tests hold them to.
+(control.kinematics), whose numpy references the tests hold them to.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from control.kinematics import LITTLEDOG, LegGeometry, forward, geometry_array, leg_command_kernel
-from control.statics import leg_gravity_kernel, link_masses
+from control.kinematics import (LITTLEDOG, LegGeometry, forward, geometry_array, leg_command_kernel,
+                                leg_gravity_kernel, link_masses)
 from control.trajectory import blend
 from firmware_iface.messages import N_LEGS, JointCommand, JointLimits
 
@@ -46,9 +46,7 @@ class StandUp:
         self.clamped = 0
         # compiled (or loaded from numba's cache) here, before any loop runs this controller
         from control.kinematics import warm_kernels
-        from control.statics import warmup
         warm_kernels()
-        warmup()
         self.rest_feet = forward(REST_Q, geo)
         # Rise straight up: feet keep the rest pose's footprint, so nothing slides under friction.
         self.stand_feet = self.rest_feet.copy()

@@ -238,6 +238,19 @@ def _plane_slope(H, i, j, r, cell, max_slope, gx0, gy0):
 
 
 @nb.njit(cache=True)
+def _difference(h_lo, h, h_hi, cell):
+    """Slope at a cell from its two neighbours along one axis: central where both are known,
+    one-sided where one is, 0 where neither is."""
+    if np.isfinite(h_lo) and np.isfinite(h_hi):
+        return (h_hi - h_lo) / (2 * cell)
+    if np.isfinite(h_hi):
+        return (h_hi - h) / cell
+    if np.isfinite(h_lo):
+        return (h - h_lo) / cell
+    return 0.0
+
+
+@nb.njit(cache=True)
 def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, max_slope,
                 normal_radius, fit_max_slope, fit_step_slope):
     """Cell centres (x, y, H) with unit normals from central differences of H, over a window.
@@ -262,24 +275,10 @@ def _map_target(H, MX, MY, ox, oy, cell, i0, i1, j0, j1, stride, interior_only, 
                 continue
             hl = H[i - 1, j] if i > 0 else np.nan
             hr = H[i + 1, j] if i + 1 < nx else np.nan
-            if np.isfinite(hl) and np.isfinite(hr):
-                gx = (hr - hl) / (2 * cell)
-            elif np.isfinite(hr):
-                gx = (hr - h) / cell
-            elif np.isfinite(hl):
-                gx = (h - hl) / cell
-            else:
-                gx = 0.0
             hd = H[i, j - 1] if j > 0 else np.nan
             hu = H[i, j + 1] if j + 1 < ny else np.nan
-            if np.isfinite(hd) and np.isfinite(hu):
-                gy = (hu - hd) / (2 * cell)
-            elif np.isfinite(hu):
-                gy = (hu - h) / cell
-            elif np.isfinite(hd):
-                gy = (h - hd) / cell
-            else:
-                gy = 0.0
+            gx = _difference(hl, h, hr, cell)
+            gy = _difference(hd, h, hu, cell)
             if interior_only and not (np.isfinite(hl) and np.isfinite(hr) and np.isfinite(hd)
                                       and np.isfinite(hu)):
                 continue

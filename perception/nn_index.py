@@ -156,28 +156,17 @@ def nearest(px, py, pz, pts, start, lo, cell, nx, ny, nz, max_dist, hint=-1):
             di2 = di * di
             if di2 >= best_d2:
                 continue
-            if i == ci - s or i == ci + s:
-                for j in range(j0, j1 + 1):
-                    dj = _axis_gap(fy, j) * cell
-                    dij = di2 + dj * dj
-                    if dij < best_d2:
-                        best_i, best_d2 = _scan_column((i * ny + j) * nz, dij, px, py, pz, lo[2],
-                                                       inv, nz, pts, start, best_i, best_d2)
-            else:
-                j = cj - s
-                if j >= 0 and j < ny:
-                    dj = _axis_gap(fy, j) * cell
-                    dij = di2 + dj * dj
-                    if dij < best_d2:
-                        best_i, best_d2 = _scan_column((i * ny + j) * nz, dij, px, py, pz, lo[2],
-                                                       inv, nz, pts, start, best_i, best_d2)
-                j = cj + s
-                if j >= 0 and j < ny:
-                    dj = _axis_gap(fy, j) * cell
-                    dij = di2 + dj * dj
-                    if dij < best_d2:
-                        best_i, best_d2 = _scan_column((i * ny + j) * nz, dij, px, py, pz, lo[2],
-                                                       inv, nz, pts, start, best_i, best_d2)
+            # the ring's first and last rows whole; the rows between only at its two ends
+            edge = i == ci - s or i == ci + s
+            for j in range(j0 if edge else cj - s, (j1 if edge else cj + s) + 1,
+                           1 if edge else 2 * s):
+                if j < 0 or j >= ny:
+                    continue
+                dj = _axis_gap(fy, j) * cell
+                dij = di2 + dj * dj
+                if dij < best_d2:
+                    best_i, best_d2 = _scan_column((i * ny + j) * nz, dij, px, py, pz, lo[2],
+                                                   inv, nz, pts, start, best_i, best_d2)
         # every unscanned point lies in a column outside the block ci-s .. ci+s, cj-s .. cj+s
         gap = min(fx - (ci - s), (ci + s + 1) - fx, fy - (cj - s), (cj + s + 1) - fy) * cell
         if best_d2 <= gap * gap:

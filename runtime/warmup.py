@@ -16,7 +16,6 @@ log = logging.getLogger(__name__)
 # Modules with numba kernels, each exposing warmup(). Keep in import order of cost (cheap first).
 KERNEL_MODULES: tuple[str, ...] = (
     "control.kinematics:warm_kernels",     # the crawl's per-tick kernels
-    "control.statics",                     # the legs' own weight, for the stand-up
     "perception.heightmap",                # clouds, NN index, ICP, fusion, line-of-sight bound
     "perception.fill_terrain",
 )

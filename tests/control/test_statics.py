@@ -32,8 +32,7 @@ def test_no_leg_mass_no_torque():
 
 
 def test_the_gravity_kernel_agrees_with_the_numpy_reference():
-    from control.kinematics import HOME_Q, geometry_array
-    from control.statics import leg_gravity_kernel, link_masses
+    from control.kinematics import HOME_Q, geometry_array, leg_gravity_kernel, link_masses
     rng = np.random.default_rng(3)
     for _ in range(50):
         q = HOME_Q + rng.uniform(-0.6, 0.6, 12)
