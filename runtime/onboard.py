@@ -170,7 +170,6 @@ class OnboardPerception:
         self.camera_errors = 0
         self.frames_dropped = 0
         self._next_health_s = 0.0
-        self._recovering = False                 # a worker failed; no fresh map since
         self._prior_sent = False
         self.reject_reasons: dict[str, int] = {}
         self.telemetry = telemetry     # a TelemetryWriter: frames and results, for replay
@@ -195,8 +194,7 @@ class OnboardPerception:
         self.worker.stop()
 
     # -- per tick -------------------------------------------------------------------------------
-    def on_tick(self, t_s: float, feet_down: bool = False) -> None:
-        """feet_down: all four foot contacts closed (driver data)."""
+    def on_tick(self, t_s: float) -> None:
         w0 = time.perf_counter()
         self._kind = 0
         if t_s >= self._next_health_s:
@@ -204,12 +202,9 @@ class OnboardPerception:
             self._check_health(t_s)
         self._deliver(t_s)
         self._collect(t_s)
+        # after a worker failure the crawl holds loaded on four feet until a fresh map arrives,
+        # and calls that hold stable, so the restarted worker gets its picture
         body_stable = bool(self.ctl.stable)
-        if self._recovering and not self.maps.ready and feet_down:
-            # after a worker failure the crawl holds on four feet until a fresh map arrives,
-            # possibly in a phase it does not call stable (a real-time restart outlasts the
-            # step's stable phases): the hold is stable, so capture there
-            body_stable = True
         free = self.worker.free and self._capturing is None and not self.capture.busy
         if self.scheduler.should_capture(t_s, body_stable, free):
             self._trigger(t_s)
@@ -232,7 +227,6 @@ class OnboardPerception:
         self.failures += 1
         log.error("perception worker %s at t = %.2f s: holding a four-foot stance, restarting", h, t_s)
         self.maps.ready = False           # the crawl finishes its swing and waits for a fresh map
-        self._recovering = True
         self._pending.clear()
         # the new worker resumes from the last maps it sent, which the map source still shows
         # (read from their result slot by the new process). In real time the loop keeps
@@ -324,7 +318,6 @@ class OnboardPerception:
                 est.correct(shift, yaw, t_s)
                 self.corrections.append({"t_s": t_s, "shift_m": shift.tolist(), "yaw_rad": yaw})
         self.maps.update(res.maps)
-        self._recovering = False
         if self.telemetry is not None:
             self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,
                                accepted=res.accepted, stats=res.stats)

@@ -477,7 +477,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
 
         def on_tick(i, state, cmd):
             if onboard is not None and state is not None:
-                onboard.on_tick(state.t_s, bool(state.foot_contact.all()))
+                onboard.on_tick(state.t_s)
             if hook is not None and state is not None:
                 hook(state.t_s, crawl, onboard)
             if i % 50 == 0 and crawl.est is not None:
