@@ -8,6 +8,7 @@ Height maps are H[ix, iy] with cell_m and origin_xy (world xy of cell (0, 0)), N
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,12 @@ class FootholdWeights:
     rough_radius_m: float = 0.015
     leg_radius_m: float = 0.008   # shank radius plus a little, for shank clearance
     relaxed_penalty: float = 1.0  # added cost of a rim/drop foothold in the last-resort grid
+    # slope is measured where the ball foot rests (the terrain dilated by the ball): the height it
+    # can lose by sliding up to slide_m, over slide_m. A pocket between rocks holds the ball (0);
+    # a rim or the flank of a rock does not. (The steepest cell within the foot radius, the
+    # earlier measure, also rejected every pocket: on 12 cm jagged rock almost no cell passed.)
+    ball_slope: bool = True
+    slide_m: float = 0.015
     # The no-fill ablation: unknown cells are left out of every feature (slope, drops, walls,
     # roughness, clearance) instead of counting as obstacles; they are still never footholds.
     ignore_missing: bool = False
@@ -88,6 +95,29 @@ def _disc_reduce(H: np.ndarray, r_cells: int, op) -> np.ndarray:
     return out
 
 
+def ball_surface(H: np.ndarray, cell_m: float, radius_m: float, fmax=np.maximum) -> np.ndarray:
+    """Lowest point of a ball of radius_m resting on H centred over each cell (m): the terrain
+    dilated by the ball's underside (a pocket narrower than the ball holds it up)."""
+    r = max(1, int(math.floor(radius_m / cell_m + 1e-9)))
+    p = np.pad(H, r, mode="edge")
+    nx, ny = H.shape
+    out = H.copy()
+    for dx, dy in _shifts(r):
+        d2 = (dx * dx + dy * dy) * cell_m * cell_m
+        if d2 == 0.0 or d2 > radius_m * radius_m:
+            continue
+        bump = math.sqrt(radius_m * radius_m - d2) - radius_m        # <= 0: the ball's curve
+        out = fmax(out, p[r + dx:r + dx + nx, r + dy:r + dy + ny] + bump)
+    return out
+
+
+def slide_slope(B: np.ndarray, cell_m: float, slide_m: float, fmin=np.minimum) -> np.ndarray:
+    """Height the resting ball (surface B) can lose by sliding up to slide_m, over slide_m."""
+    r = max(1, int(round(slide_m / cell_m)))
+    low = _disc_reduce(B, r, fmin)
+    return np.maximum(B - low, 0.0) / (r * cell_m)
+
+
 def _box_mean(H: np.ndarray, r_cells: int) -> np.ndarray:
     k = 2 * r_cells + 1
     p = np.pad(H, r_cells, mode="edge")
@@ -110,6 +140,7 @@ class FootholdGrid:
     terms: dict = field(default_factory=dict)
     heights_dilated: np.ndarray | None = None   # max height within a leg's radius, for clearance
     cost_relaxed: np.ndarray | None = None      # rims and drops allowed up to ~2× the limits
+    foot_heights: np.ndarray | None = None      # where the ball foot's bottom rests over each cell
 
     def index(self, x, y):
         ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
@@ -130,6 +161,12 @@ class FootholdGrid:
 
     def height_at(self, x, y):
         return self.lookup(self.heights, x, y, np.nan)
+
+    def foot_height_at(self, x, y):
+        """Height of the ball foot's lowest point when it rests centred over (x, y): above the
+        terrain there when a neighbouring rock holds it up (a pocket)."""
+        return self.lookup(self.heights if self.foot_heights is None else self.foot_heights,
+                           x, y, np.nan)
 
     def clearance_height_at(self, x, y):
         """Highest terrain within a leg's radius of (x, y); outside the map counts as flat 0."""
@@ -172,9 +209,13 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
             ub = np.asarray(snap.upper_bound, float)
             hi = np.where(np.isfinite(ub), np.minimum(ub, fill_hi), fill_hi)
         Hc = np.where(unknown, hi, H)
-    gx, gy = np.gradient(Hc, c)
-    slope = np.hypot(gx, gy)
-    slope_foot = _disc_reduce(slope, r_foot, np.maximum)
+    if w.ball_slope:
+        feet_h = ball_surface(Hc, c, w.foot_radius_m)
+        slope_foot = slide_slope(feet_h, c, w.slide_m)
+    else:
+        feet_h = None
+        gx, gy = np.gradient(Hc, c)
+        slope_foot = _disc_reduce(np.hypot(gx, gy), r_foot, np.maximum)
     hmin = _disc_reduce(Hc, r_edge, np.minimum)
     hmax = _disc_reduce(Hc, r_edge, np.maximum)
     drop = np.maximum(Hc - hmin, 0.0)
@@ -195,6 +236,7 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> 
     dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
     return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
                         version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,
+                        foot_heights=feet_h,
                         terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})
 
 
@@ -208,10 +250,17 @@ def _foothold_grid_ignoring_missing(snap: MapSnapshot, H: np.ndarray, unknown: n
     r_foot = max(1, int(round(w.foot_radius_m / c)))
     r_rough = max(1, int(round(w.rough_radius_m / c)))
     Hn = np.where(unknown, np.nan, H)
-    with np.errstate(invalid="ignore"):
-        gx, gy = np.gradient(Hn, c)
-        slope = np.nan_to_num(np.hypot(gx, gy), nan=0.0)
-    slope_foot = _disc_reduce(slope, r_foot, np.maximum)
+    if w.ball_slope:
+        # where the ball rests over known cells; unknown cells take no part in its slide either
+        feet_n = np.where(unknown, np.nan, ball_surface(Hn, c, w.foot_radius_m, np.fmax))
+        with np.errstate(invalid="ignore"):
+            slope_foot = np.nan_to_num(slide_slope(feet_n, c, w.slide_m, np.fmin), nan=0.0)
+    else:
+        feet_n = None
+        with np.errstate(invalid="ignore"):
+            gx, gy = np.gradient(Hn, c)
+            slope = np.nan_to_num(np.hypot(gx, gy), nan=0.0)
+        slope_foot = _disc_reduce(slope, r_foot, np.maximum)
     hmin = _disc_reduce(Hn, r_edge, np.fmin)
     hmax = _disc_reduce(Hn, r_edge, np.fmax)
     drop = np.nan_to_num(np.maximum(Hn - hmin, 0.0), nan=0.0)
@@ -233,6 +282,8 @@ def _foothold_grid_ignoring_missing(snap: MapSnapshot, H: np.ndarray, unknown: n
     lowest = float(np.nanmin(Hn)) if (~unknown).any() else 0.0
     Hc = np.where(unknown, np.where(np.isfinite(near), near, lowest), H)
     dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
+    feet_h = None if feet_n is None else np.where(np.isfinite(feet_n), feet_n, Hc)
     return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
                         version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,
+                        foot_heights=feet_h,
                         terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})

@@ -163,7 +163,7 @@ class FootstepPlanner:
         nominal = body_td + self.nominal[leg] + np.array([lead, 0.0])
         xy = nominal + (self.offsets_wide if wide else self.offsets)
         cost = grid.cost_at(xy[:, 0], xy[:, 1], relaxed)
-        z = grid.height_at(xy[:, 0], xy[:, 1]) + p.foot_radius_m
+        z = grid.foot_height_at(xy[:, 0], xy[:, 1]) + p.foot_radius_m
         d2 = ((xy - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
         cost = cost + p.kinematic_weight * d2
         # Reachability: every leg from the body pose the four feet call for at touch-down (height
@@ -210,7 +210,7 @@ class FootstepPlanner:
         if shank and idx.size:
             ok = np.ones(idx.size, dtype=bool)
             for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
-                ok &= self._legs_clear(grid, leg, xy[idx], z[idx], body_xy, body_z[idx])
+                ok &= self._legs_clear(grid, leg, xy[idx], z[idx], body_xy, body_z[idx], pitch[idx])
             clear[idx] = ok
             feas &= clear
         else:
@@ -229,17 +229,24 @@ class FootstepPlanner:
         return pts[feas], cost[feas], nominal
 
     def _legs_clear(self, grid: FootholdGrid, leg: int, xy: np.ndarray, z: np.ndarray,
-                    body_xy: np.ndarray, body_z: np.ndarray) -> np.ndarray:
-        """Shank and upper leg above the terrain for each candidate (body level, heading +x)."""
-        foot_b = np.column_stack([xy[:, 0] - body_xy[0], xy[:, 1] - body_xy[1], z - body_z])
+                    body_xy: np.ndarray, body_z: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+        """Shank and upper leg above the terrain for each candidate (body pitched, heading +x).
+
+        The pitch matters: at 0.2 rad a knee sits centimetres from where a level body puts it,
+        and a stance shank resting on a rock holds the body up off its foot."""
+        cp, sp = np.cos(pitch), np.sin(pitch)
+        dx, dy, dz = xy[:, 0] - body_xy[0], xy[:, 1] - body_xy[1], z - body_z
+        foot_b = np.column_stack([cp * dx - sp * dz, dy, sp * dx + cp * dz])
         knee_b, ok = knee_positions(leg, foot_b)
         hip = np.array([self.hips[leg, 0], self.hips[leg, 1], 0.0])
         clear = ok.copy()
-        base = np.column_stack([np.full(len(xy), body_xy[0]), np.full(len(xy), body_xy[1]), body_z])
         for a, b, fr in ((knee_b, foot_b, (0.1, 0.35, 0.6)), (hip, knee_b, (0.5, 1.0))):
             for f in fr:
-                pt = base + a + (b - a) * f
-                clear &= grid.clearance_height_at(pt[:, 0], pt[:, 1]) <= pt[:, 2] - self.p.shank_clearance_m - 0.005
+                pb = a + (b - a) * f
+                wx = body_xy[0] + cp * pb[:, 0] + sp * pb[:, 2]
+                wy = body_xy[1] + pb[:, 1]
+                wz = body_z - sp * pb[:, 0] + cp * pb[:, 2]
+                clear &= grid.clearance_height_at(wx, wy) <= wz - self.p.shank_clearance_m - 0.005
         return clear
 
     def plan(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int,
@@ -251,20 +258,35 @@ class FootstepPlanner:
         still nothing, the plan says why (the robot then stops, stable).
         """
         t0 = time.perf_counter()
+        stride = self.p.stride_m if stride_m is None else stride_m
+        path_y = self.p.path_y_m if path_y_m is None else path_y_m
+        # A plan whose second step is already blocked walks into a dead end (a front foot up on
+        # a tall rock leaves its partner out of reach): a wider beam, then the next tiers, get
+        # a chance to see further before such a plan is taken.
+        deep = min(2, self.p.horizon_steps)
+        first = None
         for k, tier in enumerate(self.TIERS):
-            plan = self._plan_tier(grid, feet_world, next_index, tier,
-                                   self.p.stride_m if stride_m is None else stride_m,
-                                   self.p.path_y_m if path_y_m is None else path_y_m)
+            plan = self._plan_tier(grid, feet_world, next_index, tier, stride, path_y)
+            if plan.ok and len(plan.steps) < deep:
+                wide = self._plan_tier(grid, feet_world, next_index, tier, stride, path_y,
+                                       4 * self.p.beam_width)
+                if len(wide.steps) > len(plan.steps):
+                    plan = wide
             if plan.ok:
                 plan.tier = k
-                break
+                if len(plan.steps) >= deep:
+                    break
+                first = first or plan
+        if not plan.ok or len(plan.steps) < deep:
+            plan = first or plan
         plan.compute_s = time.perf_counter() - t0
         return plan
 
     def _plan_tier(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int, tier,
-                   stride_m: float, path_y_m: float) -> Plan:
+                   stride_m: float, path_y_m: float, beam_width: int | None = None) -> Plan:
         t0 = time.perf_counter()
         p = self.p
+        width = p.beam_width if beam_width is None else beam_width
         stride = stride_m * tier[1]
         feet0 = np.asarray(feet_world, float).copy()
         centre = feet0[:, :2].mean(axis=0)
@@ -281,7 +303,7 @@ class FootstepPlanner:
                 pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg, tier, stride)
                 if cost.size == 0:
                     continue
-                best = np.argsort(cost, kind="stable")[:p.beam_width]
+                best = np.argsort(cost, kind="stable")[:width]
                 for b in best:
                     f2 = feet.copy()
                     f2[leg] = pts[b]
@@ -296,6 +318,6 @@ class FootstepPlanner:
                                 f"{st} stable)", time.perf_counter() - t0, grid.version)
                 break          # the far end of the horizon may be blocked; step 0 still stands
             expanded.sort(key=lambda e: e[0])
-            beam = expanded[:p.beam_width]
+            beam = expanded[:width]
         steps = beam[0][2]
         return Plan(True, steps, "", time.perf_counter() - t0, grid.version)

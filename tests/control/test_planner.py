@@ -106,3 +106,31 @@ def test_the_no_fill_grid_ignores_unknown_cells_but_never_steps_on_them():
     assert np.isinf(aware.cost[38:45, 30]).all()          # unknown: kept clear of, with the foot radius
     assert np.isinf(blind.cost[40:43, 30]).all()          # never a foothold itself ...
     assert np.isfinite(blind.cost[[38, 39, 43, 44], 30]).all()   # ... but its edge looks like firm ground
+
+
+def test_the_leg_clearance_check_sees_the_knee_where_a_pitched_body_puts_it():
+    from control.body import rotation
+    from control.kinematics import knee_positions
+    p = PlannerParams()
+    planner = FootstepPlanner(p, ORDER)
+    leg, pitch = 0, -0.25                      # front left, nose up as when climbing onto a rock
+    body_xy, body_z = np.array([0.0, 0.0]), 0.135
+    foot_w = np.array([0.12, 0.075, 0.01])
+    R = rotation(pitch, 0.0)
+    foot_b = R.T @ (foot_w - np.array([*body_xy, body_z]))
+    knee_b, ok = knee_positions(leg, foot_b[None])
+    assert ok[0]
+    knee_w = np.array([*body_xy, body_z]) + R @ knee_b[0]
+    level_knee_w = np.array([*body_xy, body_z]) + knee_positions(leg, (foot_w - [*body_xy, body_z])[None])[0][0]
+    assert np.linalg.norm(knee_w - level_knee_w) > 0.015     # pitch moves the knee by centimetres
+    # a one-cell rock post up to a knee: each check must see its own knee, not the other's
+    def clear(post_w, pitch_rad):
+        H, cell, origin = _flat()
+        ix = int(round((post_w[0] - origin[0]) / cell))
+        iy = int(round((post_w[1] - origin[1]) / cell))
+        H[ix, iy] = post_w[2]
+        grid = foothold_grid(MapSnapshot(H, cell, origin))
+        return planner._legs_clear(grid, leg, foot_w[None, :2], np.array([foot_w[2]]), body_xy,
+                                   np.array([body_z]), np.array([pitch_rad]))[0]
+    assert not clear(knee_w, pitch) and not clear(level_knee_w, 0.0)
+    assert clear(level_knee_w, pitch)          # the level knee's place is free for the pitched leg

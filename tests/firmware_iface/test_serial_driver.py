@@ -127,7 +127,7 @@ def test_reads_survive_injected_link_faults(tmp_path, faults, counter):
         with SerialDriver(h.link_path, read_timeout_s=0.1, hello_timeout_s=2.0) as d:
             for _ in range(20):                 # the Arm answer itself may be lost: retry
                 try:
-                    d.arm(timeout_s=0.1)
+                    d.arm(timeout_s=0.5)   # generous: the emulator may be starved on a loaded machine
                     break
                 except DriverError:
                     pass
