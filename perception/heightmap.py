@@ -45,7 +45,8 @@ class MapperParams:
     # frame-to-map ICP: the guess is a prior, so directions the view barely constrains (a flat
     # pad: x, y, yaw) stay with dead reckoning instead of following stereo noise
     icp: IcpParams = IcpParams(kernel_m=0.005, weak_ratio=0.0, prior_sigma_m=0.003,
-                               prior_sigma_rad=math.radians(0.3), residual_sigma_m=0.003)
+                               prior_sigma_rad=math.radians(0.3), residual_sigma_m=0.003,
+                               prior_tilt_sigma_rad=math.radians(0.1))
     icp_enabled: bool = True
     jump_m: float = 0.05             # a larger ICP correction rejects the frame
     jump_deg: float = 5.0
@@ -457,19 +458,24 @@ class TerrainMapper:
         result = None
         reason = ""
         n_target = 0
-        anchored = int(np.count_nonzero(self.map.count >= p.target_min_count)) >= p.min_map_cells
+        min_count = p.target_min_count
+        if int(np.count_nonzero(self.map.count >= min_count)) < p.min_map_cells:
+            # the second frame has only the first one to align to (its cells seen once):
+            # fusing it unaligned would put its dead-reckoning error into the map's anchor
+            min_count = 1
+        anchored = int(np.count_nonzero(self.map.count >= min_count)) >= p.min_map_cells
         if p.icp_enabled and anchored and coarse_w.shape[0] > 0:
             lo = np.nanmin(coarse_w[:, :2], axis=0) - p.target_margin_m
             hi = np.nanmax(coarse_w[:, :2], axis=0) + p.target_margin_m
             stride = p.target_stride
             window = ((lo[0], hi[0]), (lo[1], hi[1]))
             tgt, nrm = self.map.target(*window, stride, p.target_interior_only, p.target_max_slope,
-                                       p.target_min_count, p.target_normal_radius,
+                                       min_count, p.target_normal_radius,
                                        p.target_fit_max_slope, p.target_fit_step_slope)
             while tgt.shape[0] > p.max_target_points:
                 stride += 1
                 tgt, nrm = self.map.target(*window, stride, p.target_interior_only,
-                                           p.target_max_slope, p.target_min_count,
+                                           p.target_max_slope, min_count,
                                            p.target_normal_radius, p.target_fit_max_slope,
                                            p.target_fit_step_slope)
             n_target = tgt.shape[0]

@@ -49,6 +49,9 @@ class IcpParams:
     prior_sigma_m: float = 0.0      # > 0: the guess is a prior with these standard deviations
     prior_sigma_rad: float = 0.0
     residual_sigma_m: float = 0.001  # ... weighed against point residuals of this deviation
+    # > 0: rotations about the world's horizontal axes (tilt) get this prior instead: roll and
+    # pitch of the guess come from the IMU's gravity reference, not from dead reckoning
+    prior_tilt_sigma_rad: float = 0.0
 
 
 @dataclass
@@ -62,6 +65,11 @@ class IcpResult:
     cost: float                     # final robust cost per matched point
     initial_cost: float
     reason: str = ""
+    # the final (Cauchy-weighted) normal matrix of the points, without the prior, in the
+    # solver's coordinates: rotations about the source centroid (world axes) times lever_m,
+    # then translations (world); in units of one point residual (divide by sigma^2 for 1/m^2)
+    information: np.ndarray | None = None
+    lever_m: float = float("nan")
 
     @property
     def degenerate(self) -> bool:
@@ -297,7 +305,8 @@ def _prior(lp, x):
 @nb.njit(cache=True)
 def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel,
          max_iter, step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio, stall_rtol, coarse_every,
-         coarse_min_points, coarse_step_m, coarse_step_rad, prior_t_info, prior_r_info):
+         coarse_min_points, coarse_step_m, coarse_step_rad, prior_t_info, prior_r_info,
+         prior_tilt_info):
     n = src.shape[0]
     centre = np.zeros(3)
     for i in range(n):
@@ -329,7 +338,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     lp = np.empty(6)
     frac = cur.shape[0] / n
     for p in range(3):
-        lp[p] = frac * prior_r_info / (lever * lever)
+        lp[p] = frac * (prior_r_info if p == 2 else prior_tilt_info) / (lever * lever)
         lp[p + 3] = frac * prior_t_info
     best = cost0
     stall = 0
@@ -422,7 +431,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     ev, _ = eigh_sym(A)
     degeneracy = ev[0] / ev[5] if ev[5] > 0 else 0.0
     return (T, cost / max(matched, 1), cost0, matched, cur.shape[0], rss, it, converged,
-            degeneracy)
+            degeneracy, A.copy(), lever)
 
 
 @nb.njit(cache=True)
@@ -454,11 +463,13 @@ class TargetCloud:
         return len(self.index)
 
 
-def _prior_info(p: IcpParams) -> tuple[float, float]:
+def _prior_info(p: IcpParams) -> tuple[float, float, float]:
     """Information of the guess per scaled coordinate, relative to one point's residual."""
     if p.prior_sigma_m <= 0 or p.prior_sigma_rad <= 0:
-        return 0.0, 0.0
-    return (p.residual_sigma_m / p.prior_sigma_m) ** 2, (p.residual_sigma_m / p.prior_sigma_rad) ** 2
+        return 0.0, 0.0, 0.0
+    tilt = p.prior_tilt_sigma_rad if p.prior_tilt_sigma_rad > 0 else p.prior_sigma_rad
+    return ((p.residual_sigma_m / p.prior_sigma_m) ** 2, (p.residual_sigma_m / p.prior_sigma_rad) ** 2,
+            (p.residual_sigma_m / tilt) ** 2)
 
 
 def _failed(init, reason, fitness=0.0) -> IcpResult:
@@ -489,7 +500,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
         return _failed(init, f"too few source points ({src.shape[0]})")
     if len(idx) < params.min_points:
         return _failed(init, f"too few target points ({len(idx)})")
-    T, cost, cost0, matched, n_used, rss, it, conv, degen = _icp(
+    T, cost, cost0, matched, n_used, rss, it, conv, degen, info, lever = _icp(
         src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
         params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations,
         params.step_tol_m, params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio,
@@ -504,7 +515,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
     elif degen < params.min_degeneracy:
         reason = "degenerate"
     return IcpResult(T, math.sqrt(rss / matched) if matched else float("nan"), int(it), bool(conv),
-                     float(degen), float(fitness), cost, cost0, reason)
+                     float(degen), float(fitness), cost, cost0, reason, info, float(lever))
 
 
 @nb.njit(cache=True)

@@ -13,6 +13,7 @@ import numpy as np
 
 from perception.clouds import FrameClouds
 from perception.heightmap import FrameStats, HeightMap, TerrainMapper
+from perception.odometry_calibration import OdometryCalibrator
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -73,23 +74,60 @@ def crawl_poses(ground_z: Callable[[np.ndarray, np.ndarray], np.ndarray],
 @dataclass(frozen=True)
 class DriftParams:
     """Dead reckoning along the planned trajectory: feet slip, so progress is mis-scaled, and
-    every step adds a little translation and heading noise."""
+    every step adds a little translation and heading noise. Roll and pitch come from the IMU's
+    gravity reference, as on the robot (control.estimator takes them from the IMU quaternion):
+    a per-run bias (accelerometer offsets, the IMU-to-body mounting), which the robot measures
+    standing at the start pose that defines the map frame, a slow drift of that bias, and noise
+    on every reading. imu_tilt=False integrates the per-frame tilt noise instead (an attitude
+    without gravity reference, which drifts without bound)."""
 
     scale_sigma: float = 0.03        # per-run stride scale error (1 sigma)
     step_sigma_m: float = 0.0015     # per-frame translation noise (each axis)
     yaw_sigma_deg: float = 0.2       # per-frame heading noise
-    tilt_sigma_deg: float = 0.1      # per-frame roll/pitch noise
+    tilt_sigma_deg: float = 0.1      # per-frame roll/pitch noise (integrated when imu_tilt is off)
+    imu_tilt: bool = True
+    imu_tilt_bias_sigma_deg: float = 0.1    # per-run roll and pitch bias (accelerometer, mount)
+    imu_tilt_bias_walk_deg: float = 0.005   # its drift per frame (random walk; 0.04 deg a run)
+    imu_tilt_noise_sigma_deg: float = 0.05  # per-reading roll and pitch noise
+    imu_start_readings: int = 10            # readings averaged standing at the start pose
+    yaw_rate_bias_sigma_deg_s: float = 0.0  # per-run heading-rate bias (gyro), 1 sigma
+
+    @classmethod
+    def none(cls) -> "DriftParams":
+        return cls(0.0, 0.0, 0.0, 0.0, imu_tilt_bias_sigma_deg=0.0, imu_tilt_bias_walk_deg=0.0,
+                   imu_tilt_noise_sigma_deg=0.0)
+
+
+def yaw_of(T: np.ndarray) -> float:
+    return math.atan2(T[1, 0], T[0, 0])
+
+
+def tilt_of(T: np.ndarray) -> tuple[float, float]:
+    """(roll, pitch) of a pose in the Z-Y-X convention of rpy_matrix."""
+    return (math.atan2(T[2, 1], T[2, 2]), math.asin(max(-1.0, min(1.0, -T[2, 0]))))
+
+
+def with_tilt(T: np.ndarray, roll_pitch) -> np.ndarray:
+    """T with its roll and pitch replaced (heading and position kept)."""
+    out = T.copy()
+    out[:3, :3] = rpy_matrix(roll_pitch[0], roll_pitch[1], yaw_of(T))
+    return out
 
 
 class DriftingOdometry:
-    """Seeded noisy body-frame increments between consecutive true poses."""
+    """Seeded noisy body-frame increments between consecutive true poses, and IMU tilt readings."""
 
     def __init__(self, seed: int, p: DriftParams = DriftParams()):
         self.rng = np.random.default_rng(seed)
         self.p = p
         self.scale = 1.0 + p.scale_sigma * float(self.rng.standard_normal())
+        # a stream of its own, so a drift seed's increments do not depend on the IMU model
+        self.imu_rng = np.random.default_rng([seed, 1])
+        self.tilt_bias_rad = np.radians(p.imu_tilt_bias_sigma_deg) * self.imu_rng.standard_normal(2)
+        self.yaw_rate_bias_rad_s = math.radians(p.yaw_rate_bias_sigma_deg_s) * float(
+            self.imu_rng.standard_normal())
 
-    def increment(self, T_prev: np.ndarray, T_next: np.ndarray) -> np.ndarray:
+    def increment(self, T_prev: np.ndarray, T_next: np.ndarray, dt_s: float = 0.0) -> np.ndarray:
         p, r = self.p, self.rng
         D = np.linalg.inv(T_prev) @ T_next
         noise = pose(r.normal(0.0, p.step_sigma_m, 3),
@@ -97,7 +135,31 @@ class DriftingOdometry:
                                  r.normal(0, p.yaw_sigma_deg)]))
         D = D.copy()
         D[:3, 3] *= self.scale
-        return D @ noise
+        D = D @ noise
+        if self.yaw_rate_bias_rad_s:
+            D = D @ pose((0.0, 0.0, 0.0), (0.0, 0.0, self.yaw_rate_bias_rad_s * dt_s))
+        return D
+
+    def tilt(self, T_true: np.ndarray) -> tuple[float, float] | None:
+        """The IMU's (roll, pitch) at the true pose, or None without a gravity reference."""
+        if not self.p.imu_tilt:
+            return None
+        roll, pitch = tilt_of(T_true)
+        n = np.radians(self.p.imu_tilt_noise_sigma_deg) * self.imu_rng.standard_normal(2)
+        return (roll + self.tilt_bias_rad[0] + n[0], pitch + self.tilt_bias_rad[1] + n[1])
+
+    def advance(self) -> None:
+        """One frame passes: the tilt bias drifts."""
+        self.tilt_bias_rad = self.tilt_bias_rad + np.radians(
+            self.p.imu_tilt_bias_walk_deg) * self.imu_rng.standard_normal(2)
+
+    def start_tilt_offset(self, T_start: np.ndarray) -> np.ndarray:
+        """IMU tilt minus the start pose's, averaged over the readings standing at the start
+        (the map frame is that pose, so this is the bias the robot can measure)."""
+        if not self.p.imu_tilt:
+            return np.zeros(2)
+        r = np.array([self.tilt(T_start) for _ in range(max(1, self.p.imu_start_readings))])
+        return r.mean(axis=0) - np.array(tilt_of(T_start))
 
 
 @dataclass
@@ -107,6 +169,7 @@ class MappingRun:
     estimate: np.ndarray             # with ICP
     dead_reckoning: np.ndarray       # the same noisy increments without correction
     stats: list[FrameStats] = field(default_factory=list)
+    learned: list[tuple[float, float]] = field(default_factory=list)  # (scale, yaw rate) per frame
 
     def position_errors(self) -> tuple[np.ndarray, np.ndarray]:
         """(with ICP, dead reckoning alone) position error of every frame, m."""
@@ -116,21 +179,43 @@ class MappingRun:
 
 def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[int, np.ndarray], FrameClouds],
               mapper: TerrainMapper, odometry: DriftingOdometry,
-              progress: Callable[[int, int, FrameStats], None] | None = None) -> MappingRun:
-    """Map along the trajectory. The first pose is known (it defines the map frame)."""
+              progress: Callable[[int, int, FrameStats], None] | None = None,
+              calibrator: OdometryCalibrator | None = None) -> MappingRun:
+    """Map along the trajectory. The first pose is known (it defines the map frame).
+
+    The mapper sees the clouds, the odometry increments and the IMU tilt, never the true pose.
+    With a calibrator, the increments are corrected by the stride scale and heading-rate bias it
+    learns from the accepted ICP corrections (dead reckoning alone stays uncorrected).
+    """
     K = len(true_poses)
     est = np.empty_like(true_poses)
     dr = np.empty_like(true_poses)
     run = MappingRun(t_s, true_poses, est, dr)
     T_est = true_poses[0].copy()
     T_dr = true_poses[0].copy()
+    tilt_offset = odometry.start_tilt_offset(true_poses[0])
     for k in range(K):
         if k > 0:
-            D = odometry.increment(true_poses[k - 1], true_poses[k])
+            dt = float(t_s[k] - t_s[k - 1])
+            D = odometry.increment(true_poses[k - 1], true_poses[k], dt)
+            odometry.advance()
+            tilt = odometry.tilt(true_poses[k])
+            if tilt is not None:
+                tilt = (tilt[0] - tilt_offset[0], tilt[1] - tilt_offset[1])
             T_dr = T_dr @ D
-            T_est = T_est @ D
+            D_used = calibrator.apply(D, dt) if calibrator is not None else D
+            T_prev = T_est
+            T_est = T_est @ D_used
+            if tilt is not None:
+                T_dr = with_tilt(T_dr, tilt)
+                T_est = with_tilt(T_est, tilt)
+        T_guess = T_est
         clouds = frame_source(k, true_poses[k])
-        T_est, st = mapper.integrate(clouds, T_est)
+        T_est, st = mapper.integrate(clouds, T_guess)
+        if calibrator is not None:
+            if k > 0 and st.accepted and st.icp is not None:
+                calibrator.update(T_prev, D_used, T_guess, T_est, st.icp, mapper.params.icp, dt)
+            run.learned.append((calibrator.scale, calibrator.yaw_rate_rad_s))
         est[k], dr[k] = T_est, T_dr
         run.stats.append(st)
         if progress is not None:

@@ -173,6 +173,10 @@ class PerceptionConfig:
                                  "process; raise it when they share the control loop's core "
                                  "([service] loop_cpu / worker_cpu = -1), where it keeps a woken "
                                  "helper from preempting the loop")
+    icp_prior_tilt_sigma_deg: float = param(0.1, unit="deg", lo=0.0, hi=10.0,
+                                            doc="ICP prior on roll and pitch: the guess's tilt is "
+                                                "the IMU's gravity reference, good to about this "
+                                                "(0: icp_prior_sigma_deg)")
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,11 @@ def register(sub) -> None:
     p.add_argument("--drift-seed", type=int, default=0, metavar="S", help="dead-reckoning noise seed")
     p.add_argument("--length", type=float, default=1.5, metavar="M", help="crawl length (m)")
     p.add_argument("--no-icp", action="store_true", help="fuse at the dead-reckoning guess")
+    p.add_argument("--no-learn", action="store_true",
+                   help="do not learn the odometry's stride scale and heading-rate bias from the "
+                        "ICP corrections")
+    p.add_argument("--no-imu-tilt", action="store_true",
+                   help="dead-reckon roll and pitch too (no IMU gravity reference: they drift)")
     p.add_argument("--true-poses", action="store_true",
                    help="evaluation only: fuse at the true poses (no drift, no ICP) to separate "
                         "stereo and fusion error from localisation error")
@@ -72,7 +77,8 @@ def mapper_params(cfg: config.Config, icp_enabled: bool = True):
                     kernel_m=p.icp_kernel_m, max_iterations=p.icp_max_iterations,
                     weak_ratio=p.icp_weak_ratio, prior_sigma_m=p.icp_prior_sigma_m,
                     prior_sigma_rad=math.radians(p.icp_prior_sigma_deg),
-                    residual_sigma_m=p.icp_residual_sigma_m)
+                    residual_sigma_m=p.icp_residual_sigma_m,
+                    prior_tilt_sigma_rad=math.radians(p.icp_prior_tilt_sigma_deg))
     fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
                           bound_stride=p.bound_stride)
     return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
@@ -111,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
         raise config.ConfigError(f"--length: {args.length} m is outside 0.05 .. 2.4 m")
     summary, artefacts = map_sim(cfg, drift_seed=args.drift_seed, length_m=args.length,
                                  icp=not (args.no_icp or args.true_poses),
-                                 true_poses=args.true_poses)
+                                 true_poses=args.true_poses, learn=not args.no_learn,
+                                 imu_tilt=not args.no_imu_tilt)
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
     write_artefacts(out, summary, artefacts)
@@ -121,16 +128,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
-            progress: bool = True, true_poses: bool = False) -> tuple[dict, dict]:
+            progress: bool = True, true_poses: bool = False, learn: bool = True,
+            imu_tilt: bool = True) -> tuple[dict, dict]:
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
                                     map_errors, run_crawl)
+    from perception.odometry_calibration import OdometryCalibrator
     from runtime.app import camera_intrinsics
     from sim_backend.camera import SimStereoCamera, mount_transform
     from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, build_course
     from sim_backend.world import SimWorld
 
+    if not imu_tilt:
+        # without a gravity reference the guess's tilt is dead reckoning's, as uncertain as yaw
+        cfg = config.override(cfg, perception__icp_prior_tilt_sigma_deg=0.0)
     s, c = cfg.sim, cfg.camera
     t0 = time.perf_counter()
     heightmap.warmup()
@@ -169,8 +181,10 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                          f" ({st.reason})" if st.reason else "")
 
         wall0 = time.perf_counter()
-        drift = DriftParams(0.0, 0.0, 0.0, 0.0) if true_poses else DriftParams()
-        run = run_crawl(true, t_s, source, mapper, DriftingOdometry(drift_seed, drift), report)
+        drift = DriftParams.none() if true_poses else DriftParams(imu_tilt=imu_tilt)
+        odometry = DriftingOdometry(drift_seed, drift)
+        calibrator = OdometryCalibrator() if learn and icp else None
+        run = run_crawl(true, t_s, source, mapper, odometry, report, calibrator)
         wall = time.perf_counter() - wall0
     finally:
         world.close()
@@ -193,7 +207,11 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     icp_stats = [st.icp for st in run.stats if st.icp is not None]
     summary = {
         "terrain": terrain.name, "stereo": c.stereo, "icp": icp, "drift_seed": drift_seed,
-        "true_poses": true_poses,
+        "true_poses": true_poses, "imu_tilt": imu_tilt, "learn": learn and icp,
+        "odometry": {"true_stride_scale": 1.0 / odometry.scale,
+                     "learned_stride_scale": calibrator.scale if calibrator else None,
+                     "learned_yaw_rate_deg_s": math.degrees(calibrator.yaw_rate_rad_s) if calibrator else None,
+                     "frames_used": [calibrator.used_along, calibrator.used_yaw] if calibrator else None},
         "frames": len(run.stats), "crawl_m": float(x1 - x0),
         "rejected_frames": mapper.rejected, "unaligned_frames": mapper.unaligned,
         "map": {"rmse_visible_m": errs["rmse_m"], "median_abs_m": errs["median_abs_m"],
@@ -273,6 +291,11 @@ def print_summary(s: dict) -> None:
           f"{p['final_error_dead_reckoning_m'] * 1000:.1f} mm dead reckoning alone "
           f"(max {p['max_error_icp_m'] * 1000:.1f} / {p['max_error_dead_reckoning_m'] * 1000:.1f} mm; "
           f"yaw {p['final_yaw_error_icp_deg']:.2f} / {p['final_yaw_error_dead_reckoning_deg']:.2f} deg)")
+    o = s.get("odometry") or {}
+    if o.get("learned_stride_scale") is not None:
+        print(f"odom    stride scale learned {o['learned_stride_scale']:.4f} (true {o['true_stride_scale']:.4f}), "
+              f"heading-rate bias {o['learned_yaw_rate_deg_s']:.4f} deg/s; "
+              f"frames used {o['frames_used'][0]} / {o['frames_used'][1]}")
     print(f"time    median per frame: render {tm['render'] * 1000:.0f} ms, stereo+clouds "
           f"{tm['stereo_and_clouds'] * 1000:.1f} ms, ICP {tm['icp'] * 1000:.1f} ms, fuse "
           f"{tm['fuse'] * 1000:.1f} ms, bound {tm['bound'] * 1000:.1f} ms; warm-up {tm['warmup']:.2f} s")

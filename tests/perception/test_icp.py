@@ -215,3 +215,40 @@ def test_guess_prior_holds_unconstrained_directions_and_yields_to_constrained_on
         errs.append(pose_error(r.transform, T))
     errs = np.array(errs)
     assert errs[:, 0].max() < 0.3e-3 and math.degrees(errs[:, 1].max()) < 0.03
+
+
+def test_tilt_prior_and_returned_information():
+    from perception.odometry_calibration import data_share
+    rng = np.random.default_rng(9)
+    g = np.arange(100) * 0.005
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    tgt = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    nrm = np.tile([0.0, 0.0, 1.0], (X.size, 1))
+    src = np.column_stack([rng.uniform(0.1, 0.4, (2000, 2)), 1e-4 * rng.standard_normal(2000)])
+    init = np.eye(4)
+    init[:3, :3] = rotation([1.0, 0.4, 0.0], math.radians(0.5))
+    init[:3, 3] = (0.0, 0.0, 0.004)
+    base = dict(weak_ratio=0.0, prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3),
+                residual_sigma_m=0.003)
+    free = icp_point_to_plane(src, tgt, nrm, init, IcpParams(**base))
+    held = icp_point_to_plane(src, tgt, nrm, init, IcpParams(**base, prior_tilt_sigma_rad=1e-7))
+    assert free.converged and held.converged
+    # the plane fixes height and tilt; a (near) certain tilt prior keeps the guess's tilt
+    assert np.abs(transform_points(free.transform, src)[:, 2]).max() < 1e-3
+    tilt_left = held.transform[:3, 2] @ init[:3, 2]
+    assert math.degrees(math.acos(min(1.0, tilt_left))) < 0.01
+    # the information is the points' normal matrix: symmetric, PSD, blind to x, y and yaw
+    A = free.information
+    assert A.shape == (6, 6) and np.allclose(A, A.T)
+    ev = np.linalg.eigvalsh(A)
+    assert ev[0] > -1e-9 * ev[-1] and ev[2] < 1e-9 * ev[-1] and ev[3] > 1e-3 * ev[-1]
+    G_t, g_yaw = data_share(free, IcpParams(**base))
+    assert abs(G_t[0, 0]) < 1e-6 and abs(G_t[1, 1]) < 1e-6 and G_t[2, 2] > 0.999
+    assert abs(g_yaw) < 1e-6
+    # rock terrain constrains every direction: the shares are all close to 1
+    tgt, nrm, src_true = scene(n_source=2000)
+    T = offset(np.random.default_rng(30), src_true.mean(axis=0), 0.003, 0.3)
+    r = icp_point_to_plane(transform_points(np.linalg.inv(T), src_true), tgt, nrm, np.eye(4),
+                           IcpParams(**base))
+    G_t, g_yaw = data_share(r, IcpParams(**base))
+    assert np.diag(G_t).min() > 0.95 and g_yaw > 0.95
