@@ -262,3 +262,24 @@ def test_plane_fit_normals_are_quieter_on_a_noisy_flat_map_and_keep_steps():
     # 3 cm step would tilt them by tens of degrees)
     top_edge = (np.abs(p[:, 0] - 0.205) < 1e-6)
     assert top_edge.any() and np.median(tilt(n_fit[top_edge])) < 5.0
+
+
+def test_second_frame_aligns_to_cells_seen_once():
+    # only the first frame is in the map (every cell seen once): the second is still aligned
+    X, Y, H = rock_grid()
+    m = HeightMap(H.shape, (0.0, 0.0), 0.005)
+    mapper = TerrainMapper(m)
+    T0 = np.eye(4)
+    T0[:3, 3] = (0.3, 0.25, 0.25)
+    rng = np.random.default_rng(2)
+    inner = (X > 0.1) & (X < 0.7) & (Y > 0.08) & (Y < 0.52)
+    mapper.integrate(clouds_of(X[inner], Y[inner], H[inner], T0, rng), T0)
+    assert m.count.max() == 1 and mapper.unaligned == 1
+    T1 = T0.copy()
+    T1[0, 3] += 0.02
+    guess = T1.copy()
+    guess[:3, 3] += (0.002, -0.0015, 0.0015)
+    inner = (X > 0.15) & (X < 0.65) & (Y > 0.1) & (Y < 0.5)
+    T_est, st = mapper.integrate(clouds_of(X[inner], Y[inner], H[inner], T1, rng), guess)
+    assert st.accepted and st.icp is not None and st.icp.converged and mapper.unaligned == 1
+    assert np.linalg.norm(T_est[:3, 3] - T1[:3, 3]) < 5e-4

@@ -99,3 +99,29 @@ def test_flat_views_teach_nothing_and_limits_hold():
                icp_result(), PRIOR, 0.5)
     lo, hi = CalibrationParams().scale_range
     assert lo <= cal.scale <= hi and abs(cal.yaw_rate_rad_s) <= CalibrationParams().max_yaw_rate_rad_s
+
+
+def test_imu_tilt_model_is_absolute_after_the_start_calibration():
+    from perception.mapping import DriftingOdometry, DriftParams, tilt_of, with_tilt
+    T0 = pose((0, 0, 0.2), (0.01, -0.02, 0.3))
+    errs = []
+    for seed in range(20):
+        odo = DriftingOdometry(seed)
+        off = odo.start_tilt_offset(T0)
+        for k in range(76):
+            odo.advance()
+            T = pose((0.02 * k, 0, 0.2), (0.02 * math.sin(k), 0.015 * math.cos(k), 0.1))
+            r = odo.tilt(T)
+            errs.append(np.array(r) - off - np.array(tilt_of(T)))
+    errs = np.degrees(np.array(errs))
+    # what is left: 0.05 deg noise, 0.05/sqrt(10) of start calibration, the bias drift
+    # (0.005 deg a frame, 0.03 deg rms over the run): absolute, it does not grow per frame
+    assert 0.05 < errs.std() < 0.08 and np.abs(errs).max() < 0.35
+    assert DriftingOdometry(0, DriftParams(imu_tilt=False)).tilt(T0) is None
+    # the increments do not depend on the IMU model: the same seed draws the same steps
+    a = DriftingOdometry(4).increment(T0, pose((0.02, 0, 0.2)))
+    b = DriftingOdometry(4, DriftParams(imu_tilt=False)).increment(T0, pose((0.02, 0, 0.2)))
+    np.testing.assert_array_equal(a, b)
+    T = with_tilt(pose((1, 2, 3), (0.1, 0.2, 0.3)), (-0.05, 0.04))
+    np.testing.assert_allclose(tilt_of(T), (-0.05, 0.04), atol=1e-12)
+    assert abs(math.atan2(T[1, 0], T[0, 0]) - 0.3) < 1e-12
