@@ -180,7 +180,7 @@ class Crawl:
     def _foothold_grid(self) -> FootholdGrid:
         snap = self.map_source.latest()
         if self._grid is None or self._grid.version != snap.version:
-            self._grid = foothold_grid(snap, self.weights)
+            self._grid = foothold_grid(snap, self.weights, previous=self._grid)
         return self._grid
 
     def close(self) -> None:

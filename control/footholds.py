@@ -89,12 +89,19 @@ def _disc_reduce(H: np.ndarray, r_cells: int, op) -> np.ndarray:
 
 
 def _box_mean(H: np.ndarray, r_cells: int) -> np.ndarray:
+    """Mean of H over the (2 r + 1)² square around each cell (edges padded by replication).
+    Summed shift by shift, rows then columns, rather than by cumulative sums: each cell's sum
+    then depends on its own square only, in the same order wherever the array starts, so a
+    window of the map gives the same bits as the whole map (incremental grids rely on it)."""
     k = 2 * r_cells + 1
     p = np.pad(H, r_cells, mode="edge")
-    c = np.cumsum(np.cumsum(p, axis=0), axis=1)
-    c = np.pad(c, ((1, 0), (1, 0)))
     nx, ny = H.shape
-    s = c[k:k + nx, k:k + ny] - c[:nx, k:k + ny] - c[k:k + nx, :ny] + c[:nx, :ny]
+    rows = p[0:nx].copy()
+    for d in range(1, k):
+        rows += p[d:d + nx]
+    s = rows[:, 0:ny].copy()
+    for d in range(1, k):
+        s += rows[:, d:d + ny]
     return s / (k * k)
 
 
@@ -110,6 +117,7 @@ class FootholdGrid:
     terms: dict = field(default_factory=dict)
     heights_dilated: np.ndarray | None = None   # max height within a leg's radius, for clearance
     cost_relaxed: np.ndarray | None = None      # rims and drops allowed up to ~2× the limits
+    basis: dict | None = field(default=None, repr=False)   # the inputs, for an incremental update
 
     def index(self, x, y):
         ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
@@ -152,76 +160,217 @@ class FootholdGrid:
         return best
 
 
-def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights()) -> FootholdGrid:
-    """Combine the terrain cost with slope, roughness and edge terms into one foothold cost grid."""
+def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights(),
+                  previous: FootholdGrid | None = None) -> FootholdGrid:
+    """Combine the terrain cost with slope, roughness and edge terms into one foothold cost grid.
+
+    With `previous`, the grid of an earlier version of the same map (same shape, cell, origin and
+    weights), only the cells whose inputs changed and the features' support around them are
+    recomputed; the rest is taken from `previous`. The result is the full build's, bit for bit.
+    `previous` is never written to (the tick may still be reading it)."""
+    basis = _basis(snap, w)
+    if previous is None or not _compatible(previous.basis, basis):
+        out = _features(basis, w, (slice(None), slice(None)))
+    else:
+        out = _update(previous, basis, w)
+    if "far" in out:
+        basis["far"] = out.pop("far")     # no-fill: where the lowest known height stands in
+    return FootholdGrid(cost=out["cost"], heights=out["heights"], cell_m=snap.cell_m,
+                        origin_xy=tuple(snap.origin_xy), version=snap.version,
+                        heights_dilated=out["dil"], cost_relaxed=out["cost_relaxed"],
+                        terms={k: out[k] for k in ("slope", "rough", "drop", "rise")}, basis=basis)
+
+
+def _radii(w: FootholdWeights, cell_m: float) -> dict:
+    r = lambda m: max(1, int(round(m / cell_m)))  # noqa: E731
+    return {"edge": r(w.edge_radius_m), "foot": r(w.foot_radius_m), "rough": r(w.rough_radius_m),
+            "leg": r(w.leg_radius_m)}
+
+
+def _support_cells(w: FootholdWeights, cell_m: float) -> int:
+    """How far (cells) a change of the grid's inputs reaches into its outputs."""
+    r = _radii(w, cell_m)
+    # slope: a central difference, then the foot disc; no-fill clearance heights: the nearest
+    # known height within two edge radii, then the leg disc
+    reach = max(1 + r["foot"], r["edge"], r["rough"], r["leg"])
+    return max(reach, 2 * r["edge"] + r["leg"]) if w.ignore_missing else reach
+
+
+def _basis(snap: MapSnapshot, w: FootholdWeights) -> dict:
+    """The grid's inputs after its only global steps (elementwise, and the highest or lowest known
+    height): every output cell is a local function of these within _support_cells."""
     H = np.asarray(snap.heights, float)
-    c = snap.cell_m
     unknown = ~np.isfinite(H)
-    r_edge = max(1, int(round(w.edge_radius_m / c)))
-    r_foot = max(1, int(round(w.foot_radius_m / c)))
-    r_rough = max(1, int(round(w.rough_radius_m / c)))
+    any_known = not unknown.all()
+    out = {"shape": H.shape, "cell_m": snap.cell_m, "origin_xy": tuple(snap.origin_xy),
+           "weights": w, "unknown": unknown}
+    if w.ignore_missing:
+        out["field"] = np.where(unknown, np.nan, H)
+        out["terrain"] = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=0.0)
+        out["lowest"] = float(np.min(H[~unknown])) if any_known else 0.0
+        return out
     # Unknown cells: forbidden as footholds; for clearance as high as they may be, the
     # line-of-sight upper bound where there is one, else the highest known height.
-    Hf = np.where(unknown, np.nan, H)
-    fill_hi = np.nanmax(Hf) if np.isfinite(Hf).any() else 0.0
+    fill_hi = float(np.max(H[~unknown])) if any_known else 0.0
+    hi = np.full_like(H, fill_hi)
+    if snap.upper_bound is not None:
+        ub = np.asarray(snap.upper_bound, float)
+        hi = np.where(np.isfinite(ub), np.minimum(ub, fill_hi), fill_hi)
+    out["field"] = np.where(unknown, hi, H)
+    out["terrain"] = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=1.0)
+    out["fill_hi"] = fill_hi
+    # cells whose whole support is unknown at that height: their outputs are constants
+    out["deep"] = _shrink(unknown & (out["field"] == fill_hi), _support_cells(w, snap.cell_m))
+    return out
+
+
+def _compatible(a: dict | None, b: dict) -> bool:
+    return a is not None and all(a[k] == b[k] for k in ("shape", "cell_m", "origin_xy", "weights"))
+
+
+def _differs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return (a != b) & ~(np.isnan(a) & np.isnan(b))
+
+
+def _update(previous: FootholdGrid, basis: dict, w: FootholdWeights) -> dict:
+    """The previous grid's outputs with the window around the changed inputs recomputed.
+
+    The one global input (the highest known height, which unknown cells out of every line of
+    sight take; the lowest known one in no-fill) changes with most frames and reaches every
+    unknown cell. Where a cell's whole support is such cells, its outputs are that height's
+    constants, set without a window; only the band around them is recomputed."""
+    pb = previous.basis
+    R = _support_cells(w, basis["cell_m"])
+    changed = (_differs(basis["field"], pb["field"]) | (basis["unknown"] != pb["unknown"])
+               | _differs(basis["terrain"], pb["terrain"]))
+    old = {"cost": previous.cost, "cost_relaxed": previous.cost_relaxed, "heights": previous.heights,
+           "dil": previous.heights_dilated, **previous.terms}
     if w.ignore_missing:
-        return _foothold_grid_ignoring_missing(snap, H, unknown, w)
+        old["far"] = pb["far"]
+        moved = basis["lowest"] != pb["lowest"]
+        need = _grow(changed, R)
     else:
-        hi = np.full_like(H, fill_hi)
-        if snap.upper_bound is not None:
-            ub = np.asarray(snap.upper_bound, float)
-            hi = np.where(np.isfinite(ub), np.minimum(ub, fill_hi), fill_hi)
-        Hc = np.where(unknown, hi, H)
+        moved = basis["fill_hi"] != pb["fill_hi"]
+        need = _grow(changed, R) & ~basis["deep"]
+    rows = np.flatnonzero(need.any(axis=1))
+    if rows.size == 0 and not moved:
+        if not w.ignore_missing and (basis["deep"] & ~pb["deep"]).any():
+            rows = None          # newly uniform cells only: handled below
+        else:
+            return old           # nothing changed: share the arrays (never written)
+    out = {k: a.copy() for k, a in old.items() if k != "heights" or w.ignore_missing}
+    if not w.ignore_missing:
+        out["heights"] = basis["field"]          # the clearance heights are the basis itself
+    if w.ignore_missing:
+        if moved:
+            # clearance heights of unknown cells far from any known one are the lowest known
+            # height, and so is their leg-disc maximum where the whole disc is such cells (any
+            # other cell there is at least the lowest known height, so it alone sets the maximum)
+            r = _radii(w, basis["cell_m"])
+            np.copyto(out["heights"], basis["lowest"], where=pb["far"])
+            deep = _disc_reduce(pb["far"].astype(float), r["leg"], np.minimum).astype(bool)
+            np.copyto(out["dil"], basis["lowest"], where=deep)
+    else:
+        fresh = basis["deep"] if moved else basis["deep"] & ~pb["deep"]
+        if fresh.any():
+            for k, v in _uniform_outputs(basis["fill_hi"], w, basis["cell_m"], R).items():
+                np.copyto(out[k], v, where=fresh)
+    if rows is not None and rows.size:
+        cols = np.flatnonzero(need.any(axis=0))
+        nx, ny = basis["shape"]
+        # the cells that may change, computed on a window grown by the support once more, so
+        # no output kept sees the window's edge
+        o0, o1, p0, p1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        c0, c1 = max(o0 - R, 0), min(o1 + R, nx)
+        d0, d1 = max(p0 - R, 0), min(p1 + R, ny)
+        win = _features(basis, w, (slice(c0, c1), slice(d0, d1)))
+        inner = (slice(o0 - c0, o1 - c0), slice(p0 - d0, p1 - d0))
+        for k in out:
+            if out[k] is not basis["field"]:
+                out[k][o0:o1, p0:p1] = win[k][inner]
+    return out
+
+
+def _grow(mask: np.ndarray, r_cells: int, outside: bool = False) -> np.ndarray:
+    """Cells within a (2 r + 1)² square of a True cell (rows, then columns)."""
+    return _square(mask, r_cells, np.logical_or, outside)
+
+
+def _shrink(mask: np.ndarray, r_cells: int) -> np.ndarray:
+    """Cells whose whole (2 r + 1)² square (clipped to the map) is True."""
+    return _square(mask, r_cells, np.logical_and, True)
+
+
+def _square(mask: np.ndarray, r_cells: int, op, outside: bool) -> np.ndarray:
+    nx, ny = mask.shape
+    p = np.pad(mask, r_cells, constant_values=outside)
+    rows = p[0:nx].copy()
+    for d in range(1, 2 * r_cells + 1):
+        op(rows, p[d:d + nx], out=rows)
+    out = rows[:, 0:ny].copy()
+    for d in range(1, 2 * r_cells + 1):
+        op(out, rows[:, d:d + ny], out=out)
+    return out
+
+
+def _uniform_outputs(height_m: float, w: FootholdWeights, cell_m: float, R: int) -> dict:
+    """Every output of a cell whose whole support is unknown at the same clearance height."""
+    n = 4 * R + 1
+    patch = {"field": np.full((n, n), height_m), "unknown": np.ones((n, n), bool),
+             "terrain": np.ones((n, n)), "cell_m": cell_m, "fill_hi": height_m}
+    return {k: a[2 * R, 2 * R] for k, a in _features(patch, w, (slice(None), slice(None))).items()}
+
+
+def _features(basis: dict, w: FootholdWeights, win: tuple) -> dict:
+    """Every output array of the grid over the window `win` of the basis (pure, local)."""
+    Hc, unknown, terrain = basis["field"][win], basis["unknown"][win], basis["terrain"][win]
+    r = _radii(w, basis["cell_m"])
+    c = basis["cell_m"]
+    if w.ignore_missing:
+        return _features_ignoring_missing(Hc, unknown, terrain, basis["lowest"], w, c, r)
     gx, gy = np.gradient(Hc, c)
     slope = np.hypot(gx, gy)
-    slope_foot = _disc_reduce(slope, r_foot, np.maximum)
-    hmin = _disc_reduce(Hc, r_edge, np.minimum)
-    hmax = _disc_reduce(Hc, r_edge, np.maximum)
+    slope_foot = _disc_reduce(slope, r["foot"], np.maximum)
+    hmin = _disc_reduce(Hc, r["edge"], np.minimum)
+    hmax = _disc_reduce(Hc, r["edge"], np.maximum)
     drop = np.maximum(Hc - hmin, 0.0)
     rise = np.maximum(hmax - Hc, 0.0)
-    mean = _box_mean(Hc, r_rough)
-    var = np.maximum(_box_mean(Hc * Hc, r_rough) - mean * mean, 0.0)
+    mean = _box_mean(Hc, r["rough"])
+    var = np.maximum(_box_mean(Hc * Hc, r["rough"]) - mean * mean, 0.0)
     rough = np.sqrt(var)
-    terrain = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=1.0)
     cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
             + w.edge * np.maximum(drop, 0.5 * rise))
-    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | _disc_reduce(
-        unknown.astype(float), r_foot, np.maximum).astype(bool)
+    near_unknown = _disc_reduce(unknown.astype(float), r["foot"], np.maximum).astype(bool)
+    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | near_unknown
     # Last resort when nothing passes: rims and drops up to about twice the limits, at a price.
     worse = (slope_foot > 2 * w.max_slope) | (drop > 1.7 * w.max_drop_m) | (
-        rise > 1.5 * w.max_rise_m) | _disc_reduce(unknown.astype(float), r_foot, np.maximum).astype(bool)
+        rise > 1.5 * w.max_rise_m) | near_unknown
     cost_relaxed = np.where(worse, np.inf, cost + np.where(bad, w.relaxed_penalty, 0.0))
     cost = np.where(bad, np.inf, cost)
-    dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
-    return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
-                        version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,
-                        terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})
+    dil = _disc_reduce(Hc, r["leg"], np.maximum)
+    return {"cost": cost, "cost_relaxed": cost_relaxed, "heights": Hc, "dil": dil,
+            "slope": slope_foot, "rough": rough, "drop": drop, "rise": rise}
 
 
-def _foothold_grid_ignoring_missing(snap: MapSnapshot, H: np.ndarray, unknown: np.ndarray,
-                                    w: FootholdWeights) -> FootholdGrid:
-    """foothold_grid for the no-fill ablation: every feature over the known cells only (NaN-
-    ignoring reductions), as if the unknown ones were not there; they stay non-footholds, and
-    for clearance they count as high as their known neighbours."""
-    c = snap.cell_m
-    r_edge = max(1, int(round(w.edge_radius_m / c)))
-    r_foot = max(1, int(round(w.foot_radius_m / c)))
-    r_rough = max(1, int(round(w.rough_radius_m / c)))
-    Hn = np.where(unknown, np.nan, H)
+def _features_ignoring_missing(Hn: np.ndarray, unknown: np.ndarray, terrain: np.ndarray,
+                               lowest: float, w: FootholdWeights, c: float, r: dict) -> dict:
+    """The no-fill ablation's features: every one over the known cells only (NaN-ignoring
+    reductions), as if the unknown ones were not there; they stay non-footholds, and for
+    clearance they count as high as their known neighbours (else as the lowest known height)."""
     with np.errstate(invalid="ignore"):
         gx, gy = np.gradient(Hn, c)
         slope = np.nan_to_num(np.hypot(gx, gy), nan=0.0)
-    slope_foot = _disc_reduce(slope, r_foot, np.maximum)
-    hmin = _disc_reduce(Hn, r_edge, np.fmin)
-    hmax = _disc_reduce(Hn, r_edge, np.fmax)
+    slope_foot = _disc_reduce(slope, r["foot"], np.maximum)
+    hmin = _disc_reduce(Hn, r["edge"], np.fmin)
+    hmax = _disc_reduce(Hn, r["edge"], np.fmax)
     drop = np.nan_to_num(np.maximum(Hn - hmin, 0.0), nan=0.0)
     rise = np.nan_to_num(np.maximum(hmax - Hn, 0.0), nan=0.0)
     known = (~unknown).astype(float)
-    Hz = np.where(unknown, 0.0, H)
-    n = np.maximum(_box_mean(known, r_rough), 1e-9)
-    mean = _box_mean(Hz, r_rough) / n
-    rough = np.sqrt(np.maximum(_box_mean(Hz * Hz, r_rough) / n - mean * mean, 0.0))
-    terrain = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=0.0)
+    Hz = np.where(unknown, 0.0, Hn)
+    n = np.maximum(_box_mean(known, r["rough"]), 1e-9)
+    mean = _box_mean(Hz, r["rough"]) / n
+    rough = np.sqrt(np.maximum(_box_mean(Hz * Hz, r["rough"]) / n - mean * mean, 0.0))
     cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
             + w.edge * np.maximum(drop, 0.5 * rise))
     bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | unknown
@@ -229,10 +378,9 @@ def _foothold_grid_ignoring_missing(snap: MapSnapshot, H: np.ndarray, unknown: n
         rise > 1.5 * w.max_rise_m) | unknown
     cost_relaxed = np.where(worse, np.inf, cost + np.where(bad, w.relaxed_penalty, 0.0))
     cost = np.where(bad, np.inf, cost)
-    near = _disc_reduce(Hn, 2 * r_edge, np.fmax)
-    lowest = float(np.nanmin(Hn)) if (~unknown).any() else 0.0
-    Hc = np.where(unknown, np.where(np.isfinite(near), near, lowest), H)
-    dil = _disc_reduce(Hc, max(1, int(round(w.leg_radius_m / c))), np.maximum)
-    return FootholdGrid(cost=cost, heights=Hc, cell_m=c, origin_xy=tuple(snap.origin_xy),
-                        version=snap.version, heights_dilated=dil, cost_relaxed=cost_relaxed,
-                        terms={"slope": slope_foot, "rough": rough, "drop": drop, "rise": rise})
+    near = _disc_reduce(Hn, 2 * r["edge"], np.fmax)
+    far = unknown & ~np.isfinite(near)
+    Hc = np.where(far, lowest, np.where(unknown, near, Hn))
+    dil = _disc_reduce(Hc, r["leg"], np.maximum)
+    return {"cost": cost, "cost_relaxed": cost_relaxed, "heights": Hc, "dil": dil,
+            "slope": slope_foot, "rough": rough, "drop": drop, "rise": rise, "far": far}

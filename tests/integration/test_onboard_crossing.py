@@ -30,13 +30,46 @@ def reachable(root, limit=200_000):
     return out
 
 
+class IncrementalGridCheck:
+    """A run hook: each new map's foothold grid updated from the previous one must be the full
+    build's, bit for bit; with Fill-Terrain, and without (no-fill: the measured layer alone)."""
+
+    def __init__(self):
+        from control.footholds import FootholdWeights
+        self.weights = {"fill": FootholdWeights(), "no-fill": FootholdWeights(ignore_missing=True)}
+        self.grids = {}
+        self.version = -1
+        self.checked = 0
+
+    def __call__(self, t_s, crawl, onboard):
+        from control.footholds import MapSnapshot, foothold_grid
+        snap = onboard.maps.latest()
+        if snap.version == self.version:
+            return
+        self.version = snap.version
+        maps = {"fill": snap, "no-fill": MapSnapshot(onboard.maps.measured, snap.cell_m, snap.origin_xy,
+                                                     cost=snap.cost, version=snap.version)}
+        for k, m in maps.items():
+            full = foothold_grid(m, self.weights[k])
+            if k in self.grids:       # updated from the previous update: the crawl's chain
+                full, inc = foothold_grid(m, self.weights[k], previous=self.grids[k]), full
+                for name in ("cost", "cost_relaxed", "heights", "heights_dilated"):
+                    np.testing.assert_array_equal(getattr(full, name), getattr(inc, name), err_msg=name)
+                for name in full.terms:
+                    np.testing.assert_array_equal(full.terms[name], inc.terms[name], err_msg=name)
+                self.checked += 1
+            self.grids[k] = full
+
+
 def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path):
     from runtime.commands.replay import load_session, replay
     from runtime.commands.report import write_report
 
     log = tmp_path / "telemetry.msgpack"
-    s = run_crossing(onboard_cfg(), log_path=log, figures_dir=tmp_path)
+    grids = IncrementalGridCheck()
+    s = run_crossing(onboard_cfg(), log_path=log, figures_dir=tmp_path, hook=grids)
     c, p = s["crossing"], s["perception"]
+    assert grids.checked >= 2 * p["frames"] - 2        # every map's grid, both ways
     assert c["success"], c["reason"]
     assert p["frames"] >= 10 and p["corrections"] >= 5 and p["worker_failures"] == 0
     assert p["map_rmse_measured_m"] < 0.004          # ideal depth: a few mm

@@ -1,0 +1,93 @@
+"""Incremental foothold grids: a grid updated from the previous version is the full build's."""
+import numpy as np
+import pytest
+
+from control.footholds import FootholdWeights, MapSnapshot, _box_mean, foothold_grid
+
+CELL, ORIGIN = 0.005, (-0.2, -0.3)
+
+
+def same_grid(a, b) -> None:
+    pairs = [("cost", a.cost, b.cost), ("cost_relaxed", a.cost_relaxed, b.cost_relaxed),
+             ("heights", a.heights, b.heights), ("heights_dilated", a.heights_dilated, b.heights_dilated)]
+    pairs += [(k, a.terms[k], b.terms[k]) for k in a.terms]
+    for name, x, y in pairs:
+        np.testing.assert_array_equal(x, y, err_msg=name)      # bit for bit, NaN where NaN
+
+
+def assert_incremental_matches(snaps, w) -> list:
+    """Chain incremental updates over snaps, each checked against a full build; returns the grids."""
+    grids = [foothold_grid(snaps[0], w)]
+    for s in snaps[1:]:
+        inc = foothold_grid(s, w, previous=grids[-1])
+        same_grid(inc, foothold_grid(s, w))
+        assert inc.version == s.version
+        grids.append(inc)
+    return grids
+
+
+def growing_maps(n=8, shape=(180, 120), seed=0):
+    """A map filling in frame by frame: rocks seen in windows ahead, line-of-sight bounds in
+    front of them, refilled cells changing in each window, the highest and lowest known heights
+    moving, and a frame that changes nothing."""
+    rng = np.random.default_rng(seed)
+    truth = np.zeros(shape)
+    for _ in range(25):
+        cx, cy, r, h = rng.uniform(0, shape[0]), rng.uniform(0, shape[1]), rng.uniform(4, 12), rng.uniform(0.01, 0.07)
+        X, Y = np.mgrid[0:shape[0], 0:shape[1]]
+        truth = np.maximum(truth, h * np.clip(1 - ((X - cx) ** 2 + (Y - cy) ** 2) / r ** 2, 0, None))
+    H = np.full(shape, np.nan)
+    ub = np.full(shape, np.inf)
+    cost = np.full(shape, np.nan)
+    snaps = [MapSnapshot(H.copy(), CELL, ORIGIN, cost=cost.copy(), upper_bound=ub.copy(), version=0)]
+    for k in range(1, n):
+        x0 = 10 + 18 * k
+        win = (slice(x0, min(x0 + 40, shape[0])), slice(20, 100))
+        seen = truth[win] + rng.normal(0, 0.0005, truth[win].shape)
+        hole = rng.random(seen.shape) < 0.01         # occluded cells
+        seen[hole] = np.nan
+        H[win] = seen
+        ub[x0 + 40:x0 + 50, 30:90] = 0.03 + 0.01 * k        # rays over cells not seen yet
+        cost[win] = np.where(np.isfinite(seen), rng.random(seen.shape), np.nan)
+        if k == 4:
+            H[5, 5] = 0.2           # a new highest known height far from the rest
+        if k == 5:
+            H[5, 5] = np.nan        # and gone again
+            H[170, 110] = -0.01     # a new lowest one
+        snaps.append(MapSnapshot(H.copy(), CELL, ORIGIN, cost=cost.copy(), upper_bound=ub.copy(), version=k))
+    s = snaps[-1]
+    snaps.append(MapSnapshot(s.heights.copy(), CELL, ORIGIN, cost=s.cost.copy(), upper_bound=s.upper_bound.copy(),
+                             version=n))                    # a frame that changed nothing
+    return snaps
+
+
+@pytest.mark.parametrize("ignore_missing", [False, True])
+def test_incremental_grid_is_the_full_build_bit_for_bit(ignore_missing):
+    w = FootholdWeights(ignore_missing=ignore_missing)
+    grids = assert_incremental_matches(growing_maps(), w)
+    assert np.isfinite(grids[-1].cost).sum() > 1000          # footholds exist: not a trivial map
+    assert grids[-1].cost is grids[-2].cost                   # nothing changed: arrays shared
+
+
+def test_previous_grid_is_not_written_and_another_shape_builds_in_full():
+    snaps = growing_maps(n=4)
+    g1 = foothold_grid(snaps[1])
+    before = {k: np.array(v) for k, v in [("cost", g1.cost), ("dil", g1.heights_dilated)]}
+    foothold_grid(snaps[2], previous=g1)
+    np.testing.assert_array_equal(g1.cost, before["cost"])
+    np.testing.assert_array_equal(g1.heights_dilated, before["dil"])
+    small = MapSnapshot(snaps[2].heights[:100], CELL, ORIGIN, version=3)
+    same_grid(foothold_grid(small, previous=g1), foothold_grid(small))
+    other = foothold_grid(snaps[2], FootholdWeights(ignore_missing=True), previous=g1)
+    same_grid(other, foothold_grid(snaps[2], FootholdWeights(ignore_missing=True)))
+
+
+def test_box_mean_matches_the_plain_mean_of_each_square():
+    rng = np.random.default_rng(1)
+    H = rng.normal(size=(23, 17))
+    r = 3
+    p = np.pad(H, r, mode="edge")
+    ref = np.array([[p[i:i + 2 * r + 1, j:j + 2 * r + 1].mean() for j in range(17)] for i in range(23)])
+    np.testing.assert_allclose(_box_mean(H, r), ref, rtol=0, atol=1e-12)
+    # a window gives the same bits as the whole array, away from the window's edge
+    np.testing.assert_array_equal(_box_mean(H[4:20, 2:15], r)[r:-r, r:-r], _box_mean(H, r)[4 + r:20 - r, 2 + r:15 - r])
