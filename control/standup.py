@@ -67,7 +67,17 @@ class StandUp:
         Safe from a signal handler: it only sets a flag that the next step() acts on."""
         self._sit_requested = True
 
+    def sit_from(self, feet_body: np.ndarray, to_body: np.ndarray | None = None) -> None:
+        """Sit down at the next step from feet_body (body frame: where another behaviour left the
+        feet) to to_body (default: the rest pose), then done."""
+        self._sit_requested = True
+        self._sit_from = np.array(feet_body, float)
+        if to_body is not None:
+            self.rest_feet = np.array(to_body, float)
+
     def _feet(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._sit_requested and self._sit_t is None and self._sit_from is not None:
+            self._sit_t = t                  # sit_from: from where another behaviour left them
         if self._sit_requested and self._sit_t is None and not self.done:
             feet, _ = self._scheduled_feet(t)
             if self.phase in ("rest", "rise", "hold"):

@@ -301,6 +301,10 @@ class ServiceConfig:
     telemetry_max_bytes: int = param(16 << 20, unit="B", lo=4096, hi=1 << 32,
                                      doc="a telemetry file rotates when it would grow beyond this")
     telemetry_keep: int = param(8, unit="files", lo=1, hi=1000, doc="rotated telemetry files kept")
+    behaviour: str = param("stand", choices=("stand", "walk"),
+                           doc="stand: stand up and hold until stopped; walk: stand up, crawl to [planner] "
+                               "goal_x_m with [perception] mode, hold there (a stop finishes the step, "
+                               "settles on four feet, sits down)")
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,8 @@ class NotReady(RuntimeError):
 
 
 def register(sub) -> None:
-    p = sub.add_parser("serve", help="run as the robot's service: stand up, hold until stopped "
-                                     "(systemd Type=notify with watchdog)")
+    p = sub.add_parser("serve", help="run as the robot's service: stand up and hold, or walk to the "
+                                     "goal, until stopped (systemd Type=notify with watchdog)")
     p.add_argument("--config", required=True, metavar="FILE", help="TOML configuration file")
     p.add_argument("--check", action="store_true",
                    help="validate the configuration as serve would, then exit (no driver, no motion)")
@@ -85,6 +85,7 @@ class Service:
         self.first_tick = threading.Event()
         self.thread_error: BaseException | None = None
         self.last_q: np.ndarray | None = None
+        self.walk = None
 
     # -- signals (main thread) ------------------------------------------------------------------
     def on_signal(self, signum, frame) -> None:
@@ -166,7 +167,21 @@ class Service:
     # -- running --------------------------------------------------------------------------------
     def _serve(self, cfg: config.Config, rig: app.Rig, realtime: rt.RealTime) -> int:
         svc = cfg.service
-        self.controller = controller = app.build_standup(cfg, hold_s=math.inf)
+        if svc.behaviour == "walk":
+            from runtime.walk import Walk
+            self.notifier.status(f"starting the crawl with {cfg.perception.mode} perception")
+            self.walk = Walk(cfg, rig)
+            self.controller = controller = self.walk.controller
+        else:
+            self.controller = controller = app.build_standup(cfg, hold_s=math.inf)
+        try:
+            return self._run_loop(cfg, rig, realtime, controller)
+        finally:
+            if self.walk is not None:
+                self.walk.close()
+
+    def _run_loop(self, cfg: config.Config, rig: app.Rig, realtime: rt.RealTime, controller) -> int:
+        svc = cfg.service
         sup = app.build_supervisor(cfg, rig.driver)
         loop = self.loop = ControlLoop(rig.clock, rig.driver, controller, sup, cfg.loop.rate_hz,
                                        cfg.loop.stats_capacity, on_tick=self._on_tick)
@@ -258,6 +273,8 @@ class Service:
                                 "pings": hb.pings if hb else 0, "withheld": hb.withheld if hb else 0},
                    "telemetry": {"written": self.telemetry.written, "dropped": self.telemetry.dropped},
                    "realtime": dict(realtime.outcome)}
+        if self.walk is not None:
+            summary["walk"] = self.walk.report()
         try:
             directory.mkdir(parents=True, exist_ok=True)
             (directory / "last-run.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -267,6 +284,8 @@ class Service:
     def _on_tick(self, i: int, state, cmd: JointCommand) -> None:
         """Runs in the control thread after every tick: keep it short and allocation-light."""
         loop = self.loop
+        if self.walk is not None and state is not None:
+            self.walk.on_tick(state.t_s)       # after the command went out: never in the tick
         if state is not None:
             self.last_q = state.q
             if not self.first_tick.is_set() and self.supervisor.mode == Mode.RUN:
@@ -306,7 +325,11 @@ class Service:
             return "starting"
         h = loop.driver.health
         hb = self.heartbeat
-        return (f"{self.controller.phase}, safety {sup.mode.value}: ticks {loop.ticks} "
+        walk = ""
+        if self.walk is not None:
+            w = self.walk.report()
+            walk = f", steps {w['steps']} x {w['estimated_x_m']:.2f} m"
+        return (f"{self.controller.phase}{walk}, safety {sup.mode.value}: ticks {loop.ticks} "
                 f"missed {loop.stats.missed} read_timeouts {loop.read_timeouts} "
                 f"driver_errors {loop.driver_errors} faults {sup.faults} "
                 f"bad_readings {h.bad_readings} rejected {h.rejected_commands} "
@@ -321,6 +344,9 @@ def load_config(path: str) -> config.Config:
         # a service runs in real time; lockstep belongs to tests and evaluations
         log.info("serve: [loop] clock %r -> 'wall'", cfg.loop.clock)
         cfg = config.override(cfg, loop__clock="wall")
+    if cfg.service.behaviour == "walk":
+        from runtime.walk import check_config
+        check_config(cfg, cfg.driver.kind == "sim")
     if cfg.service.stop_timeout_s < cfg.control.sit_s:
         raise config.ConfigError(f"[service] stop_timeout_s: {cfg.service.stop_timeout_s} s is "
                                  f"shorter than [control] sit_s {cfg.control.sit_s} s")

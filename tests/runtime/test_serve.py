@@ -371,3 +371,68 @@ def test_joints_that_never_report_exit_5_without_moving(tmp_path, monkeypatch):
                    "loop_cpu = -1\nworker_cpu = -1\n")
     assert Service(Notifier(None)).run(str(cfg)) == EXIT_NOT_READY
     assert not robot.is_open
+
+
+WALK = FAST.replace("[service]\n", """[perception]
+mode = "onboard"
+[fill]
+library_terrains = 3
+[planner]
+goal_x_m = 0.5
+[service]
+behaviour = "walk"
+loop_cpu = -1
+worker_cpu = -1
+status_period_s = 0.2
+""").replace("stop_timeout_s = 3.0", "stop_timeout_s = 8.0").replace("telemetry_max_bytes = 16384",
+                                                                     "telemetry_max_bytes = 1048576")
+
+
+def test_serve_walks_with_the_worker_and_a_stop_mid_walk_settles_then_sits(tmp_path, notify):
+    """behaviour = walk: the service crawls with the perception worker; SIGTERM during a swing
+    finishes that step, holds loaded on four feet, sits down, goes limp, exits 0."""
+    state = tmp_path / "state"
+    cfg = tmp_path / "walk.toml"
+    cfg.write_text(WALK.format(state=state))
+    log = open(tmp_path / "stderr.txt", "w+")
+    p = start(cfg, {"NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "2000000"}, log)
+
+    def swinging_after_two_steps(msg):
+        for line in msg.split("\n"):
+            if line.startswith("STATUS=swing, steps "):
+                return int(line.split()[2]) >= 2
+        return False
+    try:
+        notify.collect(90.0, until=lambda m: "READY=1" in m.split("\n"))
+        assert notify.times("READY=1"), "no READY=1; stderr:\n" + Path(log.name).read_text()
+        notify.collect(60.0, until=swinging_after_two_steps)
+        assert swinging_after_two_steps(notify.messages[-1][1]), (
+            [m for _, m in notify.messages[-5:]], Path(log.name).read_text()[-3000:])
+        p.send_signal(signal.SIGTERM)
+        t_term = time.monotonic()
+        rc = p.wait(timeout=15)
+        t_exit = time.monotonic()
+    finally:
+        if p.poll() is None:
+            p.kill()
+    err = Path(log.name).read_text()
+    assert rc == 0, err[-3000:]
+    assert t_exit - t_term < 8.0 + 1.0, "stop took longer than stop_timeout_s"
+    assert "finishing the step" in err and "sitting down" in err and "limp" in err
+    last = json.loads((state / "last-run.json").read_text())
+    w = last["walk"]
+    assert last["phase"] == "done" and last["safety"]["mode"] == "run", last
+    assert w["stop_phase"] == "swing" and w["steps_at_stop"] >= 2
+    assert w["steps_at_sit"] - w["steps_at_stop"] <= 1           # the swing finished, no new step
+    assert w["contacts_at_sit"] == [True] * 4                    # settled on four feet
+    assert w["perception"]["frames"] >= 2 and w["perception"]["worker_failures"] == 0
+    assert w["estimated_x_m"] > 0.03
+    # the telemetry shows the sequence: walking, settling after the signal, sitting, done
+    records = [r for f in chronological(state) for r in read_log(f).records]
+    phases = [r["phase"] for r in records]
+    first = {ph: phases.index(ph) for ph in ("swing", "settle", "sit") if ph in phases}
+    assert first.keys() == {"swing", "settle", "sit"}, set(phases)
+    assert first["swing"] < first["settle"] < first["sit"]
+    assert set(phases[first["settle"]:first["sit"]]) == {"settle"}
+    stiff = [r for r in records if r["phase"] == "sit" and "q" in r]
+    assert stiff and max(np.abs(np.array(r["q"]) - np.array(r["q_cmd"])).max() for r in stiff) < 0.3

@@ -1,0 +1,187 @@
+"""The service's walking behaviour ([service] behaviour = "walk"): stand up, crawl to [planner]
+goal_x_m with the perception worker in the loop, hold there; on a stop request finish the step
+in progress, settle loaded on four feet, then sit down (the service then goes limp).
+
+The stop works the way a perception-worker failure does: the crawl's map source reports no map,
+so the crawl starts no new step, finishes the one it is in and holds on four feet.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+
+import numpy as np
+
+from runtime.config import Config, ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def check_config(cfg: Config, simulated: bool) -> None:
+    """What walking needs, as configuration errors naming the key."""
+    mode = cfg.perception.mode
+    if mode == "off":
+        raise ConfigError("[service] behaviour: 'walk' needs a map: set [perception] mode to "
+                          "onboard, no-fill or (simulation only) oracle")
+    if mode == "oracle" and not simulated:
+        raise ConfigError("[perception] mode: 'oracle' is the true map of the simulator; the robot "
+                          "walks with onboard or no-fill")
+    if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
+        raise ConfigError(f"[camera] kind: walking with {mode} perception needs a stereo camera; "
+                          f"{cfg.camera.kind!r} has no driver yet (the simulated robot has 'sim')")
+
+
+class GatedMapSource:
+    """The crawl's view of a map source. Closed, it reports no map: the crawl starts no new step,
+    finishes the one it is in and holds loaded on four feet."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.closed = False
+
+    def latest(self):
+        return self.inner.latest()
+
+    @property
+    def ready(self) -> bool:
+        return not self.closed and getattr(self.inner, "ready", True)
+
+
+class WalkThenSit:
+    """Controller: the crawl; after `request_sit()` the crawl until it stands settled (loaded on
+    four feet and held, or stopped), then a sit-down from the feet it left, keeping their
+    footprint. Standing up, it sits down at once, like the stand-up."""
+
+    def __init__(self, crawl, gate: GatedMapSource, sit):
+        self.crawl = crawl
+        self.gate = gate
+        self.sit = sit                     # a StandUp, used for its sit-down only
+        self._sit_requested = False
+        self._sitting = False
+        self._last_q: np.ndarray | None = None
+        self.done = False
+        self.stop_phase = ""               # the crawl's phase when the stop was asked for
+        self.steps_at_stop: int | None = None
+        self.steps_at_sit: int | None = None
+        self.contacts_at_sit: list | None = None
+        self.settle_s: float | None = None  # stop request → sit-down begins (crawl time)
+        self._t_request: float | None = None
+
+    def request_sit(self) -> None:
+        """Safe from a signal handler: a flag the next step() acts on."""
+        self._sit_requested = True
+
+    @property
+    def phase(self) -> str:
+        if self._sitting:
+            return self.sit.phase
+        return "settle" if self._sit_requested else self.crawl.phase
+
+    @property
+    def stable(self) -> bool:
+        return self.crawl.stable
+
+    @property
+    def sitting(self) -> bool:
+        return self._sitting
+
+    def _settled(self) -> bool:
+        c = self.crawl
+        return c.est is None or c.phase == "stop" or (c.phase == "load" and c.stable)
+
+    def step(self, state, t_s: float):
+        if self._sitting:
+            cmd = self.sit.step(state, t_s)
+            self.done = self.sit.done
+            return cmd
+        if self._sit_requested:
+            if self._t_request is None:
+                self._t_request = t_s
+                self.gate.closed = True
+                self.stop_phase, self.steps_at_stop = self.crawl.phase, self.crawl.seq.steps
+                log.info("stop requested while %s: finishing the step, settling on four feet",
+                         self.crawl.phase)
+            if self._settled() and self._last_q is not None:
+                self._begin_sit(state, t_s)
+                return self.step(state, t_s)
+        cmd = self.crawl.step(state, t_s)
+        self._last_q = cmd.q
+        return cmd
+
+    def _begin_sit(self, state, t_s: float) -> None:
+        from control.kinematics import forward
+        feet = forward(self._last_q, self.crawl.geo)      # the last command: no jump in setpoint
+        to = feet.copy()
+        # down by the same amount for every foot, so far that the highest one is at the rest
+        # pose's height (none folds beyond it) and the footprint stays where it stands
+        to[:, 2] = feet[:, 2] + (self.sit.rest_feet[:, 2].max() - feet[:, 2].max())
+        self.sit.sit_from(feet, to)
+        self._sitting = True
+        self.steps_at_sit = self.crawl.seq.steps
+        self.contacts_at_sit = [bool(c) for c in state.foot_contact]
+        self.settle_s = t_s - self._t_request
+        log.info("settled after %.2f s (%d steps since the stop request, feet in contact %s): "
+                 "sitting down", self.settle_s, self.steps_at_sit - self.steps_at_stop,
+                 self.contacts_at_sit)
+
+    def report(self) -> dict:
+        return {"steps": self.crawl.seq.steps, "stop_phase": self.stop_phase,
+                "steps_at_stop": self.steps_at_stop, "steps_at_sit": self.steps_at_sit,
+                "contacts_at_sit": self.contacts_at_sit, "settle_s": self.settle_s,
+                "crawl_stop_reason": self.crawl.stop_reason,
+                "reached_goal_estimate": self.crawl.reached_goal,
+                "estimated_x_m": float(self.crawl.est.pos[0]) if self.crawl.est is not None else 0.0}
+
+
+class Walk:
+    """Everything the walking service runs besides the loop: the crawl behind its gate, the
+    perception worker, and the per-tick perception hook."""
+
+    def __init__(self, cfg: Config, rig):
+        from runtime import app
+        from runtime.commands.run import build_crawl, oracle_map_source
+
+        check_config(cfg, rig.world is not None)
+        # the planner thread must not hold the GIL for a whole default 5 ms switch interval
+        sys.setswitchinterval(2e-4)
+        mode = cfg.perception.mode
+        self.onboard = None
+        if mode == "oracle":
+            self.maps = oracle_map_source(rig.world.terrain)
+        else:
+            from runtime.onboard import OnboardMapSource, library_file, map_spec_for_course
+            library = library_file(cfg, progress=log.info) if mode == "onboard" else None
+            self.maps = OnboardMapSource(map_spec_for_course(cfg))
+        self.gate = GatedMapSource(self.maps)
+        self.crawl = build_crawl(cfg, self.gate, threaded_planner=True)
+        try:
+            if mode != "oracle":
+                from runtime.onboard import OnboardPerception
+                rig.camera.open()
+                self.onboard = OnboardPerception(cfg, rig.camera, self.crawl, self.maps,
+                                                 lockstep=False, library=library,
+                                                 capture=app.build_capture(cfg, rig.camera),
+                                                 helper_cpus=app.cpu_placement(cfg)[1]).start()
+            self.crawl.warm()
+        except BaseException:
+            self.close()
+            raise
+        self.controller = WalkThenSit(self.crawl, self.gate, app.build_standup(cfg, hold_s=0.0))
+
+    def on_tick(self, t_s: float) -> None:
+        if self.onboard is not None and not self.controller.sitting:
+            self.onboard.on_tick(t_s)
+
+    def report(self) -> dict:
+        out = self.controller.report()
+        if self.onboard is not None:
+            p = self.onboard
+            out["perception"] = {"frames": p.frames, "rejected": p.rejected,
+                                 "worker_failures": p.failures, "worker_restarts": p.worker.restarts}
+        return out
+
+    def close(self) -> None:
+        if self.onboard is not None:
+            self.onboard.stop()
+            self.onboard = None
+        self.crawl.close()
