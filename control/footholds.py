@@ -8,6 +8,7 @@ Height maps are H[ix, iy] with cell_m and origin_xy (world xy of cell (0, 0)), N
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,12 +79,23 @@ def _shifts(r_cells: int):
 
 
 def _disc_reduce(H: np.ndarray, r_cells: int, op) -> np.ndarray:
-    """max or min of H over a disc of r_cells around each cell (edge cells padded by replication)."""
+    """max or min of H over a disc of r_cells around each cell (edge cells padded by replication).
+
+    Row by row: the disc's row at offset dx is a run of 2 h + 1 cells, h = ⌊√(r² − dx²)⌋; the
+    runs along y are widened one cell a side at a time, then combined over the rows (about 4 r
+    passes instead of one per disc cell). A max or a min does not depend on the order, so the
+    result is the plain reduction's exactly."""
     p = np.pad(H, r_cells, mode="edge")
     nx, ny = H.shape
+    r = r_cells
+    half = [math.isqrt(r * r - dx * dx) for dx in range(-r, r + 1)]
+    runs = [p[:, r:r + ny].copy()]
+    for h in range(1, max(half) + 1):
+        w = op(p[:, r - h:r - h + ny], p[:, r + h:r + h + ny])
+        runs.append(op(runs[-1], w, out=w))
     out = None
-    for dx, dy in _shifts(r_cells):
-        v = p[r_cells + dx:r_cells + dx + nx, r_cells + dy:r_cells + dy + ny]
+    for dx, h in zip(range(-r, r + 1), half):
+        v = runs[h][r + dx:r + dx + nx]
         out = v.copy() if out is None else op(out, v, out=out)
     return out
 

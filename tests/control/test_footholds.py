@@ -91,3 +91,27 @@ def test_box_mean_matches_the_plain_mean_of_each_square():
     np.testing.assert_allclose(_box_mean(H, r), ref, rtol=0, atol=1e-12)
     # a window gives the same bits as the whole array, away from the window's edge
     np.testing.assert_array_equal(_box_mean(H[4:20, 2:15], r)[r:-r, r:-r], _box_mean(H, r)[4 + r:20 - r, 2 + r:15 - r])
+
+
+def plain_disc_reduce(H, r, op):
+    """The reference: op over every cell of the disc, one shift at a time."""
+    p = np.pad(H, r, mode="edge")
+    nx, ny = H.shape
+    out = None
+    for dx in range(-r, r + 1):
+        for dy in range(-r, r + 1):
+            if dx * dx + dy * dy <= r * r:
+                v = p[r + dx:r + dx + nx, r + dy:r + dy + ny]
+                out = v.copy() if out is None else op(out, v)
+    return out
+
+
+@pytest.mark.parametrize("r", [1, 2, 3, 4, 8])
+@pytest.mark.parametrize("op", [np.maximum, np.minimum, np.fmax, np.fmin])
+def test_disc_reduce_by_rows_is_the_plain_disc_reduction(r, op):
+    from control.footholds import _disc_reduce
+    rng = np.random.default_rng(r)
+    H = rng.normal(size=(31, 19))
+    H[rng.random(H.shape) < 0.3] = np.nan
+    H[:8, :8] = np.nan                          # a patch with no value in reach
+    np.testing.assert_array_equal(_disc_reduce(H, r, op), plain_disc_reduce(H, r, op))
