@@ -17,6 +17,7 @@ import logging
 import os
 import resource
 import sys
+import threading
 
 from runtime.config import ConfigError, ServiceConfig
 
@@ -197,6 +198,53 @@ class RealTime:
 
     def summary(self) -> str:
         return ", ".join(f"{k} {v}" for k, v in self.outcome.items())
+
+
+class HelperThreads:
+    """SCHED_FIFO one level below the calling (control) thread for this process's threads whose
+    names start with `prefix` (the crawl's planner thread), polled from the control thread.
+
+    The control thread's RESET_ON_FORK leaves the threads it starts at the normal scheduler, on
+    its core. There a planner thread holding the GIL when the FIFO tick wakes is a priority
+    inversion: the tick waits for the GIL, and the planner, to hand it over, waits behind every
+    other process on that core. One level below, the planner still never preempts the tick, but
+    runs (and releases the GIL) as soon as the tick waits. Nothing happens while the calling
+    thread is not SCHED_FIFO (rt_priority 0, or not permitted)."""
+
+    def __init__(self, prefix: str, every_ticks: int = 250):
+        self.prefix = prefix
+        self.every_ticks = every_ticks
+        self.raised: dict[int, int] = {}          # native thread id -> priority given
+        self._calls = 0
+
+    def poll(self) -> int:
+        """Cheap enough for a tick: looks every `every_ticks` calls until a thread was raised."""
+        self._calls += 1
+        if self.raised or (self._calls - 1) % self.every_ticks:
+            return 0
+        return self.raise_now()
+
+    def raise_now(self) -> int:
+        if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK != os.SCHED_FIFO:
+            return 0
+        prio = os.sched_getparam(0).sched_priority - 1
+        if prio < 1:
+            return 0
+        n = 0
+        for t in threading.enumerate():
+            tid = t.native_id
+            if not t.name.startswith(self.prefix) or tid is None or tid in self.raised:
+                continue
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(prio))
+            except OSError as e:
+                log.warning("thread %s left at the normal scheduler: %s", t.name, e.strerror)
+                self.raised[tid] = 0
+                continue
+            self.raised[tid] = prio
+            n += 1
+            log.info("thread %s: SCHED_FIFO priority %d (below the control thread)", t.name, prio)
+        return n
 
 
 def timer_slack_ns() -> int:

@@ -167,8 +167,11 @@ class Walk:
             self.close()
             raise
         self.controller = WalkThenSit(self.crawl, self.gate, app.build_standup(cfg, hold_s=0.0))
+        from runtime.rt import HelperThreads
+        self.planner_thread = HelperThreads("planner")   # FIFO below the loop, where it is FIFO
 
     def on_tick(self, t_s: float) -> None:
+        self.planner_thread.poll()
         if self.onboard is not None and not self.controller.sitting:
             self.onboard.on_tick(t_s)
 

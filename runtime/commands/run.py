@@ -474,8 +474,11 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         sup = app.build_supervisor(cfg, rig.driver)
         mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
         loop = None
+        from runtime.rt import HelperThreads
+        planner_thread = HelperThreads("planner")     # FIFO below the loop, where it is FIFO
 
         def on_tick(i, state, cmd):
+            planner_thread.poll()
             if onboard is not None and state is not None:
                 onboard.on_tick(state.t_s)
             if hook is not None and state is not None:

@@ -141,3 +141,32 @@ def test_gc_freeze_moves_objects_to_the_permanent_generation():
         assert gc.get_freeze_count() > 0
     finally:
         gc.unfreeze()
+
+
+def test_helper_threads_go_fifo_one_below_a_fifo_control_thread_only():
+    stop = threading.Event()
+    helper = threading.Thread(target=stop.wait, name="planner_0")
+    other = threading.Thread(target=stop.wait, name="telemetry")
+    helper.start()
+    other.start()
+    try:
+        h = rt.HelperThreads("planner", every_ticks=1)
+        assert h.raise_now() == 0 and not h.raised            # the main thread is not FIFO
+        r = rt.RealTime(svc(rt_priority=3, loop_cpu=-1, worker_cpu=-1, timer_slack_ns=0))
+
+        def control():
+            r.setup_control_thread()
+            n = h.poll()
+            return n, h.poll(), os.sched_getscheduler(helper.native_id), \
+                os.sched_getparam(helper.native_id).sched_priority, os.sched_getscheduler(other.native_id)
+        out = in_thread(control)
+        if r.outcome["SCHED_FIFO"] != "ok":
+            pytest.skip("SCHED_FIFO not permitted here")
+        n, again, policy, prio, other_policy = out["result"]
+        assert n == 1 and again == 0 and h.raised == {helper.native_id: 2}
+        assert policy & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO and prio == 2
+        assert other_policy == os.SCHED_OTHER
+    finally:
+        stop.set()
+        helper.join()
+        other.join()
