@@ -330,7 +330,10 @@ class Crawl:
             ready = seq.ready_for_step(t)
             # loaded on four feet and held for want of a map: as stable as a finished shift
             self._holding = ready and not self._map_ready()
-            if ready and not self._holding:
+            # on the wall clock the step waits for its plan here, loaded on four feet, rather
+            # than the tick blocking on the planner thread (lockstep plans inline)
+            planned = self._future is None or self._future.done()
+            if ready and not self._holding and planned:
                 self.load[:] = 1.0
                 self._start_step(t)
         elif ph == Phase.SHIFT:
@@ -459,10 +462,10 @@ class Crawl:
                                                    p.max_pitch_rad)
         goal_xy = self._body_for_com(target_com, com_now, self.feet_cmd_world)
         pitch_goal = 0.5 * (pitch_now + pitch_after)
-        z_goal = max(0.5 * (z_now + z_after), min(
-            self._belly_z(goal_xy, pitch_goal),
-            min(bodymod.reach_max_z(feet, pitch_goal, self.geo.foot_radius_m),
-                bodymod.reach_max_z(after, pitch_goal, self.geo.foot_radius_m))))
+        z_reach = min(bodymod.reach_max_z(feet, pitch_goal, self.geo.foot_radius_m),
+                      bodymod.reach_max_z(after, pitch_goal, self.geo.foot_radius_m))
+        z_goal = max(0.5 * (z_now + z_after), min(self._belly_z(goal_xy, pitch_goal), z_reach))
+        z_goal = self.planner.clear_legs_z(self._grid, feet, goal_xy, pitch_goal, z_goal, z_reach)
         goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw])
         dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
                                      p.climb_speed_m_s, self._accel)
@@ -521,8 +524,10 @@ class Crawl:
         com_now = self.body_vec[:2] + self._com_offset()
         com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
         end_xy = self._body_for_com(end_com, com_end_feet, feet_end)
-        z_after = max(z_after, min(self._belly_z(end_xy, pitch_after),
-                                   bodymod.reach_max_z(self._step_after, pitch_after, self.geo.foot_radius_m)))
+        z_reach = bodymod.reach_max_z(self._step_after, pitch_after, self.geo.foot_radius_m)
+        z_after = max(z_after, min(self._belly_z(end_xy, pitch_after), z_reach))
+        z_after = self.planner.clear_legs_z(grid, self._step_after, end_xy, pitch_after, z_after,
+                                            z_reach)
         end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw])
         # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
         d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])

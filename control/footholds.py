@@ -2,7 +2,8 @@
 
 Grid terms (one pass per map): slope where the ball foot rests (what it can lose by sliding;
 rims are rejected outright), local roughness, and distance to edges and cracks (the largest drop
-within a few centimetres). The kinematic term (distance from the nominal foothold, reachability) is per candidate, in the planner.
+within a few centimetres). The kinematic term (distance from the nominal foothold, reachability)
+is per candidate, in the planner.
 Height maps are H[ix, iy] with cell_m and origin_xy (world xy of cell (0, 0)), NaN unknown.
 """
 from __future__ import annotations

@@ -45,6 +45,7 @@ class PlannerParams:
     goal_x_m: float = 1.6
     path_y_m: float = 0.0
     shank_clearance_m: float = 0.004     # leg segments must stay this far above the terrain
+    sway_m: float = 0.025                # the legs are checked clear with the body this far aside
 
 
 @dataclass
@@ -209,7 +210,12 @@ class FootstepPlanner:
         idx = np.flatnonzero(feas)
         if shank and idx.size:
             ok = np.ones(idx.size, dtype=bool)
-            for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
+            # the body sways sideways by about the COG shift while this foot stands: the knee
+            # sways with it (a shank on a rock beside the foot drags the foot off its hold)
+            sway = p.sway_m
+            for body_xy in (body_td + np.array([0.0, -sway]), body_td + np.array([0.0, sway]),
+                            body_td + np.array([3 * stride / 4, -sway]),
+                            body_td + np.array([3 * stride / 4, sway])):
                 ok &= self._legs_clear(grid, leg, xy[idx], z[idx], body_xy, body_z[idx], pitch[idx])
             clear[idx] = ok
             feas &= clear
@@ -248,6 +254,25 @@ class FootstepPlanner:
                 wz = body_z - sp * pb[:, 0] + cp * pb[:, 2]
                 clear &= grid.clearance_height_at(wx, wy) <= wz - self.p.shank_clearance_m - 0.005
         return clear
+
+    def clear_legs_z(self, grid: FootholdGrid, feet_world: np.ndarray, body_xy, pitch: float,
+                     z0: float, z_max: float, step_m: float = 0.005, rise_m: float = 0.03) -> float:
+        """Lowest body height from z0 up (at most z_max, rise_m) at which every leg's shank and
+        upper leg clear the terrain with the feet where they are (4, 3); z0 when none does.
+
+        A body lowered onto a stance shank rests on the rock, not on the foot: that foot then
+        carries nothing and the support polygon is not the one the COG was placed in."""
+        hi = max(z0, min(z_max, z0 + rise_m))
+        zs = z0 + np.arange(0.0, hi - z0 + 1e-9, step_m)
+        ok = np.ones(len(zs), dtype=bool)
+        bxy = np.asarray(body_xy, float)
+        for leg in range(len(feet_world)):
+            f = feet_world[leg]
+            ok &= self._legs_clear(grid, leg, np.repeat(f[None, :2], len(zs), 0),
+                                   np.full(len(zs), f[2]), bxy, zs, np.full(len(zs), pitch))
+            if not ok.any():
+                return z0
+        return float(zs[np.argmax(ok)])
 
     def plan(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int,
              stride_m: float | None = None, path_y_m: float | None = None) -> Plan:

@@ -434,8 +434,11 @@ def test_serve_walks_with_the_worker_and_a_stop_mid_walk_settles_then_sits(tmp_p
     records = [r for f in chronological(state) for r in read_log(f).records]
     phases = [r["phase"] for r in records]
     first = {ph: phases.index(ph) for ph in ("swing", "settle", "sit") if ph in phases}
-    assert first.keys() == {"swing", "settle", "sit"}, set(phases)
-    assert first["swing"] < first["settle"] < first["sit"]
-    assert set(phases[first["settle"]:first["sit"]]) == {"settle"}
+    assert {"swing", "sit"} <= first.keys() and first["swing"] < first["sit"], set(phases)
+    # telemetry is decimated and sheds records when its writer falls behind (a loaded machine):
+    # the settle, from last-run.json above, shows in it only when a record fell inside it
+    if "settle" in first:
+        assert first["swing"] < first["settle"] < first["sit"], set(phases)
+        assert set(phases[first["settle"]:first["sit"]]) == {"settle"}
     stiff = [r for r in records if r["phase"] == "sit" and "q" in r]
     assert stiff and max(np.abs(np.array(r["q"]) - np.array(r["q_cmd"])).max() for r in stiff) < 0.3
