@@ -134,3 +134,24 @@ def test_the_leg_clearance_check_sees_the_knee_where_a_pitched_body_puts_it():
                                    np.array([body_z]), np.array([pitch_rad]))[0]
     assert not clear(knee_w, pitch) and not clear(level_knee_w, 0.0)
     assert clear(level_knee_w, pitch)          # the level knee's place is free for the pitched leg
+
+
+def test_the_body_rises_until_no_stance_shank_rests_on_a_rock():
+    from control.kinematics import knee_positions
+    planner = FootstepPlanner(PlannerParams(), ORDER)
+    feet = _stand_feet()
+    body_xy, z0 = np.array([0.0, 0.0]), 0.13
+    H, cell, origin = _flat()
+    # a rock just under the front-left knee of the body at z0
+    knee = np.array([*body_xy, z0]) + knee_positions(0, (feet[0] - [*body_xy, z0])[None])[0][0]
+    ix = int(round((knee[0] - origin[0]) / cell))
+    iy = int(round((knee[1] - origin[1]) / cell))
+    H[ix, iy] = knee[2] - 0.005
+    grid = foothold_grid(MapSnapshot(H, cell, origin))
+    z = planner.clear_legs_z(grid, feet, body_xy, 0.0, z0, z_max=0.16)
+    assert z0 < z <= z0 + 0.03
+    assert planner._legs_clear(grid, 0, feet[:1, :2], feet[:1, 2], body_xy, np.array([z]), np.zeros(1))[0]
+    assert not planner._legs_clear(grid, 0, feet[:1, :2], feet[:1, 2], body_xy, np.array([z - 0.005]),
+                                   np.zeros(1))[0]
+    # the legs' reach caps the rise: then the body stays where it was sent
+    assert planner.clear_legs_z(grid, feet, body_xy, 0.0, z0, z_max=z0) == z0
