@@ -4,12 +4,16 @@ One side-by-side UVC device (left half, right half) or two devices. A reader thr
 keeps only the newest frame with its monotonic receive time, so `grab` never blocks longer than
 its timeout even if the driver's read hangs; a device that stops delivering (read fails) makes
 every later grab raise CameraError instead of waiting.
+
+A device that is a video file (a recorded side-by-side stream, for the bench) plays at its
+recorded frame rate and starts over at its end, as a live camera would keep delivering.
 """
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from pathlib import Path
 from typing import Callable
 
 import cv2
@@ -25,8 +29,11 @@ log = logging.getLogger(__name__)
 class _Reader:
     """Newest frame of one capture device, read on a daemon thread."""
 
-    def __init__(self, cap, name: str, clock: Callable[[], float]):
+    def __init__(self, cap, name: str, clock: Callable[[], float], period_s: float = 0.0,
+                 rewind: bool = False):
         self.cap, self.name, self.clock = cap, name, clock
+        self.period_s = period_s       # > 0: pace reads (a file would be read as fast as it decodes)
+        self.rewind = rewind
         self.cond = threading.Condition()
         self.image = None
         self.t_s = 0.0
@@ -37,12 +44,24 @@ class _Reader:
         self.thread.start()
 
     def _run(self) -> None:
+        next_s = self.clock()
+        rewound = False
         while not self._stop:
+            if self.period_s > 0:
+                time.sleep(max(next_s - self.clock(), 0.0))
+                next_s = max(next_s + self.period_s, self.clock() - self.period_s)
             try:
                 ok, img = self.cap.read()
             except cv2.error as e:
                 ok, img = False, None
                 log.warning("%s: %s", self.name, e)
+            if (not ok or img is None) and self.rewind and not rewound:
+                # the end of a video file: from the start again (once per frame, so an
+                # unreadable file still ends in an error)
+                self.cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                rewound = True
+                continue
+            rewound = False
             t = self.clock()
             with self.cond:
                 if not ok or img is None:
@@ -103,7 +122,13 @@ class OpenCVStereoCamera(StereoCamera):
                 self._release()
                 raise CameraError(f"could not open capture device {dev!r}")
             self._caps.append(cap)
-        self._readers = [_Reader(c, f"device {d!r}", self._clock) for c, d in zip(self._caps, self.devices)]
+        self._readers = []
+        for cap, dev in zip(self._caps, self.devices):
+            period_s, rewind = 0.0, False
+            if isinstance(dev, str) and Path(dev).is_file():
+                fps = cap.get(cv2.CAP_PROP_FPS)
+                period_s, rewind = 1.0 / (fps if 1.0 <= fps <= 1000.0 else 30.0), True
+            self._readers.append(_Reader(cap, f"device {dev!r}", self._clock, period_s, rewind))
         self._seen = [0] * len(self._readers)
 
     def _close(self) -> None:

@@ -105,7 +105,10 @@ class StereoCalibration:
             missing = []
             for k in MATRIX_KEYS:
                 node = fs.getNode(k)
-                m = None if node.empty() else node.mat()
+                try:
+                    m = None if node.empty() else node.mat()
+                except cv2.error:
+                    raise CalibrationError(f"{p}: {k} is not a matrix") from None
                 if m is None:
                     missing.append(k)
                 values[k] = m

@@ -45,7 +45,8 @@ def camera_intrinsics(cfg: Config) -> CameraIntrinsics:
 def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
     """pybullet world + SimDriver (+ SimStereoCamera), with the robot resting at spawn_xy."""
     from control.standup import REST_Q
-    from sim_backend.camera import SimStereoCamera, mount_transform
+    from firmware_iface.camera import mount_transform
+    from sim_backend.camera import SimStereoCamera
     from sim_backend.driver import SimDriver
     from sim_backend.terrain import build_course
     from sim_backend.world import SimWorld
@@ -176,9 +177,77 @@ def build_driver(cfg: Config, clock: Clock | None = None) -> RobotDriver:
 
 
 def build_hw_rig(cfg: Config) -> Rig:
-    """A real (or emulated-firmware) robot behind serial or CAN, under the wall clock."""
+    """A real (or emulated-firmware) robot behind serial or CAN, under the wall clock, with the
+    [camera] kind = opencv stereo camera (not yet opened) when one is configured."""
+    camera = build_opencv_camera(cfg) if cfg.camera.kind == "opencv" else None
     clock = WallClock(cfg.loop.spin_s)
-    return Rig(clock=clock, driver=build_driver(cfg, clock), camera=None)
+    return Rig(clock=clock, driver=build_driver(cfg, clock), camera=camera)
+
+
+# -- the real stereo camera --------------------------------------------------------------------
+def camera_calibration(cfg: Config):
+    """[camera] calibration loaded and checked against [camera] width and height (the worker's
+    frame slot has that size), as ConfigErrors naming the key. Opens no device."""
+    from perception.stereo import CalibrationError, Rectifier, StereoCalibration
+
+    c = cfg.camera
+    if not c.calibration.strip():
+        raise ConfigError("[camera] calibration: kind = 'opencv' needs the stereo calibration YAML "
+                          "that `rockstep calibrate` writes")
+    path = Path(c.calibration).expanduser()
+    try:
+        calib = StereoCalibration.load(path)
+        Rectifier(calib)
+    except CalibrationError as e:
+        raise ConfigError(f"[camera] calibration: {e}") from None
+    if tuple(calib.image_size) != (c.width, c.height):
+        w, h = calib.image_size
+        raise ConfigError(f"[camera] width, height: {c.width}x{c.height}, but [camera] calibration "
+                          f"{path} is for {w}x{h} images; set them to the calibrated size")
+    return calib
+
+
+def camera_devices(cfg: Config) -> tuple[str | int, str | int | None]:
+    """[camera] device (and device_right) as cv2.VideoCapture takes them: an index or a path."""
+    c = cfg.camera
+
+    def one(key: str, text: str) -> str | int:
+        t = text.strip()
+        if not t:
+            raise ConfigError(f"[camera] {key}: empty; give a capture index (0) or a path "
+                              "(/dev/video0, a video file)")
+        if t.isdigit():
+            return int(t)
+        if t.startswith("-") or t.lstrip("-").isdigit():
+            raise ConfigError(f"[camera] {key}: {text!r} is not a capture index (0, 1, ...) or a path")
+        if any(ch in t for ch in "\n\r\t\0"):
+            raise ConfigError(f"[camera] {key}: {text!r} holds control characters")
+        return str(Path(t).expanduser()) if t.startswith(("/", "~", ".")) else t
+
+    left = one("device", c.device)
+    right = one("device_right", c.device_right) if c.layout == "two_devices" else None
+    if right is not None and right == left:
+        raise ConfigError(f"[camera] device_right: the same device as [camera] device ({left!r})")
+    return left, right
+
+
+def check_camera(cfg: Config) -> None:
+    """What building the configured camera would refuse, without opening any device."""
+    if cfg.camera.kind == "opencv":
+        camera_calibration(cfg)
+        camera_devices(cfg)
+
+
+def build_opencv_camera(cfg: Config):
+    """OpenCVStereoCamera from [camera]: calibration, device(s), layout, mount, timeout."""
+    from firmware_iface.camera import mount_transform
+    from perception.camera import OpenCVStereoCamera
+
+    c = cfg.camera
+    calib = camera_calibration(cfg)
+    left, right = camera_devices(cfg)
+    return OpenCVStereoCamera(left, calib, mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
+                              layout=c.layout, device_right=right, timeout_s=c.timeout_s)
 
 
 def build_emulator(cfg: Config, pty_link: str | None = None, serial: bool = True, can_bus=None,

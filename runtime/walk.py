@@ -26,9 +26,15 @@ def check_config(cfg: Config, simulated: bool) -> None:
     if mode == "oracle" and not simulated:
         raise ConfigError("[perception] mode: 'oracle' is the true map of the simulator; the robot "
                           "walks with onboard or no-fill")
-    if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
-        raise ConfigError(f"[camera] kind: walking with {mode} perception needs a stereo camera; "
-                          f"{cfg.camera.kind!r} has no driver yet (the simulated robot has 'sim')")
+    if mode in ("onboard", "no-fill"):
+        need = "sim" if simulated else "opencv"
+        if cfg.camera.kind != need:
+            raise ConfigError(f"[camera] kind: walking with {mode} perception on the "
+                              f"{'simulated' if simulated else 'real'} robot needs the {need!r} "
+                              f"stereo camera, got {cfg.camera.kind!r}")
+        if not simulated:
+            from runtime.app import check_camera
+            check_camera(cfg)
 
 
 class GatedMapSource:

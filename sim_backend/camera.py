@@ -8,30 +8,16 @@ this module, never the pose.
 """
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 
 import numpy as np
 import pybullet as pb
 
-from firmware_iface.camera import CameraIntrinsics, StereoCamera, StereoFrame
+from firmware_iface.camera import CameraIntrinsics, StereoCamera, StereoFrame, mount_transform  # noqa: F401 (re-exported)
 from sim_backend.world import SimWorld
 
 MODES = ("ideal", "rendered")
-
-
-def mount_transform(xyz_m, pitch_down_deg: float) -> np.ndarray:
-    """T_body_cam for a camera at xyz looking forward and pitched down (OpenCV camera axes)."""
-    a = math.radians(pitch_down_deg)
-    # camera z (optical axis) forward and down; camera x to the body's right; y completes.
-    z_cam = np.array([math.cos(a), 0.0, -math.sin(a)])
-    x_cam = np.array([0.0, -1.0, 0.0])
-    y_cam = np.cross(z_cam, x_cam)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x_cam, y_cam, z_cam], axis=1)
-    T[:3, 3] = xyz_m
-    return T
 
 
 def projection_matrix(K: CameraIntrinsics, near_m: float, far_m: float) -> list:

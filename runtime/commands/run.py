@@ -73,17 +73,30 @@ def run(args: argparse.Namespace) -> int:
             raise config.ConfigError("--clock sim: lockstep needs the simulated robot (--sim)")
         cfg = config.override(cfg, loop__clock="wall")
     mode = cfg.perception.mode
+    walking = False
     if not args.sim:
-        if args.perception not in (None, "off"):
-            raise config.ConfigError(f"--perception {args.perception}: the crossing runs on the "
-                                     "simulated robot (--sim); on serial/CAN `run` is the stand-up")
-        log.info("driver %s: running the stand-up (the crossing needs --sim)", cfg.driver.kind)
-        mode = "off"
+        if args.perception == "oracle":
+            raise config.ConfigError("--perception oracle: the true map exists in simulation only "
+                                     "(--sim); on serial/CAN walk with onboard or no-fill")
+        # serial/CAN walk with a real camera: [camera] kind = opencv, or --perception asked for it
+        walking = mode in ("onboard", "no-fill") and \
+            (args.perception is not None or cfg.camera.kind == "opencv")
+        if walking:
+            from runtime.walk import check_config
+            check_config(cfg, simulated=False)
+        else:
+            log.info("driver %s: running the stand-up (walking needs [camera] kind = 'opencv')",
+                     cfg.driver.kind)
+            mode = "off"
     if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
         raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
                                  f"got {cfg.camera.kind!r}")
     try:
-        if mode != "off":
+        if walking:
+            summary = run_walk(cfg, duration_s=args.duration)
+            print_walk(summary)
+            ok = summary["walk"]["sat_down"] and summary["safety"]["mode"] != "limp"
+        elif mode != "off":
             summary = run_crossing(cfg, duration_s=args.duration, figures_dir=args.report,
                                    log_path=args.log or (Path(args.report) / "telemetry.msgpack"
                                                          if args.report else None))
@@ -156,6 +169,64 @@ def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
         return out
     finally:
         rig.close()
+
+
+def run_walk(cfg: config.Config, duration_s: float | None = None) -> dict:
+    """Serial/CAN: the walking service's crawl (runtime.walk) with onboard perception from the
+    [camera] kind = opencv camera, for duration_s (default: time enough for the course), then the
+    sit-down; the hardware-in-loop bench runs it against `rockstep firmware-sim`. No ground
+    truth: the estimate and the perception counters are what it reports."""
+    from runtime.safety import Mode
+    from runtime.walk import Walk
+
+    rig = app.build_hw_rig(cfg)
+    walk = None
+    try:
+        rig.driver.open()
+        walk = Walk(cfg, rig)
+        ctl = walk.controller
+        sup = app.build_supervisor(cfg, rig.driver)
+        walk_s = duration_s if duration_s is not None else \
+            cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
+        sit_tick = int(round(walk_s * cfg.loop.rate_hz))
+        loop = None
+
+        def on_tick(i, state, cmd):
+            if state is not None:
+                walk.on_tick(state.t_s)
+            if i == sit_tick:
+                ctl.request_sit()
+            if sup.mode == Mode.LIMP:
+                loop.stop()
+
+        loop = ControlLoop(rig.clock, rig.driver, ctl, sup, cfg.loop.rate_hz,
+                           cfg.loop.stats_capacity, on_tick=on_tick)
+        loop.prepare()
+        rig.driver.arm()      # the operator started the run: the one explicit arm
+        with on_cores(app.cpu_placement(cfg)[0], cfg.service.rt_priority):
+            loop.run(walk_s + cfg.service.stop_timeout_s + 1.0)
+        rep = walk.report()
+        rep["sat_down"] = bool(ctl.done)
+        return {"loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz,
+                         "clock": cfg.loop.clock, **loop.stats.summary()},
+                "driver": rig.driver.health.as_dict(),
+                "safety": {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults},
+                "walk": rep, "transport": rig.driver.stats()}
+    finally:
+        if walk is not None:
+            walk.close()
+        rig.close()
+
+
+def print_walk(s: dict) -> None:
+    lp, w = s["loop"], s["walk"]
+    p = w.get("perception", {})
+    print(f"loop    {lp['rate_hz']:.0f} Hz ({lp['clock']} clock), {lp['ticks']} ticks, "
+          f"{lp['missed']} missed deadlines")
+    print(f"walk    {w['steps']} steps, estimated x {w['estimated_x_m']:.2f} m, "
+          f"{'sat down' if w['sat_down'] else 'did NOT sit down'}; safety {s['safety']['mode']}")
+    print(f"camera  {p.get('frames', 0)} frames, {p.get('rejected', 0)} rejected, "
+          f"{p.get('worker_failures', 0)} worker failures")
 
 
 def _height_from_legs(q: np.ndarray) -> float:

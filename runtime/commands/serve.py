@@ -347,6 +347,9 @@ def load_config(path: str) -> config.Config:
     if cfg.service.behaviour == "walk":
         from runtime.walk import check_config
         check_config(cfg, cfg.driver.kind == "sim")
+    if cfg.driver.kind != "sim":
+        # the real rig builds the configured camera: its calibration must load (no device opened)
+        app.check_camera(cfg)
     if cfg.service.stop_timeout_s < cfg.control.sit_s:
         raise config.ConfigError(f"[service] stop_timeout_s: {cfg.service.stop_timeout_s} s is "
                                  f"shorter than [control] sit_s {cfg.control.sit_s} s")

@@ -175,7 +175,9 @@ def test_broken_notify_socket_journal_levels_and_a_second_signal(tmp_path):
      "[service]\nready_timeout_s = 0.5\n", 5, "did not report every joint"),
     ("[service]\nbehaviour = 'walk'\n[perception]\nmode = 'off'\n", 2, "'walk' needs a map"),
     ("[service]\nbehaviour = 'walk'\n[driver]\nkind = 'serial'\n[camera]\nkind = 'opencv'\n", 2,
-     "needs a stereo camera"),
+     "[camera] calibration: kind = 'opencv' needs the stereo calibration YAML"),
+    ("[service]\nbehaviour = 'walk'\n[driver]\nkind = 'serial'\n", 2,
+     "real robot needs the 'opencv' stereo camera"),
 ])
 def test_bad_input_exits_non_zero_without_ready(tmp_path, notify, body, code, words):
     cfg = tmp_path / "serve.toml"
