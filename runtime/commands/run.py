@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             log.info("driver %s: running the stand-up (walking needs [camera] kind = 'opencv')",
                      cfg.driver.kind)
             mode = "off"
-    if mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
+    if args.sim and mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
         raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
                                  f"got {cfg.camera.kind!r}")
     try:

@@ -107,9 +107,10 @@ def test_hardware_rig_camera_from_config_grabs_frames_that_map_the_plane(scene):
         shm.unlink()
     assert out.accepted
     # stated: the plane seen through MJPG, rectification and SGBM lies at z = 0 with a median
-    # height error under 2 mm and 95 % of the cells within 6 mm, over at least 4000 cells
+    # height error under 1 mm and 95 % of the cells within 3 mm, over at least 4000 cells
+    # (measured: 5590 cells, median 0.12 mm, 95th percentile 1.17 mm)
     assert h.size > 4000, h.size
-    assert abs(np.median(h)) < 0.002 and np.percentile(np.abs(h), 95) < 0.006, \
+    assert abs(np.median(h)) < 0.001 and np.percentile(np.abs(h), 95) < 0.003, \
         (np.median(h), np.percentile(np.abs(h), 95))
 
 
@@ -166,3 +167,22 @@ def test_serve_check_validates_the_opencv_camera_without_opening_it(scene, tmp_p
     r = subprocess.run(cmd + [str(bad)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "[camera] calibration" in r.stderr and "missing.yaml" in r.stderr, \
         r.stderr
+
+
+def test_run_on_serial_walks_only_with_the_real_camera(scene, tmp_path):
+    cfg, d = scene
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "runtime.cli", "run", "--driver", "serial",
+                               "--port", "/dev/rockstep-test-no-such-hub", *args], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+
+    r = run("--perception", "oracle")
+    assert r.returncode == 2 and "simulation only" in r.stderr, r.stderr
+    r = run("--perception", "no-fill")          # the default [camera] kind is the sim camera
+    assert r.returncode == 2 and "real robot needs the 'opencv'" in r.stderr, r.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f"[camera]\nkind = 'opencv'\ndevice = '0'\ncalibration = '{d / 'nope.yaml'}'\n"
+                   "[perception]\nmode = 'no-fill'\n")
+    r = run("--config", str(bad))
+    assert r.returncode == 2 and "[camera] calibration" in r.stderr, r.stderr
