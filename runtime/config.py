@@ -177,6 +177,11 @@ class PerceptionConfig:
                                             doc="ICP prior on roll and pitch: the guess's tilt is "
                                                 "the IMU's gravity reference, good to about this "
                                                 "(0: icp_prior_sigma_deg)")
+    map_x_m: tuple = param((-0.45, 1.95), unit="m", length=2,
+                           doc="the onboard map's extent along the start pose's forward axis "
+                               "(from, to); it must hold the path to [planner] goal_x_m")
+    map_y_m: tuple = param((-0.5, 0.5), unit="m", length=2,
+                           doc="... and across it (from, to)")
 
 
 @dataclass(frozen=True)

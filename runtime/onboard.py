@@ -55,12 +55,22 @@ def library_file(cfg: Config, progress=None) -> Path:
 
 
 def map_spec_for_course(cfg: Config) -> MapSpec:
-    """A board-sized map covering the whole course (the controller's world frame = start pose)."""
-    from sim_backend.terrain import COURSE_X_M, COURSE_Y_M
-    cell = cfg.perception.cell_m
-    nx = int(round((COURSE_X_M[1] - COURSE_X_M[0]) / cell)) + 1
-    ny = int(round((COURSE_Y_M[1] - COURSE_Y_M[0]) / cell)) + 1
-    return MapSpec((nx, ny), cell, (COURSE_X_M[0], COURSE_Y_M[0]))
+    """The onboard map over [perception] map_x_m × map_y_m in the controller's world frame (the
+    start pose); the defaults cover the simulated course. Configuration only: the robot's
+    process never imports the simulator for it."""
+    from runtime.config import ConfigError
+    p = cfg.perception
+    (x0, x1), (y0, y1) = p.map_x_m, p.map_y_m
+    if not (x0 < x1 and y0 < y1):
+        raise ConfigError(f"[perception] map_x_m / map_y_m: each must be (from, to) with from < to, "
+                          f"got {tuple(p.map_x_m)} and {tuple(p.map_y_m)}")
+    if not x0 < cfg.planner.goal_x_m <= x1:
+        raise ConfigError(f"[perception] map_x_m {tuple(p.map_x_m)} does not hold [planner] "
+                          f"goal_x_m = {cfg.planner.goal_x_m}")
+    cell = p.cell_m
+    nx = int(round((x1 - x0) / cell)) + 1
+    ny = int(round((y1 - y0) / cell)) + 1
+    return MapSpec((nx, ny), cell, (x0, y0))
 
 
 def pipeline_kwargs(cfg: Config, library: Path | None) -> dict:

@@ -1,6 +1,7 @@
 """The walking service's stop: the crawl finishes its step behind a closed map gate, then the
 robot sits down from the footprint it stands on."""
 import numpy as np
+import pytest
 
 from control.kinematics import LITTLEDOG, forward
 from control.standup import REST_Q
@@ -95,3 +96,26 @@ def test_stop_while_standing_up_sits_at_once_and_a_stop_at_the_goal_too():
     w.request_sit()
     w.step(state(0.002), 0.002)
     assert w.phase == "sit"
+
+
+def test_the_onboard_map_extent_is_configuration_and_covers_the_simulated_course():
+    import subprocess
+    import sys
+
+    from runtime import config
+    from runtime.onboard import map_spec_for_course
+    from sim_backend.terrain import COURSE_X_M, COURSE_Y_M
+    spec = map_spec_for_course(config.load(None))
+    assert spec.origin_xy == (COURSE_X_M[0], COURSE_Y_M[0])
+    assert spec.shape == (481, 201)
+    # the robot's process builds it without loading the simulator
+    code = ("import sys; from runtime import config; from runtime.onboard import map_spec_for_course; "
+            "map_spec_for_course(config.load(None)); print('pybullet' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+    bad = config.override(config.load(None), perception__map_x_m=(1.0, 0.5))
+    with pytest.raises(config.ConfigError, match="map_x_m"):
+        map_spec_for_course(bad)
+    short = config.override(config.load(None), perception__map_x_m=(-0.4, 1.0))
+    with pytest.raises(config.ConfigError, match="goal_x_m"):
+        map_spec_for_course(short)
