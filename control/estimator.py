@@ -8,6 +8,11 @@ residual beyond a threshold) leaves the mean and is re-anchored where it is. A t
 the new foot's world position from the current estimate. An external correction (ICP, next issue) is a rigid transform
 of the estimate's world frame, blended in over a short time so the trajectories never jump; the
 stored footholds move with it, so the controller's world stays self-consistent.
+
+A learnt odometry calibration (stride scale and heading-rate bias, from the map's corrections:
+perception.odometry_calibration) is applied the same way, continuously: every update lengthens
+the horizontal progress since the previous update by (scale - 1) and turns the world by
+-bias · dt about the body.
 """
 from __future__ import annotations
 
@@ -103,6 +108,15 @@ class DeadReckoning:
         self._corr_t0 = 0.0
         self._corr_s = 0.0
         self._corr_done = np.zeros(4)
+        self.odom_scale = 1.0          # true / odometry horizontal progress
+        self.odom_yaw_rate_rad_s = 0.0  # heading drift of the odometry, removed
+        self._cal_pos: np.ndarray | None = None   # position after the previous update
+        self._cal_t_s = 0.0
+
+    def set_calibration(self, scale: float, yaw_rate_rad_s: float) -> None:
+        """Correct the progress from now on by `scale` and the heading by -`yaw_rate_rad_s`."""
+        self.odom_scale = float(scale)
+        self.odom_yaw_rate_rad_s = float(yaw_rate_rad_s)
 
     def update(self, feet_body: np.ndarray, quat_xyzw, stance: np.ndarray, t_s: float = 0.0,
                q: np.ndarray | None = None) -> None:
@@ -134,6 +148,30 @@ class DeadReckoning:
             self.shank0[leg] = self.shank[leg]
             self.slip_m[leg] = slipped        # reported, as the residual that set it apart
             self.reanchors += 1
+        self._calibrate(t_s, n > 0)
+
+    def _calibrate(self, t_s: float, moved: bool) -> None:
+        prev, dt = self._cal_pos, t_s - self._cal_t_s
+        self._cal_t_s = t_s
+        if prev is None or not moved:
+            self._cal_pos = self.pos.copy()
+            return
+        shift = np.zeros(3)
+        shift[:2] = (self.odom_scale - 1.0) * (self.pos[:2] - prev[:2])
+        dyaw = -self.odom_yaw_rate_rad_s * max(dt, 0.0)
+        if shift[0] or shift[1] or dyaw:
+            self._move_world(shift, dyaw)
+            self.pos = self.pos + shift
+            self.R = rot_z(dyaw) @ self.R
+        self._cal_pos = self.pos.copy()
+
+    def _move_world(self, shift: np.ndarray, dyaw: float) -> None:
+        """Rotate the stored footholds by dyaw about the body position, then shift them."""
+        c = self.pos.copy()
+        Rz = rot_z(dyaw)
+        self.feet_world = (self.feet_world - c) @ Rz.T + c + shift
+        self.anchor = (self.anchor - c) @ Rz.T + c + shift
+        self._yaw_offset += dyaw
 
     def start_rolling(self) -> None:
         """Take the current shank angles as the reference of every foot (after the first update)."""
@@ -161,11 +199,8 @@ class DeadReckoning:
         want = self._corr_from * frac
         step = want - self._corr_done
         self._corr_done = want
-        # rotate the stored footholds about the current body position, then shift them
-        c = self.pos.copy()
-        Rz = rot_z(step[3])
-        self.feet_world = (self.feet_world - c) @ Rz.T + c + step[:3]
-        self.anchor = (self.anchor - c) @ Rz.T + c + step[:3]
-        self._yaw_offset += step[3]
+        self._move_world(step[:3], step[3])
+        if self._cal_pos is not None:
+            self._cal_pos = self._cal_pos + step[:3]     # a correction is no progress
         if frac >= 1.0:
             self._corr_from = None

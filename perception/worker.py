@@ -93,7 +93,7 @@ class OnboardPipeline:
     def __init__(self, map_spec, *, fill: bool = True, library_path: str | None = None,
                  window: int = 9, samples: int = 100, seed: int = 0, order: str = "priority",
                  margin_m: float = 0.06, mapper_params=None, cloud_params=None,
-                 stereo_params=None, initial_map: dict | None = None):
+                 stereo_params=None, initial_map: dict | None = None, learn_odometry: bool = False):
         from perception.clouds import CloudParams
         from perception.heightmap import HeightMap, MapperParams, TerrainMapper
 
@@ -123,6 +123,15 @@ class OnboardPipeline:
             self.library = prepare_library(maps, window)
         self._matcher = None
         self.frames = 0
+        # the odometry's stride scale and heading-rate bias, learnt from the accepted corrections;
+        # the controller corrects its dead reckoning with them, so each guess starts from the
+        # previous frame's pose through a calibrated increment (as in perception.mapping)
+        self.calibrator = None
+        if learn_odometry:
+            from perception.odometry_calibration import OdometryCalibrator
+            self.calibrator = OdometryCalibrator()
+        self._T_prev: np.ndarray | None = None
+        self._t_prev_s = 0.0
 
     def warmup(self) -> None:
         from perception import heightmap
@@ -169,6 +178,20 @@ class OnboardPipeline:
             return None
         return slice(i0, i1), slice(j0, j1)
 
+    def _learn(self, job, T: np.ndarray, st) -> dict:
+        """Fold an accepted correction into the odometry calibration; its current values."""
+        cal = self.calibrator
+        if cal is None:
+            return {}
+        guess = np.asarray(job.pose_guess, float)
+        if self._T_prev is not None and st.accepted and st.icp is not None:
+            D = np.linalg.inv(self._T_prev) @ guess
+            cal.update(self._T_prev, D, guess, T, st.icp, self.mapper.params.icp,
+                       float(job.t_capture_s) - self._t_prev_s)
+        self._T_prev = np.array(T if st.accepted else guess, float)
+        self._t_prev_s = float(job.t_capture_s)
+        return {"odom_scale": cal.scale, "odom_yaw_rate_rad_s": cal.yaw_rate_rad_s}
+
     def process(self, job, depth=None, left=None, right=None) -> PipelineOutput:
         from firmware_iface.camera import CameraIntrinsics
         from perception.clouds import clouds_from_depth
@@ -190,6 +213,7 @@ class OnboardPipeline:
                                    t_s=job.t_capture_s, seq=job.seq)
         tm["clouds_s"] = time.perf_counter() - t1
         T, st = self.mapper.integrate(clouds, job.pose_guess)
+        odom = self._learn(job, T, st)
         prior_cells = None
         if prior:
             # after the frame is fused, so the camera's cells win and ICP never aligns to the prior
@@ -237,7 +261,7 @@ class OnboardPipeline:
                  "fused_cells": st.fused_cells, "filled_cells": filled_cells,
                  "coarse_points": int(clouds.coarse.shape[0]), "fine_points": int(clouds.fine.shape[0]),
                  "icp_rmse_m": float(st.icp.rmse) if st.icp is not None else float("nan"),
-                 **tm}
+                 **odom, **tm}
         return PipelineOutput(T, bool(st.accepted),
                               {"heights": self.heights, "bound": self.map.bound, "cost": self.cost,
                                "measured": self.map.heights},

@@ -177,6 +177,9 @@ class PerceptionConfig:
                                             doc="ICP prior on roll and pitch: the guess's tilt is "
                                                 "the IMU's gravity reference, good to about this "
                                                 "(0: icp_prior_sigma_deg)")
+    learn_odometry: bool = param(True, doc="onboard: learn the odometry's stride scale and "
+                                           "heading-rate bias from the accepted ICP corrections "
+                                           "and correct dead reckoning with them")
 
 
 @dataclass(frozen=True)

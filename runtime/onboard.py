@@ -69,7 +69,7 @@ def pipeline_kwargs(cfg: Config, library: Path | None) -> dict:
     return dict(fill=cfg.perception.mode == "onboard", library_path=str(library) if library else None,
                 window=f.window, samples=f.samples, seed=f.seed, order=f.order,
                 mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
-                stereo_params=stereo_params(cfg))
+                stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry)
 
 
 class OnboardMapSource:
@@ -164,6 +164,7 @@ class OnboardPerception:
         self.camera_s: list[float] = []          # trigger → frame in the worker's slot, wall
         self.stage_s: dict[str, list] = {}
         self.corrections: list[dict] = []
+        self.odom_scale: tuple[float, float] | None = None   # learnt (stride scale, yaw rate)
         self.frames = 0
         self.rejected = 0
         self.failures = 0
@@ -317,6 +318,10 @@ class OnboardPerception:
                 shift, yaw = pose_correction(res.pose, guess, est.pos.copy())
                 est.correct(shift, yaw, t_s)
                 self.corrections.append({"t_s": t_s, "shift_m": shift.tolist(), "yaw_rad": yaw})
+        est = getattr(self.ctl, "est", None)
+        if est is not None and "odom_scale" in res.stats:
+            est.set_calibration(res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_s"])
+            self.odom_scale = (res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_s"])
         self.maps.update(res.maps)
         if self.telemetry is not None:
             self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,
@@ -353,4 +358,7 @@ class OnboardPerception:
                 "camera_p95_s": float(np.percentile(self.camera_s, 95)) if self.camera_s else float("nan"),
                 "camera_errors": self.camera_errors, "frames_dropped": self.frames_dropped,
                 "capture": type(self.capture).__name__,
-                "stages": stages, "corrections": len(self.corrections), "hook": self.hook_summary()}
+                "stages": stages, "corrections": len(self.corrections),
+                "odometry_scale": None if self.odom_scale is None else self.odom_scale[0],
+                "odometry_yaw_rate_deg_s": None if self.odom_scale is None else math.degrees(self.odom_scale[1]),
+                "hook": self.hook_summary()}

@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from control.estimator import DeadReckoning, odometry_kernel, quat_to_matrix
 from control.kinematics import HOME_Q, forward
@@ -93,3 +94,38 @@ def test_a_sliding_stance_foot_is_re_anchored_and_does_not_drag_the_estimate():
     assert est.reanchors >= 4
     assert np.linalg.norm(est.pos - pos0) < 0.003        # the mean alone would be off 7.9 mm
     assert np.linalg.norm(est.feet_world[2] - slid[2]) < 0.006
+
+
+def test_a_calibration_scales_progress_and_removes_the_heading_drift():
+    feet_body0 = forward(HOME_Q)
+    feet_world = np.array([0.0, 0.0, 0.14]) + feet_body0
+    stance = np.ones(4, dtype=bool)
+    est = DeadReckoning(feet_world.copy())
+    est.update(feet_body0, _quat(0, 0, 0), stance, t_s=0.0)
+    est.set_calibration(1.05, math.radians(0.5))
+    # the body walks 10 cm in x in 20 updates over 2 s; the feet stay put in the true world
+    for k in range(1, 21):
+        pos = np.array([0.005 * k, 0.0, 0.14])
+        est.update(feet_world - pos, _quat(0, 0, 0), stance, t_s=0.1 * k)
+    yaw = math.atan2(est.R[1, 0], est.R[0, 0])
+    assert math.degrees(yaw) == pytest.approx(-1.0, abs=1e-9)        # -0.5 deg/s for 2 s
+    # progress 1.05 x 10 cm along the turning heading: the x advance stays ~10.5 cm
+    assert np.linalg.norm(est.pos[:2]) == pytest.approx(0.105, abs=2e-4)
+    assert est.pos[2] == pytest.approx(0.14, abs=1e-9)
+    # the footholds moved with the estimate: a standing body stays where it is
+    p = est.pos.copy()
+    est.update(feet_world - np.array([0.1, 0.0, 0.14]), _quat(0, 0, 0), stance, t_s=2.1)
+    assert np.allclose(est.pos, p, atol=1e-9)
+
+
+def test_no_calibration_and_a_correction_are_not_progress():
+    feet_body = forward(HOME_Q)
+    est = DeadReckoning(np.array([0.0, 0.0, 0.14]) + feet_body)
+    stance = np.ones(4, dtype=bool)
+    est.update(feet_body, _quat(0, 0, 0), stance, t_s=0.0)
+    est.set_calibration(1.2, 0.0)
+    est.correct([0.02, -0.01, 0.0], 0.0, t_s=0.0, blend_s=0.2)
+    for t in (0.1, 0.2, 0.3):
+        est.update(feet_body, _quat(0, 0, 0), stance, t_s=t)
+    # the correction's 2.2 cm are not scaled by 1.2
+    assert np.allclose(est.pos[:2], [0.02, -0.01], atol=1e-9)
