@@ -44,8 +44,12 @@ class MapperParams:
     fusion: FusionParams = FusionParams()
     # frame-to-map ICP: the guess is a prior, so directions the view barely constrains (a flat
     # pad: x, y, yaw) stay with dead reckoning instead of following stereo noise
-    icp: IcpParams = IcpParams(kernel_m=0.005, weak_ratio=0.0, prior_sigma_m=0.003,
-                               prior_sigma_rad=math.radians(0.3), residual_sigma_m=0.003,
+    # a 1 mm Cauchy kernel: source points on walls and occlusion edges, whose surface has no
+    # map cell under them, pair with the rock top or the ground beside it and pull the frame
+    # sideways (5 mm: 8.8 / 8.2 mm final error on procedural boards 0 / 2, 1 mm: 6-7 mm). The
+    # small kernel weighs the points less against the prior, so the yaw prior is looser (0.6 deg)
+    icp: IcpParams = IcpParams(kernel_m=0.001, weak_ratio=0.0, prior_sigma_m=0.003,
+                               prior_sigma_rad=math.radians(0.6), residual_sigma_m=0.003,
                                prior_tilt_sigma_rad=math.radians(0.1))
     icp_enabled: bool = True
     jump_m: float = 0.05             # a larger ICP correction rejects the frame

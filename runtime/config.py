@@ -131,7 +131,10 @@ class PerceptionConfig:
     icp_max_dist_m: float = param(0.05, unit="m", lo=0.001, hi=1.0, doc="ICP association radius")
     icp_max_tangent_m: float = param(0.01, unit="m", lo=0.001, hi=1.0,
                                      doc="ICP match must lie this close to the point's normal line")
-    icp_kernel_m: float = param(0.005, unit="m", lo=1e-4, hi=0.5, doc="ICP Cauchy kernel scale")
+    icp_kernel_m: float = param(0.001, unit="m", lo=1e-4, hi=0.5,
+                                doc="ICP Cauchy kernel scale: small, so that the few source points "
+                                    "on walls and occlusion edges (no map cell of their surface "
+                                    "under them) barely pull the frame")
     icp_max_iterations: int = param(30, lo=1, hi=500, doc="ICP iteration cap")
     icp_weak_ratio: float = param(0.0, lo=0.0, hi=0.5,
                                   doc="ICP ignores directions constrained this weakly (eigenvalue "
@@ -153,8 +156,9 @@ class PerceptionConfig:
     icp_prior_sigma_m: float = param(0.003, unit="m", lo=0.0, hi=1.0,
                                      doc="map ICP treats the dead-reckoning guess as a prior with "
                                          "this translation deviation (0: no prior)")
-    icp_prior_sigma_deg: float = param(0.3, unit="deg", lo=0.0, hi=90.0,
-                                       doc="... and this rotation deviation")
+    icp_prior_sigma_deg: float = param(0.6, unit="deg", lo=0.0, hi=90.0,
+                                       doc="... and this rotation deviation (yaw; roll and "
+                                           "pitch: icp_prior_tilt_sigma_deg)")
     icp_residual_sigma_m: float = param(0.003, unit="m", lo=1e-5, hi=1.0,
                                         doc="effective point residual deviation the prior is weighed "
                                             "against (stereo errors are correlated, so above the rmse)")

@@ -283,3 +283,54 @@ def test_second_frame_aligns_to_cells_seen_once():
     T_est, st = mapper.integrate(clouds_of(X[inner], Y[inner], H[inner], T1, rng), guess)
     assert st.accepted and st.icp is not None and st.icp.converged and mapper.unaligned == 1
     assert np.linalg.norm(T_est[:3, 3] - T1[:3, 3]) < 5e-4
+
+
+def _boxes_frame(seed):
+    """A map of boxes on wavy ground, and a frame from the true pose whose points include the
+    box faces towards the camera (-x) and one side (-y): surfaces with no map cell under them."""
+    rng = np.random.default_rng(seed)
+    cell, nx, ny = 0.005, 120, 100
+    X, Y = np.meshgrid(np.arange(nx) * cell, np.arange(ny) * cell, indexing="ij")
+    H = 0.002 * np.sin(X * 40) * np.cos(Y * 30)
+    boxes = []
+    for _ in range(12):
+        x0, y0 = rng.uniform(0.05, 0.5), rng.uniform(0.05, 0.4)
+        w, d, h = rng.uniform(0.03, 0.07), rng.uniform(0.03, 0.07), rng.uniform(0.015, 0.04)
+        inside = (X >= x0) & (X < x0 + w) & (Y >= y0) & (Y < y0 + d)
+        H[inside] = np.maximum(H[inside], h + 0.03 * (X[inside] - x0))
+        boxes.append((x0, y0, w, d, h))
+    xy = rng.uniform([0.02, 0.02], [0.58, 0.48], (2500, 2))
+    i = np.clip(np.round(xy[:, 0] / cell).astype(int), 0, nx - 1)
+    j = np.clip(np.round(xy[:, 1] / cell).astype(int), 0, ny - 1)
+    pts = [np.column_stack([xy, H[i, j]])]
+    for x0, y0, w, d, h in boxes:
+        z = rng.uniform(0.002, h, 40)
+        pts.append(np.column_stack([np.full(40, x0 - 0.0005), rng.uniform(y0, y0 + d, 40), z]))
+        pts.append(np.column_stack([rng.uniform(x0, x0 + w, 40), np.full(40, y0 - 0.0005), z]))
+    T = np.eye(4)
+    T[2, 3] = 0.3
+    cam = transform_points(np.linalg.inv(T), np.vstack(pts))
+    return H, FrameClouds(0.0, cam, cam, np.full(len(cam), 1e-6), np.eye(4)), T
+
+
+def test_points_on_unmapped_walls_barely_move_the_frame():
+    from dataclasses import replace
+    shifts = {}
+    for kernel_m in (0.005, MapperParams().icp.kernel_m):
+        errs = []
+        for seed in range(4):
+            H, frame, T = _boxes_frame(seed)
+            m = HeightMap(H.shape, (0.0, 0.0), 0.005)
+            m.heights[:] = H
+            m.weight[:] = 1e6
+            m.count[:] = 3
+            p = MapperParams()
+            T_est, st = TerrainMapper(m, replace(p, icp=replace(p.icp, kernel_m=kernel_m))).integrate(frame, T)
+            assert st.accepted
+            errs.append(np.linalg.norm(T_est[:2, 3] - T[:2, 3]))
+        shifts[kernel_m] = np.array(errs)
+    # measured: 5 mm kernel 2.2-5.0 mm sideways, the default 1 mm 0.5-1.5 mm
+    assert MapperParams().icp.kernel_m <= 0.001
+    assert shifts[0.005].min() > 0.002
+    assert shifts[MapperParams().icp.kernel_m].max() < 0.002
+    assert np.all(shifts[MapperParams().icp.kernel_m] < 0.5 * shifts[0.005])
