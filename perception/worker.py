@@ -190,7 +190,7 @@ class OnboardPipeline:
                        float(job.t_capture_s) - self._t_prev_s)
         self._T_prev = np.array(T if st.accepted else guess, float)
         self._t_prev_s = float(job.t_capture_s)
-        return {"odom_scale": cal.scale, "odom_yaw_rate_rad_s": cal.yaw_rate_rad_s}
+        return {"odom_scale": cal.scale, "odom_yaw_rate_rad_per_s": cal.yaw_rate_rad_s}
 
     def process(self, job, depth=None, left=None, right=None) -> PipelineOutput:
         from firmware_iface.camera import CameraIntrinsics

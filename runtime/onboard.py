@@ -315,7 +315,7 @@ class OnboardPerception:
         t_cap, guess, wall0 = self._pending.pop(res.seq)
         self.latency_s.append(res.t_done_wall_s - wall0)      # trigger → cost map, wall time
         for k, v in res.stats.items():
-            if k.endswith("_s"):
+            if k.endswith("_s"):          # stage durations (rates say _per_s)
                 self.stage_s.setdefault(k, []).append(v)
         self.frames += 1
         if not res.accepted:
@@ -330,8 +330,8 @@ class OnboardPerception:
                 self.corrections.append({"t_s": t_s, "shift_m": shift.tolist(), "yaw_rad": yaw})
         est = getattr(self.ctl, "est", None)
         if est is not None and "odom_scale" in res.stats:
-            est.set_calibration(res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_s"])
-            self.odom_scale = (res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_s"])
+            est.set_calibration(res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_per_s"])
+            self.odom_scale = (res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_per_s"])
         self.maps.update(res.maps)
         if self.telemetry is not None:
             self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,

@@ -41,7 +41,7 @@ def test_the_pipeline_learns_the_controllers_stride_scale_from_its_guesses():
         scale = out["odom_scale"]
         T_est = T_corr if st.accepted else guess
     assert abs(scale * 1.06 - 1.0) < 0.01, scale
-    assert abs(out["odom_yaw_rate_rad_s"]) < math.radians(0.05)
+    assert abs(out["odom_yaw_rate_rad_per_s"]) < math.radians(0.05)
 
 
 def test_without_learning_the_pipeline_reports_no_calibration():
