@@ -301,9 +301,10 @@ class FootstepPlanner:
                 plan.tier = k
                 if len(plan.steps) >= deep:
                     break
-                first = first or plan
-        if not plan.ok or len(plan.steps) < deep:
-            plan = first or plan
+                if first is None:
+                    first = plan          # the shallow plan of the strictest tier that has one
+        if (not plan.ok or len(plan.steps) < deep) and first is not None:
+            plan = first
         plan.compute_s = time.perf_counter() - t0
         return plan
 

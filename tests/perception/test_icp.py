@@ -83,13 +83,19 @@ def test_same_answer_with_arrays_or_a_reused_index():
     np.testing.assert_allclose(a.transform, b.transform, atol=1e-12)
 
 
-def test_bare_plane_does_not_diverge_and_is_flagged_degenerate():
-    rng = np.random.default_rng(2)
+def _bare_plane(rng):
+    """A 0.5 m square of flat target with up normals, and 2000 near-flat source points on it."""
     g = np.arange(100) * 0.005
     X, Y = np.meshgrid(g, g, indexing="ij")
     tgt = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
     nrm = np.tile([0.0, 0.0, 1.0], (X.size, 1))
     src = np.column_stack([rng.uniform(0.1, 0.4, (2000, 2)), 1e-4 * rng.standard_normal(2000)])
+    return tgt, nrm, src
+
+
+def test_bare_plane_does_not_diverge_and_is_flagged_degenerate():
+    rng = np.random.default_rng(2)
+    tgt, nrm, src = _bare_plane(rng)
     init = np.eye(4)
     init[:3, :3] = rotation([0.3, 1.0, 0.2], math.radians(2.0))
     init[:3, 3] = (0.01, -0.008, 0.012)
@@ -190,11 +196,7 @@ def test_guess_prior_holds_unconstrained_directions_and_yields_to_constrained_on
                       residual_sigma_m=0.003)
     # a bare plane: x, y and yaw have no data, so they stay exactly at the guess
     rng = np.random.default_rng(8)
-    g = np.arange(100) * 0.005
-    X, Y = np.meshgrid(g, g, indexing="ij")
-    tgt = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    nrm = np.tile([0.0, 0.0, 1.0], (X.size, 1))
-    src = np.column_stack([rng.uniform(0.1, 0.4, (2000, 2)), 1e-4 * rng.standard_normal(2000)])
+    tgt, nrm, src = _bare_plane(rng)
     init = np.eye(4)
     init[:3, :3] = rotation([0.3, 1.0, 0.2], math.radians(0.5))
     init[:3, 3] = (0.004, -0.003, 0.006)
@@ -220,11 +222,7 @@ def test_guess_prior_holds_unconstrained_directions_and_yields_to_constrained_on
 def test_tilt_prior_and_returned_information():
     from perception.odometry_calibration import data_share
     rng = np.random.default_rng(9)
-    g = np.arange(100) * 0.005
-    X, Y = np.meshgrid(g, g, indexing="ij")
-    tgt = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    nrm = np.tile([0.0, 0.0, 1.0], (X.size, 1))
-    src = np.column_stack([rng.uniform(0.1, 0.4, (2000, 2)), 1e-4 * rng.standard_normal(2000)])
+    tgt, nrm, src = _bare_plane(rng)
     init = np.eye(4)
     init[:3, :3] = rotation([1.0, 0.4, 0.0], math.radians(0.5))
     init[:3, 3] = (0.0, 0.0, 0.004)
