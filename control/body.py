@@ -7,7 +7,6 @@ and pitch follow the feet so the legs keep their working range over uneven groun
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
@@ -105,30 +104,90 @@ def hip_height(ground_mean, ground_min, ground_max, body_height_m: float):
     return np.maximum(z, ground_max + HIP_ABOVE_HIGHEST_MIN_M)
 
 
+def leveled_ground(feet_world: np.ndarray, foot_radius_m: float, pitch, roll) -> np.ndarray:
+    """Ground height under each foot (…, 4) as a pitched and rolled body's legs see it.
+
+    A nose-down body carries its front hips lower (hip x · sin pitch); a rolled one sees the
+    feet on its low side as if higher, by their lateral offset from the feet's middle ·
+    tan roll. With the roll along the feet's side-to-side slope every leg reaches equally far
+    down its body axis. feet (…, 4, 3); pitch and roll scalars or (…,) arrays.
+    """
+    f = np.asarray(feet_world, float)
+    pitch = np.asarray(pitch, float)[..., None]
+    roll = np.asarray(roll, float)[..., None]
+    lateral = f[..., 1] - f[..., 1].mean(axis=-1, keepdims=True)
+    return f[..., 2] - foot_radius_m + HIP_X_M * np.sin(pitch) - lateral * np.tan(roll)
+
+
+def _span4(g: np.ndarray) -> np.ndarray:
+    """max − min over the last axis of (N, 4), column by column (a reduction over an axis of 4
+    is slow in numpy, and the beam asks for thousands)."""
+    hi = np.maximum(np.maximum(g[:, 0], g[:, 1]), np.maximum(g[:, 2], g[:, 3]))
+    lo = np.minimum(np.minimum(g[:, 0], g[:, 1]), np.minimum(g[:, 2], g[:, 3]))
+    return hi - lo
+
+
+# the body rolls once the feet's heights span more than this (the legs' comfortable range,
+# short of the 6.5 cm between HIP_ABOVE_HIGHEST_MIN_M and HIP_ABOVE_LOWEST_MAX_M)
+ROLL_SPAN_M = 0.05
+ROLL_FRACTIONS = np.linspace(0.0, 1.0, 9)
+
+
 def body_pose_from_feet(feet_world: np.ndarray, body_height_m: float, foot_radius_m: float,
-                        max_pitch_rad: float = 0.3) -> tuple[float, float]:
-    """Body height z (m) and pitch (rad, + is nose down) that follow the ground under the feet.
+                        max_pitch_rad: float = 0.3, max_roll_rad: float = 0.0
+                        ) -> tuple[float, float, float]:
+    """Body height z (m), pitch (rad, + is nose down) and roll (rad, + is left side up) that
+    follow the ground under the feet.
 
     The hips ride body_height_m above the mean contact height (within reach of the lowest foot);
-    pitch matches the front-to-hind slope of the feet, limited so the legs keep their range.
+    pitch matches the front-to-hind slope of the feet and roll the left-to-right slope, each
+    limited so the legs keep their range. A level body over feet at very different heights
+    side to side cannot reach the low foot without jamming the knee of the high one.
     """
-    z, pitch = body_pose_from_feet_many(np.asarray(feet_world, float)[None], body_height_m,
-                                        foot_radius_m, max_pitch_rad)
-    return float(z[0]), float(pitch[0])
+    z, pitch, roll = body_pose_from_feet_many(np.asarray(feet_world, float)[None], body_height_m,
+                                              foot_radius_m, max_pitch_rad, max_roll_rad)
+    return float(z[0]), float(pitch[0]), float(roll[0])
 
 
 def body_pose_from_feet_many(feet_world: np.ndarray, body_height_m: float, foot_radius_m: float,
-                             max_pitch_rad: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
-    """body_pose_from_feet for N stances at once: feet (N, 4, 3) -> z (N,), pitch (N,)."""
+                             max_pitch_rad: float = 0.3, max_roll_rad: float = 0.0
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """body_pose_from_feet for N stances at once: feet (N, 4, 3) -> z, pitch, roll (N,)."""
     ground = feet_world[..., 2] - foot_radius_m
     front = 0.5 * (ground[:, 0] + ground[:, 1])
     hind = 0.5 * (ground[:, 2] + ground[:, 3])
     dx = 0.5 * (feet_world[:, 0, 0] + feet_world[:, 1, 0]) - 0.5 * (feet_world[:, 2, 0] + feet_world[:, 3, 0])
     pitch = np.clip(-np.arctan2(front - hind, np.maximum(dx, 0.05)), -max_pitch_rad, max_pitch_rad)
-    # each hip's own height over its foot is what the leg sees: hip z = z − hip_x · sin(pitch)
-    g = ground + HIP_X_M[None, :] * np.sin(pitch)[:, None]
+    if max_roll_rad > 0.0:
+        left = 0.5 * (ground[:, 0] + ground[:, 2])
+        right = 0.5 * (ground[:, 1] + ground[:, 3])
+        dy = 0.5 * (feet_world[:, 0, 1] + feet_world[:, 2, 1]) - 0.5 * (feet_world[:, 1, 1] + feet_world[:, 3, 1])
+        full = np.clip(np.arctan2(left - right, np.maximum(dy, 0.05)), -max_roll_rad, max_roll_rad)
+        # Roll only as far as the legs need: the least fraction of the side-to-side slope that
+        # brings the feet's height span (as the legs see it) within ROLL_SPAN_M. A rolled
+        # body on ground the legs can span level only moves its COM about for nothing.
+        level = leveled_ground(feet_world, foot_radius_m, pitch, 0.0)
+        roll = np.zeros_like(full)
+        need = np.flatnonzero((_span4(level) > ROLL_SPAN_M) & (full != 0.0))
+        if need.size:
+            base, full_need = level[need], full[need]
+            y = feet_world[need, :, 1]
+            lateral = y - y.mean(axis=-1, keepdims=True)
+            r_need = full_need.copy()
+            todo = np.ones(need.size, dtype=bool)
+            for f in ROLL_FRACTIONS[1:]:
+                fits = todo & (_span4(base - lateral * np.tan(f * full_need)[:, None]) <= ROLL_SPAN_M)
+                r_need[fits] = f * full_need[fits]
+                todo &= ~fits
+                if not todo.any():
+                    break
+            roll[need] = r_need
+    else:
+        roll = np.zeros_like(pitch)
+    # each hip's own height over its foot is what the leg sees
+    g = leveled_ground(feet_world, foot_radius_m, pitch, roll)
     z = hip_height(g.mean(axis=1), g.min(axis=1), g.max(axis=1), body_height_m)
-    return z, pitch
+    return z, pitch, roll
 
 
 BELLY_HALF_M = (0.12, 0.04, 0.025)   # half length, half width, half height of the trunk box
@@ -138,26 +197,49 @@ _BX, _BY = np.meshgrid(np.linspace(-BELLY_HALF_M[0], BELLY_HALF_M[0], 13),
 _BELLY_XY = np.column_stack([_BX.ravel(), _BY.ravel()])
 
 
-def reach_max_z(feet_world: np.ndarray, pitch: float, foot_radius_m: float) -> float:
-    """Highest body z at which the lowest hip (with pitch) still reaches its foot on the ground."""
-    g = np.asarray(feet_world, float)[:, 2] - foot_radius_m + HIP_X_M * math.sin(pitch)
+def reach_max_z(feet_world: np.ndarray, pitch: float, foot_radius_m: float, roll: float = 0.0) -> float:
+    """Highest body z at which the lowest hip (pitched, rolled) still reaches its foot."""
+    g = leveled_ground(feet_world, foot_radius_m, pitch, roll)
     return float(g.min() + HIP_ABOVE_LOWEST_MAX_M)
 
 
-def belly_min_z(grid, body_xy, yaw: float, pitch, clearance_m: float = BELLY_CLEARANCE_M) -> np.ndarray:
-    """Lowest body z (m) at which the trunk's underside clears the terrain, per pitch (N,).
+def belly_min_z(grid, body_xy, yaw: float, pitch, clearance_m: float = BELLY_CLEARANCE_M,
+                roll=0.0) -> np.ndarray:
+    """Lowest body z (m) at which the trunk's underside clears the terrain, per pose (N,).
 
     grid: anything with clearance_height_at(x, y) (the foothold grid's dilated heights).
     A point x along the body sits x·sin(pitch) lower in the world, so a nose-down body needs
-    more height over rocks ahead.
+    more height over rocks ahead; a point y to the side sits y·sin(roll) higher.
+    pitch and roll: scalars or (N,) arrays.
     """
     c, s_ = math.cos(yaw), math.sin(yaw)
     wx = body_xy[0] + c * _BELLY_XY[:, 0] - s_ * _BELLY_XY[:, 1]
     wy = body_xy[1] + s_ * _BELLY_XY[:, 0] + c * _BELLY_XY[:, 1]
     h = grid.clearance_height_at(wx, wy)                          # (M,)
-    sp = np.sin(np.atleast_1d(np.asarray(pitch, float)))          # (N,)
-    need = h[None, :] + _BELLY_XY[None, :, 0] * sp[:, None]
+    pitch = np.atleast_1d(np.asarray(pitch, float))
+    roll = np.broadcast_to(np.atleast_1d(np.asarray(roll, float)), pitch.shape)
+    sp = np.sin(pitch)
+    cpsr = np.cos(pitch) * np.sin(roll)
+    keep = _undominated(h, float(np.abs(sp).max(initial=0.0)), float(np.abs(cpsr).max(initial=0.0)))
+    bx, by, h = _BELLY_XY[keep, 0], _BELLY_XY[keep, 1], h[keep]
+    need = h[None, :] + bx[None, :] * sp[:, None] - by[None, :] * cpsr[:, None]
     return need.max(axis=1) + BELLY_HALF_M[2] + clearance_m
+
+
+def _undominated(h: np.ndarray, a_max: float, b_max: float) -> np.ndarray:
+    """Trunk points that can be the highest need h + x a − y b for some |a| ≤ a_max, |b| ≤ b_max.
+
+    A point another one beats (by more than rounding) at all four corners of that box is beaten
+    everywhere in it (the need is linear in a and b), so leaving it out cannot change the
+    maximum. On rocks most of the 65 points go, which matters when a beam asks for thousands of
+    attitudes at once."""
+    x, y = _BELLY_XY[:, 0], _BELLY_XY[:, 1]
+    worst = np.full((len(h), len(h)), np.inf)
+    for a in (-a_max, a_max):
+        for b in (-b_max, b_max):
+            v = h + x * a - y * b
+            np.minimum(worst, v[:, None] - v[None, :], out=worst)   # [m, k]: m over k
+    return ~(worst > 1e-9).any(axis=0)
 
 
 def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n: float) -> np.ndarray:
@@ -228,22 +310,6 @@ def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-@dataclass
-class BodyPose:
-    """Planar-ish body pose: position (3,), pitch and yaw (rad); roll is held level."""
-
-    pos: np.ndarray
-    pitch: float = 0.0
-    yaw: float = 0.0
-
-    def vec(self) -> np.ndarray:
-        return np.array([self.pos[0], self.pos[1], self.pos[2], self.pitch, self.yaw])
-
-    @classmethod
-    def from_vec(cls, v) -> "BodyPose":
-        return cls(np.array(v[:3], float), float(v[3]), float(v[4]))
-
-
 class BodyMove:
     """Minimum-jerk move between two body poses: eval(t) -> (pose vector (5,), rate (5,))."""
 
@@ -281,9 +347,11 @@ def shift_duration(start: np.ndarray, end: np.ndarray, base_s: float, speed_m_s:
     return max(base_s, d_xy / speed_m_s, d_z / climb_speed_m_s, t_acc)
 
 
-def rotation(pitch: float, yaw: float) -> np.ndarray:
-    """World-from-body rotation for yaw about z then pitch about the body y (roll 0)."""
+def rotation(pitch: float, yaw: float, roll: float = 0.0) -> np.ndarray:
+    """World-from-body rotation: yaw about z, then pitch about the body y, then roll about the
+    body x (R = Rz(yaw) Ry(pitch) Rx(roll))."""
     cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    return np.array([[cy * cp, -sy, cy * sp],
-                     [sy * cp, cy, sy * sp],
-                     [-sp, 0.0, cp]])
+    cr, sr = math.cos(roll), math.sin(roll)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])

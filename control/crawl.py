@@ -68,6 +68,7 @@ class CrawlParams:
     progress_m: float = 0.01
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
     max_pitch_rad: float = 0.35
+    max_roll_rad: float = math.radians(14.0)
     goal_x_m: float = 1.6
     margin_m: float = 0.02
     margin_buffer_m: float = 0.008   # planned COG margin beyond margin_m, for tracking error
@@ -136,8 +137,8 @@ class Crawl:
         self._last_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.done = False
         self.move: BodyMove | None = None
-        self.body_vec = np.zeros(5)          # desired x, y, z, pitch, yaw
-        self.body_rate = np.zeros(5)
+        self.body_vec = np.zeros(6)          # desired x, y, z, pitch, yaw, roll
+        self.body_rate = np.zeros(6)
         self.swing: SwingPath | None = None
         self.swing_pos = np.zeros(3)
         self.swing_vel = np.zeros(3)
@@ -312,8 +313,9 @@ class Crawl:
         self.est.update(self._feet_meas, state.imu_quat_xyzw, np.ones(N_LEGS, bool), t, state.q)
         self.est.start_rolling()
         pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-        self.body_vec = np.array([*self.est.pos, pitch, self.start_yaw])
-        self.body_rate = np.zeros(5)
+        roll = math.atan2(R[2, 1], R[2, 2])
+        self.body_vec = np.array([*self.est.pos, pitch, self.start_yaw, roll])
+        self.body_rate = np.zeros(6)
         self.seq.index = 0
         self.seq._enter(Phase.LOAD, t)     # the first step begins after one load period
         self._submit_plan()
@@ -456,17 +458,18 @@ class Crawl:
         if target_com is None:
             self._finish(t, f"support triangle of leg {leg}'s swing cannot hold the margin")
             return
-        z_now, pitch_now = body_pose_from_feet(feet, p.body_height_m, self.geo.foot_radius_m,
-                                               p.max_pitch_rad)
-        z_after, pitch_after = body_pose_from_feet(after, p.body_height_m, self.geo.foot_radius_m,
-                                                   p.max_pitch_rad)
+        z_now, pitch_now, roll_now = self._pose_for(feet)
+        z_after, pitch_after, roll_after = self._pose_for(after)
         goal_xy = self._body_for_com(target_com, com_now, self.feet_cmd_world)
         pitch_goal = 0.5 * (pitch_now + pitch_after)
-        z_reach = min(bodymod.reach_max_z(feet, pitch_goal, self.geo.foot_radius_m),
-                      bodymod.reach_max_z(after, pitch_goal, self.geo.foot_radius_m))
-        z_goal = max(0.5 * (z_now + z_after), min(self._belly_z(goal_xy, pitch_goal), z_reach))
-        z_goal = self.planner.clear_legs_z(self._grid, feet, goal_xy, pitch_goal, z_goal, z_reach)
-        goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw])
+        roll_goal = 0.5 * (roll_now + roll_after)
+        z_reach = min(bodymod.reach_max_z(feet, pitch_goal, self.geo.foot_radius_m, roll_goal),
+                      bodymod.reach_max_z(after, pitch_goal, self.geo.foot_radius_m, roll_goal))
+        z_goal = max(0.5 * (z_now + z_after),
+                     min(self._belly_z(goal_xy, pitch_goal, roll_goal), z_reach))
+        z_goal = self.planner.clear_legs_z(self._grid, feet, goal_xy, pitch_goal, z_goal, z_reach,
+                                           roll=roll_goal)
+        goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw, roll_goal])
         dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
                                      p.climb_speed_m_s, self._accel)
         self.move = BodyMove(self.body_vec, goal, t, dur)
@@ -516,19 +519,19 @@ class Crawl:
         else:
             aim = self._step_after[:, :2].mean(axis=0)
         end_com = cog_target(tri, aim, p.margin_m + p.margin_buffer_m)
-        z_after, pitch_after = body_pose_from_feet(self._step_after, p.body_height_m,
-                                                   self.geo.foot_radius_m, p.max_pitch_rad)
+        z_after, pitch_after, roll_after = self._pose_for(self._step_after)
         # with the swing foot at its target, where must the body be for the COM to be at end_com
         feet_end = self.feet_cmd_world.copy()
         feet_end[leg] = target
         com_now = self.body_vec[:2] + self._com_offset()
         com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
         end_xy = self._body_for_com(end_com, com_end_feet, feet_end)
-        z_reach = bodymod.reach_max_z(self._step_after, pitch_after, self.geo.foot_radius_m)
-        z_after = max(z_after, min(self._belly_z(end_xy, pitch_after), z_reach))
+        z_reach = bodymod.reach_max_z(self._step_after, pitch_after, self.geo.foot_radius_m,
+                                      roll_after)
+        z_after = max(z_after, min(self._belly_z(end_xy, pitch_after, roll_after), z_reach))
         z_after = self.planner.clear_legs_z(grid, self._step_after, end_xy, pitch_after, z_after,
-                                            z_reach)
-        end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw])
+                                            z_reach, roll=roll_after)
+        end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw, roll_after])
         # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
         d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])
         d_max = self._accel * self._swing_s ** 2 / bodymod.MIN_JERK_PEAK_ACC
@@ -543,13 +546,20 @@ class Crawl:
         """Body xy that puts the COM at com_target, the feet fixed: the legs trail the body."""
         return self.body_vec[:2] + (np.asarray(com_target) - com_now) / (1.0 - self._com_gain)
 
-    def _belly_z(self, body_xy, pitch: float) -> float:
+    def _belly_z(self, body_xy, pitch: float, roll: float = 0.0) -> float:
         """Lowest body height at body_xy that keeps the trunk off the rocks (the map)."""
-        return float(bodymod.belly_min_z(self._grid, body_xy, self.start_yaw, pitch)[0])
+        return float(bodymod.belly_min_z(self._grid, body_xy, self.start_yaw, pitch,
+                                         roll=roll)[0])
+
+    def _pose_for(self, feet_world: np.ndarray) -> tuple[float, float, float]:
+        """Body z, pitch and roll that follow the ground under these feet (4, 3)."""
+        p = self.p
+        return body_pose_from_feet(feet_world, p.body_height_m, self.geo.foot_radius_m,
+                                   p.max_pitch_rad, p.max_roll_rad)
 
     def _com_offset(self) -> np.ndarray:
         """COM minus body origin, world xy, for the commanded feet."""
-        R = rotation(self.body_vec[3], self.body_vec[4])
+        R = rotation(self.body_vec[3], self.body_vec[4], self.body_vec[5])
         return (R @ com_body(self._feet_cmd_body(), self.geo))[:2]
 
     def _next_support(self) -> np.ndarray | None:
@@ -565,15 +575,15 @@ class Crawl:
         self.est.touchdown(leg, self._feet_meas[leg])
         self.load[leg] = 0.0
         self.move = BodyMove(self.body_vec, self.body_vec, t, 1e-3)
-        self.body_rate = np.zeros(5)
+        self.body_rate = np.zeros(6)
         self._submit_plan()
 
     def _finish(self, t: float, reason: str) -> None:
         p = self.p
         feet = self.est.feet_world
-        z, pitch = body_pose_from_feet(feet, p.body_height_m, self.geo.foot_radius_m, p.max_pitch_rad)
+        z, pitch, roll = self._pose_for(feet)
         c = feet[:, :2].mean(axis=0)
-        goal = np.array([c[0], c[1], z, pitch, self.start_yaw])
+        goal = np.array([c[0], c[1], z, pitch, self.start_yaw, roll])
         self.move = BodyMove(self.body_vec, goal, t, 1.0)
         self.stop_reason = reason
         self.seq.stop(t, reason)
@@ -581,7 +591,7 @@ class Crawl:
 
     # -- command ----------------------------------------------------------------------------------
     def _feet_cmd_body(self) -> np.ndarray:
-        R = rotation(self.body_vec[3], self.body_vec[4])
+        R = rotation(self.body_vec[3], self.body_vec[4], self.body_vec[5])
         return (self.feet_cmd_world - self.body_vec[:3]) @ R
 
     def _command(self, t: float) -> JointCommand:
@@ -598,7 +608,7 @@ class Crawl:
             feet_w[seq.leg] = self.swing_pos
             vel_w[seq.leg] = self.swing_vel
         bx = self.body_vec
-        R = rotation(bx[3], bx[4])
+        R = rotation(bx[3], bx[4], bx[5])
         feet_b = (feet_w - bx[:3]) @ R
         vel_b = (vel_w - self.body_rate[:3]) @ R
         # weight split over the loaded feet at the desired COM

@@ -171,9 +171,8 @@ class FootholdGrid:
         ix, iy = self.index(x, y)
         nx, ny = grid.shape
         ins = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        out = np.full(np.shape(ix), outside, dtype=float)
-        out[ins] = grid[ix[ins], iy[ins]]
-        return out
+        inside = grid[np.clip(ix, 0, nx - 1), np.clip(iy, 0, ny - 1)]
+        return np.where(ins, inside, outside).astype(float, copy=False)
 
     def cost_at(self, x, y, relaxed: bool = False):
         grid = self.cost_relaxed if relaxed and self.cost_relaxed is not None else self.cost

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.body import (BELLY_CLEARANCE_M, HIP_ABOVE_LOWEST_MAX_M, HIP_X_M, belly_min_z,
-                          body_pose_from_feet_many)
+from control.body import (BELLY_CLEARANCE_M, HIP_ABOVE_LOWEST_MAX_M, belly_min_z,
+                          body_pose_from_feet_many, leveled_ground)
 from control.footholds import FootholdGrid
 from control.kinematics import knee_positions
 
@@ -46,6 +46,8 @@ class PlannerParams:
     path_y_m: float = 0.0
     shank_clearance_m: float = 0.004     # leg segments must stay this far above the terrain
     sway_m: float = 0.025                # the legs are checked clear with the body this far aside
+    max_pitch_rad: float = 0.3           # body attitude limits (the crawl's own, for its poses)
+    max_roll_rad: float = math.radians(14.0)
 
 
 @dataclass
@@ -65,6 +67,19 @@ class Plan:
     map_version: int = 0
     tier: int = 0                 # how many relaxations it took (0: none)
     rough_m: float = 0.0          # terrain height span the caller planned this step for
+
+
+def _to_body(dx, dy, dz, cp, sp, cr, sr):
+    """World offset → body frame of a body pitched then rolled (heading +x): Rx(r)ᵀ Ry(p)ᵀ d."""
+    u = sp * dx + cp * dz
+    return cp * dx - sp * dz, cr * dy + sr * u, -sr * dy + cr * u
+
+
+def _to_world(bx, by, bz, cp, sp, cr, sr):
+    """Body-frame offset → world: Ry(p) Rx(r) b."""
+    y = cr * by - sr * bz
+    z = sr * by + cr * bz
+    return cp * bx + sp * z, y, -sp * bx + cp * z
 
 
 def _offsets(radius_m: float, step_m: float) -> np.ndarray:
@@ -144,6 +159,9 @@ class FootstepPlanner:
         self.offsets_wide = _offsets(1.5 * params.search_radius_m, params.candidate_step_m)
         self.nominal = np.asarray(params.nominal_xy, float)
         self.hips = np.asarray(params.hips_xy, float)
+        # score the whole beam in one vectorised pass (False: one partial plan at a time, the
+        # same plans more slowly; the planner benchmark's reference)
+        self.batch_beam = True
 
     # Relaxations tried in turn when no plan is found:
     # (wide search, stride factor, leg-clearance check, rims and drops allowed at a price).
@@ -157,51 +175,67 @@ class FootstepPlanner:
                     next_leg: int, tier=TIERS[0], stride: float | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scored candidates for `leg`: (xyz (N, 3), cost (N,), nominal (2,)); infeasible dropped."""
+        (pts, cost), = self._candidates_many(grid, np.asarray(feet, float)[None], leg, body_td,
+                                             next_leg, tier, stride)[0]
+        return pts, cost, self._nominal(leg, body_td, tier, stride)
+
+    def _nominal(self, leg: int, body_td: np.ndarray, tier, stride: float | None) -> np.ndarray:
+        stride = self.p.stride_m * tier[1] if stride is None else stride
+        return body_td + self.nominal[leg] + np.array([3 * stride / 8, 0.0])
+
+    def _candidates_many(self, grid: FootholdGrid, feet_b: np.ndarray, leg: int,
+                         body_td: np.ndarray, next_leg: int, tier=TIERS[0],
+                         stride: float | None = None) -> tuple[list, np.ndarray]:
+        """_candidates for B stances at once (feet (B, 4, 3), the beam's partial plans): a list
+        of (xyz, cost) per stance and the nominal foothold. The candidate points are the same
+        for every stance; only what the other feet make of them differs, so one vectorised
+        pass serves the whole beam (each row's arithmetic is the single stance's, bit for bit).
+        """
         p = self.p
         wide, stride_f, shank, relaxed = tier
         stride = p.stride_m * stride_f if stride is None else stride
-        lead = 3 * stride / 8
-        nominal = body_td + self.nominal[leg] + np.array([lead, 0.0])
-        xy = nominal + (self.offsets_wide if wide else self.offsets)
-        cost = grid.cost_at(xy[:, 0], xy[:, 1], relaxed)
-        z = grid.foot_height_at(xy[:, 0], xy[:, 1]) + p.foot_radius_m
-        d2 = ((xy - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
-        cost = cost + p.kinematic_weight * d2
+        nominal = self._nominal(leg, body_td, tier, stride)
+        xy1 = nominal + (self.offsets_wide if wide else self.offsets)
+        cost1 = grid.cost_at(xy1[:, 0], xy1[:, 1], relaxed)
+        z1 = grid.foot_height_at(xy1[:, 0], xy1[:, 1]) + p.foot_radius_m
+        d2 = ((xy1 - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
+        cost1 = cost1 + p.kinematic_weight * d2
+        B, n1 = len(feet_b), len(xy1)
+        xy, cost, z = np.tile(xy1, (B, 1)), np.tile(cost1, B), np.tile(z1, B)
         # Reachability: every leg from the body pose the four feet call for at touch-down (height
         # and pitch follow the feet), and this leg again from its next lift-off.
-        n = len(xy)
-        feet4 = np.repeat(feet[None], n, axis=0)
+        n = B * n1
+        feet4 = np.repeat(feet_b, n1, axis=0)
         feet4[:, leg, :2] = xy
         feet4[:, leg, 2] = z
-        body_z, pitch = body_pose_from_feet_many(feet4, p.body_height_m, p.foot_radius_m)
+        body_z, pitch, roll = body_pose_from_feet_many(feet4, p.body_height_m, p.foot_radius_m,
+                                                       p.max_pitch_rad, p.max_roll_rad)
         # the trunk must clear the rocks under it: lift the body if the legs allow, else reject
         # the last-resort tiers accept a trunk closer to the rocks (the crawl then keeps the
         # body within the legs' reach rather than at the full clearance)
         belly = belly_min_z(grid, body_td, 0.0, pitch,
-                            RELAXED_BELLY_CLEARANCE_M if relaxed else BELLY_CLEARANCE_M)
-        g4 = feet4[:, :, 2] - p.foot_radius_m + HIP_X_M[None, :] * np.sin(pitch)[:, None]
+                            RELAXED_BELLY_CLEARANCE_M if relaxed else BELLY_CLEARANCE_M, roll)
+        g4 = leveled_ground(feet4, p.foot_radius_m, pitch, roll)
         body_z = np.maximum(body_z, belly)
-        cp, sp = np.cos(pitch), np.sin(pitch)
+        att = (np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll))
         affordable = np.isfinite(cost) & (belly <= g4.min(axis=1) + HIP_ABOVE_LOWEST_MAX_M)
         feas = np.ones(n, dtype=bool)
         for j in range(4):
             hx, hy = self.hips[j]
-            hip_x = body_td[0] + hx * cp
-            hip_z = body_z - hx * sp
-            dxw = feet4[:, j, 0] - hip_x
-            dzw = feet4[:, j, 2] - hip_z
-            dxb = cp * dxw - sp * dzw
-            drop = -(sp * dxw + cp * dzw)
-            dy = feet4[:, j, 1] - (body_td[1] + hy)
-            feas &= (drop >= p.min_hip_drop_m) & (dxb * dxb + dy * dy + drop * drop <= p.reach_m ** 2)
+            ox, oy, oz = _to_world(hx, hy, 0.0, *att)
+            dxb, dyb, dzb = _to_body(feet4[:, j, 0] - (body_td[0] + ox),
+                                     feet4[:, j, 1] - (body_td[1] + oy),
+                                     feet4[:, j, 2] - (body_z + oz), *att)
+            drop = -dzb
+            feas &= (drop >= p.min_hip_drop_m) & (dxb * dxb + dyb * dyb + drop * drop <= p.reach_m ** 2)
             if j == leg:
                 feas &= np.abs(dxb) <= p.reach_x_m
-        hip_z = body_z - self.hips[leg, 0] * sp        # the hip rides lower nose-down (front)
+        # the hip rides lower nose-down (front) and on the low side of a rolled body
+        ox, oy, oz = _to_world(self.hips[leg, 0], self.hips[leg, 1], 0.0, *att)
         for body_xy in (body_td, body_td + np.array([3 * stride / 4, 0.0])):
-            hip = body_xy + self.hips[leg]
-            dx = xy[:, 0] - hip[0]
-            dy = xy[:, 1] - hip[1]
-            drop = hip_z - z
+            dx = xy[:, 0] - (body_xy[0] + ox)
+            dy = xy[:, 1] - (body_xy[1] + oy)
+            drop = body_z + oz - z
             feas &= dx * dx + dy * dy + drop * drop <= p.reach_m ** 2
         reachable = feas.copy()
         feas &= affordable
@@ -216,7 +250,8 @@ class FootstepPlanner:
             for body_xy in (body_td + np.array([0.0, -sway]), body_td + np.array([0.0, sway]),
                             body_td + np.array([3 * stride / 4, -sway]),
                             body_td + np.array([3 * stride / 4, sway])):
-                ok &= self._legs_clear(grid, leg, xy[idx], z[idx], body_xy, body_z[idx], pitch[idx])
+                ok &= self._legs_clear(grid, leg, xy[idx], z[idx], body_xy, body_z[idx], pitch[idx],
+                                       roll[idx])
             clear[idx] = ok
             feas &= clear
         else:
@@ -224,39 +259,47 @@ class FootstepPlanner:
         # Static stability of the next swing: its support triangle holds the COG with the margin.
         if next_leg != leg:
             fixed = [j for j in range(4) if j not in (leg, next_leg)]
-            r = _inradius_many(feet[fixed[0], :2], feet[fixed[1], :2], xy)
-            stable = r >= p.margin_m + p.stability_slack_m
+            stable = np.concatenate([
+                _inradius_many(f[fixed[0], :2], f[fixed[1], :2], xy1) >= p.margin_m + p.stability_slack_m
+                for f in feet_b])
             feas &= stable
         else:
             stable = np.ones(n, dtype=bool)
         self.last_counts = (n, int(affordable.sum()), int(reachable.sum()), int(clear.sum()),
                             int(stable.sum()))
-        pts = np.column_stack([xy, z])
-        return pts[feas], cost[feas], nominal
+        pts = np.column_stack([xy1, z1])
+        out = []
+        for b in range(B):
+            keep = feas[b * n1:(b + 1) * n1]
+            out.append((pts[keep], cost1[keep]))
+        return out, nominal
 
     def _legs_clear(self, grid: FootholdGrid, leg: int, xy: np.ndarray, z: np.ndarray,
-                    body_xy: np.ndarray, body_z: np.ndarray, pitch: np.ndarray) -> np.ndarray:
-        """Shank and upper leg above the terrain for each candidate (body pitched, heading +x).
+                    body_xy: np.ndarray, body_z: np.ndarray, pitch: np.ndarray,
+                    roll: np.ndarray | float = 0.0) -> np.ndarray:
+        """Shank and upper leg above the terrain for each candidate (body pitched and rolled,
+        heading +x).
 
-        The pitch matters: at 0.2 rad a knee sits centimetres from where a level body puts it,
-        and a stance shank resting on a rock holds the body up off its foot."""
-        cp, sp = np.cos(pitch), np.sin(pitch)
-        dx, dy, dz = xy[:, 0] - body_xy[0], xy[:, 1] - body_xy[1], z - body_z
-        foot_b = np.column_stack([cp * dx - sp * dz, dy, sp * dx + cp * dz])
+        The attitude matters: at 0.2 rad a knee sits centimetres from where a level body puts
+        it, and a stance shank resting on a rock holds the body up off its foot."""
+        roll = np.broadcast_to(np.asarray(roll, float), np.shape(pitch))
+        att = (np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll))
+        foot_b = np.column_stack(_to_body(xy[:, 0] - body_xy[0], xy[:, 1] - body_xy[1],
+                                          z - body_z, *att))
         knee_b, ok = knee_positions(leg, foot_b)
         hip = np.array([self.hips[leg, 0], self.hips[leg, 1], 0.0])
         clear = ok.copy()
         for a, b, fr in ((knee_b, foot_b, (0.1, 0.35, 0.6)), (hip, knee_b, (0.5, 1.0))):
             for f in fr:
                 pb = a + (b - a) * f
-                wx = body_xy[0] + cp * pb[:, 0] + sp * pb[:, 2]
-                wy = body_xy[1] + pb[:, 1]
-                wz = body_z - sp * pb[:, 0] + cp * pb[:, 2]
-                clear &= grid.clearance_height_at(wx, wy) <= wz - self.p.shank_clearance_m - 0.005
+                ox, oy, oz = _to_world(pb[:, 0], pb[:, 1], pb[:, 2], *att)
+                clear &= (grid.clearance_height_at(body_xy[0] + ox, body_xy[1] + oy)
+                          <= body_z + oz - self.p.shank_clearance_m - 0.005)
         return clear
 
     def clear_legs_z(self, grid: FootholdGrid, feet_world: np.ndarray, body_xy, pitch: float,
-                     z0: float, z_max: float, step_m: float = 0.005, rise_m: float = 0.03) -> float:
+                     z0: float, z_max: float, step_m: float = 0.005, rise_m: float = 0.03,
+                     roll: float = 0.0) -> float:
         """Lowest body height from z0 up (at most z_max, rise_m) at which every leg's shank and
         upper leg clear the terrain with the feet where they are (4, 3); z0 when none does.
 
@@ -269,7 +312,8 @@ class FootstepPlanner:
         for leg in range(len(feet_world)):
             f = feet_world[leg]
             ok &= self._legs_clear(grid, leg, np.repeat(f[None, :2], len(zs), 0),
-                                   np.full(len(zs), f[2]), bxy, zs, np.full(len(zs), pitch))
+                                   np.full(len(zs), f[2]), bxy, zs, np.full(len(zs), pitch),
+                                   np.full(len(zs), roll))
             if not ok.any():
                 return z0
         return float(zs[np.argmax(ok)])
@@ -325,8 +369,17 @@ class FootstepPlanner:
             body_td = np.array([centre[0] + (i + 1) * stride / 4,
                                 centre[1] + (path_y_m - centre[1]) * min(1.0, 0.25 * (i + 1))])
             expanded = []
-            for total, feet, steps in beam:
-                pts, cost, nominal = self._candidates(grid, feet, leg, body_td, next_leg, tier, stride)
+            stances = np.stack([e[1] for e in beam])
+            if self.batch_beam:
+                scored, nominal = self._candidates_many(grid, stances, leg, body_td, next_leg,
+                                                        tier, stride)
+            else:
+                scored = []
+                for f in stances:
+                    one, nominal = self._candidates_many(grid, f[None], leg, body_td, next_leg,
+                                                         tier, stride)
+                    scored += one
+            for (total, feet, steps), (pts, cost) in zip(beam, scored):
                 if cost.size == 0:
                     continue
                 best = np.argsort(cost, kind="stable")[:width]

@@ -6,10 +6,16 @@ describe the same robot. Figures are the public LittleDog facts; the body box is
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from firmware_iface.messages import LEG_NAMES, N_LEGS
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 @dataclass(frozen=True)
@@ -22,20 +28,20 @@ class LegGeometry:
     lower_dz_m: float = 0.0985
     foot_radius_m: float = 0.01
 
-    @property
+    @cached_property
     def sx(self) -> np.ndarray:
         """+1 for front legs, −1 for hind legs, in leg order."""
-        return np.array([1.0 if n[0] == "F" else -1.0 for n in LEG_NAMES])
+        return _frozen(np.array([1.0 if n[0] == "F" else -1.0 for n in LEG_NAMES]))
 
-    @property
+    @cached_property
     def sy(self) -> np.ndarray:
         """+1 for left legs, −1 for right legs."""
-        return np.array([1.0 if n[1] == "L" else -1.0 for n in LEG_NAMES])
+        return _frozen(np.array([1.0 if n[1] == "L" else -1.0 for n in LEG_NAMES]))
 
-    @property
+    @cached_property
     def hips(self) -> np.ndarray:
         """(4, 3) hip roll joint positions in the body frame."""
-        return np.stack([self.sx * self.hip_x_m, self.sy * self.hip_y_m, np.zeros(N_LEGS)], axis=1)
+        return _frozen(np.stack([self.sx * self.hip_x_m, self.sy * self.hip_y_m, np.zeros(N_LEGS)], axis=1))
 
     @property
     def lower_m(self) -> float:

@@ -260,6 +260,8 @@ class GaitConfig:
                                          doc="peak body acceleration on rough ground")
     rough_shift_s: float = param(0.15, unit="s", lo=0.01, hi=5.0,
                                  doc="shortest COG shift on rough ground")
+    max_roll_deg: float = param(14.0, unit="deg", lo=0.0, hi=30.0,
+                                doc="the body rolls with the feet's side-to-side slope up to this (0: held level)")
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -281,12 +282,14 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = 
                          rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
                          rough_swing_s=g.rough_swing_s,
                          rough_body_accel_m_s2=g.rough_body_accel_m_s2,
-                         rough_shift_s=g.rough_shift_s)
+                         rough_shift_s=g.rough_shift_s,
+                         max_roll_rad=math.radians(g.max_roll_deg))
     pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
                             search_radius_m=pl.search_radius_m,
                             candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
                             kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
-                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m)
+                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m,
+                            max_roll_rad=math.radians(g.max_roll_deg))
     # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
     # features too, not only out of the perception cost map
     weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m,

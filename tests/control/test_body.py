@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 
 from control.body import (BodyMove, body_pose_from_feet, cog_target, inradius, inset_triangle,
@@ -51,7 +53,8 @@ def test_load_split_balances_force_and_moment():
 
 def test_body_height_and_pitch_follow_the_feet():
     feet = np.array([[0.1, 0.07, 0.06], [0.1, -0.07, 0.06], [-0.1, 0.07, 0.01], [-0.1, -0.07, 0.01]])
-    z, pitch = body_pose_from_feet(feet, 0.14, 0.01)
+    z, pitch, roll = body_pose_from_feet(feet, 0.14, 0.01)
+    assert roll == 0.0           # level side to side (and roll is off by default)
     assert pitch < -0.2          # front higher: nose up (negative pitch about +y)
     # pitched along the slope, every hip rides about 14 cm over its own foot
     hips_z = z - np.array([0.101, 0.101, -0.101, -0.101]) * np.sin(pitch)
@@ -59,10 +62,44 @@ def test_body_height_and_pitch_follow_the_feet():
     # one foot in a hole: the body comes down so that foot stays within reach (15 cm)
     hole = feet.copy()
     hole[:, 2] = [0.07, 0.07, 0.07, 0.02]
-    z, pitch = body_pose_from_feet(hole, 0.14, 0.01)
+    z, pitch, _ = body_pose_from_feet(hole, 0.14, 0.01)
     hips_z = z - np.array([0.101, 0.101, -0.101, -0.101]) * np.sin(pitch)
     assert hips_z[3] - (hole[3, 2] - 0.01) <= 0.15 + 1e-9
     assert np.all(hips_z - (hole[:, 2] - 0.01) >= 0.085 - 1e-9)
+
+
+def test_body_rolls_toward_the_low_side_only_as_far_as_the_legs_need():
+    from control.body import ROLL_SPAN_M, rotation
+    # left feet 7 cm above the right ones: a level body cannot both clear the high knees
+    # (8.5 cm) and reach the low feet (15 cm), a rolled one can
+    feet = np.array([[0.1, 0.075, 0.08], [0.1, -0.075, 0.01], [-0.1, 0.075, 0.08], [-0.1, -0.075, 0.01]])
+    _, _, level = body_pose_from_feet(feet, 0.14, 0.01)
+    assert level == 0.0
+    z, pitch, roll = body_pose_from_feet(feet, 0.14, 0.01, max_roll_rad=0.6)
+    assert abs(pitch) < 1e-9
+    assert 0.05 < roll < math.atan2(0.07, 0.15)        # left side up, less than the slope
+    # down the rolled body's axis the legs now span at most ROLL_SPAN_M, within their range
+    ground = feet - [0.0, 0.0, 0.01]
+    drop = -((ground - [0.0, 0.0, z]) @ rotation(pitch, 0.0, roll))[:, 2]
+    assert np.ptp(drop) <= ROLL_SPAN_M + 0.002
+    assert drop.max() <= 0.15 + 1e-9 and drop.min() >= 0.085 * math.cos(roll) - 1e-9
+    # within the legs' span the body stays level
+    mild = feet.copy()
+    mild[[0, 2], 2] = 0.05
+    assert body_pose_from_feet(mild, 0.14, 0.01, max_roll_rad=0.6)[2] == 0.0
+    # the limit holds
+    assert body_pose_from_feet(feet, 0.14, 0.01, max_roll_rad=0.1)[2] == 0.1
+
+
+def test_rotation_is_yaw_then_pitch_then_roll():
+    from control.body import rotation
+    def rz(a):
+        return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    def ry(a):
+        return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    def rx(a):
+        return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    assert np.allclose(rotation(0.3, 0.7, -0.2), rz(0.7) @ ry(0.3) @ rx(-0.2), atol=1e-12)
 
 
 def test_load_split_kernel_agrees_with_the_numpy_reference():

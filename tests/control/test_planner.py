@@ -155,3 +155,48 @@ def test_the_body_rises_until_no_stance_shank_rests_on_a_rock():
                                    np.zeros(1))[0]
     # the legs' reach caps the rise: then the body stays where it was sent
     assert planner.clear_legs_z(grid, feet, body_xy, 0.0, z0, z_max=z0) == z0
+
+
+def _rocks(seed=3, cell=0.005):
+    """A field of 3–9 cm blobs on flat ground, rough enough to need every planner tier."""
+    rng = np.random.default_rng(seed)
+    nx, ny = 160, 100
+    X, Y = np.meshgrid(np.arange(nx) * cell - 0.3, np.arange(ny) * cell - 0.25, indexing="ij")
+    H = np.zeros((nx, ny))
+    for _ in range(60):
+        cx, cy, r, h = rng.uniform(-0.3, 0.5), rng.uniform(-0.25, 0.25), rng.uniform(0.02, 0.05), rng.uniform(0.03, 0.09)
+        H = np.maximum(H, h * np.clip(1 - ((X - cx) ** 2 + (Y - cy) ** 2) / r ** 2, 0, None))
+    return H, cell, (-0.3, -0.25)
+
+
+def test_the_batched_beam_plans_exactly_what_one_stance_at_a_time_plans():
+    H, cell, origin = _rocks()
+    grid = foothold_grid(MapSnapshot(H, cell, origin))
+    planner = FootstepPlanner(PlannerParams(), ORDER)
+    feet = _stand_feet()
+    feet[:, 2] = grid.foot_height_at(feet[:, 0], feet[:, 1]) + 0.01
+    compared = 0
+    for index in range(4):
+        for stride in (0.08, 0.12):
+            plans = []
+            for batched in (True, False):
+                planner.batch_beam = batched
+                plan = planner.plan(grid, feet, index, stride)
+                plans.append((plan.ok, plan.tier, [(s.leg, s.target.tolist(), s.cost) for s in plan.steps]))
+            assert plans[0] == plans[1]
+            compared += len(plans[0][2])
+    assert compared >= 16          # most of these found a whole horizon
+
+
+def test_belly_height_ignores_only_trunk_points_that_can_never_be_highest():
+    from control.body import _BELLY_XY, BELLY_CLEARANCE_M, BELLY_HALF_M, belly_min_z
+    H, cell, origin = _rocks(seed=5)
+    grid = foothold_grid(MapSnapshot(H, cell, origin))
+    rng = np.random.default_rng(0)
+    pitch, roll = rng.uniform(-0.35, 0.35, 500), rng.uniform(-0.25, 0.25, 500)
+    for body_xy in ((0.0, 0.0), (0.12, -0.05), (0.25, 0.08)):
+        h = grid.clearance_height_at(body_xy[0] + _BELLY_XY[:, 0], body_xy[1] + _BELLY_XY[:, 1])
+        brute = (h[None] + _BELLY_XY[None, :, 0] * np.sin(pitch)[:, None]
+                 - _BELLY_XY[None, :, 1] * (np.cos(pitch) * np.sin(roll))[:, None]).max(axis=1)
+        fast = belly_min_z(grid, body_xy, 0.0, pitch, roll=roll)
+        assert np.array_equal(fast, brute + BELLY_HALF_M[2] + BELLY_CLEARANCE_M)
