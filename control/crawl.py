@@ -137,6 +137,7 @@ class Crawl:
         self._last_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self.done = False
         self.move: BodyMove | None = None
+        self.buffer_waived = 0               # swings planned with the bare margin (no buffer)
         self.body_vec = np.zeros(6)          # desired x, y, z, pitch, yaw, roll
         self.body_rate = np.zeros(6)
         self.swing: SwingPath | None = None
@@ -456,6 +457,11 @@ class Crawl:
         com_now = self.body_vec[:2] + com_off
         target_com = cog_target(tri, com_now, p.margin_m + p.margin_buffer_m)
         if target_com is None:
+            # a foot that touched down off its target can leave a triangle too small for the
+            # tracking buffer: the margin itself is what the swing needs (counted)
+            target_com = cog_target(tri, com_now, p.margin_m)
+            self.buffer_waived += target_com is not None
+        if target_com is None:
             self._finish(t, f"support triangle of leg {leg}'s swing cannot hold the margin")
             return
         z_now, pitch_now, roll_now = self._pose_for(feet)
@@ -519,6 +525,10 @@ class Crawl:
         else:
             aim = self._step_after[:, :2].mean(axis=0)
         end_com = cog_target(tri, aim, p.margin_m + p.margin_buffer_m)
+        if end_com is None:           # a triangle planned with the bare margin (see _start_step)
+            end_com = cog_target(tri, aim, p.margin_m)
+        if end_com is None:
+            end_com = np.asarray(self._step_target_com, float)
         z_after, pitch_after, roll_after = self._pose_for(self._step_after)
         # with the swing foot at its target, where must the body be for the COM to be at end_com
         feet_end = self.feet_cmd_world.copy()
@@ -682,6 +692,7 @@ class Crawl:
             "missed_touchdowns": self.seq.missed_touchdowns,
             "lift_off_timeouts": self.seq.wait_timeouts,
             "reshifts": self.seq.reshifts_total,
+            "margin_buffer_waived": self.buffer_waived,
             "aborted_swings": self.aborted_swings,
             "contact_wait_ticks": self.contact_wait_ticks,
             "lost_stance_feet": self.lost_feet,
