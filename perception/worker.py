@@ -43,6 +43,15 @@ def _crop(mask: np.ndarray, window: int) -> tuple[slice, slice]:
             slice(max(jj.min() - m, 0), min(jj.max() + m + 1, mask.shape[1])))
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cell by cell: equal, or both NaN (inf equals inf)."""
+    return (a == b) | (np.isnan(a) & np.isnan(b))
+
+
+def _grown(box: tuple[slice, slice], r: int, shape) -> tuple[slice, slice]:
+    return tuple(slice(max(b.start - r, 0), min(b.stop + r, n)) for b, n in zip(box, shape))
+
+
 def transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ T[:3, :3].T + T[:3, 3]
 
@@ -113,6 +122,9 @@ class OnboardPipeline:
             self.map.seed(initial_map["measured"], initial_map["bound"])
             self.heights[...] = initial_map["heights"]
             self.cost[...] = initial_map["cost"]
+        from perception.costmap import RADII_M, _radius_cells
+        # a height change moves the cost of cells this far away (the largest feature square)
+        self._cost_reach = max(_radius_cells(r, map_spec.cell_m) for r in RADII_M)
         self.library = None
         if fill:
             from perception.fill_terrain import prepare_library
@@ -192,10 +204,58 @@ class OnboardPipeline:
         self._t_prev_s = float(job.t_capture_s)
         return {"odom_scale": cal.scale, "odom_yaw_rate_rad_per_s": cal.yaw_rate_rad_s}
 
+    def _fill_window(self, win, seq: int) -> tuple[np.ndarray, int]:
+        """The window's heights: measured cells, and the occluded cells filled (Fill-Terrain).
+
+        Occluded cells are unknown cells a line of sight passed over; unknown cells no ray crossed
+        are simply out of view and stay unknown rather than being invented. Every occluded cell
+        of the window is filled afresh from the current measurements. (Keeping earlier fills
+        whose 9 x 9 patch inputs had not changed halved the filled cells, but raised the filled
+        cells' RMSE from 4.3-4.9 to 5.4-5.7 mm on a demo run's frames: an earlier fill was
+        conditioned on neighbours filled with less context.)"""
+        H = self.map.heights[win]
+        filled = H.copy()
+        if not self.fill:
+            return filled, 0
+        known = np.isfinite(H)
+        B = self.map.bound[win]
+        occluded = ~known & np.isfinite(B)
+        if not (known.any() and occluded.any()):
+            return filled, 0
+        from perception.fill_terrain import fill_terrain
+        sub = _crop(occluded, self.fill_kwargs["window"])
+        Hs, Ks, Os = H[sub], known[sub], occluded[sub]
+        U = np.maximum(B[sub], np.where(Ks, Hs, -np.inf))
+        filled[sub] = fill_terrain(Hs, U, self.library, seed=self.seed + seq, mask=Os,
+                                   **self.fill_kwargs)
+        return filled, int(Os.sum())
+
+    def _update_cost(self, win, filled: np.ndarray) -> int:
+        """Store the window's heights and recompute the cost of every cell whose features they
+        moved, over whole feature squares (the result is the whole map's cost_map, up to
+        rounding). Returns the number of cells re-costed."""
+        from perception.costmap import cost_map
+        moved = ~_same(filled, self.heights[win])
+        self.heights[win] = filled
+        if not moved.any():
+            return 0
+        r = self._cost_reach
+        ii, jj = np.nonzero(moved)
+        box = (slice(win[0].start + ii.min(), win[0].start + ii.max() + 1),
+               slice(win[1].start + jj.min(), win[1].start + jj.max() + 1))
+        box = _grown(box, r, self.spec.shape)          # cells whose features see a moved cell
+        ext = _grown(box, r, self.spec.shape)          # ... and the cells their features see
+        if not np.isfinite(self.heights[ext]).any():
+            self.cost[box] = np.nan
+            return 0
+        c = cost_map(self.heights[ext], self.spec.cell_m, ignore_missing=not self.fill)
+        inner = tuple(slice(b.start - e.start, b.stop - e.start) for b, e in zip(box, ext))
+        self.cost[box] = c[inner]
+        return (box[0].stop - box[0].start) * (box[1].stop - box[1].start)
+
     def process(self, job, depth=None, left=None, right=None) -> PipelineOutput:
         from firmware_iface.camera import CameraIntrinsics
         from perception.clouds import clouds_from_depth
-        from perception.costmap import cost_map
         from perception.icp import transform_points
 
         t0 = time.perf_counter()
@@ -234,31 +294,18 @@ class OnboardPipeline:
             nx, ny = self.spec.shape
             win = slice(max(i0 - m, 0), min(i1 + m, nx)), slice(max(j0 - m, 0), min(j1 + m, ny))
         filled_cells = 0
+        cost_cells = 0
         if win is not None:
-            H = self.map.heights[win]
-            known = np.isfinite(H)
-            # Occluded cells: unknown, but a line of sight passed over them. Unknown cells no ray
-            # crossed are simply out of view; they stay unknown rather than being invented.
-            occluded = ~known & np.isfinite(self.map.bound[win])
             t1 = time.perf_counter()
-            filled = H.copy()
-            if self.fill and known.any() and occluded.any():
-                from perception.fill_terrain import fill_terrain
-                sub = _crop(occluded, self.fill_kwargs["window"])
-                Hs, Ks, Os = H[sub], known[sub], occluded[sub]
-                U = np.maximum(self.map.bound[win][sub], np.where(Ks, Hs, -np.inf))
-                filled[sub] = fill_terrain(Hs, U, self.library, seed=self.seed + job.seq, mask=Os,
-                                           **self.fill_kwargs)
-                filled_cells = int(Os.sum())
+            filled, filled_cells = self._fill_window(win, job.seq)
             tm["fill_s"] = time.perf_counter() - t1
             t1 = time.perf_counter()
-            self.cost[win] = cost_map(filled, self.spec.cell_m, ignore_missing=not self.fill)
-            self.heights[win] = filled
+            cost_cells = self._update_cost(win, filled)
             tm["cost_s"] = time.perf_counter() - t1
         tm["total_s"] = time.perf_counter() - t0
         stats = {"accepted": bool(st.accepted), "reason": st.reason,
                  "correction_m": st.correction_m, "correction_deg": st.correction_deg,
-                 "fused_cells": st.fused_cells, "filled_cells": filled_cells,
+                 "fused_cells": st.fused_cells, "filled_cells": filled_cells, "cost_cells": cost_cells,
                  "coarse_points": int(clouds.coarse.shape[0]), "fine_points": int(clouds.fine.shape[0]),
                  "icp_rmse_m": float(st.icp.rmse) if st.icp is not None else float("nan"),
                  **odom, **tm}

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
                            result_hook_p50_s=h["result"]["p50_s"], result_hook_max_s=h["result"]["max_s"],
                            latency_p50_s=p["latency_p50_s"], latency_p95_s=p["latency_p95_s"],
                            camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"],
-                           hook=h)
+                           hook=h, stages=p.get("stages", {}))
             results.append(row)
             f = lambda k, scale=us: (f"{row[k] * scale:.0f}" if k in row else "-")  # noqa: E731
             line = (f"{mode:10} {row['capture']:9} {'yes' if row['success'] else 'no':>3} "
@@ -104,6 +104,10 @@ def run(args: argparse.Namespace) -> int:
                 print("    perception hook per tick kind, n p50/p99/max µs: " + "  ".join(
                     f"{k} {v['n']} {v['p50_s'] * us:.0f}/{v['p99_s'] * us:.0f}/{v['max_s'] * us:.0f}"
                     for k, v in h.items() if v["n"]), flush=True)
+                st = row["stages"]
+                print(f"    {row['frames']} frames; stages p50/p95 ms: " + "  ".join(
+                    f"{k[:-2]} {v['p50_s'] * ms:.1f}/{v['p95_s'] * ms:.1f}" for k, v in st.items()),
+                    flush=True)
     print()
     print(head)
     for line in lines:

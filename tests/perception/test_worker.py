@@ -3,6 +3,7 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from perception.icp import IcpResult
 from perception.mapping import pose
@@ -48,3 +49,76 @@ def test_without_learning_the_pipeline_reports_no_calibration():
     pipe = _pipeline(False)
     st = SimpleNamespace(accepted=True, icp=_fit())
     assert pipe._learn(SimpleNamespace(pose_guess=np.eye(4), t_capture_s=0.0), np.eye(4), st) == {}
+
+
+# -- Fill-Terrain and the cost map on the window a frame changed --------------------------------
+def _rocks(shape, seed):
+    rng = np.random.default_rng(seed)
+    i, j = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    h = np.zeros(shape)
+    for _ in range(12):
+        ci, cj, s, a = rng.uniform(0, shape[0]), rng.uniform(0, shape[1]), rng.uniform(4, 10), rng.uniform(0.005, 0.03)
+        h += a * np.exp(-((i - ci) ** 2 + (j - cj) ** 2) / (2 * s * s))
+    return h
+
+
+@pytest.fixture
+def filled_pipeline(tmp_path):
+    lib = tmp_path / "lib.npz"
+    np.savez(lib, a=_rocks((60, 60), 1), b=_rocks((60, 60), 2))
+    spec = SimpleNamespace(shape=(120, 100), origin_xy=(0.0, 0.0), cell_m=0.005)
+    pipe = OnboardPipeline(spec, fill=True, library_path=str(lib), samples=20)
+    truth = _rocks(spec.shape, 3)
+    H = truth.copy()
+    B = np.full(spec.shape, np.inf)
+    B[10:110, 10:90] = truth[10:110, 10:90] + 0.02       # the view: sight lines above the ground
+    H[~np.isfinite(B)] = np.nan                           # out of view: unknown, no bound
+    for i0, j0 in ((30, 30), (60, 50), (80, 20)):
+        H[i0:i0 + 6, j0:j0 + 8] = np.nan                  # shadows behind rocks
+    pipe.map.heights[...] = H
+    pipe.map.bound[...] = B
+    return pipe
+
+
+def _nan_equal(a, b, atol=0.0):
+    return np.array_equal(np.isnan(a), np.isnan(b)) and np.allclose(a[~np.isnan(a)], b[~np.isnan(b)],
+                                                                     atol=atol, rtol=0)
+
+
+def _step(pipe, win, seq):
+    filled, n = pipe._fill_window(win, seq)
+    pipe._update_cost(win, filled)
+    return n
+
+
+def test_the_window_fills_its_shadows_and_leaves_what_no_sight_line_crossed(filled_pipeline):
+    pipe = filled_pipeline
+    win = (slice(5, 100), slice(15, 95))          # reaches out of view
+    H0 = pipe.map.heights.copy()
+    occluded = ~np.isfinite(H0) & np.isfinite(pipe.map.bound)
+    assert _step(pipe, win, 1) == occluded[win].sum() == 3 * 48
+    first = pipe.heights.copy()
+    kn = np.isfinite(H0[win])
+    assert np.array_equal(first[win][kn], H0[win][kn])                      # measured cells kept
+    assert np.isfinite(first[win][occluded[win]]).all()                     # shadows filled
+    out = ~np.isfinite(pipe.map.bound[win])
+    assert out.sum() > 500 and np.isnan(first[win][out]).all()             # out of view: unknown
+    assert np.isnan(np.delete(first, np.r_[5:100], axis=0)).all()          # nothing outside
+
+
+def test_the_cost_of_a_window_is_the_whole_maps(filled_pipeline):
+    """Cells near a window's edge get whole feature squares (the map's own cost_map, up to
+    rounding), also outside the window, and in the no-fill ablation."""
+    from perception.costmap import cost_map
+    pipe = filled_pipeline
+    _step(pipe, (slice(20, 70), slice(15, 60)), 1)
+    _step(pipe, (slice(50, 110), slice(40, 90)), 2)
+    assert _nan_equal(pipe.cost, cost_map(pipe.heights, pipe.spec.cell_m), atol=1e-8)
+    assert np.isfinite(pipe.cost).sum() > 2000
+    nofill = OnboardPipeline(pipe.spec, fill=False)
+    nofill.map.heights[...] = pipe.map.heights
+    nofill.map.bound[...] = pipe.map.bound
+    _step(nofill, (slice(20, 70), slice(15, 60)), 1)
+    _step(nofill, (slice(50, 110), slice(40, 90)), 2)
+    assert _nan_equal(nofill.cost, cost_map(nofill.heights, pipe.spec.cell_m, ignore_missing=True),
+                      atol=1e-8)
