@@ -75,10 +75,77 @@ def apply_terrain_texture(world: SimWorld, texture: np.ndarray | None = None) ->
     return tex_id
 
 
+class TerrainTiles:
+    """The terrain as visual-only mesh tiles, shown only where they may enter the view.
+
+    TinyRenderer transforms and clips every triangle of every visible shape: the whole-board
+    heightfield (481 x 201 cells, 190 k triangles) costs ~50 ms a frame although the camera sees
+    a fifth of it. The tiles carry the heightfield's own triangles (its vertices and diagonals,
+    measured: depth within 4 um of the heightfield's), and each frame hides (alpha 0: not drawn)
+    the tiles whose bounding box lies wholly outside one side of the view frustum, nearer than
+    the near plane or beyond the valid range (whose pixels are invalid anyway): the image is
+    exactly that of all tiles shown. The heightfield's own visual is hidden. The tiles change
+    the physics of the world they are in (measured: pybullet's stepping differs with them),
+    so they go only into a world that only renders."""
+
+    def __init__(self, world: SimWorld, tile_cells: int = 16):
+        t = world.terrain
+        H = np.asarray(t.heights, float)
+        nx, ny = H.shape
+        self.client = world.client
+        self.bodies, boxes = [], []
+        for i0 in range(0, nx - 1, tile_cells):
+            for j0 in range(0, ny - 1, tile_cells):
+                i1, j1 = min(i0 + tile_cells, nx - 1), min(j0 + tile_cells, ny - 1)
+                ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
+                V = np.stack([t.origin_xy[0] + ii * t.cell_m, t.origin_xy[1] + jj * t.cell_m,
+                              H[ii, jj]], -1).reshape(-1, 3)
+                m = j1 - j0 + 1
+                a, b = np.meshgrid(np.arange(i1 - i0), np.arange(j1 - j0), indexing="ij")
+                v00 = (a * m + b).ravel()
+                v01, v10, v11 = v00 + 1, v00 + m, v00 + m + 1
+                # the heightfield's diagonal (x, j + 1)-(x + 1, j), wound to face up
+                idx = np.stack([v00, v10, v01, v10, v11, v01], 1).ravel()
+                vs = pb.createVisualShape(pb.GEOM_MESH, vertices=V.tolist(), indices=idx.tolist(),
+                                          rgbaColor=[0.62, 0.55, 0.47, 1], physicsClientId=self.client)
+                self.bodies.append(pb.createMultiBody(0, -1, vs, physicsClientId=self.client))
+                lo, hi = V.min(axis=0), V.max(axis=0)
+                boxes.append([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                              for z in (lo[2], hi[2])])
+        self.corners = np.array(boxes)               # (tiles, 8, 3) world
+        self.shown = np.ones(len(self.bodies), bool)
+        pb.changeVisualShape(world.terrain_id, -1, rgbaColor=[1, 1, 1, 0], physicsClientId=self.client)
+
+    def visible(self, T_world_cam: np.ndarray, K: CameraIntrinsics, near_m: float,
+                far_m: float) -> np.ndarray:
+        """Tiles not wholly outside one plane of the frustum (pixel edges, a pixel of slack)."""
+        R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+        P = (self.corners - t) @ R                   # camera frame: x right, y down, z forward
+        x, y, z = P[..., 0], P[..., 1], P[..., 2]
+        out = ((z < near_m).all(1) | (z > far_m).all(1)
+               | (K.fx * x + (K.cx + 1.0) * z < 0).all(1)
+               | (K.fx * x + (K.cx - K.width - 1.0) * z > 0).all(1)
+               | (K.fy * y + (K.cy + 1.0) * z < 0).all(1)
+               | (K.fy * y + (K.cy - K.height - 1.0) * z > 0).all(1))
+        return ~out
+
+    def show(self, visible: np.ndarray) -> None:
+        for k in np.flatnonzero(visible != self.shown):
+            pb.changeVisualShape(self.bodies[k], -1, rgbaColor=[0.62, 0.55, 0.47, float(visible[k])],
+                                 physicsClientId=self.client)
+        self.shown = visible.copy()
+
+
 class SimStereoCamera(StereoCamera):
+    """own_world: `world` exists only to render this camera (the render process's), so the
+    terrain tiles go into it; otherwise an ideal-depth camera renders from a private copy of the
+    world (terrain and robot, posed from `world` at each frame), leaving `world`'s physics
+    untouched. tiles=False renders the whole heightfield (the rendered mode always does: the
+    tiles carry no texture)."""
+
     def __init__(self, world: SimWorld, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
-                 mode: str = "ideal"):
+                 mode: str = "ideal", tiles: bool = True, own_world: bool = False):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"SimStereoCamera mode {mode!r}: expected one of {MODES}")
@@ -90,8 +157,22 @@ class SimStereoCamera(StereoCamera):
         self.near, self.far = min_range_m * 0.5, max_range_m * 1.5
         self.min_range_m, self.max_range_m = min_range_m, max_range_m
         self._proj = projection_matrix(intrinsics, self.near, self.far)
+        self._render_world, self._tiles = world, None
+        self._private = mode == "ideal" and tiles and not own_world
         if mode == "rendered":
             apply_terrain_texture(world)
+        elif tiles:
+            self._prepare()
+
+    def _prepare(self) -> None:
+        if self._private:
+            self._render_world = SimWorld(self.world.terrain, limits=self.world.limits)
+        self._tiles = TerrainTiles(self._render_world)
+
+    def _close(self) -> None:
+        if self._private and self._render_world is not self.world:
+            self._render_world.close()
+            self._render_world, self._tiles = self.world, None
 
     def _grab(self, timeout_s: float) -> StereoFrame | None:
         w = self.world
@@ -100,6 +181,13 @@ class SimStereoCamera(StereoCamera):
     def frame_at(self, T_world_body: np.ndarray, t_s: float = 0.0) -> StereoFrame:
         """The frame the camera would take with the body at T_world_body."""
         T_wc = np.asarray(T_world_body, float) @ self.T_body_cam
+        if self._private and self._tiles is None:
+            self._prepare()                  # closed and used again
+        rw = self._render_world
+        if rw is not self.world:
+            # the private copy's robot where the physics robot is (its legs may be in view)
+            pos, quat = pb.getBasePositionAndOrientation(self.world.robot, physicsClientId=self.world.client)
+            rw.reset_robot(self.world.joint_state()[0], pos, quat)
         frame = StereoFrame(t_s=t_s, intrinsics=self.intrinsics, T_body_cam=self.T_body_cam.copy(),
                             baseline_m=self.baseline_m)
         if self.mode == "ideal":
@@ -120,10 +208,12 @@ class SimStereoCamera(StereoCamera):
     def render_depth(self, T_world_cam: np.ndarray) -> np.ndarray:
         """Metric depth along the optical axis (H, W) float32, NaN outside the valid range."""
         K = self.intrinsics
+        if self._tiles is not None:
+            self._tiles.show(self._tiles.visible(T_world_cam, K, self.near, self.max_range_m))
         _, _, _, zbuf, _ = pb.getCameraImage(K.width, K.height, self._view(T_world_cam), self._proj,
                                              renderer=pb.ER_TINY_RENDERER,
                                              flags=pb.ER_NO_SEGMENTATION_MASK,
-                                             physicsClientId=self.world.client)
+                                             physicsClientId=self._render_world.client)
         zbuf = np.asarray(zbuf, dtype=np.float64).reshape(K.height, K.width)
         depth = self.far * self.near / (self.far - (self.far - self.near) * zbuf)
         depth[(depth < self.min_range_m) | (depth > self.max_range_m)] = np.nan

@@ -57,7 +57,7 @@ def _render_main(terrain_shm: str, terrain_meta: dict, limits, camera_kwargs: di
     tshm.close()
     world = SimWorld(Terrain(heights, terrain_meta["cell_m"], terrain_meta["origin_xy"],
                              terrain_meta["name"]), limits=limits)
-    cam = SimStereoCamera(world, **camera_kwargs)
+    cam = SimStereoCamera(world, own_world=True, **camera_kwargs)     # this world only renders
     K = cam.intrinsics
     shape = (K.height, K.width)
     shm, views = None, None

@@ -102,3 +102,46 @@ def test_render_process_death_mid_capture_raises_camera_error(world):
     finally:
         shm.close()
         shm.unlink()
+
+
+def test_terrain_tiles_render_the_heightfields_depth_and_culling_changes_no_pixel(world):
+    """The ideal camera renders visual-only tiles of the heightfield's own triangles in a
+    private copy of the world, showing only tiles that may enter the view: depth within 10 um
+    of the whole heightfield's, the same valid pixels, and exactly the image with every tile
+    shown. The physics world gets no bodies."""
+    import pybullet as pb
+
+    from sim_backend.camera import SimStereoCamera, mount_transform
+    intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+    T_bc = mount_transform((0.12, 0.0, 0.02), 35.0)
+    bodies = pb.getNumBodies(physicsClientId=world.client)
+    tiled = SimStereoCamera(world, intr, T_bc, tiles=True).open()
+    whole = SimStereoCamera(world, intr, T_bc, tiles=False)
+    assert pb.getNumBodies(physicsClientId=world.client) == bodies
+    try:
+        T = world.base_pose().matrix
+        for dx, yaw in ((0.0, 0.0), (0.25, 0.3), (0.5, -0.5)):
+            Tb = T.copy()
+            c, s = math.cos(yaw), math.sin(yaw)
+            Tb[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ T[:3, :3]
+            Tb[0, 3] += dx
+            d = tiled.frame_at(Tb).depth_m
+            ref = whole.frame_at(Tb).depth_m
+            shown = tiled._tiles.shown
+            assert 0 < shown.sum() < 0.6 * shown.size, shown.sum()
+            ok = np.isfinite(ref)
+            assert ok.sum() > 0.5 * ok.size
+            assert np.array_equal(np.isfinite(d), ok)
+            assert np.abs(d[ok] - ref[ok]).max() < 1e-5
+            tiled._tiles.show(np.ones(shown.size, bool))
+            T_wc = Tb @ tiled.T_body_cam
+            _, _, _, zbuf, _ = pb.getCameraImage(W, H, tiled._view(T_wc), tiled._proj,
+                                                 renderer=pb.ER_TINY_RENDERER,
+                                                 flags=pb.ER_NO_SEGMENTATION_MASK,
+                                                 physicsClientId=tiled._render_world.client)
+            full = tiled.far * tiled.near / (tiled.far - (tiled.far - tiled.near) *
+                                             np.asarray(zbuf, float).reshape(H, W))
+            full[(full < tiled.min_range_m) | (full > tiled.max_range_m)] = np.nan
+            assert np.array_equal(full.astype(np.float32), d, equal_nan=True)
+    finally:
+        tiled.close()
