@@ -11,7 +11,10 @@ map an unknown (NaN) cell either makes the feature NaN (default) or is skipped
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 #: neighbourhood half-widths (m); a square of side 2*round(r/cell_m)+1 cells. The foot radius is 1 cm.
 RADII_M = (0.01, 0.02, 0.04)
@@ -36,6 +39,30 @@ def _integral(stack: np.ndarray) -> np.ndarray:
     c = np.zeros((q, nx + 1, ny + 1))
     np.cumsum(stack, axis=1, out=c[:, 1:, 1:])
     np.cumsum(c[:, 1:, 1:], axis=2, out=c[:, 1:, 1:])
+    return c
+
+
+@njit(cache=True)
+def _cell_tables(h0, known):
+    """The eleven summed-area tables of terrain_features (m, 1 - m, h, h^2, I, J, I^2, J^2, IJ,
+    I h, J h), cell-major (nx + 1, ny + 1, 11) so a window's corner sums are contiguous; the same
+    sequential sums as _integral's two cumsums."""
+    nx, ny = known.shape
+    c = np.zeros((nx + 1, ny + 1, 11))
+    for i in range(nx):
+        fi = float(i)
+        for j in range(ny):
+            m = 1.0 if known[i, j] else 0.0
+            h = h0[i, j]
+            I = fi * m
+            J = float(j) * m
+            v = (m, 1.0 - m, h, h * h, I, J, I * I, J * J, I * J, I * h, J * h)
+            for q in range(11):
+                c[i + 1, j + 1, q] = c[i, j + 1, q] + v[q]
+    for i in range(1, nx + 1):
+        for j in range(1, ny + 1):
+            for q in range(11):
+                c[i, j, q] = c[i, j - 1, q] + c[i, j, q]
     return c
 
 
@@ -126,14 +153,103 @@ def terrain_features(heights: np.ndarray, cell_m: float, *, radii_m=RADII_M,
     return out
 
 
+@njit(cache=True)
+def _cost_kernel(tables, known, h0, ks, wts, cell_m, ignore_missing, out):
+    """cost_map_numpy's arithmetic cell by cell, straight from the summed-area tables: one pass
+    over the map instead of some fifty whole-array temporaries per radius."""
+    nx, ny = known.shape
+    vals = np.empty(11)
+    for i in range(nx):
+        for j in range(ny):
+            z = 0.0
+            nan = False
+            kn = known[i, j]
+            fi, fj = float(i), float(j)
+            for r in range(ks.shape[0]):
+                k = ks[r]
+                lo_i, hi_i = max(i - k, 0), min(i + k + 1, nx)
+                lo_j, hi_j = max(j - k, 0), min(j + k + 1, ny)
+                for q in range(11):
+                    vals[q] = (tables[hi_i, hi_j, q] - tables[lo_i, hi_j, q]
+                               - tables[hi_i, lo_j, q] + tables[lo_i, lo_j, q])
+                n, n_missing, S, SS = vals[0], vals[1], vals[2], vals[3]
+                SI, SJ, SII, SJJ, SIJ, SIh, SJh = vals[4], vals[5], vals[6], vals[7], vals[8], vals[9], vals[10]
+                if ignore_missing:
+                    invalid = n < 1 or not kn
+                else:
+                    invalid = n_missing > 0.5
+                if invalid:
+                    if not ignore_missing:
+                        nan = True
+                    continue
+                # n >= 1 here (a valid window holds a known cell)
+                mean = S / n
+                var = max(SS / n - mean * mean, 0.0)
+                sx, sy = SI - n * fi, SJ - n * fj
+                sxx = SII - 2 * fi * SI + n * fi * fi
+                syy = SJJ - 2 * fj * SJ + n * fj * fj
+                sxy = SIJ - fi * SJ - fj * SI + n * fi * fj
+                sxh, syh = SIh - fi * S, SJh - fj * S
+                cxx = sxx - sx * sx / n
+                cyy = syy - sy * sy / n
+                cxy = sxy - sx * sy / n
+                cxh = sxh - sx * S / n
+                cyh = syh - sy * S / n
+                det = cxx * cyy - cxy * cxy
+                if det > 1e-9 * max(cxx * cyy, 1e-30):
+                    b = (cyy * cxh - cxy * cyh) / det
+                    c = (cxx * cyh - cxy * cxh) / det
+                    z += wts[0, r] * (math.hypot(b, c) / cell_m)
+                elif not ignore_missing:
+                    nan = True
+                if kn:
+                    diff = h0[i, j] - mean
+                    z += wts[1, r] * max(-diff, 0.0)
+                    z += wts[2, r] * max(diff, 0.0)
+                elif not ignore_missing:
+                    nan = True
+                z += wts[3, r] * math.sqrt(var)
+            if (ignore_missing and not kn) or (not ignore_missing and nan):
+                out[i, j] = np.nan
+            else:
+                out[i, j] = 1.0 - math.exp(-z)
+
+
 def cost_map(heights: np.ndarray, cell_m: float, *, ignore_missing: bool = False,
              radii_m=RADII_M, weights=None) -> np.ndarray:
     """Foothold cost in [0, 1) per cell: 1 - exp(-z), z the weighted sum of scaled features.
 
     With ignore_missing=False a cell is NaN when any unknown cell lies in its largest
     neighbourhood; with ignore_missing=True only unknown cells themselves are NaN, and a
-    degenerate plane fit contributes no slope term.
+    degenerate plane fit contributes no slope term. (A numba kernel; cost_map_numpy is its
+    plain-numpy reference.)
     """
+    w = COST_WEIGHTS if weights is None else weights
+    h = _check(heights, cell_m)
+    known = np.isfinite(h)
+    if not known.any():
+        raise ValueError("heights has no known cell; features cannot be computed")
+    h0 = np.where(known, h - h[known].mean(), 0.0)
+    tables = _cell_tables(h0, known)
+    ks = np.array([_radius_cells(r, cell_m) for r in radii_m], np.int64)
+    wts = np.array([[w[kind][ir] / FEATURE_SCALES[kind] for ir in range(len(radii_m))]
+                    for kind in ("slope", "hole", "crest", "std")])
+    out = np.empty(h.shape)
+    _cost_kernel(tables, known, h0, ks, wts, float(cell_m), bool(ignore_missing), out)
+    return out
+
+
+def warmup() -> None:
+    """Compile (or load from the numba cache) before any control loop starts."""
+    h = np.zeros((12, 12))
+    h[3, 4] = np.nan
+    for ignore in (False, True):
+        cost_map(h, 0.005, ignore_missing=ignore)
+
+
+def cost_map_numpy(heights: np.ndarray, cell_m: float, *, ignore_missing: bool = False,
+                   radii_m=RADII_M, weights=None) -> np.ndarray:
+    """The plain-numpy cost map (terrain_features, then the weighted sum): cost_map's reference."""
     w = COST_WEIGHTS if weights is None else weights
     f = terrain_features(heights, cell_m, radii_m=radii_m, ignore_missing=ignore_missing)
     z = np.zeros(np.shape(heights))

@@ -18,6 +18,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "control.kinematics:warm_kernels",     # the crawl's per-tick kernels
     "perception.heightmap",                # clouds, NN index, ICP, fusion, line-of-sight bound
     "perception.fill_terrain",
+    "perception.costmap",                  # the cost map of each frame's window
 )
 
 

@@ -104,3 +104,20 @@ def test_bad_input():
         cost_map(np.full((5, 5), np.nan), CELL)
     with pytest.raises(ValueError, match="2-D"):
         cost_map(np.zeros(5), CELL)
+
+
+@pytest.mark.parametrize("ignore_missing", [False, True])
+def test_the_cost_kernel_matches_the_numpy_cost_map(ignore_missing):
+    from perception.costmap import cost_map_numpy
+    rng = np.random.default_rng(4)
+    i, j = np.meshgrid(np.arange(70), np.arange(55), indexing="ij")
+    h = 0.02 * np.sin(i / 6.0) * np.cos(j / 9.0) + rng.normal(0, 0.002, i.shape)
+    h[rng.random(h.shape) < 0.002] = np.nan         # scattered holes
+    h[20:28, 30:41] = np.nan                         # a shadow
+    h[:, 50:] = 0.01                                 # a flat strip: degenerate planes at radius 1
+    h[0:3, 50:52] = np.nan
+    got = cost_map(h, CELL, ignore_missing=ignore_missing)
+    ref = cost_map_numpy(h, CELL, ignore_missing=ignore_missing)
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+    assert np.isfinite(got).sum() > 500 and np.isnan(got).sum() >= 90
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12, equal_nan=True)
