@@ -57,6 +57,8 @@ class SimWorld:
         self.robot = self._load_robot(friction, rotor_inertia_kgm2, fixed_base)
         self.t = 0.0
         self.steps = 0
+        self._contacts_step = -1
+        self._contacts_cache: tuple = ()
         self.q_d = np.zeros(N_JOINTS)
         self.qd_d = np.zeros(N_JOINTS)
         self.kp = np.zeros(N_JOINTS)
@@ -102,6 +104,7 @@ class SimWorld:
                  for j in range(pb.getNumJoints(robot, physicsClientId=c))}
         self.joint_ids = [names[f"{leg}_{n}"] for leg in LEG_NAMES for n in ("hip_roll", "hip_pitch", "knee")]
         self.foot_links = [names[f"{leg}_foot_fixed"] for leg in LEG_NAMES]
+        self._leg_of_link = {link: i for i, link in enumerate(self.foot_links)}
         # Let the servo own the joints: switch off pybullet's default velocity motors.
         pb.setJointMotorControlArray(robot, self.joint_ids, pb.VELOCITY_CONTROL,
                                      forces=[0.0] * N_JOINTS, physicsClientId=c)
@@ -159,23 +162,38 @@ class SimWorld:
         lin, ang = pb.getBaseVelocity(self.robot, physicsClientId=c)
         return BasePose(np.array(pos), np.array(quat), np.array(lin), np.array(ang))
 
+    def _contacts(self) -> tuple:
+        """The robot's contact points with the terrain at this physics step (one query a step,
+        shared by foot_contacts and body_contact)."""
+        if self._contacts_step != self.steps:
+            self._contacts_cache = pb.getContactPoints(self.robot, self.terrain_id,
+                                                       physicsClientId=self.client)
+            self._contacts_step = self.steps
+        return self._contacts_cache
+
     def foot_contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """(4,) contact flags and (4, 3) ground reaction forces on the feet, world frame."""
-        force = np.zeros((N_LEGS, 3))
-        for i, link in enumerate(self.foot_links):
-            for cp in pb.getContactPoints(self.robot, self.terrain_id, linkIndexA=link,
-                                          physicsClientId=self.client):
-                # contact normal points from B (terrain) to A (foot)
-                force[i] += cp[9] * np.asarray(cp[7])
-                force[i] += cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
+        # per foot, in pybullet's contact order, the same float operations as numpy's
+        # elementwise `f += fn * n; f += f1 * l1 + f2 * l2` (bit for bit), in plain floats
+        acc = [[0.0, 0.0, 0.0] for _ in range(N_LEGS)]
+        leg_of = self._leg_of_link
+        for cp in self._contacts():
+            i = leg_of.get(cp[3])
+            if i is None:
+                continue
+            f = acc[i]
+            fn, n, f1, l1, f2, l2 = cp[9], cp[7], cp[10], cp[11], cp[12], cp[13]
+            for k in range(3):
+                f[k] = f[k] + fn * n[k]
+            for k in range(3):
+                f[k] = f[k] + (f1 * l1[k] + f2 * l2[k])
+        force = np.array(acc)
         return force[:, 2] > 0.05, force
 
     def body_contact(self) -> bool:
         """True when anything but a foot touches the terrain (a fall or a scrape)."""
-        for cp in pb.getContactPoints(self.robot, self.terrain_id, physicsClientId=self.client):
-            if cp[3] not in self.foot_links:
-                return True
-        return False
+        feet = self._leg_of_link
+        return any(cp[3] not in feet for cp in self._contacts())
 
     # -- servo and stepping -------------------------------------------------------------------
     def set_servo(self, q_d, qd_d, kp, kd, tau_ff) -> None:

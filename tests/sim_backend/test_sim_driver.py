@@ -88,3 +88,32 @@ def test_imu_at_rest_reads_gravity():
         assert s.foot_force[:, 2].sum() == pytest.approx(BODY.total_mass_kg * 9.81, rel=0.25)
     finally:
         world.close()
+
+
+def _foot_contacts_per_link(w):
+    """The per-foot query the world used before (one getContactPoints per foot link)."""
+    force = np.zeros((4, 3))
+    for i, link in enumerate(w.foot_links):
+        for cp in pb.getContactPoints(w.robot, w.terrain_id, linkIndexA=link, physicsClientId=w.client):
+            force[i] += cp[9] * np.asarray(cp[7])
+            force[i] += cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
+    return force[:, 2] > 0.05, force
+
+
+def test_foot_contacts_from_one_query_equal_the_per_foot_queries_bit_for_bit():
+    from sim_backend.terrain import build_course
+    w = SimWorld(build_course("rocks", 2, 0.04, 0.01))
+    try:
+        w.reset_robot(HOME_Q, (0.0, 0.0, 0.2))
+        w.set_servo(np.array(HOME_Q, float), np.zeros(N_JOINTS), np.full(N_JOINTS, 3.0),
+                    np.full(N_JOINTS, 0.1), np.zeros(N_JOINTS))
+        touching = 0
+        for k in range(600):                      # a drop onto rocks, a bounce, a stand
+            w.step(1)
+            flags, force = w.foot_contacts()
+            ref_flags, ref_force = _foot_contacts_per_link(w)
+            assert np.array_equal(flags, ref_flags) and np.array_equal(force, ref_force), k
+            touching += int(flags.sum())
+        assert touching > 1000
+    finally:
+        w.close()
