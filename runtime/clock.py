@@ -29,6 +29,7 @@ class WallClock(Clock):
     def __init__(self, spin_s: float = 0.0003, idle: Callable[[float], None] | None = None):
         self.spin_s = spin_s
         self.idle = idle
+        self.idle_end_s = 0.0        # when the last idle hook returned (perf_counter)
 
     def now(self) -> float:
         return time.perf_counter()
@@ -36,6 +37,7 @@ class WallClock(Clock):
     def sleep_until(self, deadline_s: float) -> None:
         if self.idle is not None:
             self.idle(deadline_s)
+            self.idle_end_s = time.perf_counter()
         remaining = deadline_s - time.perf_counter()
         if remaining > self.spin_s:
             time.sleep(remaining - self.spin_s)

@@ -11,6 +11,8 @@ import logging
 import time
 from typing import Callable, Protocol
 
+import numpy as np
+
 from firmware_iface.driver import RobotDriver
 from firmware_iface.errors import CommandRejected, DriverError, DriverTimeout
 from firmware_iface.messages import JointCommand, RobotState
@@ -19,6 +21,45 @@ from runtime.safety import Mode, Supervisor
 from runtime.stats import TickStats
 
 log = logging.getLogger(__name__)
+
+MISS_CAUSES = ("wake-up", "catch-up", "read", "compute", "write", "hook")
+
+
+class LoopStats(TickStats):
+    """TickStats, and for every tick that ran into a later period (its missed deadlines) where
+    its time went: woken late by the OS or the GIL (wake-up), the simulator's catch-up in the
+    clock's idle hook ending past the deadline (catch-up), the driver read, the supervisor and
+    controller (compute), the write, and the per-tick hook (perception, telemetry, evaluation)."""
+
+    def __init__(self, capacity: int, miss_capacity: int = 1 << 14):
+        super().__init__(capacity)
+        self.misses = np.zeros((miss_capacity, 2 + len(MISS_CAUSES)))   # tick, behind, causes
+        self.n_miss = 0
+
+    def record_miss(self, tick: int, behind: int, parts: tuple) -> None:
+        i = self.n_miss % self.misses.shape[0]
+        self.misses[i, 0] = tick
+        self.misses[i, 1] = behind
+        self.misses[i, 2:] = parts
+        self.n_miss += 1
+
+    def miss_attribution(self) -> dict:
+        """Per cause, the overrunning ticks it dominated and the deadlines they missed, and the
+        cause's median time (s) over all overrunning ticks."""
+        rows = self.misses[:min(self.n_miss, self.misses.shape[0])]
+        out = {"ticks": int(rows.shape[0]), "missed": int(rows[:, 1].sum()), "by_cause": {},
+               "median_s": {}}
+        if rows.shape[0] == 0:
+            return out
+        top = np.argmax(rows[:, 2:], axis=1)
+        for k, cause in enumerate(MISS_CAUSES):
+            sel = top == k
+            out["by_cause"][cause] = {"ticks": int(sel.sum()), "missed": int(rows[sel, 1].sum())}
+            out["median_s"][cause] = float(np.median(rows[:, 2 + k]))
+        return out
+
+    def summary(self) -> dict:
+        return {**super().summary(), "missed_by": self.miss_attribution()}
 
 
 class RateLimitedLog:
@@ -55,7 +96,7 @@ class ControlLoop:
         self.controller = controller
         self.supervisor = supervisor
         self.period_s = 1.0 / rate_hz
-        self.stats = TickStats(stats_capacity)
+        self.stats = LoopStats(stats_capacity)
         self.on_tick = on_tick
         self.read_timeouts = 0
         self.driver_errors = 0
@@ -111,8 +152,8 @@ class ControlLoop:
                 k += 1
                 deadline = t0 + k * period
                 clock.sleep_until(deadline)
-                lateness = clock.now() - deadline if clock.realtime else 0.0
                 c0 = time.perf_counter()
+                lateness = c0 - deadline if clock.realtime else 0.0
                 try:
                     state = self.driver.read()
                 except DriverTimeout:
@@ -132,10 +173,15 @@ class ControlLoop:
                     self.on_tick(self.ticks, state, cmd)
                 self.ticks += 1
                 if clock.realtime:
-                    behind = int((clock.now() - t0) / period) - k
+                    c4 = clock.now()
+                    behind = int((c4 - t0) / period) - k
                     if behind > 0:
                         self.stats.missed += behind
                         k += behind
+                        # the catch-up's own overrun counts as late wake-up's part, not twice
+                        over = min(max(getattr(clock, "idle_end_s", deadline) - deadline, 0.0), lateness)
+                        self.stats.record_miss(self.ticks - 1, behind, (
+                            lateness - over, over, c1 - c0, c2 - c1, c3 - c2, c4 - c3))
                 if getattr(self.controller, "done", False) and self.supervisor.mode != Mode.HOLD:
                     break
         finally:

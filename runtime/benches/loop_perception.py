@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
                            latency_p50_s=p["latency_p50_s"], latency_p95_s=p["latency_p95_s"],
                            camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"],
                            hook=h, stages=p.get("stages", {}))
+            row["missed_by"] = lp.get("missed_by")
             results.append(row)
             f = lambda k, scale=us: (f"{row[k] * scale:.0f}" if k in row else "-")  # noqa: E731
             line = (f"{mode:10} {row['capture']:9} {'yes' if row['success'] else 'no':>3} "
@@ -100,6 +101,12 @@ def run(args: argparse.Namespace) -> int:
             lines.append(line)
             print(head)
             print(line, flush=True)
+            mb = row["missed_by"]
+            if mb and mb["ticks"]:
+                print(f"    {mb['ticks']} overrunning ticks ({mb['missed']} missed) by their largest part, "
+                      "ticks/missed (median µs over them): " + "  ".join(
+                          f"{k} {v['ticks']}/{v['missed']} ({mb['median_s'][k] * us:.0f})"
+                          for k, v in mb["by_cause"].items()), flush=True)
             if p:
                 print("    perception hook per tick kind, n p50/p99/max µs: " + "  ".join(
                     f"{k} {v['n']} {v['p50_s'] * us:.0f}/{v['p99_s'] * us:.0f}/{v['max_s'] * us:.0f}"

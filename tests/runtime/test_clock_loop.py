@@ -141,3 +141,43 @@ def test_driver_errors_are_rate_limited_in_the_log(caplog):
     assert loop.driver_errors == 200
     assert 1 <= len(lines) <= 2          # lockstep: 0.4 s of sim time is a few ms of wall time
     assert sup.mode.value == "limp" and all(np.isfinite(c.q).all() for c in drv.sent)
+
+
+def test_missed_deadlines_are_attributed_to_the_part_of_the_tick_that_overran():
+    """Wall clock, 200 Hz: every 10th controller step takes 12 ms, every 15th hook call 12 ms,
+    and the idle hook (a simulator's catch-up) overruns its deadline by 12 ms once in 20 ticks."""
+    import time as _time
+
+    class Slow(HoldController):
+        n = 0
+
+        def step(self, state, t_s):
+            self.n += 1
+            if self.n % 10 == 5:
+                _time.sleep(0.012)
+            return super().step(state, t_s)
+
+    calls = {"idle": 0, "hook": 0}
+
+    def idle(deadline_s):
+        calls["idle"] += 1
+        if calls["idle"] % 20 == 7:
+            while _time.perf_counter() < deadline_s + 0.012:
+                pass
+
+    def hook(i, state, cmd):
+        calls["hook"] += 1
+        if calls["hook"] % 15 == 3:
+            _time.sleep(0.012)
+
+    sup = Supervisor(JointLimits.littledog(), max_tilt_rad=0.6, hold_ticks=5)
+    loop = ControlLoop(WallClock(spin_s=0.0005, idle=idle), ScriptedDriver([]).open(), Slow(), sup,
+                       200.0, 4096, on_tick=hook)
+    s = loop.run(duration_s=0.6).summary()
+    mb = s["missed_by"]
+    by = {k: v["ticks"] for k, v in mb["by_cause"].items()}
+    assert mb["missed"] == s["missed"] > 0
+    # 12 controller, 8 hook, 6 catch-up overruns planned; a loaded machine adds wake-ups
+    assert by["compute"] >= 8 and by["hook"] >= 5 and by["catch-up"] >= 4, by
+    assert by["read"] == 0 and by["write"] == 0, by
+    assert set(mb["median_s"]) == set(by)
