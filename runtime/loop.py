@@ -44,8 +44,8 @@ class LoopStats(TickStats):
         self.n_miss += 1
 
     def miss_attribution(self) -> dict:
-        """Per cause, the overrunning ticks it dominated and the deadlines they missed, and the
-        cause's median time (s) over all overrunning ticks."""
+        """Per cause, the overrunning ticks it dominated, the deadlines they missed, and its
+        median time (s) in those ticks (NaN where it dominated none)."""
         rows = self.misses[:min(self.n_miss, self.misses.shape[0])]
         out = {"ticks": int(rows.shape[0]), "missed": int(rows[:, 1].sum()), "by_cause": {},
                "median_s": {}}
@@ -55,7 +55,7 @@ class LoopStats(TickStats):
         for k, cause in enumerate(MISS_CAUSES):
             sel = top == k
             out["by_cause"][cause] = {"ticks": int(sel.sum()), "missed": int(rows[sel, 1].sum())}
-            out["median_s"][cause] = float(np.median(rows[:, 2 + k]))
+            out["median_s"][cause] = float(np.median(rows[sel, 2 + k])) if sel.any() else float("nan")
         return out
 
     def summary(self) -> dict:
