@@ -28,6 +28,8 @@ def register(sub) -> None:
                         "[perception] helper_nice)")
     p.add_argument("--repeat", type=int, default=1, metavar="N", help="run the row list N times")
     p.add_argument("--json", metavar="FILE", help="write every row")
+    p.add_argument("--trace-misses", action="store_true",
+                   help="at each overrunning tick note what the process's other threads run")
     p.set_defaults(func=run)
 
 
@@ -51,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
     from runtime.onboard import library_file
 
     rows = _rows(args.runs)
+    if args.trace_misses:
+        from runtime.loop import ControlLoop
+        ControlLoop.trace_misses = True
     if args.repeat < 1:
         raise config.ConfigError(f"--repeat: must be >= 1, got {args.repeat}")
     base = config.override(config.load(args.config), loop__clock="wall", sim__terrain="rocks",
@@ -104,9 +109,11 @@ def run(args: argparse.Namespace) -> int:
             mb = row["missed_by"]
             if mb and mb["ticks"]:
                 print(f"    {mb['ticks']} overrunning ticks ({mb['missed']} missed) by their largest part, "
-                      "ticks/missed (median µs over them): " + "  ".join(
+                      "ticks/missed (that part's median µs in them): " + "  ".join(
                           f"{k} {v['ticks']}/{v['missed']} ({mb['median_s'][k] * us:.0f})"
-                          for k, v in mb["by_cause"].items()), flush=True)
+                          for k, v in mb["by_cause"].items() if v["ticks"]), flush=True)
+                for o in mb.get("other_threads", []):
+                    print(f"      {o['cause']:9} {o['ticks']:4} ticks: {o['thread']} in {o['where']}")
             if p:
                 print("    perception hook per tick kind, n p50/p99/max µs: " + "  ".join(
                     f"{k} {v['n']} {v['p50_s'] * us:.0f}/{v['p99_s'] * us:.0f}/{v['max_s'] * us:.0f}"
