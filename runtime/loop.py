@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import gc
 import logging
+import sys
+import threading
 import time
+from collections import Counter
 from typing import Callable, Protocol
 
 import numpy as np
@@ -35,6 +38,18 @@ class LoopStats(TickStats):
         super().__init__(capacity)
         self.misses = np.zeros((miss_capacity, 2 + len(MISS_CAUSES)))   # tick, behind, causes
         self.n_miss = 0
+        self.others: Counter = Counter()     # (cause, thread, where) seen at overrunning ticks
+
+    def record_others(self, cause: str) -> None:
+        """What the process's other threads were running just after an overrunning tick (the
+        innermost Python frame of each): a diagnostic, off unless ControlLoop.trace_misses."""
+        me = threading.get_ident()
+        names = {t.ident: t.name for t in threading.enumerate()}
+        for ident, frame in sys._current_frames().items():
+            if ident != me:
+                code = frame.f_code
+                where = "/".join(code.co_filename.split("/")[-2:]) + ":" + code.co_name
+                self.others[(cause, names.get(ident, "?"), where)] += 1
 
     def record_miss(self, tick: int, behind: int, parts: tuple) -> None:
         i = self.n_miss % self.misses.shape[0]
@@ -59,7 +74,12 @@ class LoopStats(TickStats):
         return out
 
     def summary(self) -> dict:
-        return {**super().summary(), "missed_by": self.miss_attribution()}
+        out = {**super().summary(), "missed_by": self.miss_attribution()}
+        if self.others:
+            out["missed_by"]["other_threads"] = [
+                {"cause": c, "thread": t, "where": w, "ticks": n}
+                for (c, t, w), n in self.others.most_common(12)]
+        return out
 
 
 class RateLimitedLog:
@@ -88,6 +108,8 @@ class Controller(Protocol):
 
 
 class ControlLoop:
+    trace_misses = False      # diagnostic: note what the other threads run at each overrun
+
     def __init__(self, clock: Clock, driver: RobotDriver, controller: Controller,
                  supervisor: Supervisor, rate_hz: float = 500.0, stats_capacity: int = 1 << 20,
                  on_tick: Callable[[int, RobotState | None, JointCommand], None] | None = None):
@@ -180,8 +202,10 @@ class ControlLoop:
                         k += behind
                         # the catch-up's own overrun counts as late wake-up's part, not twice
                         over = min(max(getattr(clock, "idle_end_s", deadline) - deadline, 0.0), lateness)
-                        self.stats.record_miss(self.ticks - 1, behind, (
-                            lateness - over, over, c1 - c0, c2 - c1, c3 - c2, c4 - c3))
+                        parts = (lateness - over, over, c1 - c0, c2 - c1, c3 - c2, c4 - c3)
+                        self.stats.record_miss(self.ticks - 1, behind, parts)
+                        if self.trace_misses:
+                            self.stats.record_others(MISS_CAUSES[int(np.argmax(parts))])
                 if getattr(self.controller, "done", False) and self.supervisor.mode != Mode.HOLD:
                     break
         finally:

@@ -181,3 +181,37 @@ def test_missed_deadlines_are_attributed_to_the_part_of_the_tick_that_overran():
     assert by["compute"] >= 8 and by["hook"] >= 5 and by["catch-up"] >= 4, by
     assert by["read"] == 0 and by["write"] == 0, by
     assert set(mb["median_s"]) == set(by)
+
+
+def test_traced_misses_name_what_the_other_threads_ran():
+    import threading
+    import time as _time
+
+    stop = threading.Event()
+
+    def busy_helper():
+        while not stop.is_set():
+            sum(range(2000))
+
+    class Slow(HoldController):
+        n = 0
+
+        def step(self, state, t_s):
+            self.n += 1
+            if self.n % 10 == 5:
+                _time.sleep(0.012)
+            return super().step(state, t_s)
+
+    helper = threading.Thread(target=busy_helper, name="helper", daemon=True)
+    helper.start()
+    sup = Supervisor(JointLimits.littledog(), max_tilt_rad=0.6, hold_ticks=5)
+    loop = ControlLoop(WallClock(spin_s=0.0005), ScriptedDriver([]).open(), Slow(), sup, 200.0, 4096)
+    loop.trace_misses = True
+    try:
+        s = loop.run(duration_s=0.3).summary()
+    finally:
+        stop.set()
+        helper.join()
+    seen = s["missed_by"]["other_threads"]
+    assert any(o["thread"] == "helper" and o["where"].endswith(":busy_helper") for o in seen), seen
+    assert sum(o["ticks"] for o in seen if o["thread"] == "helper") >= 5
