@@ -451,16 +451,32 @@ class TerrainMapper:
 
         A rejected frame returns the guess unchanged and leaves the map untouched.
         """
+        t0 = time.perf_counter()
+        self.frames += 1
+        T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
+        st = self.align(clouds, T_guess)
+        if not st.accepted:
+            self.rejected += 1
+            st.timings_s["total_s"] = time.perf_counter() - t0
+            return T_guess, st
+        if st.icp is None:
+            self.unaligned += 1
+        T_body = st.correction @ T_guess
+        st.fused_cells, st.gated_cells = self.fuse_frame(clouds, T_body, st.timings_s)
+        st.timings_s["total_s"] = time.perf_counter() - t0
+        return T_body, st
+
+    def align(self, clouds: FrameClouds, T_world_body_guess: np.ndarray) -> FrameStats:
+        """The frame's ICP correction against the map from the guess, without fusing it (and
+        without counting it): rejected (not converged, or beyond the jump gate), accepted with
+        the correction, or accepted unaligned (identity) when the map cannot anchor it."""
         p = self.params
         tm = {}
         t0 = time.perf_counter()
-        self.frames += 1
         T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
         T_wc_guess = T_guess @ clouds.T_body_cam
         coarse_w = transform_points(T_wc_guess, clouds.coarse)
         correction = np.eye(4)
-        result = None
-        reason = ""
         n_target = 0
         min_count = p.target_min_count
         if int(np.count_nonzero(self.map.count >= min_count)) < p.min_map_cells:
@@ -486,33 +502,36 @@ class TerrainMapper:
             tm["target_s"] = time.perf_counter() - t0
         # ICP needs enough confirmed map under this frame, not just somewhere in the map (the start
         # footprint prior is behind the camera's first view)
-        if p.icp_enabled and n_target >= p.min_map_cells and coarse_w.shape[0] > 0:
-            t1 = time.perf_counter()
-            tc = TargetCloud(tgt, nrm, p.index_cell_m)
-            tm["index_s"] = time.perf_counter() - t1
-            t1 = time.perf_counter()
-            result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=p.icp)
-            tm["icp_s"] = time.perf_counter() - t1
-            if not result.converged:
-                # an unaligned frame is still fused at the guess only if the map cannot say better
-                self.rejected += 1
-                tm["total_s"] = time.perf_counter() - t0
-                return T_guess, FrameStats(clouds.seq, False, f"icp: {result.reason}", result,
-                                           correction, target_points=n_target, timings_s=tm)
-            correction = result.transform
-            st = FrameStats(0, True, "", None, correction)
-            if st.correction_m > p.jump_m or st.correction_deg > p.jump_deg:
-                self.rejected += 1
-                tm["total_s"] = time.perf_counter() - t0
-                return T_guess, FrameStats(
-                    clouds.seq, False, f"jump gate ({st.correction_m * 1000:.0f} mm, "
-                    f"{st.correction_deg:.1f} deg)", result, correction, target_points=n_target,
-                    timings_s=tm)
-        else:
-            self.unaligned += 1
+        if not (p.icp_enabled and n_target >= p.min_map_cells and coarse_w.shape[0] > 0):
             reason = "unaligned (map too small)" if p.icp_enabled else "unaligned (icp off)"
-        T_body = correction @ T_guess
-        T_wc = T_body @ clouds.T_body_cam
+            return FrameStats(clouds.seq, True, reason, None, correction, target_points=n_target,
+                              timings_s=tm)
+        t1 = time.perf_counter()
+        tc = TargetCloud(tgt, nrm, p.index_cell_m)
+        tm["index_s"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=p.icp)
+        tm["icp_s"] = time.perf_counter() - t1
+        if not result.converged:
+            # an unaligned frame is still fused at the guess only if the map cannot say better
+            return FrameStats(clouds.seq, False, f"icp: {result.reason}", result, correction,
+                              target_points=n_target, timings_s=tm)
+        correction = result.transform
+        st = FrameStats(clouds.seq, True, "", result, correction, target_points=n_target,
+                        timings_s=tm)
+        if st.correction_m > p.jump_m or st.correction_deg > p.jump_deg:
+            st.accepted = False
+            st.reason = (f"jump gate ({st.correction_m * 1000:.0f} mm, "
+                         f"{st.correction_deg:.1f} deg)")
+        return st
+
+    def fuse_frame(self, clouds: FrameClouds, T_world_body: np.ndarray,
+                   timings_s: dict | None = None) -> tuple[int, int]:
+        """Fuse the fine cloud at T_world_body and lower the bound along its rays; returns
+        (fused, gated) cells."""
+        p = self.params
+        tm = timings_s if timings_s is not None else {}
+        T_wc = np.asarray(T_world_body, dtype=np.float64) @ clouds.T_body_cam
         t1 = time.perf_counter()
         fine_w = transform_points(T_wc, clouds.fine)
         fused, gated = self.map.fuse(fine_w, clouds.fine_var_m2, p.fusion)
@@ -521,9 +540,7 @@ class TerrainMapper:
         s = max(1, p.fusion.bound_stride)
         self.map.update_bound(T_wc[:3, 3], fine_w[::s])
         tm["bound_s"] = time.perf_counter() - t1
-        tm["total_s"] = time.perf_counter() - t0
-        return T_body, FrameStats(clouds.seq, True, reason, result, correction, fused, gated,
-                                  n_target, tm)
+        return fused, gated
 
 
 def warmup() -> None:

@@ -223,6 +223,48 @@ def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[i
     return run
 
 
+def run_one_step(true_poses: np.ndarray, t_s: np.ndarray,
+                 frame_source: Callable[[int, np.ndarray], FrameClouds], mapper: TerrainMapper,
+                 progress: Callable[[int, int, FrameStats], None] | None = None) -> MappingRun:
+    """Evaluation only: each frame is aligned from its true pose (the ICP prior at the truth)
+    against the map fused at the true poses of the frames before it, then fused at its own true
+    pose. `estimate` holds those one-step alignments (the true pose where a frame was not
+    aligned), so its error is the ICP's own error per frame, without the chain that carries it
+    into the map and the next frames (deterministic, unlike the crawl's final error, which moves
+    by several mm when anything changes a little)."""
+    K = len(true_poses)
+    est = true_poses.copy()
+    run = MappingRun(t_s, true_poses, est, true_poses.copy())
+    for k in range(K):
+        clouds = frame_source(k, true_poses[k])
+        st = mapper.align(clouds, true_poses[k])
+        if st.accepted and st.icp is not None:
+            est[k] = st.correction @ true_poses[k]
+        st.fused_cells, st.gated_cells = mapper.fuse_frame(clouds, true_poses[k], st.timings_s)
+        run.stats.append(st)
+        if progress is not None:
+            progress(k, K, st)
+    return run
+
+
+def one_step_errors(run: MappingRun, first: int = 10) -> dict:
+    """Per-frame errors of a run_one_step run over its aligned frames: RMS and mean of the yaw
+    error (deg), RMS of the horizontal and vertical error (m), and the yaw RMS over the first
+    `first` aligned frames (the narrow views at the start of the board)."""
+    aligned = [k for k, st in enumerate(run.stats) if st.accepted and st.icp is not None]
+    if not aligned:
+        return dict(frames=0, yaw_rms_deg=float("nan"), yaw_mean_deg=float("nan"),
+                    yaw_rms_first_deg=float("nan"), xy_rms_m=float("nan"), z_rms_m=float("nan"))
+    yaw = np.array([math.degrees(yaw_of(np.linalg.inv(run.true[k]) @ run.estimate[k]))
+                    for k in aligned])
+    d = np.array([run.estimate[k][:3, 3] - run.true[k][:3, 3] for k in aligned])
+    return dict(frames=len(aligned), yaw_rms_deg=float(np.sqrt(np.mean(yaw ** 2))),
+                yaw_mean_deg=float(yaw.mean()),
+                yaw_rms_first_deg=float(np.sqrt(np.mean(yaw[:first] ** 2))),
+                xy_rms_m=float(np.sqrt(np.mean(d[:, 0] ** 2 + d[:, 1] ** 2))),
+                z_rms_m=float(np.sqrt(np.mean(d[:, 2] ** 2))))
+
+
 def map_errors(hmap: HeightMap, true_heights: np.ndarray, region: np.ndarray | None = None) -> dict:
     """Height RMSE on known (visible) cells against truth, and coverage of `region` (a mask)."""
     if true_heights.shape != hmap.shape:

@@ -42,6 +42,10 @@ def register(sub) -> None:
     p.add_argument("--true-poses", action="store_true",
                    help="evaluation only: fuse at the true poses (no drift, no ICP) to separate "
                         "stereo and fusion error from localisation error")
+    p.add_argument("--one-step", action="store_true",
+                   help="evaluation only: align every frame from its true pose against the map "
+                        "fused at the true poses so far, and report the ICP's per-frame error "
+                        "(yaw and position RMS) without the chain")
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument("--report", metavar="DIR", default="reports/map",
                    help="output directory (default reports/map)")
@@ -115,10 +119,13 @@ def run(args: argparse.Namespace) -> int:
         cfg = config.override(cfg, sim__terrain_seed=args.terrain_seed)
     if not 0.05 <= args.length <= 2.4:
         raise config.ConfigError(f"--length: {args.length} m is outside 0.05 .. 2.4 m")
+    if args.one_step and (args.true_poses or args.no_icp):
+        raise config.ConfigError("map: --one-step aligns every frame; it does not combine with "
+                                 "--true-poses or --no-icp")
     summary, artefacts = map_sim(cfg, drift_seed=args.drift_seed, length_m=args.length,
                                  icp=not (args.no_icp or args.true_poses),
                                  true_poses=args.true_poses, learn=not args.no_learn,
-                                 imu_tilt=not args.no_imu_tilt)
+                                 imu_tilt=not args.no_imu_tilt, one_step=args.one_step)
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
     write_artefacts(out, summary, artefacts)
@@ -129,11 +136,11 @@ def run(args: argparse.Namespace) -> int:
 
 def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
             progress: bool = True, true_poses: bool = False, learn: bool = True,
-            imu_tilt: bool = True) -> tuple[dict, dict]:
+            imu_tilt: bool = True, one_step: bool = False) -> tuple[dict, dict]:
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
-                                    map_errors, run_crawl)
+                                    map_errors, one_step_errors, run_crawl, run_one_step)
     from perception.odometry_calibration import OdometryCalibrator
     from runtime.app import camera_intrinsics
     from sim_backend.camera import SimStereoCamera, mount_transform
@@ -181,10 +188,13 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                          f" ({st.reason})" if st.reason else "")
 
         wall0 = time.perf_counter()
-        drift = DriftParams.none() if true_poses else DriftParams(imu_tilt=imu_tilt)
+        drift = DriftParams.none() if true_poses or one_step else DriftParams(imu_tilt=imu_tilt)
         odometry = DriftingOdometry(drift_seed, drift)
-        calibrator = OdometryCalibrator() if learn and icp else None
-        run = run_crawl(true, t_s, source, mapper, odometry, report, calibrator)
+        calibrator = OdometryCalibrator() if learn and icp and not one_step else None
+        if one_step:
+            run = run_one_step(true, t_s, source, mapper, report)
+        else:
+            run = run_crawl(true, t_s, source, mapper, odometry, report, calibrator)
         wall = time.perf_counter() - wall0
     finally:
         world.close()
@@ -207,6 +217,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     icp_stats = [st.icp for st in run.stats if st.icp is not None]
     summary = {
         "terrain": terrain.name, "stereo": c.stereo, "icp": icp, "drift_seed": drift_seed,
+        "one_step": None,
         "true_poses": true_poses, "imu_tilt": imu_tilt, "learn": learn and icp,
         "odometry": {"true_stride_scale": 1.0 / odometry.scale,
                      "learned_stride_scale": calibrator.scale if calibrator else None,
@@ -231,6 +242,8 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                             "bound": med("bound_s"), "integrate": med("total_s"),
                             "warmup": warm_s, "run_wall": wall},
     }
+    if one_step:
+        summary["one_step"] = one_step_errors(run)
     artefacts = {"map": hmap, "terrain": terrain, "run": run}
     return summary, artefacts
 
@@ -282,6 +295,8 @@ def replace_heights(hmap, heights):
 def print_summary(s: dict) -> None:
     m, p, tm = s["map"], s["pose"], s["timing_median_s"]
     how = "true poses" if s.get("true_poses") else ("ICP" if s["icp"] else "no ICP")
+    if s.get("one_step"):
+        how = "one-step ICP from the true poses"
     print(f"map     {s['terrain']}, {s['stereo']} stereo, {how}, "
           f"{s['frames']} frames over {s['crawl_m']:.2f} m, {s['rejected_frames']} rejected")
     print(f"        height RMSE on visible cells {m['rmse_visible_m'] * 1000:.2f} mm "
@@ -291,6 +306,12 @@ def print_summary(s: dict) -> None:
           f"{p['final_error_dead_reckoning_m'] * 1000:.1f} mm dead reckoning alone "
           f"(max {p['max_error_icp_m'] * 1000:.1f} / {p['max_error_dead_reckoning_m'] * 1000:.1f} mm; "
           f"yaw {p['final_yaw_error_icp_deg']:.2f} / {p['final_yaw_error_dead_reckoning_deg']:.2f} deg)")
+    if s.get("one_step"):
+        e = s["one_step"]
+        print(f"one-step {e['frames']} frames aligned from their true poses: yaw RMS "
+              f"{e['yaw_rms_deg']:.3f} deg (mean {e['yaw_mean_deg']:+.3f}, first 10 "
+              f"{e['yaw_rms_first_deg']:.3f}), horizontal RMS {e['xy_rms_m'] * 1000:.2f} mm, "
+              f"vertical {e['z_rms_m'] * 1000:.2f} mm")
     o = s.get("odometry") or {}
     if o.get("learned_stride_scale") is not None:
         print(f"odom    stride scale learned {o['learned_stride_scale']:.4f} (true {o['true_stride_scale']:.4f}), "

@@ -334,3 +334,35 @@ def test_points_on_unmapped_walls_barely_move_the_frame():
     assert shifts[0.005].min() > 0.002
     assert shifts[MapperParams().icp.kernel_m].max() < 0.002
     assert np.all(shifts[MapperParams().icp.kernel_m] < 0.5 * shifts[0.005])
+
+
+def test_align_leaves_the_map_and_one_step_measures_each_frame():
+    from perception.mapping import one_step_errors, run_one_step
+    X, Y, H = rock_grid()
+    m = HeightMap(H.shape, (0.0, 0.0), 0.005, min_count=1)
+    mapper = TerrainMapper(m)
+    rng = np.random.default_rng(4)
+    poses = []
+    for k in range(4):
+        T = np.eye(4)
+        T[:3, 3] = (0.25 + 0.02 * k, 0.25, 0.25)
+        poses.append(T)
+    poses = np.array(poses)
+    inner = [(X > 0.1 + 0.02 * k) & (X < 0.6 + 0.02 * k) & (Y > 0.08) & (Y < 0.52) for k in range(4)]
+    frames = [clouds_of(X[inner[k]], Y[inner[k]], H[inner[k]], poses[k], rng) for k in range(4)]
+    mapper.integrate(frames[0], poses[0])
+    before = (m.heights.copy(), m.count.copy())
+    guess = poses[1].copy()
+    guess[:3, 3] += (0.003, -0.002, 0.001)
+    st = mapper.align(frames[1], guess)
+    assert st.accepted and st.icp is not None and mapper.frames == 1
+    np.testing.assert_array_equal(m.count, before[1])
+    np.testing.assert_array_equal(m.heights, before[0])
+    assert np.linalg.norm((st.correction @ guess)[:3, 3] - poses[1][:3, 3]) < 5e-4
+    # one-step: frames from their true poses against the true-pose map are right to well under
+    # a mm and a few hundredths of a degree on exact data
+    run = run_one_step(poses, np.arange(4) * 0.5, lambda k, T: frames[k],
+                       TerrainMapper(HeightMap(H.shape, (0.0, 0.0), 0.005, min_count=1)))
+    e = one_step_errors(run)
+    assert e["frames"] == 3
+    assert e["xy_rms_m"] < 3e-4 and e["yaw_rms_deg"] < 0.03
