@@ -46,6 +46,11 @@ def register(sub) -> None:
                    help="evaluation only: align every frame from its true pose against the map "
                         "fused at the true poses so far, and report the ICP's per-frame error "
                         "(yaw and position RMS) without the chain")
+    p.add_argument("--depth-cache", action="store_true",
+                   help="keep every frame's depth image under $ROCKSTEP_CACHE/map-depth/ (default "
+                        "~/.cache/rockstep): it depends only on the true pose, the terrain and the "
+                        "camera, so a rerun with another drift seed or ICP setting skips rendering "
+                        "and stereo (about 2 s instead of 30 s for a rendered crawl)")
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument("--report", metavar="DIR", default="reports/map",
                    help="output directory (default reports/map)")
@@ -99,11 +104,35 @@ class FrameProcessor:
         self.matcher = StereoMatcher(stereo_params(cfg))
 
     def __call__(self, frame):
-        from perception.clouds import clouds_from_depth
+        return self.clouds(frame, self.depth(frame))
+
+    def depth(self, frame):
         from perception.stereo import depth_from_frame
-        depth = depth_from_frame(frame, self.matcher)
+        return depth_from_frame(frame, self.matcher)
+
+    def clouds(self, frame, depth):
+        from perception.clouds import clouds_from_depth
         return clouds_from_depth(depth, frame.intrinsics, frame.baseline_m, frame.T_body_cam,
                                  self.cloud_params, frame.t_s, frame.seq)
+
+
+# bump when the simulated camera's images change (texture, lighting, projection)
+DEPTH_CACHE_VERSION = 1
+
+
+def depth_cache_path(cfg: config.Config, terrain_name: str, camera, T_world_body) -> Path:
+    """Where a simulated frame's depth image is cached: keyed by everything it depends on (the
+    terrain, the camera's mode, intrinsics, mount and baseline, the stereo settings, the pose)."""
+    import hashlib
+
+    from sim_backend.rockgen import cache_root
+    h = hashlib.sha1()
+    h.update(f"v{DEPTH_CACHE_VERSION} {terrain_name} {camera.mode} {camera.intrinsics!r} "
+             f"{camera.baseline_m!r} {camera.min_range_m!r} {camera.max_range_m!r} "
+             f"{stereo_params(cfg)!r}".encode())
+    h.update(np.ascontiguousarray(camera.T_body_cam, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(T_world_body, dtype=np.float64).tobytes())
+    return cache_root() / "map-depth" / f"{terrain_name}-{camera.mode}-{h.hexdigest()[:24]}.npy"
 
 
 # -- the run ------------------------------------------------------------------------------------
@@ -125,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
     summary, artefacts = map_sim(cfg, drift_seed=args.drift_seed, length_m=args.length,
                                  icp=not (args.no_icp or args.true_poses),
                                  true_poses=args.true_poses, learn=not args.no_learn,
-                                 imu_tilt=not args.no_imu_tilt, one_step=args.one_step)
+                                 imu_tilt=not args.no_imu_tilt, one_step=args.one_step,
+                                 depth_cache=args.depth_cache)
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
     write_artefacts(out, summary, artefacts)
@@ -136,7 +166,9 @@ def run(args: argparse.Namespace) -> int:
 
 def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
             progress: bool = True, true_poses: bool = False, learn: bool = True,
-            imu_tilt: bool = True, one_step: bool = False) -> tuple[dict, dict]:
+            imu_tilt: bool = True, one_step: bool = False,
+            depth_cache: bool = False) -> tuple[dict, dict]:
+    from firmware_iface.camera import StereoFrame
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
@@ -172,12 +204,29 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         mapper = TerrainMapper(hmap, mapper_params(cfg, icp_enabled=icp))
         frame_s, clouds_s = [], []
 
+        cache_hits = [0]
+
         def source(k, T_true):
             a = time.perf_counter()
-            frame = camera.frame_at(T_true, float(t_s[k]))
-            frame.seq = k
-            b = time.perf_counter()
-            clouds = process(frame)
+            cached = depth_cache_path(cfg, terrain.name, camera, T_true) if depth_cache else None
+            if cached is not None and cached.exists():
+                frame = StereoFrame(t_s=float(t_s[k]), intrinsics=camera.intrinsics,
+                                    T_body_cam=camera.T_body_cam.copy(),
+                                    baseline_m=camera.baseline_m, seq=k)
+                b = time.perf_counter()
+                clouds = process.clouds(frame, np.load(cached))
+                cache_hits[0] += 1
+            else:
+                frame = camera.frame_at(T_true, float(t_s[k]))
+                frame.seq = k
+                b = time.perf_counter()
+                depth = process.depth(frame)
+                if cached is not None:
+                    cached.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = cached.with_suffix(".tmp.npy")
+                    np.save(tmp, depth)
+                    tmp.replace(cached)
+                clouds = process.clouds(frame, depth)
             frame_s.append(b - a)
             clouds_s.append(time.perf_counter() - b)
             return clouds
@@ -217,7 +266,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     icp_stats = [st.icp for st in run.stats if st.icp is not None]
     summary = {
         "terrain": terrain.name, "stereo": c.stereo, "icp": icp, "drift_seed": drift_seed,
-        "one_step": None,
+        "one_step": None, "depth_cache_hits": cache_hits[0],
         "true_poses": true_poses, "imu_tilt": imu_tilt, "learn": learn and icp,
         "odometry": {"true_stride_scale": 1.0 / odometry.scale,
                      "learned_stride_scale": calibrator.scale if calibrator else None,

@@ -1,0 +1,25 @@
+"""`rockstep map --sim`: the depth cache reproduces a run, --one-step reports per-frame errors."""
+import numpy as np
+
+from runtime import config
+from runtime.commands.map import map_sim
+
+
+def test_depth_cache_reproduces_the_run_and_one_step_reports(tmp_path, monkeypatch):
+    monkeypatch.setenv("ROCKSTEP_CACHE", str(tmp_path))
+    cfg = config.override(config.load(None), sim__terrain="rocks", sim__terrain_seed=1,
+                          camera__stereo="ideal")
+    kw = dict(drift_seed=1, length_m=0.1, progress=False, depth_cache=True)
+    first, _ = map_sim(cfg, **kw)
+    files = list((tmp_path / "map-depth").glob("*.npy"))
+    assert first["depth_cache_hits"] == 0 and len(files) == first["frames"] == 6
+    again, _ = map_sim(cfg, **kw)
+    assert again["depth_cache_hits"] == 6
+    assert again["pose"] == first["pose"] and again["map"] == first["map"]
+    # another camera setting is another key, not a stale hit
+    other, _ = map_sim(config.override(cfg, perception__stereo_block_size=7), **kw)
+    assert other["depth_cache_hits"] == 0
+    one, art = map_sim(cfg, **dict(kw, drift_seed=0), one_step=True)
+    e = one["one_step"]
+    assert e["frames"] >= 4 and e["yaw_rms_deg"] < 0.2 and e["xy_rms_m"] < 0.002
+    assert np.allclose(art["run"].dead_reckoning, art["run"].true)
