@@ -96,6 +96,12 @@ def run(args: argparse.Namespace) -> int:
     if "onboard" in modes:
         from runtime.onboard import library_file
         library_file(cfg, progress=lambda m: print(m, flush=True))   # once, before the pool
+    # compile every numba kernel into the cache once here: parallel runs that each compile them
+    # on a fresh install raced for the cores, and an onboard run's worker missed its start timeout
+    from runtime.warmup import warm_all
+    t_warm = time.perf_counter()
+    warm_all()
+    print(f"numba kernels ready in {time.perf_counter() - t_warm:.1f} s", flush=True)
     cfg_dict = config.to_dict(cfg)
     jobs = [(cfg_dict, h, args.seed0 + k, args.terrain, m)
             for m in modes for h in heights for k in range(args.seeds)]
