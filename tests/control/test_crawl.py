@@ -17,3 +17,22 @@ def test_short_flat_crawl_in_lockstep_advances_without_falling():
     assert c["slip_per_stance_max_m"] < 0.01
     assert s["safety"]["mode"] == "run"
     assert s["loop"]["missed"] == 0
+
+
+def test_a_triangle_too_small_for_the_buffer_steps_with_the_bare_margin():
+    import dataclasses
+    cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
+                          planner__goal_x_m=0.22)
+    seen = []
+
+    def hook(t_s, crawl, onboard):
+        if not seen:
+            # no support triangle of the crawl holds 2 cm + 5 cm: every swing waives the buffer
+            crawl.p = dataclasses.replace(crawl.p, margin_buffer_m=0.05)
+            seen.append(crawl)
+    s = run_crossing(cfg, duration_s=16.0, hook=hook)
+    c = s["crossing"]
+    assert c["success"], c["reason"]
+    assert c["distance_m"] >= 0.20
+    assert c["controller"]["margin_buffer_waived"] == c["steps"] > 4
+    assert c["min_stability_margin_m"] > 0.012      # the bare 2 cm, less tracking error
