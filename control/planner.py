@@ -171,30 +171,19 @@ class FootstepPlanner:
     TIERS = ((False, 1.0, True, False), (True, 1.0, True, False), (True, 0.5, True, False),
              (True, 1.0, True, True), (True, 0.5, True, True), (True, 0.5, False, True))
 
-    def _candidates(self, grid: FootholdGrid, feet: np.ndarray, leg: int, body_td: np.ndarray,
-                    next_leg: int, tier=TIERS[0], stride: float | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scored candidates for `leg`: (xyz (N, 3), cost (N,), nominal (2,)); infeasible dropped."""
-        (pts, cost), = self._candidates_many(grid, np.asarray(feet, float)[None], leg, body_td,
-                                             next_leg, tier, stride)[0]
-        return pts, cost, self._nominal(leg, body_td, tier, stride)
-
-    def _nominal(self, leg: int, body_td: np.ndarray, tier, stride: float | None) -> np.ndarray:
-        stride = self.p.stride_m * tier[1] if stride is None else stride
-        return body_td + self.nominal[leg] + np.array([3 * stride / 8, 0.0])
-
     def _candidates_many(self, grid: FootholdGrid, feet_b: np.ndarray, leg: int,
                          body_td: np.ndarray, next_leg: int, tier=TIERS[0],
                          stride: float | None = None) -> tuple[list, np.ndarray]:
-        """_candidates for B stances at once (feet (B, 4, 3), the beam's partial plans): a list
-        of (xyz, cost) per stance and the nominal foothold. The candidate points are the same
-        for every stance; only what the other feet make of them differs, so one vectorised
-        pass serves the whole beam (each row's arithmetic is the single stance's, bit for bit).
+        """Scored candidates for `leg` from B stances at once (feet (B, 4, 3), the beam's partial
+        plans): a list of (xyz (N, 3), cost (N,)) per stance, infeasible dropped, and the nominal
+        foothold (2,). The candidate points are the same for every stance; only what the other
+        feet make of them differs, so one vectorised pass serves the whole beam (each row's
+        arithmetic is the single stance's, bit for bit).
         """
         p = self.p
         wide, stride_f, shank, relaxed = tier
         stride = p.stride_m * stride_f if stride is None else stride
-        nominal = self._nominal(leg, body_td, tier, stride)
+        nominal = body_td + self.nominal[leg] + np.array([3 * stride / 8, 0.0])
         xy1 = nominal + (self.offsets_wide if wide else self.offsets)
         cost1 = grid.cost_at(xy1[:, 0], xy1[:, 1], relaxed)
         z1 = grid.foot_height_at(xy1[:, 0], xy1[:, 1]) + p.foot_radius_m
