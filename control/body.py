@@ -335,14 +335,24 @@ MIN_JERK_PEAK_ACC = 5.7735   # peak |d²f/ds²| of the minimum-jerk blend (10√
 
 
 def shift_duration(start: np.ndarray, end: np.ndarray, base_s: float, speed_m_s: float,
-                   climb_speed_m_s: float, accel_m_s2: float = math.inf) -> float:
+                   climb_speed_m_s: float, accel_m_s2: float = math.inf,
+                   hips_xy: np.ndarray | None = None) -> float:
     """Time for a body move: at least base_s, slower for long moves and large height changes.
 
     The acceleration limit matters most: the legs must push the body's whole mass to move it,
-    and that push is friction at the feet.
+    and that push is friction at the feet. With hips_xy (4, 2, body frame) the climb is the
+    largest hip's height change, pitch and roll included: a body that pitches 0.3 rad lifts a
+    hip 3 cm, as much as a 3 cm climb, and the feet under it must hold on just the same.
     """
     d_xy = math.hypot(end[0] - start[0], end[1] - start[1])
     d_z = abs(end[2] - start[2])
+    if hips_xy is not None:
+        h = np.asarray(hips_xy, float)
+
+        def hip_z(v):
+            return v[2] - math.sin(v[3]) * h[:, 0] + math.cos(v[3]) * math.sin(v[5]) * h[:, 1]
+
+        d_z = max(d_z, float(np.abs(hip_z(end) - hip_z(start)).max()))
     t_acc = math.sqrt(MIN_JERK_PEAK_ACC * d_xy / accel_m_s2) if accel_m_s2 < math.inf else 0.0
     return max(base_s, d_xy / speed_m_s, d_z / climb_speed_m_s, t_acc)
 

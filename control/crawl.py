@@ -477,7 +477,7 @@ class Crawl:
                                            roll=roll_goal)
         goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw, roll_goal])
         dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
-                                     p.climb_speed_m_s, self._accel)
+                                     p.climb_speed_m_s, self._accel, self.geo.hips[:, :2])
         self.move = BodyMove(self.body_vec, goal, t, dur)
         self._step_after = after
         self._step_tri = tri
@@ -499,7 +499,7 @@ class Crawl:
         goal = self.body_vec.copy()
         goal[:2] = self._body_for_com(aim, com_des, self.feet_cmd_world)
         dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
-                                     p.climb_speed_m_s, self._accel)
+                                     p.climb_speed_m_s, self._accel, self.geo.hips[:, :2])
         self.move = BodyMove(self.body_vec, goal, t, dur)
         self.seq.shift_s = dur
 

@@ -3,7 +3,7 @@ import math
 import numpy as np
 
 from control.body import (BodyMove, body_pose_from_feet, cog_target, inradius, inset_triangle,
-                          support_margin, vertical_load_split)
+                          shift_duration, support_margin, vertical_load_split)
 
 TRI = np.array([[0.10, 0.075], [0.10, -0.075], [-0.10, 0.075]])
 
@@ -113,3 +113,30 @@ def test_load_split_kernel_agrees_with_the_numpy_reference():
         com = rng.uniform(-0.03, 0.03, 2)
         load_split_kernel(com[0], com[1], feet, w, 27.0, out)
         assert np.allclose(out, vertical_load_split(com, feet, w, 27.0), atol=1e-9)
+
+
+def test_a_body_that_pitches_or_rolls_moves_as_slowly_as_its_hips_climb():
+    from firmware_iface.robot import LITTLEDOG
+    hips = LITTLEDOG.hips[:, :2]
+    start = np.array([0.0, 0.0, 0.20, 0.0, 0.0, 0.0])
+    climb = 0.05
+    # height alone: the old rule, hips or not
+    up = start.copy()
+    up[2] += 0.01
+    assert math.isclose(shift_duration(start, up, 0.1, 0.2, climb, hips_xy=hips), 0.2)
+    assert math.isclose(shift_duration(start, up, 0.1, 0.2, climb), 0.2)
+    # a 0.3 rad nose-down pitch moves the front hips 0.101 · sin 0.3 = 3.0 cm: 0.6 s at 5 cm/s
+    nose = start.copy()
+    nose[3] = 0.3
+    assert shift_duration(start, nose, 0.1, 0.2, climb) == 0.1
+    assert math.isclose(shift_duration(start, nose, 0.1, 0.2, climb, hips_xy=hips),
+                        0.101 * math.sin(0.3) / climb, rel_tol=1e-9)
+    # a 14° roll moves the hips 0.036 · sin 14° = 0.87 cm
+    rolled = start.copy()
+    rolled[5] = math.radians(14.0)
+    assert math.isclose(shift_duration(start, rolled, 0.1, 0.2, climb, hips_xy=hips),
+                        max(0.1, 0.036 * math.sin(math.radians(14.0)) / climb), rel_tol=1e-9)
+    # a climb the pitch cancels at the hind hips still lifts the front ones
+    both = nose.copy()
+    both[2] += 0.03
+    assert shift_duration(start, both, 0.1, 0.2, climb, hips_xy=hips) >= 0.03 / climb
