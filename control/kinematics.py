@@ -303,7 +303,8 @@ def leg_gravity_kernel(q, g, m, tau):
 
 
 def warm_kernels() -> None:
-    """Compile (or load from cache) every per-tick kernel, before any control loop starts."""
+    """Compile (or load from cache) every per-tick kernel, and the footstep planner's, before
+    any control loop starts."""
     g = geometry_array()
     feet = forward(HOME_Q)
     q, qd, tau = np.zeros(12), np.zeros(12), np.zeros(12)
@@ -318,3 +319,5 @@ def warm_kernels() -> None:
     load_split_kernel(0.0, 0.0, feet[:, :2].copy(), np.ones(4), 27.0, np.zeros(4))
     odometry_kernel(feet, np.eye(3), q, np.ones(4, dtype=np.bool_), feet.copy(),
                     np.zeros((4, 2)), 0.01, feet.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4))
+    from control.candidates import warmup as warm_planner
+    warm_planner()

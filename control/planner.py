@@ -16,10 +16,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.body import (BELLY_CLEARANCE_M, HIP_ABOVE_LOWEST_MAX_M, belly_min_z,
-                          body_pose_from_feet_many, leveled_ground)
+from control import candidates as kern
+from control.body import (_BELLY_XY, BELLY_CLEARANCE_M, BELLY_HALF_M, HIP_ABOVE_HIGHEST_MIN_M,
+                          HIP_ABOVE_LOWEST_MAX_M, HIP_X_M, ROLL_FRACTIONS, ROLL_SPAN_M,
+                          belly_min_z, body_pose_from_feet_many, leveled_ground)
 from control.footholds import FootholdGrid
-from control.kinematics import knee_positions
+from control.kinematics import LITTLEDOG, knee_positions
 
 
 RELAXED_BELLY_CLEARANCE_M = 0.008
@@ -162,6 +164,14 @@ class FootstepPlanner:
         # score the whole beam in one vectorised pass (False: one partial plan at a time, the
         # same plans more slowly; the planner benchmark's reference)
         self.batch_beam = True
+        # the candidates' checks in numba kernels (False: the plain-numpy reference, the same
+        # plans more slowly)
+        self.kernels = True
+        # within one plan(), a stance's candidates for the same leg, tier, stride and body are
+        # scored once (the 4× beam re-expands the stances of the normal one); batched beam only
+        self.memo = True
+        self._memo: dict | None = None
+        self._lower_m = LITTLEDOG.lower_m
 
     # Relaxations tried in turn when no plan is found:
     # (wide search, stride factor, leg-clearance check, rims and drops allowed at a price).
@@ -177,18 +187,36 @@ class FootstepPlanner:
         """Scored candidates for `leg` from B stances at once (feet (B, 4, 3), the beam's partial
         plans): a list of (xyz (N, 3), cost (N,)) per stance, infeasible dropped, and the nominal
         foothold (2,). The candidate points are the same for every stance; only what the other
-        feet make of them differs, so one vectorised pass serves the whole beam (each row's
-        arithmetic is the single stance's, bit for bit).
+        feet make of them differs, so one pass serves the whole beam (each row's arithmetic is
+        the single stance's, bit for bit). With `kernels` the checks run in the numba kernels of
+        control.candidates, else in the plain-numpy reference; the same results either way.
         """
         p = self.p
-        wide, stride_f, shank, relaxed = tier
-        stride = p.stride_m * stride_f if stride is None else stride
+        stride = p.stride_m * tier[1] if stride is None else stride
+        if self.kernels:
+            return self._candidates_kernels(grid, feet_b, leg, body_td, next_leg, tier, stride)
+        return self._candidates_numpy(grid, feet_b, leg, body_td, next_leg, tier, stride)
+
+    def _points(self, grid: FootholdGrid, leg: int, body_td: np.ndarray, wide: bool,
+                relaxed: bool, stride: float):
+        """The nominal foothold (2,) and the candidates around it: xy (N, 2), cost with the
+        kinematic term (N,), and the foot centre's height (N,)."""
+        p = self.p
         nominal = body_td + self.nominal[leg] + np.array([3 * stride / 8, 0.0])
         xy1 = nominal + (self.offsets_wide if wide else self.offsets)
         cost1 = grid.cost_at(xy1[:, 0], xy1[:, 1], relaxed)
         z1 = grid.foot_height_at(xy1[:, 0], xy1[:, 1]) + p.foot_radius_m
         d2 = ((xy1 - nominal) ** 2).sum(axis=1) / (p.search_radius_m ** 2)
         cost1 = cost1 + p.kinematic_weight * d2
+        return nominal, xy1, cost1, z1
+
+    def _candidates_numpy(self, grid: FootholdGrid, feet_b: np.ndarray, leg: int,
+                          body_td: np.ndarray, next_leg: int, tier, stride: float
+                          ) -> tuple[list, np.ndarray]:
+        """_candidates_many in plain numpy, whole arrays at a time: the kernels' reference."""
+        p = self.p
+        wide, _, shank, relaxed = tier
+        nominal, xy1, cost1, z1 = self._points(grid, leg, body_td, wide, relaxed, stride)
         B, n1 = len(feet_b), len(xy1)
         xy, cost, z = np.tile(xy1, (B, 1)), np.tile(cost1, B), np.tile(z1, B)
         # Reachability: every leg from the body pose the four feet call for at touch-down (height
@@ -263,6 +291,96 @@ class FootstepPlanner:
             out.append((pts[keep], cost1[keep]))
         return out, nominal
 
+    def _candidates_kernels(self, grid: FootholdGrid, feet_b: np.ndarray, leg: int,
+                            body_td: np.ndarray, next_leg: int, tier, stride: float
+                            ) -> tuple[list, np.ndarray]:
+        """_candidates_many with the per-row checks in numba kernels, row by row in the
+        reference's order of operations; numpy computes the arctan2, arccos and tan between
+        them (its SIMD library's bits, which libm's can miss by an ulp)."""
+        p = self.p
+        wide, _, shank, relaxed = tier
+        nominal, xy1, cost1, z1 = self._points(grid, leg, body_td, wide, relaxed, stride)
+        feet_b = np.ascontiguousarray(feet_b, dtype=float)
+        xy1 = np.ascontiguousarray(xy1)
+        body_td = np.ascontiguousarray(body_td, dtype=float)
+        dil = np.ascontiguousarray(grid.heights_dilated, dtype=float)
+        x0, y0, cell = float(grid.origin_xy[0]), float(grid.origin_xy[1]), float(grid.cell_m)
+        B, n1 = len(feet_b), len(xy1)
+        n = B * n1
+        # body pose the four feet call for (body_pose_from_feet_many)
+        feet4, yx = np.empty((n, 4, 3)), np.empty((2, 2 * n))
+        kern.pose_args_kernel(feet_b, leg, xy1, z1, p.foot_radius_m, feet4, yx)
+        atan = np.arctan2(yx[0], yx[1])
+        pitch, full, level = np.empty(n), np.empty(n), np.empty((n, 4))
+        need = kern.level_kernel(feet4, atan, p.foot_radius_m, p.max_pitch_rad, p.max_roll_rad,
+                                 HIP_X_M, ROLL_SPAN_M, pitch, full, level)
+        tan_f = np.tan(ROLL_FRACTIONS[1:, None] * full[need][None, :])
+        roll, ground_min, body_z = np.empty(n), np.empty(n), np.empty(n)
+        kern.pose_kernel(feet4, level, pitch, full, need, tan_f, ROLL_FRACTIONS, p.foot_radius_m,
+                         p.body_height_m, HIP_X_M, ROLL_SPAN_M, HIP_ABOVE_LOWEST_MAX_M,
+                         HIP_ABOVE_HIGHEST_MIN_M, roll, ground_min, body_z)
+        belly = np.empty(n)
+        kern.belly_kernel(dil, x0, y0, cell, float(body_td[0]), float(body_td[1]), math.cos(0.0),
+                          math.sin(0.0), _BELLY_XY, pitch, roll, BELLY_HALF_M[2],
+                          RELAXED_BELLY_CLEARANCE_M if relaxed else BELLY_CLEARANCE_M, belly)
+        body_z = np.maximum(body_z, belly)
+        cost = np.tile(cost1, B)
+        affordable = np.isfinite(cost) & (belly <= ground_min + HIP_ABOVE_LOWEST_MAX_M)
+        feas = np.empty(n, dtype=bool)
+        kern.reach_kernel(feet4, leg, body_z, pitch, roll, self.hips, body_td,
+                          body_td + np.array([3 * stride / 4, 0.0]), p.min_hip_drop_m,
+                          p.reach_m ** 2, p.reach_x_m, feas)
+        reachable = feas.copy()
+        feas &= affordable
+        rows = np.flatnonzero(feas)
+        if shank and rows.size:
+            sway = p.sway_m
+            at = np.stack([body_td + np.array([0.0, -sway]), body_td + np.array([0.0, sway]),
+                           body_td + np.array([3 * stride / 4, -sway]),
+                           body_td + np.array([3 * stride / 4, sway])])
+            m = len(at) * rows.size
+            geo = LITTLEDOG
+            hip_geo = np.ascontiguousarray(geo.hips[leg], dtype=float)
+            offset_y = geo.sy[leg] * geo.pitch_offset_y_m
+            foot_b, yx2 = np.empty((m, 3)), np.empty((2, 2 * m))
+            cos_args, reach_ok = np.empty(2 * m), np.empty(m, dtype=bool)
+            kern.knee_args_kernel(feet4, leg, rows, at, body_z, pitch, roll, hip_geo, offset_y,
+                                  geo.upper_m, self._lower_m, foot_b, yx2,
+                                  cos_args, reach_ok)
+            # knee_positions' angles, as it computes them
+            a2 = np.arctan2(yx2[0], yx2[1])
+            ac = np.arccos(cos_args)
+            c = -geo.sx[leg] * ac[m:]
+            q0 = a2[:m] + ac[:m]
+            q1 = a2[m:] - np.arctan2(self._lower_m * np.sin(c), geo.upper_m + self._lower_m * np.cos(c))
+            ok = np.empty(rows.size, dtype=bool)
+            kern.legs_clear_kernel(dil, x0, y0, cell, rows, at, body_z, pitch, roll, foot_b,
+                                   q0, q1, hip_geo, np.ascontiguousarray(self.hips[leg]),
+                                   offset_y, geo.upper_m, p.shank_clearance_m,
+                                   reach_ok, ok)
+            clear = np.zeros(n, dtype=bool)
+            clear[rows] = ok
+            feas &= clear
+        else:
+            clear = np.ones(n, dtype=bool)
+        if next_leg != leg:
+            fixed = [j for j in range(4) if j not in (leg, next_leg)]
+            side = np.array([math.dist(f[fixed[0], :2], f[fixed[1], :2]) for f in feet_b])
+            stable = np.empty(n, dtype=bool)
+            kern.stability_kernel(feet_b, fixed[0], fixed[1], side, xy1,
+                                  p.margin_m + p.stability_slack_m, stable)
+            feas &= stable
+        else:
+            stable = np.ones(n, dtype=bool)
+        self.last_counts = (n, int(affordable.sum()), int(reachable.sum()), int(clear.sum()),
+                            int(stable.sum()))
+        pts = np.column_stack([xy1, z1])
+        out = []
+        for b in range(B):
+            keep = feas[b * n1:(b + 1) * n1]
+            out.append((pts[keep], cost1[keep]))
+        return out, nominal
+
     def _legs_clear(self, grid: FootholdGrid, leg: int, xy: np.ndarray, z: np.ndarray,
                     body_xy: np.ndarray, body_z: np.ndarray, pitch: np.ndarray,
                     roll: np.ndarray | float = 0.0) -> np.ndarray:
@@ -323,23 +441,51 @@ class FootstepPlanner:
         # a chance to see further before such a plan is taken.
         deep = min(2, self.p.horizon_steps)
         first = None
-        for k, tier in enumerate(self.TIERS):
-            plan = self._plan_tier(grid, feet_world, next_index, tier, stride, path_y)
-            if plan.ok and len(plan.steps) < deep:
-                wide = self._plan_tier(grid, feet_world, next_index, tier, stride, path_y,
-                                       4 * self.p.beam_width)
-                if len(wide.steps) > len(plan.steps):
-                    plan = wide
-            if plan.ok:
-                plan.tier = k
-                if len(plan.steps) >= deep:
-                    break
-                if first is None:
-                    first = plan          # the shallow plan of the strictest tier that has one
+        self._memo = {} if self.memo else None
+        try:
+            for k, tier in enumerate(self.TIERS):
+                plan = self._plan_tier(grid, feet_world, next_index, tier, stride, path_y)
+                if plan.ok and len(plan.steps) < deep:
+                    wide = self._plan_tier(grid, feet_world, next_index, tier, stride, path_y,
+                                           4 * self.p.beam_width)
+                    if len(wide.steps) > len(plan.steps):
+                        plan = wide
+                if plan.ok:
+                    plan.tier = k
+                    if len(plan.steps) >= deep:
+                        break
+                    if first is None:
+                        first = plan      # the shallow plan of the strictest tier that has one
+        finally:
+            self._memo = None
         if (not plan.ok or len(plan.steps) < deep) and first is not None:
             plan = first
         plan.compute_s = time.perf_counter() - t0
         return plan
+
+    def _scored(self, grid: FootholdGrid, stances: np.ndarray, leg: int, body_td: np.ndarray,
+                next_leg: int, tier, stride: float) -> tuple[list, np.ndarray]:
+        """_candidates_many for the beam's stances, each stance scored once per plan() for the
+        same leg, tier, stride and body (the memo; its entries are the batched call's rows)."""
+        memo = self._memo
+        if memo is None:
+            return self._candidates_many(grid, stances, leg, body_td, next_leg, tier, stride)
+        base = (leg, next_leg, tier, stride, body_td.tobytes())
+        keys = [base + (f.tobytes(),) for f in stances]
+        todo = [b for b, k in enumerate(keys) if k not in memo]
+        if todo:
+            out, nominal = self._candidates_many(grid, stances[todo], leg, body_td, next_leg,
+                                                 tier, stride)
+            # the counts say why a first step failed (one stance): keep them for that case
+            counts = self.last_counts if len(todo) == 1 else None
+            for b, o in zip(todo, out):
+                memo[keys[b]] = (o, nominal, counts)
+        entries = [memo[k] for k in keys]
+        if len(keys) == 1 and not todo:
+            if entries[0][2] is None:
+                return self._candidates_many(grid, stances, leg, body_td, next_leg, tier, stride)
+            self.last_counts = entries[0][2]
+        return [e[0] for e in entries], entries[0][1]
 
     def _plan_tier(self, grid: FootholdGrid, feet_world: np.ndarray, next_index: int, tier,
                    stride_m: float, path_y_m: float, beam_width: int | None = None) -> Plan:
@@ -360,8 +506,7 @@ class FootstepPlanner:
             expanded = []
             stances = np.stack([e[1] for e in beam])
             if self.batch_beam:
-                scored, nominal = self._candidates_many(grid, stances, leg, body_td, next_leg,
-                                                        tier, stride)
+                scored, nominal = self._scored(grid, stances, leg, body_td, next_leg, tier, stride)
             else:
                 scored = []
                 for f in stances:

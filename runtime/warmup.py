@@ -16,6 +16,7 @@ log = logging.getLogger(__name__)
 # Modules with numba kernels, each exposing warmup(). Keep in import order of cost (cheap first).
 KERNEL_MODULES: tuple[str, ...] = (
     "control.kinematics:warm_kernels",     # the crawl's per-tick kernels
+    "control.candidates",                  # the footstep planner's candidate checks
     "perception.heightmap",                # clouds, NN index, ICP, fusion, line-of-sight bound
     "perception.fill_terrain",
     "perception.costmap",                  # the cost map of each frame's window
