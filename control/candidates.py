@@ -93,9 +93,9 @@ def pose_kernel(feet4, level, pitch, full, need, tan_f, fractions, foot_radius_m
                 hip_x, roll_span_m, above_lowest_max_m, above_highest_min_m, roll, ground_min,
                 body_z):
     """The roll (the least fraction of `full` that brings the span within roll_span_m;
-    tan_f[k, q] = tan(fractions[k + 1] · full[need[q]])), the ground under each foot as the
-    rolled body sees it (its minimum into ground_min) and the hip height over it (body_z):
-    the rest of body_pose_from_feet_many, and leveled_ground with the roll."""
+    tan_f[k, q] = tan(fractions[k + 1] · full[need[q]]), need ascending), the ground under each
+    foot as the rolled body sees it (its minimum into ground_min) and the hip height over it
+    (body_z): the rest of body_pose_from_feet_many, and leveled_ground with the roll."""
     n = feet4.shape[0]
     q = 0
     for r in range(n):
