@@ -7,6 +7,7 @@ C-contiguous, with the per-point depth variance from the stereo noise model.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba as nb
@@ -22,6 +23,10 @@ class CloudParams:
     min_range_m: float = 0.08
     max_range_m: float = 1.2
     disparity_sigma_px: float = 0.25  # stereo matching noise, sets the depth variance model
+    # a third cloud, every n-th pixel with its normal from the depth image (0: none): the next
+    # frame is aligned to it before the map (frame to frame: no 5 mm cells between them)
+    target_stride_px: int = 2
+    target_normal_step_px: int = 2
 
 
 @dataclass
@@ -34,6 +39,8 @@ class FrameClouds:
     fine_var_m2: np.ndarray         # (Nf,) depth variance of each fine point
     T_body_cam: np.ndarray
     seq: int = 0
+    target: np.ndarray | None = None          # (Nt, 3) for frame-to-frame ICP ...
+    target_normals: np.ndarray | None = None  # (Nt, 3) ... unit normals towards the camera
 
 
 @nb.njit(cache=True)
@@ -58,6 +65,66 @@ def _backproject(depth, fx, fy, cx, cy, stride, zmin, zmax, var_k):
                 var[k] = var_k * z * z * z * z
                 k += 1
     return pts, var
+
+
+@nb.njit(cache=True)
+def _backproject_normals(depth, fx, fy, cx, cy, stride, step, zmin, zmax):
+    """Points on a `stride` pixel grid with unit normals from the points `step` pixels to
+    either side (cross product of the two central differences, towards the camera); pixels
+    whose four neighbours are not all valid are left out."""
+    h, w = depth.shape
+    n = 0
+    for v in range(step, h - step, stride):
+        for u in range(step, w - step, stride):
+            n += 1
+    pts = np.empty((n, 3))
+    nrm = np.empty((n, 3))
+    k = 0
+    for v in range(step, h - step, stride):
+        for u in range(step, w - step, stride):
+            z = depth[v, u]
+            zl, zr, zu, zd = depth[v, u - step], depth[v, u + step], depth[v - step, u], depth[v + step, u]
+            if not (z >= zmin and z <= zmax and zl >= zmin and zl <= zmax and zr >= zmin
+                    and zr <= zmax and zu >= zmin and zu <= zmax and zd >= zmin and zd <= zmax):
+                continue
+            ax = (u + step - cx) * zr / fx - (u - step - cx) * zl / fx
+            ay = (v - cy) * zr / fy - (v - cy) * zl / fy
+            az = zr - zl
+            bx = (u - cx) * zd / fx - (u - cx) * zu / fx
+            by = (v + step - cy) * zd / fy - (v - step - cy) * zu / fy
+            bz = zd - zu
+            nx = ay * bz - az * by
+            ny = az * bx - ax * bz
+            nz = ax * by - ay * bx
+            s = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if s == 0.0:
+                continue
+            px = (u - cx) * z / fx
+            py = (v - cy) * z / fy
+            if nx * px + ny * py + nz * z > 0:
+                s = -s
+            pts[k, 0] = px
+            pts[k, 1] = py
+            pts[k, 2] = z
+            nrm[k, 0] = nx / s
+            nrm[k, 1] = ny / s
+            nrm[k, 2] = nz / s
+            k += 1
+    return pts[:k].copy(), nrm[:k].copy()
+
+
+def backproject_normals(depth_m: np.ndarray, intr: CameraIntrinsics, stride_px: int = 2,
+                        step_px: int = 2, min_range_m: float = 0.0,
+                        max_range_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points on a `stride_px` grid and their unit normals (towards the camera)
+    from the depth `step_px` pixels to either side; pixels without all four are left out."""
+    d = np.ascontiguousarray(depth_m, dtype=np.float32)
+    if d.shape != (intr.height, intr.width):
+        raise ValueError(f"depth image {d.shape} does not match intrinsics {intr.height}x{intr.width}")
+    if stride_px < 1 or step_px < 1:
+        raise ValueError(f"stride_px and step_px must be >= 1, got {stride_px}, {step_px}")
+    return _backproject_normals(d, intr.fx, intr.fy, intr.cx, intr.cy, int(stride_px),
+                                int(step_px), float(min_range_m), float(max_range_m))
 
 
 def depth_variance_coeff(intr: CameraIntrinsics, baseline_m: float, disparity_sigma_px: float) -> float:
@@ -86,7 +153,13 @@ def clouds_from_depth(depth_m: np.ndarray, intr: CameraIntrinsics, baseline_m: f
                             params.max_range_m)
     fine, var = backproject(depth_m, intr, params.fine_stride_px, params.min_range_m,
                             params.max_range_m, k)
-    return FrameClouds(t_s, coarse, fine, var, np.asarray(T_body_cam, dtype=np.float64), seq)
+    target = normals = None
+    if params.target_stride_px > 0:
+        target, normals = backproject_normals(depth_m, intr, params.target_stride_px,
+                                              params.target_normal_step_px, params.min_range_m,
+                                              params.max_range_m)
+    return FrameClouds(t_s, coarse, fine, var, np.asarray(T_body_cam, dtype=np.float64), seq,
+                       target, normals)
 
 
 @nb.njit(cache=True)
@@ -132,4 +205,5 @@ def warmup() -> None:
     intr = CameraIntrinsics(8, 6, 5.0, 5.0, 3.5, 2.5)
     d = np.full((6, 8), 0.5, np.float32)
     clouds_from_depth(d, intr, 0.06, np.eye(4))
+    backproject_normals(d, intr, 1, 1)
     organized_normals(d, intr, 1)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba as nb
 import numpy as np
@@ -69,6 +69,20 @@ class MapperParams:
     target_normal_radius: int = 2
     target_fit_max_slope: float = 0.3
     target_fit_step_slope: float = 0.6
+    # Frame to frame first, over the first f2f_frames frames that have a previous one (0: off):
+    # there the view holds only the start pad and the board's edge, and the 5 mm cells' means
+    # are not the surface the frame's points lie on (one-step, ideal depth, first 10 frames of
+    # procedural board 2: 0.26 deg yaw RMS against the map, 0.007 deg against the previous
+    # frame's own points). Each such frame is first aligned to the last fused frame's target
+    # cloud from the guess (with the guess's prior); the map ICP then starts there, with that
+    # pose as a prior of f2f_prior_sigma_*. Only a fit whose robust cost per pair is that of a
+    # residual under f2f_max_residual_m is used: stereo's frame-to-frame fits (~1 mm noise, and
+    # a view-dependent bias that a chain of them adds up: rendered within 1 cm 10 -> 5-8 of 12)
+    # never pass it, a precise range image's do.
+    f2f_frames: int = 20
+    f2f_max_residual_m: float = 0.0004
+    f2f_prior_sigma_m: float = 0.001
+    f2f_prior_sigma_rad: float = math.radians(0.1)
 
 
 @dataclass
@@ -82,6 +96,7 @@ class FrameStats:
     gated_cells: int = 0
     target_points: int = 0
     timings_s: dict = field(default_factory=dict)
+    frame_icp: IcpResult | None = None    # the frame-to-frame alignment, from the guess
 
     @property
     def correction_m(self) -> float:
@@ -444,6 +459,10 @@ class TerrainMapper:
         self.frames = 0
         self.rejected = 0
         self.unaligned = 0
+        # the last fused frame (clouds, pose) and, once needed, its target cloud in the world
+        self._ref: tuple[FrameClouds, np.ndarray] | None = None
+        self._ref_target: TargetCloud | None = None
+        self._f2f_tried = 0
 
     def integrate(self, clouds: FrameClouds, T_world_body_guess: np.ndarray
                   ) -> tuple[np.ndarray, FrameStats]:
@@ -467,16 +486,23 @@ class TerrainMapper:
         return T_body, st
 
     def align(self, clouds: FrameClouds, T_world_body_guess: np.ndarray) -> FrameStats:
-        """The frame's ICP correction against the map from the guess, without fusing it (and
-        without counting it): rejected (not converged, or beyond the jump gate), accepted with
+        """The frame's ICP correction against the map from the guess (or, frame to frame, from
+        its alignment to the last fused frame), without fusing it (and without counting it):
+        rejected (not converged, or beyond the jump gate), accepted with
         the correction, or accepted unaligned (identity) when the map cannot anchor it."""
         p = self.params
         tm = {}
-        t0 = time.perf_counter()
         T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
-        T_wc_guess = T_guess @ clouds.T_body_cam
-        coarse_w = transform_points(T_wc_guess, clouds.coarse)
+        frame_icp = self._frame_to_frame(clouds, T_guess, tm)
+        icp_params = p.icp
         correction = np.eye(4)
+        if frame_icp is not None:
+            correction = frame_icp.transform
+            icp_params = replace(p.icp, prior_sigma_m=p.f2f_prior_sigma_m,
+                                 prior_sigma_rad=p.f2f_prior_sigma_rad)
+        T_start = correction @ T_guess
+        t0 = time.perf_counter()
+        coarse_w = transform_points(T_start @ clouds.T_body_cam, clouds.coarse)
         n_target = 0
         min_count = p.target_min_count
         if int(np.count_nonzero(self.map.count >= min_count)) < p.min_map_cells:
@@ -505,31 +531,64 @@ class TerrainMapper:
         if not (p.icp_enabled and n_target >= p.min_map_cells and coarse_w.shape[0] > 0):
             reason = "unaligned (map too small)" if p.icp_enabled else "unaligned (icp off)"
             return FrameStats(clouds.seq, True, reason, None, correction, target_points=n_target,
-                              timings_s=tm)
+                              timings_s=tm, frame_icp=frame_icp)
         t1 = time.perf_counter()
         tc = TargetCloud(tgt, nrm, p.index_cell_m)
         tm["index_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=p.icp)
+        result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=icp_params)
         tm["icp_s"] = time.perf_counter() - t1
         if not result.converged:
             # an unaligned frame is still fused at the guess only if the map cannot say better
-            return FrameStats(clouds.seq, False, f"icp: {result.reason}", result, correction,
-                              target_points=n_target, timings_s=tm)
-        correction = result.transform
+            return FrameStats(clouds.seq, False, f"icp: {result.reason}", result, np.eye(4),
+                              target_points=n_target, timings_s=tm, frame_icp=frame_icp)
+        correction = result.transform @ correction
         st = FrameStats(clouds.seq, True, "", result, correction, target_points=n_target,
-                        timings_s=tm)
+                        timings_s=tm, frame_icp=frame_icp)
         if st.correction_m > p.jump_m or st.correction_deg > p.jump_deg:
             st.accepted = False
             st.reason = (f"jump gate ({st.correction_m * 1000:.0f} mm, "
                          f"{st.correction_deg:.1f} deg)")
         return st
 
+    def _frame_to_frame(self, clouds: FrameClouds, T_guess: np.ndarray, tm: dict
+                        ) -> IcpResult | None:
+        """The frame aligned to the last fused frame's target cloud from the guess (with the
+        guess's prior); None when off or past f2f_frames, without a reference, or when the fit
+        did not converge, is not close enough or jumps beyond the gate."""
+        p = self.params
+        if not (p.icp_enabled and self._f2f_tried < p.f2f_frames and self._ref is not None
+                and clouds.coarse.shape[0] > 0):
+            return None
+        t0 = time.perf_counter()
+        if self._ref_target is None:
+            ref, T_ref = self._ref
+            if ref.target is None or ref.target.shape[0] < p.min_map_cells:
+                return None
+            T_wc = T_ref @ ref.T_body_cam
+            self._ref_target = TargetCloud(transform_points(T_wc, ref.target),
+                                           np.ascontiguousarray(ref.target_normals @ T_wc[:3, :3].T),
+                                           p.index_cell_m)
+        src = transform_points(T_guess @ clouds.T_body_cam, clouds.coarse)
+        r = icp_point_to_plane(src, self._ref_target, init=np.eye(4), params=p.icp)
+        tm["f2f_s"] = time.perf_counter() - t0
+        self._f2f_tried += 1
+        k2 = p.icp.kernel_m ** 2
+        if not (r.converged and r.cost <= 0.5 * k2 * math.log1p(p.f2f_max_residual_m ** 2 / k2)):
+            return None
+        c = np.clip((np.trace(r.transform[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        if (np.linalg.norm(r.transform[:3, 3]) > p.jump_m
+                or math.degrees(math.acos(c)) > p.jump_deg):
+            return None
+        return r
+
     def fuse_frame(self, clouds: FrameClouds, T_world_body: np.ndarray,
                    timings_s: dict | None = None) -> tuple[int, int]:
         """Fuse the fine cloud at T_world_body and lower the bound along its rays; returns
-        (fused, gated) cells."""
+        (fused, gated) cells. The frame becomes the next frame-to-frame reference."""
         p = self.params
+        self._ref = (clouds, np.array(T_world_body, dtype=np.float64))
+        self._ref_target = None
         tm = timings_s if timings_s is not None else {}
         T_wc = np.asarray(T_world_body, dtype=np.float64) @ clouds.T_body_cam
         t1 = time.perf_counter()

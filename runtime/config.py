@@ -189,6 +189,14 @@ class PerceptionConfig:
     learn_odometry: bool = param(True, doc="onboard: learn the odometry's stride scale and "
                                            "heading-rate bias from the accepted ICP corrections "
                                            "and correct dead reckoning with them")
+    icp_f2f_frames: int = param(20, unit="frames", lo=0, hi=1_000_000,
+                                doc="the first this many frames are aligned to the previous "
+                                    "frame's own points before the map (the start's narrow view; "
+                                    "0: never)")
+    icp_f2f_max_residual_m: float = param(0.0004, unit="m", lo=0.0, hi=1.0,
+                                          doc="... only where that fit's robust cost per pair is "
+                                              "that of a residual below this (a precise range "
+                                              "image; stereo's fits are noisier and biased)")
 
 
 @dataclass(frozen=True)

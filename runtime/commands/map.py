@@ -92,7 +92,8 @@ def mapper_params(cfg: config.Config, icp_enabled: bool = True):
                           bound_stride=p.bound_stride)
     return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
                         jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope,
-                        target_normal_radius=p.icp_target_normal_radius)
+                        target_normal_radius=p.icp_target_normal_radius,
+                        f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m)
 
 
 class FrameProcessor:
@@ -289,6 +290,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         "timing_median_s": {"render": float(np.median(frame_s)), "stereo_and_clouds": float(np.median(clouds_s)),
                             "icp": med("icp_s"), "index": med("index_s"), "fuse": med("fuse_s"),
                             "bound": med("bound_s"), "integrate": med("total_s"),
+                            "frame_to_frame": med("f2f_s"),
                             "warmup": warm_s, "run_wall": wall},
     }
     if one_step:

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from firmware_iface.camera import CameraIntrinsics
-from perception.clouds import (CloudParams, backproject, clouds_from_depth, depth_variance_coeff,
-                               organized_normals)
+from perception.clouds import (CloudParams, backproject, backproject_normals, clouds_from_depth,
+                               depth_variance_coeff, organized_normals)
 
 INTR = CameraIntrinsics.from_fov(64, 48, math.radians(60))
 
@@ -49,6 +49,50 @@ def test_organized_normals_of_a_tilted_plane():
     ok = np.isfinite(N[..., 0])
     assert ok.sum() > 0.8 * (44 * 60)
     np.testing.assert_allclose(N[ok], np.broadcast_to(n, N[ok].shape), atol=1e-4)
+
+
+def _normals_numpy(d, intr, stride, step, zmin, zmax):
+    v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]]
+    z = d.astype(float)
+    P = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], -1)
+    ok = np.isfinite(z) & (z >= zmin) & (z <= zmax)
+    pts, nrm = [], []
+    for vv in range(step, d.shape[0] - step, stride):
+        for uu in range(step, d.shape[1] - step, stride):
+            if not (ok[vv, uu] and ok[vv, uu - step] and ok[vv, uu + step] and ok[vv - step, uu]
+                    and ok[vv + step, uu]):
+                continue
+            n = np.cross(P[vv, uu + step] - P[vv, uu - step], P[vv + step, uu] - P[vv - step, uu])
+            n /= np.linalg.norm(n)
+            if n @ P[vv, uu] > 0:
+                n = -n
+            pts.append(P[vv, uu])
+            nrm.append(n)
+    return np.array(pts), np.array(nrm)
+
+
+def test_target_cloud_normals_match_numpy_and_a_tilted_plane():
+    rng = np.random.default_rng(3)
+    d = (0.5 + 0.05 * np.sin(np.arange(64) / 5.0)[None, :] * np.cos(np.arange(48) / 7.0)[:, None]
+         + rng.normal(0, 1e-3, (48, 64))).astype(np.float32)
+    d[20, 30] = np.nan
+    d[5:8, 40:45] = 3.0                       # out of range
+    pts, nrm = backproject_normals(d, INTR, 2, 2, 0.1, 2.0)
+    ref_p, ref_n = _normals_numpy(d, INTR, 2, 2, 0.1, 2.0)
+    assert len(pts) == len(ref_p) > 500
+    np.testing.assert_allclose(pts, ref_p, rtol=1e-6)
+    np.testing.assert_allclose(nrm, ref_n, atol=1e-6)
+    a = math.radians(20)
+    n = np.array([0.0, math.sin(a), -math.cos(a)])
+    v, u = np.mgrid[0:48, 0:64]
+    rays = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones((48, 64))], -1)
+    plane = (-0.5 / (rays @ n)).astype(np.float32)
+    pts, nrm = backproject_normals(plane, INTR, 1, 2)
+    assert len(pts) == 44 * 60
+    np.testing.assert_allclose(nrm, np.broadcast_to(n, nrm.shape), atol=1e-4)
+    c = clouds_from_depth(plane, INTR, 0.06, np.eye(4), CloudParams(target_stride_px=3))
+    assert c.target.shape == c.target_normals.shape and len(c.target) == len(range(2, 46, 3)) * len(range(2, 62, 3))
+    assert clouds_from_depth(plane, INTR, 0.06, np.eye(4), CloudParams(target_stride_px=0)).target is None
 
 
 def test_bad_shapes_are_errors():

@@ -8,7 +8,7 @@ import pytest
 from firmware_iface.camera import CameraIntrinsics
 from perception.clouds import FrameClouds, clouds_from_depth
 from perception.heightmap import FusionParams, HeightMap, MapperParams, TerrainMapper, warmup
-from perception.icp import transform_points
+from perception.icp import pose_error, transform_points
 
 
 def reference_fuse(H, W, count, conflict, pts, var, origin, cell, p):
@@ -366,3 +366,51 @@ def test_align_leaves_the_map_and_one_step_measures_each_frame():
     e = one_step_errors(run)
     assert e["frames"] == 3
     assert e["xy_rms_m"] < 3e-4 and e["yaw_rms_deg"] < 0.03
+
+
+def _with_target(frame, X, Y, H, T_world_cam, noise_m=0.0, rng=None):
+    """The frame with a target cloud: its surface points and their normals (camera frame)."""
+    gx, gy = np.gradient(H, X[:, 0], Y[0, :])
+    n_w = np.column_stack([-gx.ravel(), -gy.ravel(), np.ones(H.size)])
+    n_w /= np.linalg.norm(n_w, axis=1, keepdims=True)
+    p_w = np.column_stack([X.ravel(), Y.ravel(), H.ravel()])
+    if noise_m:
+        p_w = p_w + np.column_stack([np.zeros((H.size, 2)), rng.normal(0, noise_m, H.size)])
+    inv = np.linalg.inv(T_world_cam)
+    frame.target = transform_points(inv, p_w)
+    frame.target_normals = np.ascontiguousarray(n_w @ inv[:3, :3].T)
+    return frame
+
+
+def test_frame_to_frame_alignment_before_the_map():
+    X, Y, H = rock_grid()
+    rng = np.random.default_rng(4)
+    poses = []
+    for dx in (0.0, 0.02, 0.04):
+        T = np.eye(4)
+        T[:3, 3] = (0.3 + dx, 0.3, 0.3)
+        poses.append(T)
+    inner = [(X > 0.1 + dx) & (X < 0.55 + dx) & (Y > 0.1) & (Y < 0.5) for dx in (0.0, 0.02, 0.04)]
+
+    def frame(k, noise_m=0.0):
+        f = clouds_of(X[inner[k]], Y[inner[k]], H[inner[k]], poses[k], rng)
+        Xi, Yi, Hi = (A[inner[k]].reshape(-1, inner[k].sum(axis=1).max()) for A in (X, Y, H))
+        return _with_target(f, Xi, Yi, Hi, poses[k], noise_m, rng)
+
+    yaw = math.radians(0.3)
+    off = np.array([[math.cos(yaw), -math.sin(yaw), 0, 0.003], [math.sin(yaw), math.cos(yaw), 0, -0.002],
+                    [0, 0, 1, 0.001], [0, 0, 0, 1.0]])
+    mapper = TerrainMapper(HeightMap(H.shape, (0.0, 0.0), 0.005), MapperParams(f2f_frames=1))
+    mapper.integrate(frame(0), poses[0])
+    T1, st = mapper.integrate(frame(1), off @ poses[1])
+    assert st.accepted and st.frame_icp is not None and st.frame_icp.converged
+    t_err, r_err = pose_error(T1, poses[1])
+    assert t_err < 3e-4 and math.degrees(r_err) < 0.02
+    # past f2f_frames, the map alone aligns the frame
+    T2, st = mapper.integrate(frame(2), off @ poses[2])
+    assert st.accepted and st.frame_icp is None and st.icp.converged
+    # a frame-to-frame fit noisier than f2f_max_residual_m (stereo) is not used
+    mapper = TerrainMapper(HeightMap(H.shape, (0.0, 0.0), 0.005), MapperParams())
+    mapper.integrate(frame(0, noise_m=0.001), poses[0])
+    T1, st = mapper.integrate(frame(1, noise_m=0.001), off @ poses[1])
+    assert st.accepted and st.frame_icp is None and st.icp is not None
