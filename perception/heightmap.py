@@ -551,6 +551,12 @@ class TerrainMapper:
                          f"{st.correction_deg:.1f} deg)")
         return st
 
+    @property
+    def wants_frame_target(self) -> bool:
+        """Whether the next frames' target clouds (FrameClouds.target) can still be used."""
+        p = self.params
+        return p.icp_enabled and self._f2f_tried < p.f2f_frames
+
     def _frame_to_frame(self, clouds: FrameClouds, T_guess: np.ndarray, tm: dict
                         ) -> IcpResult | None:
         """The frame aligned to the last fused frame's target cloud from the guess (with the

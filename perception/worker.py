@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -269,7 +269,11 @@ class OnboardPipeline:
         d = self._depth(job, depth, left, right, intr)
         tm["stereo_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        clouds = clouds_from_depth(d, intr, job.baseline_m, job.T_body_cam, self.cloud_params,
+        cp = self.cloud_params
+        if cp.target_stride_px and not self.mapper.wants_frame_target:
+            # past the frame-to-frame start, a frame's target cloud is never used
+            cp = replace(cp, target_stride_px=0)
+        clouds = clouds_from_depth(d, intr, job.baseline_m, job.T_body_cam, cp,
                                    t_s=job.t_capture_s, seq=job.seq)
         tm["clouds_s"] = time.perf_counter() - t1
         T, st = self.mapper.integrate(clouds, job.pose_guess)
