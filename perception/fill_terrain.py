@@ -53,6 +53,7 @@ class PatchLibrary:
     mean: float               # mean height of the library
     stride: int               # row stride of `flat`
     lut: np.ndarray           # int64 (256,), map holding the patch index of each top-8-bit bucket
+    abs_max: float = np.inf   # largest |height| in the library: bounds the rounding of the sums
 
     @property
     def n_patches(self) -> int:
@@ -102,7 +103,8 @@ def prepare_library(library, window: int) -> PatchLibrary:
     lut = (np.searchsorted(cum, bucket_start.astype(np.int64), side="right") - 1).astype(np.int64)
     return PatchLibrary(window, flat, np.array(offs, np.int64), np.array(nxs, np.int64),
                         np.array(nys, np.int64), cum,
-                        float(np.mean([a.mean() for a in arrays])), int(stride), lut)
+                        float(np.mean([a.mean() for a in arrays])), int(stride), lut,
+                        float(max(np.abs(a).max() for a in arrays)))
 
 
 def gaussian_weights(window: int) -> np.ndarray:
@@ -158,15 +160,35 @@ def _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk):
 
 
 @njit(cache=True)
+def _near_bound(flat, base, pr_off, pr_w, pr_a, npr):
+    """(q, sw) over the known cells next to the centre: q = sw * sum W e^2 - (sum W e)^2, i.e.
+    sw times the smallest sum W (e + b)^2 any bias b gives these cells, so q / sw is a lower
+    bound of the similarity s whatever the bias (and whatever the other cells add)."""
+    sw = 0.0
+    swe = 0.0
+    swe2 = 0.0
+    for t in range(npr):
+        e = flat[base + pr_off[t]] - pr_a[t]
+        we = pr_w[t] * e
+        sw += pr_w[t]
+        swe += we
+        swe2 += we * e
+    return swe2 * sw - swe * swe, sw
+
+
+@njit(cache=True)
 def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-               flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a, ms_off, ms_u):
+               flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a, ms_off, ms_u,
+               pr_off, pr_w, pr_a, lib_abs):
     """Fill H[x, y]. Returns FEASIBLE or VIOLATING (which patch was used), or ISOLATED if the
     window has no known cell (then nothing was written)."""
     nx, ny = H.shape
     half = window // 2
     nk = 0
     nm = 0
+    npr = 0
     sw = 0.0
+    a_abs = 0.0
     for i in range(window):
         xi = x - half + i
         if xi < 0 or xi >= nx:
@@ -181,13 +203,28 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
                 kn_a[nk] = H[xi, yj]
                 sw += W[i, j]
                 nk += 1
+                a_abs = max(a_abs, abs(H[xi, yj]))
+                if abs(i - half) <= 1 and abs(j - half) <= 1:
+                    pr_off[npr] = i * stride + j
+                    pr_w[npr] = W[i, j]
+                    pr_a[npr] = H[xi, yj]
+                    npr += 1
             elif use_bound and U[xi, yj] < np.inf:
                 ms_off[nm] = i * stride + j
                 ms_u[nm] = U[xi, yj]
                 nm += 1
     if nk == 0:
         return ISOLATED
-    centre_off = half * stride + half
+    # Early rejection, exact: once a feasible patch is held, a patch whose cells next to the
+    # centre alone give (at their best bias) more than the best s cannot be taken, so its
+    # other cells are never read (about 4 patches in 5 at 200 samples). `slack` exceeds the
+    # rounding of both sums (every |e| <= e_max), so no patch the full sums would take is
+    # rejected: the fill is the one without the test, bit for bit.
+    e_max = a_abs + lib_abs
+    slack = 96.0 * (nk + 8) * 2.220446049250313e-16 * sw * e_max * e_max
+    prune = npr >= 2
+    # unsigned offsets: numba then skips the negative-index wrap on every library read
+    centre_off = np.uint64(half * stride + half)
     best_s = np.inf
     best_v = np.inf
     best_h = 0.0
@@ -196,7 +233,11 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
         lib, zr, zc = _draw(seed_mix, step, k, n_samples, cum, lut)
         row = np.int64((zr * np.uint64(lnx[lib] - window + 1)) >> np.uint64(16))
         col = np.int64((zc * np.uint64(lny[lib] - window + 1)) >> np.uint64(16))
-        base = offset[lib] + row * stride + col
+        base = np.uint64(offset[lib] + row * stride + col)
+        if feasible and prune:
+            q, swp = _near_bound(flat, base, pr_off, pr_w, pr_a, npr)
+            if q > (best_s + slack) * swp:
+                continue
         # b = mean over known cells of (A - C); s expanded around e = C - A.
         se, swe, swe2 = _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk)
         b = -se / nk
@@ -269,18 +310,21 @@ def _set_isolated(H, known, U, x, y, fallback_level, use_bound):
 
 @njit(cache=True)
 def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, stride, cum,
-          lut, window, fallback_level, status):
+          lut, window, fallback_level, status, lib_abs):
     nx, ny = H.shape
     known = np.empty((nx, ny), dtype=np.bool_)
     for x in range(nx):
         for y in range(ny):
             known[x, y] = np.isfinite(H[x, y])
     ww = window * window
-    kn_off = np.empty(ww, np.int64)
+    kn_off = np.empty(ww, np.uint64)
     kn_w = np.empty(ww)
     kn_a = np.empty(ww)
-    ms_off = np.empty(ww, np.int64)
+    ms_off = np.empty(ww, np.uint64)
     ms_u = np.empty(ww)
+    pr_off = np.empty(9, np.uint64)
+    pr_w = np.empty(9)
+    pr_a = np.empty(9)
     seed_mix = _splitmix64(np.uint64(seed))
     step = 0
     if order == 0:
@@ -289,7 +333,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                 if not known[x, y] and status[x, y] != SKIPPED:
                     r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp,
                                    W, flat, offset, lnx, lny, stride, cum, lut, window, kn_off,
-                                   kn_w, kn_a, ms_off, ms_u)
+                                   kn_w, kn_a, ms_off, ms_u, pr_off, pr_w, pr_a, lib_abs)
                     if r == ISOLATED:
                         _set_isolated(H, known, U, x, y, fallback_level, use_bound)
                     status[x, y] = r
@@ -324,7 +368,7 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
             continue
         r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                        flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
-                       ms_off, ms_u)
+                       ms_off, ms_u, pr_off, pr_w, pr_a, lib_abs)
         if r == ISOLATED:
             _set_isolated(H, known, U, x, y, fallback_level, use_bound)
         status[x, y] = r
@@ -386,7 +430,7 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
               bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)),
               lib.flat, lib.offset, lib.nx, lib.ny, lib.stride, lib.cum, lib.lut, int(window),
-              fallback, status)
+              fallback, status, lib.abs_max)
     flags = status == ISOLATED
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "

@@ -42,6 +42,21 @@ def test_numba_fill_agrees_with_numpy_reference(case, order):
     assert np.abs(other - got).max() > 0
 
 
+@pytest.mark.parametrize("offset_m", [0.0, 3.0])
+def test_early_rejection_keeps_the_reference_choice_at_many_samples(case, offset_m):
+    """At 200 samples most patches are rejected from their centre cells alone; the choice (and
+    so every filled height and status) is still the reference's, also with heights metres away
+    from zero, where the sums' rounding is largest."""
+    heights, bound, library, _ = case
+    lib = [m + 0.5 * offset_m for m in library]
+    got, status = fill_terrain(heights + offset_m, bound + offset_m, lib, window=5, samples=200,
+                               seed=7, return_status=True)
+    ref, ref_status = fill_terrain_numpy(heights + offset_m, bound + offset_m, lib, window=5,
+                                         samples=200, seed=7, return_status=True)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    np.testing.assert_array_equal(status, ref_status)
+
+
 def test_unconstrained_agrees_with_reference(case):
     heights, bound, library, _ = case
     got = fill_unconstrained(heights, library, window=5, samples=8, seed=1)
