@@ -156,6 +156,11 @@ class SimWorld:
         return (np.fromiter((s[0] for s in st), float, N_JOINTS),
                 np.fromiter((s[1] for s in st), float, N_JOINTS))
 
+    def base_pos_quat(self) -> tuple[tuple, tuple]:
+        """True body position and quaternion xyzw as pybullet returns them (no velocities, no
+        arrays): the per-tick ground truth of the evaluation."""
+        return pb.getBasePositionAndOrientation(self.robot, physicsClientId=self.client)
+
     def base_pose(self) -> BasePose:
         c = self.client
         pos, quat = pb.getBasePositionAndOrientation(self.robot, physicsClientId=c)
