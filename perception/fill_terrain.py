@@ -265,37 +265,40 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
     return FEASIBLE if feasible else VIOLATING
 
 
-@njit(cache=True)
-def _heap_push(heap, n, key):
-    i = n
-    heap[i] = key
-    while i > 0:
-        p = (i - 1) >> 1
-        if heap[p] <= heap[i]:
-            break
-        heap[p], heap[i] = heap[i], heap[p]
-        i = p
-    return n + 1
+_DEBRUIJN = 0x03F79D71B4CB0A89
+_CTZ = np.zeros(64, np.int64)
+for _i in range(64):
+    _CTZ[((1 << _i) * _DEBRUIJN & 0xFFFFFFFFFFFFFFFF) >> 58] = _i
 
 
 @njit(cache=True)
-def _heap_pop(heap, n):
-    top = heap[0]
-    n -= 1
-    heap[0] = heap[n]
-    i = 0
-    while True:
-        l = 2 * i + 1
-        if l >= n:
-            break
-        c = l
-        if l + 1 < n and heap[l + 1] < heap[l]:
-            c = l + 1
-        if heap[i] <= heap[c]:
-            break
-        heap[i], heap[c] = heap[c], heap[i]
-        i = c
-    return top, n
+def _bucket_add(bits, size, first, c, i):
+    w = i >> 6
+    bits[c, w] |= np.uint64(1) << np.uint64(i & 63)
+    size[c] += 1
+    if w < first[c]:
+        first[c] = w
+
+
+@njit(cache=True)
+def _bucket_remove(bits, size, c, i):
+    bits[c, i >> 6] &= ~(np.uint64(1) << np.uint64(i & 63))
+    size[c] -= 1
+
+
+@njit(cache=True)
+def _bucket_pop(bits, size, first, c):
+    """Remove and return the lowest index in bucket c (not empty)."""
+    w = first[c]
+    while bits[c, w] == 0:
+        w += 1
+    first[c] = w
+    v = bits[c, w]
+    low = v & (~v + np.uint64(1))
+    i = (w << 6) + _CTZ[np.int64((low * np.uint64(_DEBRUIJN)) >> np.uint64(58))]
+    bits[c, w] = v ^ low
+    size[c] -= 1
+    return i
 
 
 @njit(cache=True)
@@ -339,14 +342,20 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                     status[x, y] = r
                     step += 1
         return
-    # Priority order: min-heap of (8 - known neighbours) * N + scan index, stale keys skipped.
+    # Priority order: the missing cell with the most known neighbours, lowest scan index first.
+    # One bitmap over the scan index per neighbour count (0..8): a cell moves up a bucket when a
+    # neighbour is filled, and the next cell is the lowest set bit of the highest non-empty
+    # bucket (a heap of stale keys cost 9 pushes and pops per cell).
     N = nx * ny
+    n_words = (N + 63) >> 6
+    bits = np.zeros((9, n_words), np.uint64)
+    size = np.zeros(9, np.int64)
+    first = np.full(9, n_words, np.int64)      # no set bit below this word
     count = np.zeros((nx, ny), np.int64)
-    n_missing = 0
+    top = -1
     for x in range(nx):
         for y in range(ny):
             if not known[x, y] and status[x, y] != SKIPPED:
-                n_missing += 1
                 c = 0
                 for dx in range(-1, 2):
                     for dy in range(-1, 2):
@@ -354,18 +363,15 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                         if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and known[xi, yj]:
                             c += 1
                 count[x, y] = c
-    heap = np.empty(9 * n_missing + 1, np.int64)
-    n = 0
-    for x in range(nx):
-        for y in range(ny):
-            if not known[x, y] and status[x, y] != SKIPPED:
-                n = _heap_push(heap, n, (8 - count[x, y]) * N + x * ny + y)
-    while n > 0:
-        key, n = _heap_pop(heap, n)
-        idx = key % N
+                _bucket_add(bits, size, first, c, x * ny + y)
+                top = max(top, c)
+    while True:
+        while top >= 0 and size[top] == 0:
+            top -= 1
+        if top < 0:
+            break
+        idx = _bucket_pop(bits, size, first, top)
         x, y = idx // ny, idx % ny
-        if known[x, y] or key // N != 8 - count[x, y]:
-            continue
         r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                        flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
                        ms_off, ms_u, pr_off, pr_w, pr_a, lib_abs)
@@ -378,8 +384,12 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                 xi, yj = x + dx, y + dy
                 if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and not known[xi, yj] \
                         and status[xi, yj] != SKIPPED:
-                    count[xi, yj] += 1
-                    n = _heap_push(heap, n, (8 - count[xi, yj]) * N + xi * ny + yj)
+                    c = count[xi, yj]
+                    j = xi * ny + yj
+                    _bucket_remove(bits, size, c, j)
+                    count[xi, yj] = c + 1
+                    _bucket_add(bits, size, first, c + 1, j)
+                    top = max(top, c + 1)
 
 
 # -- public API ------------------------------------------------------------------------------------
