@@ -117,3 +117,22 @@ def test_foot_contacts_from_one_query_equal_the_per_foot_queries_bit_for_bit():
         assert touching > 1000
     finally:
         w.close()
+
+
+def test_servo_motor_torques_equal_clip_torque_bit_for_bit(bench):
+    """The servo's plain-float clip gives JointLimits.clip_torque's torques and saturation flags
+    exactly, also where a hip motor saturates and every roll and pitch is rebuilt."""
+    world = bench[0]
+    lim = world.limits
+    assert lim.hip_motor_tau_max > 0.0
+    rng = np.random.default_rng(3)
+    kinds = {"none": 0, "joint": 0, "hip": 0}
+    for k in range(3000):
+        tau = rng.normal(0.0, 1.0, N_JOINTS) * rng.choice([0.05, 0.3, 1.0, 3.0])
+        ref, ref_sat = lim.clip_torque(tau)
+        out, sat = world.motor_torques(tau)
+        np.testing.assert_array_equal(np.array(out), ref)
+        np.testing.assert_array_equal(np.array(sat), ref_sat)
+        clipped = np.clip(tau, -lim.tau_max, lim.tau_max)
+        kinds["hip" if not np.array_equal(clipped, ref) else "joint" if ref_sat.any() else "none"] += 1
+    assert min(kinds.values()) > 10, kinds
