@@ -2,10 +2,15 @@
 
 Times the numba kernel after warm-up (median of repeats, both fill orders) and the plain-numpy
 reference of the same algorithm on a smaller map, and prints the per-filled-cell ratio.
+
+With --log, it times instead the Fill-Terrain calls the worker made on a crossing's logged frames
+(replayed to record them), and with --against FILE also another fill_terrain.py (an older
+version, say), the two interleaved pass by pass, with whether their fills are identical.
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -61,7 +66,81 @@ def register(sub) -> None:
     p.add_argument("--repeats", type=int, default=7, help="timed repeats of the numba fill")
     p.add_argument("--window", type=int, help="override [fill] window")
     p.add_argument("--ref-size", type=int, default=40, help="map side of the numpy reference run")
+    p.add_argument("--log", metavar="LOG", help="time the fill calls of a crossing's telemetry log")
+    p.add_argument("--against", metavar="FILE",
+                   help="with --log: another fill_terrain.py to time beside this one, interleaved")
     p.set_defaults(func=run)
+
+
+def _logged_calls(path: str) -> tuple[list[dict], config.Config]:
+    """The worker's Fill-Terrain calls on a log's frames (replaying the pipeline to record them),
+    and the log's configuration."""
+    import perception.fill_terrain as ft
+    from runtime.commands.replay import load_session, replay
+
+    calls, real = [], ft.fill_terrain
+
+    def record(heights, upper_bound, library, **kw):
+        out = real(heights, upper_bound, library, **kw)
+        calls.append({"args": (np.array(heights), np.array(upper_bound)), "kw": dict(kw), "out": out})
+        return out
+
+    session = load_session(path)
+    ft.fill_terrain = record
+    try:
+        replay(session)
+    finally:
+        ft.fill_terrain = real
+    return calls, config.from_dict(session["config"][0]["config"])
+
+
+def _run_log(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    import perception.fill_terrain as ft
+    from runtime.onboard import library_file
+
+    calls, cfg = _logged_calls(args.log)
+    if not calls:
+        raise config.ConfigError(f"{args.log}: no Fill-Terrain calls (an onboard crossing log?)")
+    with np.load(library_file(cfg)) as z:
+        maps = [z[k] for k in sorted(z.files)]
+    impls = {"this": ft}
+    if args.against:
+        spec = importlib.util.spec_from_file_location("fill_terrain_against", args.against)
+        if spec is None:
+            raise config.ConfigError(f"--against: {args.against} is not a Python file")
+        other = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = other               # dataclasses look their module up
+        spec.loader.exec_module(other)
+        impls = {"against": other, "this": ft}
+    cells = sum(int(c["kw"]["mask"].sum()) for c in calls)
+    print(f"{len(calls)} fill calls of {args.log}, {cells} filled cells; {args.repeats} passes, interleaved")
+    libs = {k: m.prepare_library(maps, calls[0]["kw"]["window"]) for k, m in impls.items()}
+    total = {k: [] for k in impls}
+    per_call = {k: np.full(len(calls), np.inf) for k in impls}
+    same = {k: True for k in impls}
+    for k, m in impls.items():                       # compile or load from the cache first
+        c = calls[0]
+        m.fill_terrain(*c["args"], libs[k], **c["kw"])
+    for rep in range(args.repeats):
+        for k, m in impls.items():
+            t0 = time.process_time()
+            for i, c in enumerate(calls):
+                t = time.process_time()
+                out = m.fill_terrain(*c["args"], libs[k], **c["kw"])
+                per_call[k][i] = min(per_call[k][i], time.process_time() - t)
+                if rep == 0:
+                    same[k] &= bool(np.array_equal(out, c["out"], equal_nan=True))
+            total[k].append(time.process_time() - t0)
+    for k in impls:
+        med = float(np.median(total[k]))
+        print(f"  {k:8s} CPU a pass median {med:.3f} s ({med / cells * 1e6:.2f} µs a filled cell); "
+              f"per call (best of passes) p50 {np.median(per_call[k]) * 1e3:.1f} ms, p95 "
+              f"{np.percentile(per_call[k], 95) * 1e3:.1f} ms; fills identical to the log's: {same[k]}")
+    if args.against:
+        print(f"this / against: {np.median(total['this']) / np.median(total['against']):.2f}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,6 +148,10 @@ def run(args: argparse.Namespace) -> int:
                                          prepare_library)
 
     cfg = config.load(args.config)
+    if args.against and not args.log:
+        raise config.ConfigError("--against: needs --log (the calls to time both on)")
+    if args.log:
+        return _run_log(args)
     if args.window is not None:
         cfg = config.override(cfg, fill__window=args.window)
     f = cfg.fill

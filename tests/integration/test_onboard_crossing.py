@@ -61,7 +61,7 @@ class IncrementalGridCheck:
             self.grids[k] = full
 
 
-def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path):
+def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path, capsys):
     from runtime.commands.replay import load_session, replay
     from runtime.commands.report import write_report
 
@@ -82,6 +82,16 @@ def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path):
     assert r["pose_diff_max_m"] < 1e-9 and r["map_diff_max_m"] < 1e-9 and r["map_cells_differ"] == 0
     again = replay(session)
     np.testing.assert_array_equal(again["heights"], r["heights"])
+    # the fill benchmark's log mode re-runs the worker's Fill-Terrain calls, here against the
+    # same kernel loaded from its file, and both reproduce every logged fill
+    import argparse
+
+    import perception.fill_terrain
+    from runtime.benches.fill import _run_log
+    capsys.readouterr()
+    _run_log(argparse.Namespace(log=str(log), against=perception.fill_terrain.__file__, repeats=1))
+    out = capsys.readouterr().out
+    assert out.count("fills identical to the log's: True") == 2, out
     files = {f.name: f.stat().st_size for f in write_report(session, tmp_path / "report")}
     for name in ("loop_lateness.png", "loop_compute.png", "perception_stages.png",
                  "map_vs_truth.png", "path.png", "footholds.png"):
