@@ -68,23 +68,33 @@ def _ray_bound(bound, ox, oy, cell_m, cx, cy, cz, px, py, pz):
         step_j, tdy, tny = -1, -1.0 / dy, (j - ay) / dy
     else:
         step_j, tdy, tny = 0, inf, inf
+    # Walk the cells by their flat index with unsigned offsets (numba then skips its
+    # negative-index wrap on every cell), checking only the axis that stepped.
     t = t0
+    flat = bound.ravel()
+    k = np.uint64(i * ny + j)
+    dk_i = np.uint64(abs(step_i) * ny)
+    dk_j = np.uint64(1)
     while t < t1:
         t_exit = min(tnx, tny, t1)
         tm = 0.5 * (t + t_exit)
         z = cz + tm * dz
-        if z < bound[i, j]:
-            bound[i, j] = z
+        if z < flat[k]:
+            flat[k] = z
         if t_exit >= t1:
             break
         if tnx <= tny:
             i += step_i
+            if i < 0 or i >= nx:
+                break
+            k = k + dk_i if step_i > 0 else k - dk_i
             tnx += tdx
         else:
             j += step_j
+            if j < 0 or j >= ny:
+                break
+            k = k + dk_j if step_j > 0 else k - dk_j
             tny += tdy
-        if i < 0 or i >= nx or j < 0 or j >= ny:
-            break
         t = t_exit
 
 
