@@ -53,6 +53,7 @@ class PatchLibrary:
     mean: float               # mean height of the library
     stride: int               # row stride of `flat`
     lut: np.ndarray           # int64 (256,), map holding the patch index of each top-8-bit bucket
+    abs_max: float = np.inf   # largest |height| in the library: bounds the rounding of the sums
 
     @property
     def n_patches(self) -> int:
@@ -102,7 +103,8 @@ def prepare_library(library, window: int) -> PatchLibrary:
     lut = (np.searchsorted(cum, bucket_start.astype(np.int64), side="right") - 1).astype(np.int64)
     return PatchLibrary(window, flat, np.array(offs, np.int64), np.array(nxs, np.int64),
                         np.array(nys, np.int64), cum,
-                        float(np.mean([a.mean() for a in arrays])), int(stride), lut)
+                        float(np.mean([a.mean() for a in arrays])), int(stride), lut,
+                        float(max(np.abs(a).max() for a in arrays)))
 
 
 def gaussian_weights(window: int) -> np.ndarray:
@@ -158,15 +160,35 @@ def _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk):
 
 
 @njit(cache=True)
+def _near_bound(flat, base, pr_off, pr_w, pr_a, npr):
+    """(q, sw) over the known cells next to the centre: q = sw * sum W e^2 - (sum W e)^2, i.e.
+    sw times the smallest sum W (e + b)^2 any bias b gives these cells, so q / sw is a lower
+    bound of the similarity s whatever the bias (and whatever the other cells add)."""
+    sw = 0.0
+    swe = 0.0
+    swe2 = 0.0
+    for t in range(npr):
+        e = flat[base + pr_off[t]] - pr_a[t]
+        we = pr_w[t] * e
+        sw += pr_w[t]
+        swe += we
+        swe2 += we * e
+    return swe2 * sw - swe * swe, sw
+
+
+@njit(cache=True)
 def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
-               flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a, ms_off, ms_u):
+               flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a, ms_off, ms_u,
+               pr_off, pr_w, pr_a, lib_abs):
     """Fill H[x, y]. Returns FEASIBLE or VIOLATING (which patch was used), or ISOLATED if the
     window has no known cell (then nothing was written)."""
     nx, ny = H.shape
     half = window // 2
     nk = 0
     nm = 0
+    npr = 0
     sw = 0.0
+    a_abs = 0.0
     for i in range(window):
         xi = x - half + i
         if xi < 0 or xi >= nx:
@@ -181,13 +203,28 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
                 kn_a[nk] = H[xi, yj]
                 sw += W[i, j]
                 nk += 1
+                a_abs = max(a_abs, abs(H[xi, yj]))
+                if abs(i - half) <= 1 and abs(j - half) <= 1:
+                    pr_off[npr] = i * stride + j
+                    pr_w[npr] = W[i, j]
+                    pr_a[npr] = H[xi, yj]
+                    npr += 1
             elif use_bound and U[xi, yj] < np.inf:
                 ms_off[nm] = i * stride + j
                 ms_u[nm] = U[xi, yj]
                 nm += 1
     if nk == 0:
         return ISOLATED
-    centre_off = half * stride + half
+    # Early rejection, exact: once a feasible patch is held, a patch whose cells next to the
+    # centre alone give (at their best bias) more than the best s cannot be taken, so its
+    # other cells are never read (about 4 patches in 5 at 200 samples). `slack` exceeds the
+    # rounding of both sums (every |e| <= e_max), so no patch the full sums would take is
+    # rejected: the fill is the one without the test, bit for bit.
+    e_max = a_abs + lib_abs
+    slack = 96.0 * (nk + 8) * 2.220446049250313e-16 * sw * e_max * e_max
+    prune = npr >= 2
+    # unsigned offsets: numba then skips the negative-index wrap on every library read
+    centre_off = np.uint64(half * stride + half)
     best_s = np.inf
     best_v = np.inf
     best_h = 0.0
@@ -196,7 +233,11 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
         lib, zr, zc = _draw(seed_mix, step, k, n_samples, cum, lut)
         row = np.int64((zr * np.uint64(lnx[lib] - window + 1)) >> np.uint64(16))
         col = np.int64((zc * np.uint64(lny[lib] - window + 1)) >> np.uint64(16))
-        base = offset[lib] + row * stride + col
+        base = np.uint64(offset[lib] + row * stride + col)
+        if feasible and prune:
+            q, swp = _near_bound(flat, base, pr_off, pr_w, pr_a, npr)
+            if q > (best_s + slack) * swp:
+                continue
         # b = mean over known cells of (A - C); s expanded around e = C - A.
         se, swe, swe2 = _similarity_sums(flat, base, kn_off, kn_w, kn_a, nk)
         b = -se / nk
@@ -224,37 +265,40 @@ def _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W
     return FEASIBLE if feasible else VIOLATING
 
 
-@njit(cache=True)
-def _heap_push(heap, n, key):
-    i = n
-    heap[i] = key
-    while i > 0:
-        p = (i - 1) >> 1
-        if heap[p] <= heap[i]:
-            break
-        heap[p], heap[i] = heap[i], heap[p]
-        i = p
-    return n + 1
+_DEBRUIJN = 0x03F79D71B4CB0A89
+_CTZ = np.zeros(64, np.int64)
+for _i in range(64):
+    _CTZ[((1 << _i) * _DEBRUIJN & 0xFFFFFFFFFFFFFFFF) >> 58] = _i
 
 
 @njit(cache=True)
-def _heap_pop(heap, n):
-    top = heap[0]
-    n -= 1
-    heap[0] = heap[n]
-    i = 0
-    while True:
-        l = 2 * i + 1
-        if l >= n:
-            break
-        c = l
-        if l + 1 < n and heap[l + 1] < heap[l]:
-            c = l + 1
-        if heap[i] <= heap[c]:
-            break
-        heap[i], heap[c] = heap[c], heap[i]
-        i = c
-    return top, n
+def _bucket_add(bits, size, first, c, i):
+    w = i >> 6
+    bits[c, w] |= np.uint64(1) << np.uint64(i & 63)
+    size[c] += 1
+    if w < first[c]:
+        first[c] = w
+
+
+@njit(cache=True)
+def _bucket_remove(bits, size, c, i):
+    bits[c, i >> 6] &= ~(np.uint64(1) << np.uint64(i & 63))
+    size[c] -= 1
+
+
+@njit(cache=True)
+def _bucket_pop(bits, size, first, c):
+    """Remove and return the lowest index in bucket c (not empty)."""
+    w = first[c]
+    while bits[c, w] == 0:
+        w += 1
+    first[c] = w
+    v = bits[c, w]
+    low = v & (~v + np.uint64(1))
+    i = (w << 6) + _CTZ[np.int64((low * np.uint64(_DEBRUIJN)) >> np.uint64(58))]
+    bits[c, w] = v ^ low
+    size[c] -= 1
+    return i
 
 
 @njit(cache=True)
@@ -269,18 +313,21 @@ def _set_isolated(H, known, U, x, y, fallback_level, use_bound):
 
 @njit(cache=True)
 def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, lny, stride, cum,
-          lut, window, fallback_level, status):
+          lut, window, fallback_level, status, lib_abs):
     nx, ny = H.shape
     known = np.empty((nx, ny), dtype=np.bool_)
     for x in range(nx):
         for y in range(ny):
             known[x, y] = np.isfinite(H[x, y])
     ww = window * window
-    kn_off = np.empty(ww, np.int64)
+    kn_off = np.empty(ww, np.uint64)
     kn_w = np.empty(ww)
     kn_a = np.empty(ww)
-    ms_off = np.empty(ww, np.int64)
+    ms_off = np.empty(ww, np.uint64)
     ms_u = np.empty(ww)
+    pr_off = np.empty(9, np.uint64)
+    pr_w = np.empty(9)
+    pr_a = np.empty(9)
     seed_mix = _splitmix64(np.uint64(seed))
     step = 0
     if order == 0:
@@ -289,20 +336,26 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                 if not known[x, y] and status[x, y] != SKIPPED:
                     r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp,
                                    W, flat, offset, lnx, lny, stride, cum, lut, window, kn_off,
-                                   kn_w, kn_a, ms_off, ms_u)
+                                   kn_w, kn_a, ms_off, ms_u, pr_off, pr_w, pr_a, lib_abs)
                     if r == ISOLATED:
                         _set_isolated(H, known, U, x, y, fallback_level, use_bound)
                     status[x, y] = r
                     step += 1
         return
-    # Priority order: min-heap of (8 - known neighbours) * N + scan index, stale keys skipped.
+    # Priority order: the missing cell with the most known neighbours, lowest scan index first.
+    # One bitmap over the scan index per neighbour count (0..8): a cell moves up a bucket when a
+    # neighbour is filled, and the next cell is the lowest set bit of the highest non-empty
+    # bucket (a heap of stale keys cost 9 pushes and pops per cell).
     N = nx * ny
+    n_words = (N + 63) >> 6
+    bits = np.zeros((9, n_words), np.uint64)
+    size = np.zeros(9, np.int64)
+    first = np.full(9, n_words, np.int64)      # no set bit below this word
     count = np.zeros((nx, ny), np.int64)
-    n_missing = 0
+    top = -1
     for x in range(nx):
         for y in range(ny):
             if not known[x, y] and status[x, y] != SKIPPED:
-                n_missing += 1
                 c = 0
                 for dx in range(-1, 2):
                     for dy in range(-1, 2):
@@ -310,21 +363,18 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                         if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and known[xi, yj]:
                             c += 1
                 count[x, y] = c
-    heap = np.empty(9 * n_missing + 1, np.int64)
-    n = 0
-    for x in range(nx):
-        for y in range(ny):
-            if not known[x, y] and status[x, y] != SKIPPED:
-                n = _heap_push(heap, n, (8 - count[x, y]) * N + x * ny + y)
-    while n > 0:
-        key, n = _heap_pop(heap, n)
-        idx = key % N
+                _bucket_add(bits, size, first, c, x * ny + y)
+                top = max(top, c)
+    while True:
+        while top >= 0 and size[top] == 0:
+            top -= 1
+        if top < 0:
+            break
+        idx = _bucket_pop(bits, size, first, top)
         x, y = idx // ny, idx % ny
-        if known[x, y] or key // N != 8 - count[x, y]:
-            continue
         r = _fill_cell(H, known, U, x, y, step, seed_mix, n_samples, use_bound, clamp, W,
                        flat, offset, lnx, lny, stride, cum, lut, window, kn_off, kn_w, kn_a,
-                       ms_off, ms_u)
+                       ms_off, ms_u, pr_off, pr_w, pr_a, lib_abs)
         if r == ISOLATED:
             _set_isolated(H, known, U, x, y, fallback_level, use_bound)
         status[x, y] = r
@@ -334,8 +384,12 @@ def _fill(H, U, order, n_samples, seed, use_bound, clamp, W, flat, offset, lnx, 
                 xi, yj = x + dx, y + dy
                 if (dx != 0 or dy != 0) and 0 <= xi < nx and 0 <= yj < ny and not known[xi, yj] \
                         and status[xi, yj] != SKIPPED:
-                    count[xi, yj] += 1
-                    n = _heap_push(heap, n, (8 - count[xi, yj]) * N + xi * ny + yj)
+                    c = count[xi, yj]
+                    j = xi * ny + yj
+                    _bucket_remove(bits, size, c, j)
+                    count[xi, yj] = c + 1
+                    _bucket_add(bits, size, first, c + 1, j)
+                    top = max(top, c + 1)
 
 
 # -- public API ------------------------------------------------------------------------------------
@@ -386,7 +440,7 @@ def _run(heights, upper_bound, library, window, samples, seed, order, use_bound,
         _fill(out, np.ascontiguousarray(U), _ORDER_CODE[order], int(samples), int(seed),
               bool(use_bound), bool(clamp and use_bound), gaussian_weights(int(window)),
               lib.flat, lib.offset, lib.nx, lib.ny, lib.stride, lib.cum, lib.lut, int(window),
-              fallback, status)
+              fallback, status, lib.abs_max)
     flags = status == ISOLATED
     if flags.any():
         log.warning("%d cells had no known cell within the %dx%d window and were set from the "
