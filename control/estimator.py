@@ -85,6 +85,28 @@ def odometry_kernel(feet_body, R, q, stance, anchor, shank0, radius, feet_world,
     return n
 
 
+@nb.njit(cache=True)
+def move_world_kernel(feet_world, anchor, pos, shift, dyaw, R, move_body):
+    """The estimate's world turned by dyaw about the body position, then shifted (3,): the
+    stored footholds and anchors (4, 3) in place; with move_body the body position and
+    orientation R (3, 3) too (pos += shift, R = Rz(dyaw) · R), in place."""
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    cx, cy = pos[0], pos[1]
+    for pts in (feet_world, anchor):
+        for i in range(pts.shape[0]):
+            x, y = pts[i, 0] - cx, pts[i, 1] - cy
+            pts[i, 0] = c * x - s * y + cx + shift[0]
+            pts[i, 1] = s * x + c * y + cy + shift[1]
+            pts[i, 2] = pts[i, 2] + shift[2]
+    if move_body:
+        for k in range(3):
+            pos[k] += shift[k]
+        for j in range(3):
+            r0, r1 = R[0, j], R[1, j]
+            R[0, j] = c * r0 - s * r1
+            R[1, j] = s * r0 + c * r1
+
+
 class DeadReckoning:
     def __init__(self, feet_world: np.ndarray, yaw0: float = 0.0, foot_radius_m: float = 0.01,
                  slip_reanchor_m: float = 0.005):
@@ -111,6 +133,7 @@ class DeadReckoning:
         self.odom_scale = 1.0          # true / odometry horizontal progress
         self.odom_yaw_rate_rad_s = 0.0  # heading drift of the odometry, removed
         self._cal_pos: np.ndarray | None = None   # position after the previous update
+        self._cal_shift = np.zeros(3)
         self._cal_t_s = 0.0
 
     def set_calibration(self, scale: float, yaw_rate_rad_s: float) -> None:
@@ -156,21 +179,20 @@ class DeadReckoning:
         if prev is None or not moved:
             self._cal_pos = self.pos.copy()
             return
-        shift = np.zeros(3)
-        shift[:2] = (self.odom_scale - 1.0) * (self.pos[:2] - prev[:2])
+        # every tick while walking with a learnt calibration: one kernel, no temporaries
+        shift = self._cal_shift
+        shift[0] = (self.odom_scale - 1.0) * (self.pos[0] - prev[0])
+        shift[1] = (self.odom_scale - 1.0) * (self.pos[1] - prev[1])
         dyaw = -self.odom_yaw_rate_rad_s * max(dt, 0.0)
         if shift[0] or shift[1] or dyaw:
-            self._move_world(shift, dyaw)
-            self.pos = self.pos + shift
-            self.R = rot_z(dyaw) @ self.R
-        self._cal_pos = self.pos.copy()
+            move_world_kernel(self.feet_world, self.anchor, self.pos, shift, dyaw, self.R, True)
+            self._yaw_offset += dyaw
+        prev[:] = self.pos
 
     def _move_world(self, shift: np.ndarray, dyaw: float) -> None:
         """Rotate the stored footholds by dyaw about the body position, then shift them."""
-        c = self.pos.copy()
-        Rz = rot_z(dyaw)
-        self.feet_world = (self.feet_world - c) @ Rz.T + c + shift
-        self.anchor = (self.anchor - c) @ Rz.T + c + shift
+        move_world_kernel(self.feet_world, self.anchor, self.pos,
+                          np.ascontiguousarray(shift, dtype=np.float64), float(dyaw), self.R, False)
         self._yaw_offset += dyaw
 
     def start_rolling(self) -> None:

@@ -319,5 +319,7 @@ def warm_kernels() -> None:
     load_split_kernel(0.0, 0.0, feet[:, :2].copy(), np.ones(4), 27.0, np.zeros(4))
     odometry_kernel(feet, np.eye(3), q, np.ones(4, dtype=np.bool_), feet.copy(),
                     np.zeros((4, 2)), 0.01, feet.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4))
+    from control.estimator import move_world_kernel
+    move_world_kernel(feet.copy(), feet.copy(), np.zeros(3), np.zeros(3), 0.0, np.eye(3), True)
     from control.candidates import warmup as warm_planner
     warm_planner()

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from control.estimator import DeadReckoning, odometry_kernel, quat_to_matrix
+from control.estimator import DeadReckoning, move_world_kernel, odometry_kernel, quat_to_matrix, rot_z
 from control.kinematics import HOME_Q, forward
 
 
@@ -129,3 +129,22 @@ def test_no_calibration_and_a_correction_are_not_progress():
         est.update(feet_body, _quat(0, 0, 0), stance, t_s=t)
     # the correction's 2.2 cm are not scaled by 1.2
     assert np.allclose(est.pos[:2], [0.02, -0.01], atol=1e-9)
+
+
+def test_move_world_kernel_agrees_with_a_numpy_reference():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        feet, anchor = rng.normal(0, 0.3, (4, 3)), rng.normal(0, 0.3, (4, 3))
+        pos, shift = rng.normal(0, 0.5, 3), rng.normal(0, 1e-3, 3)
+        dyaw = float(rng.normal(0, 0.05))
+        R = quat_to_matrix(_quat(*rng.uniform(-0.3, 0.3, 3)))
+        Rz = rot_z(dyaw)
+        # reference: turn about the body position, then shift; the body moves with the world
+        feet_ref = (feet - pos) @ Rz.T + pos + shift
+        anchor_ref = (anchor - pos) @ Rz.T + pos + shift
+        for move_body in (False, True):
+            f, a, p, r = feet.copy(), anchor.copy(), pos.copy(), R.copy()
+            move_world_kernel(f, a, p, shift, dyaw, r, move_body)
+            assert np.allclose(f, feet_ref, atol=1e-14) and np.allclose(a, anchor_ref, atol=1e-14)
+            assert np.allclose(p, pos + shift if move_body else pos, atol=1e-15)
+            assert np.allclose(r, Rz @ R if move_body else R, atol=1e-15)
