@@ -282,14 +282,8 @@ class FootstepPlanner:
             feas &= stable
         else:
             stable = np.ones(n, dtype=bool)
-        self.last_counts = (n, int(affordable.sum()), int(reachable.sum()), int(clear.sum()),
-                            int(stable.sum()))
-        pts = np.column_stack([xy1, z1])
-        out = []
-        for b in range(B):
-            keep = feas[b * n1:(b + 1) * n1]
-            out.append((pts[keep], cost1[keep]))
-        return out, nominal
+        counts = (affordable, reachable, clear, stable)
+        return self._per_stance(counts, feas, xy1, z1, cost1, B), nominal
 
     def _candidates_kernels(self, grid: FootholdGrid, feet_b: np.ndarray, leg: int,
                             body_td: np.ndarray, next_leg: int, tier, stride: float
@@ -372,14 +366,17 @@ class FootstepPlanner:
             feas &= stable
         else:
             stable = np.ones(n, dtype=bool)
-        self.last_counts = (n, int(affordable.sum()), int(reachable.sum()), int(clear.sum()),
-                            int(stable.sum()))
+        counts = (affordable, reachable, clear, stable)
+        return self._per_stance(counts, feas, xy1, z1, cost1, B), nominal
+
+    def _per_stance(self, counts, feas, xy1, z1, cost1, B: int) -> list:
+        """Split the beam's feasible candidates per stance [(xyz (N, 3), cost (N,))], and keep
+        the counts (candidates, affordable, reachable, leg-clear, stable) that explain a
+        failed first step."""
+        n1 = len(xy1)
+        self.last_counts = (B * n1, *(int(c.sum()) for c in counts))
         pts = np.column_stack([xy1, z1])
-        out = []
-        for b in range(B):
-            keep = feas[b * n1:(b + 1) * n1]
-            out.append((pts[keep], cost1[keep]))
-        return out, nominal
+        return [(pts[keep], cost1[keep]) for keep in feas.reshape(B, n1)]
 
     def _legs_clear(self, grid: FootholdGrid, leg: int, xy: np.ndarray, z: np.ndarray,
                     body_xy: np.ndarray, body_z: np.ndarray, pitch: np.ndarray,
