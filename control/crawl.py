@@ -30,7 +30,7 @@ from control.planner import FootstepPlanner, Plan, PlannerParams, choose_route_y
 from control.standup import REST_Q, gains
 from control.swing import SwingPath, apex_height
 from control.trajectory import min_jerk
-from firmware_iface.messages import N_LEGS, JointCommand, RobotState
+from firmware_iface.messages import LEG_NAMES, N_LEGS, JointCommand, RobotState
 
 log = logging.getLogger(__name__)
 GRAVITY = 9.81
@@ -361,6 +361,13 @@ class Crawl:
             elif new == Phase.SHIFT:
                 self._reshift(t)
             elif new == Phase.STOP:
+                if not grounded:
+                    # the wait ran out on a stance foot without ground, not on the COM margin
+                    bare = [LEG_NAMES[j] for j in others
+                            if t - self._no_contact_t[j] < p.stance_contact_s]
+                    seq.reason = (f"stance foot {', '.join(bare)} found no ground (lowered up to "
+                                  f"{100 * p.seat_depth_m:.0f} cm) before lift-off; measured COM "
+                                  f"margin {100 * m:.1f} cm")
                 self.stop_reason = seq.reason
                 self.load[:] = 1.0
                 self.done = True
