@@ -25,6 +25,8 @@ from perception.stereo import Rectifier, StereoCalibration
 
 log = logging.getLogger(__name__)
 
+READ_JOIN_S = 1.0        # longest wait on close for a reader to leave cap.read()
+
 
 class _Reader:
     """Newest frame of one capture device, read on a daemon thread."""
@@ -137,7 +139,18 @@ class OpenCVStereoCamera(StereoCamera):
     def _release(self) -> None:
         for r in self._readers:
             r.stop()
+        readers = dict(zip(map(id, self._caps), self._readers))
         for c in self._caps:
+            # never free a device under a read: a reader still inside cap.read() would touch
+            # released memory (a segfault of the whole process); a read that will not return
+            # leaves its device open instead
+            r = readers.get(id(c))
+            if r is not None:
+                r.thread.join(timeout=READ_JOIN_S)
+                if r.thread.is_alive():
+                    log.warning("%s: still inside read() %.1f s after close; left open",
+                                r.name, READ_JOIN_S)
+                    continue
             try:
                 c.release()
             except cv2.error:

@@ -156,6 +156,32 @@ def test_opencv_camera_frames_have_timestamps_and_loss_is_typed():
     assert cap.released
 
 
+def test_closing_the_camera_never_releases_a_device_under_a_read():
+    class Watched(FakeCapture):
+        reading = False
+        released_while_reading = 0
+
+        def read(self):
+            self.reading = True
+            try:
+                return super().read()
+            finally:
+                self.reading = False
+
+        def release(self):
+            self.released_while_reading += self.reading
+            super().release()
+
+    caps = []
+    for _ in range(20):
+        cap = Watched()
+        caps.append(cap)
+        with OpenCVStereoCamera(0, ideal_calibration(), np.eye(4), capture_factory=lambda d: cap) as cam:
+            cam.grab(timeout_s=1.0)
+    assert all(c.released for c in caps)
+    assert sum(c.released_while_reading for c in caps) == 0
+
+
 def test_opencv_camera_times_out_instead_of_hanging():
     cam = OpenCVStereoCamera("0", ideal_calibration(), np.eye(4),
                              capture_factory=lambda d: FakeCapture(hang=True))
