@@ -91,19 +91,30 @@ class JointLimits:
 
         Each motor saturates on its own (current limits), so a saturated hip keeps the share
         of its roll/pitch that the unsaturated motor still carries."""
-        tau = np.asarray(tau, float)
-        out = np.clip(tau, -self.tau_max, self.tau_max)
-        sat = out != tau
+        out, sat = self.clip_torque_floats(np.asarray(tau, float).tolist())
+        return np.array(out), np.array(sat)
+
+    def clip_torque_floats(self, tau: list) -> tuple[list, list]:
+        """clip_torque on a list of floats, giving lists: the simulated servo's form, twice a
+        control tick (numpy's per-call overhead on 12 values was most of the servo's cost, and
+        pybullet takes a list)."""
+        hi = self.tau_max.tolist()
+        out = [min(max(v, -h), h) for v, h in zip(tau, hi)]
+        sat = [o != v for o, v in zip(out, tau)]
         m = self.hip_motor_tau_max
         if m > 0.0:
-            r, p = out[0::3], out[1::3]
-            a, b = 0.5 * (p + r), 0.5 * (p - r)
-            ac, bc = np.clip(a, -m, m), np.clip(b, -m, m)
-            hit = (ac != a) | (bc != b)
-            if hit.any():
-                out[0::3], out[1::3] = ac - bc, ac + bc
-                sat[0::3] |= hit
-                sat[1::3] |= hit
+            ab = []
+            for i in range(0, len(out), 3):
+                r, p = out[i], out[i + 1]
+                a, b = 0.5 * (p + r), 0.5 * (p - r)
+                ac, bc = min(max(a, -m), m), min(max(b, -m), m)
+                ab.append((ac, bc, ac != a or bc != b))
+            if any(hit for _, _, hit in ab):
+                # every roll and pitch is then rebuilt from its motors' shares
+                for i, (ac, bc, hit) in zip(range(0, len(out), 3), ab):
+                    out[i], out[i + 1] = ac - bc, ac + bc
+                    sat[i] = sat[i] or hit
+                    sat[i + 1] = sat[i + 1] or hit
         return out, sat
 
     @classmethod

@@ -204,40 +204,13 @@ class SimWorld:
     def set_servo(self, q_d, qd_d, kp, kd, tau_ff) -> None:
         self.q_d, self.qd_d, self.kp, self.kd, self.tau_ff = q_d, qd_d, kp, kd, tau_ff
 
-    def motor_torques(self, tau: np.ndarray) -> tuple[list, list]:
-        """JointLimits.clip_torque in plain floats, bit for bit (the same operations on the same
-        doubles): (torques, saturated) as lists, since pybullet takes a list. numpy's per-call
-        overhead on 12 values was most of the servo's cost, twice per control tick."""
-        lim = self.limits
-        hi = lim.tau_max.tolist()
-        out = [min(max(v, -h), h) for v, h in zip(tau.tolist(), hi)]
-        sat = [o != v for o, v in zip(out, tau.tolist())]
-        m = lim.hip_motor_tau_max
-        if m > 0.0:
-            ab = []
-            hit_any = False
-            for i in range(0, N_JOINTS, 3):
-                r, p = out[i], out[i + 1]
-                a, b = 0.5 * (p + r), 0.5 * (p - r)
-                ac, bc = min(max(a, -m), m), min(max(b, -m), m)
-                hit = ac != a or bc != b
-                hit_any = hit_any or hit
-                ab.append((ac, bc, hit))
-            if hit_any:
-                # as clip_torque: every roll and pitch is then rebuilt from its motors' shares
-                for i, (ac, bc, hit) in zip(range(0, N_JOINTS, 3), ab):
-                    out[i], out[i + 1] = ac - bc, ac + bc
-                    sat[i] = sat[i] or hit
-                    sat[i + 1] = sat[i + 1] or hit
-        return out, sat
-
     def step(self, n: int = 1) -> None:
         """Advance n physics steps with the servo applying its PD torque before each."""
         c = self.client
         for _ in range(n):
             q, qd = self.joint_state()
-            tau, sat = self.motor_torques(self.kp * (self.q_d - q) + self.kd * (self.qd_d - qd)
-                                          + self.tau_ff)
+            tau, sat = self.limits.clip_torque_floats(
+                (self.kp * (self.q_d - q) + self.kd * (self.qd_d - qd) + self.tau_ff).tolist())
             self.saturated_now = np.array(sat)
             if any(sat):
                 self.saturated_steps += self.saturated_now

@@ -1,3 +1,5 @@
+import time
+
 import numpy as np
 
 from firmware_iface import Fault, JointCommand, RobotDriver, RobotState
@@ -143,36 +145,36 @@ def test_driver_errors_are_rate_limited_in_the_log(caplog):
     assert sup.mode.value == "limp" and all(np.isfinite(c.q).all() for c in drv.sent)
 
 
+class SlowEveryTenth(HoldController):
+    """A controller whose every 10th step takes 12 ms longer."""
+    n = 0
+
+    def step(self, state, t_s):
+        self.n += 1
+        if self.n % 10 == 5:
+            time.sleep(0.012)
+        return super().step(state, t_s)
+
+
 def test_missed_deadlines_are_attributed_to_the_part_of_the_tick_that_overran():
     """Wall clock, 200 Hz: every 10th controller step takes 12 ms, every 15th hook call 12 ms,
     and the idle hook (a simulator's catch-up) overruns its deadline by 12 ms once in 20 ticks."""
-    import time as _time
-
-    class Slow(HoldController):
-        n = 0
-
-        def step(self, state, t_s):
-            self.n += 1
-            if self.n % 10 == 5:
-                _time.sleep(0.012)
-            return super().step(state, t_s)
-
     calls = {"idle": 0, "hook": 0}
 
     def idle(deadline_s):
         calls["idle"] += 1
         if calls["idle"] % 20 == 7:
-            while _time.perf_counter() < deadline_s + 0.012:
+            while time.perf_counter() < deadline_s + 0.012:
                 pass
 
     def hook(i, state, cmd):
         calls["hook"] += 1
         if calls["hook"] % 15 == 3:
-            _time.sleep(0.012)
+            time.sleep(0.012)
 
     sup = Supervisor(JointLimits.littledog(), max_tilt_rad=0.6, hold_ticks=5)
-    loop = ControlLoop(WallClock(spin_s=0.0005, idle=idle), ScriptedDriver([]).open(), Slow(), sup,
-                       200.0, 4096, on_tick=hook)
+    loop = ControlLoop(WallClock(spin_s=0.0005, idle=idle), ScriptedDriver([]).open(),
+                       SlowEveryTenth(), sup, 200.0, 4096, on_tick=hook)
     s = loop.run(duration_s=0.6).summary()
     mb = s["missed_by"]
     by = {k: v["ticks"] for k, v in mb["by_cause"].items()}
@@ -185,7 +187,6 @@ def test_missed_deadlines_are_attributed_to_the_part_of_the_tick_that_overran():
 
 def test_traced_misses_name_what_the_other_threads_ran():
     import threading
-    import time as _time
 
     stop = threading.Event()
 
@@ -193,19 +194,11 @@ def test_traced_misses_name_what_the_other_threads_ran():
         while not stop.is_set():
             sum(range(2000))
 
-    class Slow(HoldController):
-        n = 0
-
-        def step(self, state, t_s):
-            self.n += 1
-            if self.n % 10 == 5:
-                _time.sleep(0.012)
-            return super().step(state, t_s)
-
     helper = threading.Thread(target=busy_helper, name="helper", daemon=True)
     helper.start()
     sup = Supervisor(JointLimits.littledog(), max_tilt_rad=0.6, hold_ticks=5)
-    loop = ControlLoop(WallClock(spin_s=0.0005), ScriptedDriver([]).open(), Slow(), sup, 200.0, 4096)
+    loop = ControlLoop(WallClock(spin_s=0.0005), ScriptedDriver([]).open(), SlowEveryTenth(), sup,
+                       200.0, 4096)
     loop.trace_misses = True
     try:
         s = loop.run(duration_s=0.3).summary()

@@ -119,8 +119,24 @@ def test_foot_contacts_from_one_query_equal_the_per_foot_queries_bit_for_bit():
         w.close()
 
 
+def _clip_torque_numpy(lim, tau):
+    """JointLimits.clip_torque's rule in numpy arrays: the reference of the float version."""
+    out = np.clip(tau, -lim.tau_max, lim.tau_max)
+    sat = out != tau
+    m = lim.hip_motor_tau_max
+    r, p = out[0::3], out[1::3]
+    a, b = 0.5 * (p + r), 0.5 * (p - r)
+    ac, bc = np.clip(a, -m, m), np.clip(b, -m, m)
+    hit = (ac != a) | (bc != b)
+    if hit.any():
+        out[0::3], out[1::3] = ac - bc, ac + bc
+        sat[0::3] |= hit
+        sat[1::3] |= hit
+    return out, sat
+
+
 def test_servo_motor_torques_equal_clip_torque_bit_for_bit(bench):
-    """The servo's plain-float clip gives JointLimits.clip_torque's torques and saturation flags
+    """The servo's plain-float clip gives the numpy rule's torques and saturation flags
     exactly, also where a hip motor saturates and every roll and pitch is rebuilt."""
     world = bench[0]
     lim = world.limits
@@ -129,10 +145,11 @@ def test_servo_motor_torques_equal_clip_torque_bit_for_bit(bench):
     kinds = {"none": 0, "joint": 0, "hip": 0}
     for k in range(3000):
         tau = rng.normal(0.0, 1.0, N_JOINTS) * rng.choice([0.05, 0.3, 1.0, 3.0])
-        ref, ref_sat = lim.clip_torque(tau)
-        out, sat = world.motor_torques(tau)
+        ref, ref_sat = _clip_torque_numpy(lim, tau)
+        out, sat = lim.clip_torque_floats(tau.tolist())
         np.testing.assert_array_equal(np.array(out), ref)
         np.testing.assert_array_equal(np.array(sat), ref_sat)
+        np.testing.assert_array_equal(lim.clip_torque(tau)[0], ref)
         clipped = np.clip(tau, -lim.tau_max, lim.tau_max)
         kinds["hip" if not np.array_equal(clipped, ref) else "joint" if ref_sat.any() else "none"] += 1
     assert min(kinds.values()) > 10, kinds
