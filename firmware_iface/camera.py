@@ -49,7 +49,8 @@ class CameraIntrinsics:
 
 @dataclass
 class StereoFrame:
-    """One capture. Either `depth_m` (an ideal range image) or a rectified `left`/`right` pair."""
+    """One capture. Either `depth_m` (an ideal range image, possibly with its `left` image) or a
+    rectified `left`/`right` pair."""
 
     t_s: float
     intrinsics: CameraIntrinsics

@@ -41,6 +41,11 @@ class FrameClouds:
     seq: int = 0
     target: np.ndarray | None = None          # (Nt, 3) for frame-to-frame ICP ...
     target_normals: np.ndarray | None = None  # (Nt, 3) ... unit normals towards the camera
+    # the left image, the depth image and the camera matrix, for visual odometry (None: the
+    # frame has no image, e.g. ideal depth)
+    left_grey: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
+    K: np.ndarray | None = None
 
 
 @nb.njit(cache=True)

@@ -83,6 +83,11 @@ class MapperParams:
     f2f_max_residual_m: float = 0.0004
     f2f_prior_sigma_m: float = 0.001
     f2f_prior_sigma_rad: float = math.radians(0.1)
+    # A guess moved from the last estimate by visual odometry (integrate(..., visual=True)) is
+    # off by the images' frame-to-frame error (~0.2 mm, ~0.02 deg), not the odometry's slip:
+    # the map ICP takes it as a prior of these deviations (0: the dead-reckoning prior).
+    vo_prior_sigma_m: float = 0.001
+    vo_prior_sigma_rad: float = math.radians(0.1)
 
 
 @dataclass
@@ -464,16 +469,17 @@ class TerrainMapper:
         self._ref_target: TargetCloud | None = None
         self._f2f_tried = 0
 
-    def integrate(self, clouds: FrameClouds, T_world_body_guess: np.ndarray
-                  ) -> tuple[np.ndarray, FrameStats]:
+    def integrate(self, clouds: FrameClouds, T_world_body_guess: np.ndarray,
+                  visual: bool = False) -> tuple[np.ndarray, FrameStats]:
         """Align the frame from the guess, fuse it, and return (corrected T_world_body, stats).
 
+        visual: the guess is the last estimate moved by visual odometry (a tighter prior).
         A rejected frame returns the guess unchanged and leaves the map untouched.
         """
         t0 = time.perf_counter()
         self.frames += 1
         T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
-        st = self.align(clouds, T_guess)
+        st = self.align(clouds, T_guess, visual)
         if not st.accepted:
             self.rejected += 1
             st.timings_s["total_s"] = time.perf_counter() - t0
@@ -485,7 +491,8 @@ class TerrainMapper:
         st.timings_s["total_s"] = time.perf_counter() - t0
         return T_body, st
 
-    def align(self, clouds: FrameClouds, T_world_body_guess: np.ndarray) -> FrameStats:
+    def align(self, clouds: FrameClouds, T_world_body_guess: np.ndarray,
+              visual: bool = False) -> FrameStats:
         """The frame's ICP correction against the map from the guess (or, frame to frame, from
         its alignment to the last fused frame), without fusing it (and without counting it):
         rejected (not converged, or beyond the jump gate), accepted with
@@ -495,6 +502,9 @@ class TerrainMapper:
         T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
         frame_icp = self._frame_to_frame(clouds, T_guess, tm)
         icp_params = p.icp
+        if visual and p.vo_prior_sigma_m > 0 and p.vo_prior_sigma_rad > 0:
+            icp_params = replace(p.icp, prior_sigma_m=p.vo_prior_sigma_m,
+                                 prior_sigma_rad=p.vo_prior_sigma_rad)
         correction = np.eye(4)
         if frame_icp is not None:
             correction = frame_icp.transform

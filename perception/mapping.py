@@ -14,6 +14,7 @@ import numpy as np
 from perception.clouds import FrameClouds
 from perception.heightmap import FrameStats, HeightMap, TerrainMapper
 from perception.odometry_calibration import OdometryCalibrator
+from perception.visual_odometry import VisualOdometry
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -180,21 +181,27 @@ class MappingRun:
 def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[int, np.ndarray], FrameClouds],
               mapper: TerrainMapper, odometry: DriftingOdometry,
               progress: Callable[[int, int, FrameStats], None] | None = None,
-              calibrator: OdometryCalibrator | None = None) -> MappingRun:
+              calibrator: OdometryCalibrator | None = None,
+              visual_odometry: VisualOdometry | None = None) -> MappingRun:
     """Map along the trajectory. The first pose is known (it defines the map frame).
 
     The mapper sees the clouds, the odometry increments and the IMU tilt, never the true pose.
     With a calibrator, the increments are corrected by the stride scale and heading-rate bias it
-    learns from the accepted ICP corrections (dead reckoning alone stays uncorrected).
+    learns from the accepted ICP corrections (dead reckoning alone stays uncorrected). With
+    visual odometry, a frame with a left image starts ICP from the last estimate moved by the
+    images' motion instead of the odometry's (roll and pitch still from the IMU); the
+    calibrator keeps learning the odometry against the result.
     """
     K = len(true_poses)
     est = np.empty_like(true_poses)
     dr = np.empty_like(true_poses)
     run = MappingRun(t_s, true_poses, est, dr)
     T_est = true_poses[0].copy()
+    D_vo = None
     T_dr = true_poses[0].copy()
     tilt_offset = odometry.start_tilt_offset(true_poses[0])
     for k in range(K):
+        clouds = frame_source(k, true_poses[k])
         if k > 0:
             dt = float(t_s[k] - t_s[k - 1])
             D = odometry.increment(true_poses[k - 1], true_poses[k], dt)
@@ -205,16 +212,25 @@ def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[i
             T_dr = T_dr @ D
             D_used = calibrator.apply(D, dt) if calibrator is not None else D
             T_prev = T_est
-            T_est = T_est @ D_used
+            T_odo = T_est @ D_used
+            D_vo = None
+            if visual_odometry is not None:
+                D_vo = visual_odometry.increment(clouds.left_grey, clouds.depth_m, clouds.K,
+                                                 clouds.T_body_cam, D_used)
+            T_est = T_est @ D_vo if D_vo is not None else T_odo
             if tilt is not None:
                 T_dr = with_tilt(T_dr, tilt)
                 T_est = with_tilt(T_est, tilt)
+                T_odo = with_tilt(T_odo, tilt)
+        elif visual_odometry is not None:
+            visual_odometry.increment(clouds.left_grey, clouds.depth_m, clouds.K,
+                                      clouds.T_body_cam, np.eye(4))
         T_guess = T_est
-        clouds = frame_source(k, true_poses[k])
-        T_est, st = mapper.integrate(clouds, T_guess)
+        T_est, st = mapper.integrate(clouds, T_guess, visual=k > 0 and D_vo is not None)
         if calibrator is not None:
             if k > 0 and st.accepted and st.icp is not None:
-                calibrator.update(T_prev, D_used, T_guess, T_est, st.icp, mapper.params.icp, dt)
+                calibrator.update(T_prev, D_used, T_odo, T_est, st.icp, mapper.params.icp, dt,
+                                  measured=D_vo is not None)
             run.learned.append((calibrator.scale, calibrator.yaw_rate_rad_s))
         est[k], dr[k] = T_est, T_dr
         run.stats.append(st)

@@ -105,12 +105,16 @@ class OdometryCalibrator:
 
     def update(self, T_prev: np.ndarray, D_used: np.ndarray, T_guess: np.ndarray,
                T_corrected: np.ndarray, result: IcpResult, icp_params: IcpParams,
-               dt_s: float) -> None:
-        """Fold in one accepted frame: T_guess = T_prev · D_used was corrected to T_corrected."""
+               dt_s: float, measured: bool = False) -> None:
+        """Fold in one accepted frame: T_guess = T_prev · D_used was corrected to T_corrected.
+
+        measured: T_corrected is measured in every direction whatever the ICP's data share
+        (ICP started from a visual-odometry increment, which fixes x, y and heading where the
+        terrain does not), so the whole correction counts."""
         p = self.p
         self.P[0, 0] += p.scale_walk ** 2
         self.P[1, 1] += p.yaw_rate_walk_rad_s ** 2
-        G_t, g_yaw = data_share(result, icp_params)
+        G_t, g_yaw = (np.eye(3), 1.0) if measured else data_share(result, icp_params)
         step_w = np.asarray(T_prev, float)[:3, :3] @ np.asarray(D_used, float)[:3, 3]
         L = float(math.hypot(step_w[0], step_w[1]))
         delta = np.asarray(T_corrected, float)[:3, 3] - np.asarray(T_guess, float)[:3, 3]

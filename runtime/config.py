@@ -197,6 +197,17 @@ class PerceptionConfig:
                                           doc="... only where that fit's robust cost per pair is "
                                               "that of a residual below this (a precise range "
                                               "image; stereo's fits are noisier and biased)")
+    visual_odometry: bool = param(True, doc="where a frame has a left image, ICP starts from the "
+                                            "last pose moved by the images' frame-to-frame "
+                                            "motion (tracked corners, PnP) instead of the "
+                                            "odometry's: on a flat floor only the texture fixes "
+                                            "x, y and heading")
+    icp_vo_prior_sigma_m: float = param(0.001, unit="m", lo=0.0, hi=1.0,
+                                        doc="map ICP takes a visual-odometry guess as a prior "
+                                            "with this translation deviation (0: the "
+                                            "dead-reckoning prior) ...")
+    icp_vo_prior_sigma_deg: float = param(0.1, unit="deg", lo=0.0, hi=90.0,
+                                          doc="... and this heading deviation")
 
 
 @dataclass(frozen=True)

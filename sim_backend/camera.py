@@ -141,11 +141,13 @@ class SimStereoCamera(StereoCamera):
     terrain tiles go into it; otherwise an ideal-depth camera renders from a private copy of the
     world (terrain and robot, posed from `world` at each frame), leaving `world`'s physics
     untouched. tiles=False renders the whole heightfield (the rendered mode always does: the
-    tiles carry no texture)."""
+    tiles carry no texture). ideal_left: ideal frames carry the textured left image too (the
+    depth stays ideal), for visual odometry."""
 
     def __init__(self, world: SimWorld, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
-                 mode: str = "ideal", tiles: bool = True, own_world: bool = False):
+                 mode: str = "ideal", tiles: bool = True, own_world: bool = False,
+                 ideal_left: bool = False):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"SimStereoCamera mode {mode!r}: expected one of {MODES}")
@@ -159,7 +161,9 @@ class SimStereoCamera(StereoCamera):
         self._proj = projection_matrix(intrinsics, self.near, self.far)
         self._render_world, self._tiles = world, None
         self._private = mode == "ideal" and tiles and not own_world
-        if mode == "rendered":
+        # ideal depth with the textured left image beside it (for visual odometry)
+        self.ideal_left = ideal_left and mode == "ideal"
+        if mode == "rendered" or self.ideal_left:
             apply_terrain_texture(world)
         elif tiles:
             self._prepare()
@@ -192,6 +196,8 @@ class SimStereoCamera(StereoCamera):
                             baseline_m=self.baseline_m)
         if self.mode == "ideal":
             frame.depth_m = self.render_depth(T_wc)
+            if self.ideal_left:
+                frame.left = self.render_grey(T_wc)
         else:
             T_wr = T_wc.copy()
             T_wr[:3, 3] += self.baseline_m * T_wc[:3, 0]     # right camera: +x of the left one

@@ -34,6 +34,9 @@ def register(sub) -> None:
     p.add_argument("--drift-seed", type=int, default=0, metavar="S", help="dead-reckoning noise seed")
     p.add_argument("--length", type=float, default=1.5, metavar="M", help="crawl length (m)")
     p.add_argument("--no-icp", action="store_true", help="fuse at the dead-reckoning guess")
+    p.add_argument("--no-vo", action="store_true",
+                   help="start ICP from the odometry's increments, not the images' motion "
+                        "(sets [perception] visual_odometry = false)")
     p.add_argument("--no-learn", action="store_true",
                    help="do not learn the odometry's stride scale and heading-rate bias from the "
                         "ICP corrections")
@@ -93,7 +96,9 @@ def mapper_params(cfg: config.Config, icp_enabled: bool = True):
     return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
                         jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope,
                         target_normal_radius=p.icp_target_normal_radius,
-                        f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m)
+                        f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m,
+                        vo_prior_sigma_m=p.icp_vo_prior_sigma_m,
+                        vo_prior_sigma_rad=math.radians(p.icp_vo_prior_sigma_deg))
 
 
 class FrameProcessor:
@@ -113,8 +118,12 @@ class FrameProcessor:
 
     def clouds(self, frame, depth):
         from perception.clouds import clouds_from_depth
-        return clouds_from_depth(depth, frame.intrinsics, frame.baseline_m, frame.T_body_cam,
-                                 self.cloud_params, frame.t_s, frame.seq)
+        c = clouds_from_depth(depth, frame.intrinsics, frame.baseline_m, frame.T_body_cam,
+                              self.cloud_params, frame.t_s, frame.seq)
+        if frame.left is not None:
+            # the left image and its depth, for visual odometry
+            c.left_grey, c.depth_m, c.K = frame.left, depth, frame.intrinsics.K
+        return c
 
 
 # bump when the simulated camera's images change (texture, lighting, projection)
@@ -156,7 +165,8 @@ def run(args: argparse.Namespace) -> int:
                                  icp=not (args.no_icp or args.true_poses),
                                  true_poses=args.true_poses, learn=not args.no_learn,
                                  imu_tilt=not args.no_imu_tilt, one_step=args.one_step,
-                                 depth_cache=args.depth_cache)
+                                 depth_cache=args.depth_cache,
+                                 visual_odometry=False if args.no_vo else None)
     out = Path(args.report)
     out.mkdir(parents=True, exist_ok=True)
     write_artefacts(out, summary, artefacts)
@@ -168,13 +178,14 @@ def run(args: argparse.Namespace) -> int:
 def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp: bool = True,
             progress: bool = True, true_poses: bool = False, learn: bool = True,
             imu_tilt: bool = True, one_step: bool = False,
-            depth_cache: bool = False) -> tuple[dict, dict]:
+            depth_cache: bool = False, visual_odometry: bool | None = None) -> tuple[dict, dict]:
     from firmware_iface.camera import StereoFrame
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
                                     map_errors, one_step_errors, run_crawl, run_one_step)
     from perception.odometry_calibration import OdometryCalibrator
+    from perception.visual_odometry import VisualOdometry
     from runtime.app import camera_intrinsics
     from sim_backend.camera import SimStereoCamera, mount_transform
     from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, build_course
@@ -184,6 +195,8 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         # without a gravity reference the guess's tilt is dead reckoning's, as uncertain as yaw
         cfg = config.override(cfg, perception__icp_prior_tilt_sigma_deg=0.0)
     s, c = cfg.sim, cfg.camera
+    use_vo = (cfg.perception.visual_odometry if visual_odometry is None else visual_odometry) \
+        and icp and not one_step and not true_poses
     t0 = time.perf_counter()
     heightmap.warmup()
     warm_s = time.perf_counter() - t0
@@ -196,7 +209,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         camera = SimStereoCamera(world, camera_intrinsics(cfg),
                                  mount_transform(c.mount_xyz_m, c.mount_pitch_deg),
                                  baseline_m=c.baseline_m, min_range_m=c.min_range_m,
-                                 max_range_m=c.max_range_m, mode=c.stereo)
+                                 max_range_m=c.max_range_m, mode=c.stereo, ideal_left=use_vo)
         crawl = CrawlParams(length_m=length_m, body_height_m=cfg.gait.body_height_m)
         t_s, true = crawl_poses(terrain.height_at, crawl)
         process = FrameProcessor(cfg)
@@ -210,10 +223,13 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         def source(k, T_true):
             a = time.perf_counter()
             cached = depth_cache_path(cfg, terrain.name, camera, T_true) if depth_cache else None
-            if cached is not None and cached.exists():
+            # the left image is cached beside the depth (needed only for visual odometry)
+            cached_left = cached.with_name(cached.stem + "-left.npy") if cached else None
+            if cached is not None and cached.exists() and (not use_vo or cached_left.exists()):
                 frame = StereoFrame(t_s=float(t_s[k]), intrinsics=camera.intrinsics,
                                     T_body_cam=camera.T_body_cam.copy(),
-                                    baseline_m=camera.baseline_m, seq=k)
+                                    baseline_m=camera.baseline_m, seq=k,
+                                    left=np.load(cached_left) if use_vo else None)
                 b = time.perf_counter()
                 clouds = process.clouds(frame, np.load(cached))
                 cache_hits[0] += 1
@@ -224,9 +240,13 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                 depth = process.depth(frame)
                 if cached is not None:
                     cached.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = cached.with_suffix(".tmp.npy")
-                    np.save(tmp, depth)
-                    tmp.replace(cached)
+                    for path, image in ((cached, depth), (cached_left, frame.left)):
+                        if image is not None:
+                            tmp = path.with_suffix(".tmp.npy")
+                            np.save(tmp, image)
+                            tmp.replace(path)
+                if not use_vo:
+                    frame.left = None
                 clouds = process.clouds(frame, depth)
             frame_s.append(b - a)
             clouds_s.append(time.perf_counter() - b)
@@ -241,10 +261,11 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         drift = DriftParams.none() if true_poses or one_step else DriftParams(imu_tilt=imu_tilt)
         odometry = DriftingOdometry(drift_seed, drift)
         calibrator = OdometryCalibrator() if learn and icp and not one_step else None
+        vo = VisualOdometry() if use_vo else None
         if one_step:
             run = run_one_step(true, t_s, source, mapper, report)
         else:
-            run = run_crawl(true, t_s, source, mapper, odometry, report, calibrator)
+            run = run_crawl(true, t_s, source, mapper, odometry, report, calibrator, vo)
         wall = time.perf_counter() - wall0
     finally:
         world.close()
@@ -293,6 +314,9 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                             "frame_to_frame": med("f2f_s"),
                             "warmup": warm_s, "run_wall": wall},
     }
+    summary["visual_odometry"] = None if vo is None else {
+        "used": vo.used, "refused": dict(vo.refused),
+        "median_s": float(np.median(vo.times_s)) if vo.times_s else float("nan")}
     if one_step:
         summary["one_step"] = one_step_errors(run)
     artefacts = {"map": hmap, "terrain": terrain, "run": run}
@@ -368,6 +392,11 @@ def print_summary(s: dict) -> None:
         print(f"odom    stride scale learned {o['learned_stride_scale']:.4f} (true {o['true_stride_scale']:.4f}), "
               f"heading-rate bias {o['learned_yaw_rate_deg_s']:.4f} deg/s; "
               f"frames used {o['frames_used'][0]} / {o['frames_used'][1]}")
+    v = s.get("visual_odometry")
+    if v:
+        refused = ", ".join(f"{n} {why}" for why, n in v["refused"].items()) or "none"
+        print(f"vo      {v['used']} of {s['frames'] - 1} frames started from the images' motion "
+              f"(refused: {refused}); {v['median_s'] * 1000:.1f} ms median")
     print(f"time    median per frame: render {tm['render'] * 1000:.0f} ms, stereo+clouds "
           f"{tm['stereo_and_clouds'] * 1000:.1f} ms, ICP {tm['icp'] * 1000:.1f} ms, fuse "
           f"{tm['fuse'] * 1000:.1f} ms, bound {tm['bound'] * 1000:.1f} ms; warm-up {tm['warmup']:.2f} s")

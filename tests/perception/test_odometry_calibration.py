@@ -125,3 +125,24 @@ def test_imu_tilt_model_is_absolute_after_the_start_calibration():
     T = with_tilt(pose((1, 2, 3), (0.1, 0.2, 0.3)), (-0.05, 0.04))
     np.testing.assert_allclose(tilt_of(T), (-0.05, 0.04), atol=1e-12)
     assert abs(math.atan2(T[1, 0], T[0, 0]) - 0.3) < 1e-12
+
+
+def test_a_measured_correction_counts_where_the_icp_saw_nothing():
+    # flat ground: ICP fixed nothing horizontal, but visual odometry measured the step, so the
+    # whole correction is a measurement of the stride scale
+    rng = np.random.default_rng(3)
+    blind, measured = OdometryCalibrator(), OdometryCalibrator()
+    for cal, flag in ((blind, False), (measured, True)):
+        T_est = np.eye(4)
+        for _ in range(60):
+            D_true = pose((0.02, 0.0, 0.0))
+            D_odo = D_true.copy()
+            D_odo[:3, 3] *= 1.05
+            D_used = cal.apply(D_odo, 0.5)
+            T_guess = T_est @ D_used
+            T_corr = T_est @ D_true @ pose(rng.normal(0, 0.0002, 3))
+            cal.update(T_est, D_used, T_guess, T_corr, icp_result((False,) * 6), PRIOR, 0.5,
+                       measured=flag)
+            T_est = T_corr
+    assert blind.used_along == 0 and blind.scale == 1.0
+    assert measured.used_along == 60 and abs(measured.scale * 1.05 - 1.0) < 0.02

@@ -12,10 +12,16 @@ def test_depth_cache_reproduces_the_run_and_one_step_reports(tmp_path, monkeypat
     kw = dict(drift_seed=1, length_m=0.1, progress=False, depth_cache=True)
     first, _ = map_sim(cfg, **kw)
     files = list((tmp_path / "map-depth").glob("*.npy"))
-    assert first["depth_cache_hits"] == 0 and len(files) == first["frames"] == 6
+    left = [f for f in files if f.stem.endswith("-left")]
+    # each frame's depth and, for visual odometry, its left image
+    assert first["depth_cache_hits"] == 0 and len(files) - len(left) == len(left) == first["frames"] == 6
+    assert first["visual_odometry"]["used"] == 5
     again, _ = map_sim(cfg, **kw)
     assert again["depth_cache_hits"] == 6
     assert again["pose"] == first["pose"] and again["map"] == first["map"]
+    # without visual odometry the depth alone is a hit
+    plain, _ = map_sim(cfg, **kw, visual_odometry=False)
+    assert plain["depth_cache_hits"] == 6 and plain["visual_odometry"] is None
     # another camera setting is another key, not a stale hit
     other, _ = map_sim(config.override(cfg, perception__stereo_block_size=7), **kw)
     assert other["depth_cache_hits"] == 0
