@@ -546,7 +546,9 @@ class TerrainMapper:
         tc = TargetCloud(tgt, nrm, p.index_cell_m)
         tm["index_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=icp_params)
+        # the guess is the body's pose: its prior holds the body, not the cloud's centroid
+        result = icp_point_to_plane(coarse_w, tc, init=np.eye(4), params=icp_params,
+                                    prior_centre=T_start[:3, 3])
         tm["icp_s"] = time.perf_counter() - t1
         if not result.converged:
             # an unaligned frame is still fused at the guess only if the map cannot say better
@@ -586,7 +588,8 @@ class TerrainMapper:
                                            np.ascontiguousarray(ref.target_normals @ T_wc[:3, :3].T),
                                            p.index_cell_m)
         src = transform_points(T_guess @ clouds.T_body_cam, clouds.coarse)
-        r = icp_point_to_plane(src, self._ref_target, init=np.eye(4), params=p.icp)
+        r = icp_point_to_plane(src, self._ref_target, init=np.eye(4), params=p.icp,
+                               prior_centre=T_guess[:3, 3])
         tm["f2f_s"] = time.perf_counter() - t0
         self._f2f_tried += 1
         k2 = p.icp.kernel_m ** 2

@@ -70,6 +70,8 @@ class IcpResult:
     # then translations (world); in units of one point residual (divide by sigma^2 for 1/m^2)
     information: np.ndarray | None = None
     lever_m: float = float("nan")
+    # the guess's prior in the same coordinates and units (zero without a prior)
+    prior_information: np.ndarray | None = None
 
     @property
     def degenerate(self) -> bool:
@@ -295,18 +297,41 @@ def pair_cost(src, T, tgt, nrm, match, kernel):
 
 
 @nb.njit(cache=True)
-def _prior(lp, x):
+def _prior(L, x):
     s = 0.0
     for p in range(6):
-        s += 0.5 * lp[p] * x[p] * x[p]
+        for q in range(6):
+            s += 0.5 * x[p] * L[p, q] * x[q]
     return s
+
+
+@nb.njit(cache=True)
+def prior_matrix(info, d, lever):
+    """The guess's prior as information on the solver's coordinates (rotation about the source
+    centroid times lever, then the centroid's translation), from `info`: independent
+    information on the rotation (times lever) and on the translation of the point d (from the
+    centroid) whose pose was guessed. Rotating by w about the centroid moves that point by
+    t + w x d, so its translation is J x with J = [[I, 0], [-[d]x / lever, I]]: L = J^T diag(info) J.
+    d = 0: the prior is on the centroid itself."""
+    J = np.eye(6)
+    J[3, 1], J[3, 2] = d[2] / lever, -d[1] / lever      # -[d]x / lever
+    J[4, 0], J[4, 2] = -d[2] / lever, d[0] / lever
+    J[5, 0], J[5, 1] = d[1] / lever, -d[0] / lever
+    L = np.zeros((6, 6))
+    for p in range(6):
+        for q in range(6):
+            s = 0.0
+            for k in range(6):
+                s += J[k, p] * info[k] * J[k, q]
+            L[p, q] = s
+    return L
 
 
 @nb.njit(cache=True)
 def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent2, kernel,
          max_iter, step_tol_m, step_tol_rad, cost_rtol, lam0, weak_ratio, stall_rtol, coarse_every,
          coarse_min_points, coarse_step_m, coarse_step_rad, prior_t_info, prior_r_info,
-         prior_tilt_info):
+         prior_tilt_info, prior_centre):
     n = src.shape[0]
     centre = np.zeros(3)
     for i in range(n):
@@ -332,14 +357,21 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist,
                                    max_tangent2, kernel, centre, lever, A, b, match_cur)
     cost0 = cost / max(matched, 1)
-    # the guess as a prior: information per scaled coordinate (rotation * lever, translation),
-    # in units of one point's residual; scaled with the share of points in use
+    # the guess as a prior: information on the rotation (times lever) and on the translation of
+    # the guessed point (prior_centre; NaN: the centroid), in units of one point's residual,
+    # mapped onto the solver's coordinates; scaled with the share of points in use
     xt = np.zeros(6)                   # correction so far, scaled coordinates
-    lp = np.empty(6)
-    frac = cur.shape[0] / n
+    info = np.empty(6)
     for p in range(3):
-        lp[p] = frac * (prior_r_info if p == 2 else prior_tilt_info) / (lever * lever)
-        lp[p + 3] = frac * prior_t_info
+        info[p] = (prior_r_info if p == 2 else prior_tilt_info) / (lever * lever)
+        info[p + 3] = prior_t_info
+    d = np.zeros(3)
+    if np.isfinite(prior_centre).all():
+        for a in range(3):
+            d[a] = prior_centre[a] - centre[a]
+    L_full = prior_matrix(info, d, lever)
+    frac = cur.shape[0] / n
+    lp = L_full * frac
     best = cost0
     stall = 0
     lam = lam0
@@ -358,8 +390,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
             cost, matched, rss = linearize(cur, T, tgt, nrm, start, lo, cell, nx, ny, nz,
                                            max_dist, max_tangent2, kernel, centre, lever, A, b,
                                            match_cur)
-            for p in range(6):
-                lp[p] /= frac
+            lp = L_full.copy()
             frac = 1.0
             best = (cost + _prior(lp, xt)) / max(matched, 1)
             stall = 0
@@ -371,11 +402,12 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
         for p in range(6):
             dmax = max(dmax, A[p, p])
         for p in range(6):
+            rhs[p] = -b[p]
             for q in range(6):
-                M[p, q] = A[p, q]
+                M[p, q] = A[p, q] + lp[p, q]
+                rhs[p] -= lp[p, q] * xt[q]
             # Marquardt scaling with a floor, so unconstrained axes are damped too
-            M[p, p] += lam * max(A[p, p], 1e-6 * dmax) + 1e-12 * dmax + 1e-300 + lp[p]
-            rhs[p] = -b[p] - lp[p] * xt[p]
+            M[p, p] += lam * max(A[p, p], 1e-6 * dmax) + 1e-12 * dmax + 1e-300
         xi = solve_spd6(M, rhs)
         if not np.isfinite(xi).all():
             break
@@ -431,7 +463,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     ev, _ = eigh_sym(A)
     degeneracy = ev[0] / ev[5] if ev[5] > 0 else 0.0
     return (T, cost / max(matched, 1), cost0, matched, cur.shape[0], rss, it, converged,
-            degeneracy, A.copy(), lever)
+            degeneracy, A.copy(), lever, L_full)
 
 
 @nb.njit(cache=True)
@@ -479,11 +511,15 @@ def _failed(init, reason, fitness=0.0) -> IcpResult:
 
 def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | None = None,
                        target_normals: np.ndarray | None = None, init: np.ndarray = np.eye(4),
-                       params: IcpParams = IcpParams(), index_cell_m: float = 0.01) -> IcpResult:
+                       params: IcpParams = IcpParams(), index_cell_m: float = 0.01,
+                       prior_centre: np.ndarray | None = None) -> IcpResult:
     """Align `source` (N, 3) to `target` (M, 3) with unit `target_normals` (M, 3).
 
     Pass a TargetCloud as `target` (and no normals) to reuse its index. Non-finite points are
     dropped. The result never raises on bad data: it reports converged=False with a reason.
+    prior_centre: the point (target frame, at the guess) whose pose the guess is, e.g. the
+    body; the prior holds its translation (default: the source centroid's). A body whose tilt
+    the data corrects then keeps its guessed position, not the centroid's.
     """
     init = np.ascontiguousarray(np.asarray(init, dtype=np.float64))
     if init.shape != (4, 4) or not np.isfinite(init).all():
@@ -500,12 +536,13 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
         return _failed(init, f"too few source points ({src.shape[0]})")
     if len(idx) < params.min_points:
         return _failed(init, f"too few target points ({len(idx)})")
-    T, cost, cost0, matched, n_used, rss, it, conv, degen, info, lever = _icp(
+    centre = np.full(3, np.nan) if prior_centre is None else np.asarray(prior_centre, np.float64)
+    T, cost, cost0, matched, n_used, rss, it, conv, degen, info, lever, prior_info = _icp(
         src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
         params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations,
         params.step_tol_m, params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio,
         params.stall_rtol, params.coarse_every, params.coarse_min_points, params.coarse_step_m,
-        params.coarse_step_rad, *_prior_info(params))
+        params.coarse_step_rad, *_prior_info(params), centre)
     fitness = matched / n_used
     reason = ""
     if not conv:
@@ -515,7 +552,8 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
     elif degen < params.min_degeneracy:
         reason = "degenerate"
     return IcpResult(T, math.sqrt(rss / matched) if matched else float("nan"), int(it), bool(conv),
-                     float(degen), float(fitness), cost, cost0, reason, info, float(lever))
+                     float(degen), float(fitness), cost, cost0, reason, info, float(lever),
+                     prior_info)
 
 
 @nb.njit(cache=True)

@@ -229,7 +229,7 @@ def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[i
         T_est, st = mapper.integrate(clouds, T_guess, visual=k > 0 and D_vo is not None)
         if calibrator is not None:
             if k > 0 and st.accepted and st.icp is not None:
-                calibrator.update(T_prev, D_used, T_odo, T_est, st.icp, mapper.params.icp, dt,
+                calibrator.update(T_prev, D_used, T_odo, T_est, st.icp, dt,
                                   measured=D_vo is not None)
             run.learned.append((calibrator.scale, calibrator.yaw_rate_rad_s))
         est[k], dr[k] = T_est, T_dr

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.icp import IcpParams, IcpResult
+from perception.icp import IcpResult
 
 
 @dataclass(frozen=True)
@@ -50,21 +50,15 @@ class CalibrationParams:
     max_yaw_rate_rad_s: float = math.radians(1.0)
 
 
-def data_share(result: IcpResult, params: IcpParams) -> tuple[np.ndarray, float]:
+def data_share(result: IcpResult) -> tuple[np.ndarray, float]:
     """(3x3 translation share matrix, yaw share) of an ICP result: I - Σ·P, with Σ the posterior
     covariance of points and prior together and P the prior's information, both in the solver's
     coordinates. 1 along a direction the points fixed, 0 where the prior alone held the guess."""
-    A = result.information
-    if A is None or not np.isfinite(A).all() or not math.isfinite(result.lever_m):
+    A, P = result.information, result.prior_information
+    if A is None or P is None or not (np.isfinite(A).all() and np.isfinite(P).all()):
         return np.zeros((3, 3)), 0.0
-    if params.prior_sigma_m <= 0 or params.prior_sigma_rad <= 0:
+    if not P.any():
         return np.eye(3), 1.0                 # no prior: the correction is all the points'
-    r = params.residual_sigma_m
-    tilt = params.prior_tilt_sigma_rad if params.prior_tilt_sigma_rad > 0 else params.prior_sigma_rad
-    lever = result.lever_m
-    P = np.diag([(r / tilt) ** 2 / lever ** 2, (r / tilt) ** 2 / lever ** 2,
-                 (r / params.prior_sigma_rad) ** 2 / lever ** 2,
-                 *([(r / params.prior_sigma_m) ** 2] * 3)])
     try:
         S = np.linalg.inv(A + P)
     except np.linalg.LinAlgError:
@@ -104,8 +98,8 @@ class OdometryCalibrator:
         return out
 
     def update(self, T_prev: np.ndarray, D_used: np.ndarray, T_guess: np.ndarray,
-               T_corrected: np.ndarray, result: IcpResult, icp_params: IcpParams,
-               dt_s: float, measured: bool = False) -> None:
+               T_corrected: np.ndarray, result: IcpResult, dt_s: float,
+               measured: bool = False) -> None:
         """Fold in one accepted frame: T_guess = T_prev · D_used was corrected to T_corrected.
 
         measured: T_corrected is measured in every direction whatever the ICP's data share
@@ -114,7 +108,7 @@ class OdometryCalibrator:
         p = self.p
         self.P[0, 0] += p.scale_walk ** 2
         self.P[1, 1] += p.yaw_rate_walk_rad_s ** 2
-        G_t, g_yaw = (np.eye(3), 1.0) if measured else data_share(result, icp_params)
+        G_t, g_yaw = (np.eye(3), 1.0) if measured else data_share(result)
         step_w = np.asarray(T_prev, float)[:3, :3] @ np.asarray(D_used, float)[:3, 3]
         L = float(math.hypot(step_w[0], step_w[1]))
         delta = np.asarray(T_corrected, float)[:3, 3] - np.asarray(T_guess, float)[:3, 3]

@@ -102,7 +102,8 @@ class OnboardPipeline:
     def __init__(self, map_spec, *, fill: bool = True, library_path: str | None = None,
                  window: int = 9, samples: int = 100, seed: int = 0, order: str = "priority",
                  margin_m: float = 0.06, mapper_params=None, cloud_params=None,
-                 stereo_params=None, initial_map: dict | None = None, learn_odometry: bool = False):
+                 stereo_params=None, initial_map: dict | None = None, learn_odometry: bool = False,
+                 visual_odometry: bool = False):
         from perception.clouds import CloudParams
         from perception.heightmap import HeightMap, MapperParams, TerrainMapper
 
@@ -144,6 +145,13 @@ class OnboardPipeline:
             self.calibrator = OdometryCalibrator()
         self._T_prev: np.ndarray | None = None
         self._t_prev_s = 0.0
+        # frames with a left image (a stereo pair): ICP starts from the last frame's pose moved by
+        # the images' motion (perception.visual_odometry), as in perception.mapping
+        self.vo = None
+        if visual_odometry:
+            from perception.visual_odometry import VisualOdometry
+            self.vo = VisualOdometry()
+        self._T_last: np.ndarray | None = None
 
     def warmup(self) -> None:
         from perception import heightmap
@@ -190,7 +198,20 @@ class OnboardPipeline:
             return None
         return slice(i0, i1), slice(j0, j1)
 
-    def _learn(self, job, T: np.ndarray, st) -> dict:
+    def _visual_guess(self, job, left, depth, K) -> np.ndarray | None:
+        """The last frame's pose moved by the images' motion since it, with the controller's
+        (IMU) roll and pitch; None without a left image, a last pose or an accepted motion."""
+        if self.vo is None:
+            return None
+        from perception.mapping import tilt_of, with_tilt
+        guess = np.asarray(job.pose_guess, float)
+        D_guess = np.linalg.inv(self._T_last) @ guess if self._T_last is not None else np.eye(4)
+        D = self.vo.increment(left, depth, K, job.T_body_cam, D_guess)
+        if D is None or self._T_last is None:
+            return None
+        return with_tilt(self._T_last @ D, tilt_of(guess))
+
+    def _learn(self, job, T: np.ndarray, st, measured: bool = False) -> dict:
         """Fold an accepted correction into the odometry calibration; its current values."""
         cal = self.calibrator
         if cal is None:
@@ -198,8 +219,8 @@ class OnboardPipeline:
         guess = np.asarray(job.pose_guess, float)
         if self._T_prev is not None and st.accepted and st.icp is not None:
             D = np.linalg.inv(self._T_prev) @ guess
-            cal.update(self._T_prev, D, guess, T, st.icp, self.mapper.params.icp,
-                       float(job.t_capture_s) - self._t_prev_s)
+            cal.update(self._T_prev, D, guess, T, st.icp, float(job.t_capture_s) - self._t_prev_s,
+                       measured=measured)
         self._T_prev = np.array(T if st.accepted else guess, float)
         self._t_prev_s = float(job.t_capture_s)
         return {"odom_scale": cal.scale, "odom_yaw_rate_rad_per_s": cal.yaw_rate_rad_s}
@@ -276,8 +297,15 @@ class OnboardPipeline:
         clouds = clouds_from_depth(d, intr, job.baseline_m, job.T_body_cam, cp,
                                    t_s=job.t_capture_s, seq=job.seq)
         tm["clouds_s"] = time.perf_counter() - t1
-        T, st = self.mapper.integrate(clouds, job.pose_guess)
-        odom = self._learn(job, T, st)
+        t1 = time.perf_counter()
+        T_visual = self._visual_guess(job, left, d, K)
+        if self.vo is not None:
+            tm["vo_s"] = time.perf_counter() - t1
+        visual = T_visual is not None
+        T_guess = T_visual if visual else job.pose_guess
+        T, st = self.mapper.integrate(clouds, T_guess, visual=visual)
+        self._T_last = np.array(T if st.accepted else T_guess, float)
+        odom = self._learn(job, T, st, measured=visual)
         prior_cells = None
         if prior:
             # after the frame is fused, so the camera's cells win and ICP never aligns to the prior
@@ -312,6 +340,7 @@ class OnboardPipeline:
                  "fused_cells": st.fused_cells, "filled_cells": filled_cells, "cost_cells": cost_cells,
                  "coarse_points": int(clouds.coarse.shape[0]), "fine_points": int(clouds.fine.shape[0]),
                  "icp_rmse_m": float(st.icp.rmse) if st.icp is not None else float("nan"),
+                 "visual_odometry": visual,
                  **odom, **tm}
         return PipelineOutput(T, bool(st.accepted),
                               {"heights": self.heights, "bound": self.map.bound, "cost": self.cost,

@@ -79,7 +79,8 @@ def pipeline_kwargs(cfg: Config, library: Path | None) -> dict:
     return dict(fill=cfg.perception.mode == "onboard", library_path=str(library) if library else None,
                 window=f.window, samples=f.samples, seed=f.seed, order=f.order,
                 mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
-                stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry)
+                stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry,
+                visual_odometry=cfg.perception.visual_odometry)
 
 
 class OnboardMapSource:

@@ -253,22 +253,31 @@ def whole_frame(cfg, n_frames: int) -> None:
     print(f"fusion of one frame ({len(cl.fine)} points): median {_ms(fuse_t)} ms; line-of-sight "
           f"bound ({len(cl.fine) // cfg.perception.bound_stride} rays): median {_ms(bound_t)} ms")
 
+    from perception.visual_odometry import VisualOdometry
     mapper = TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m), mapper_params(cfg))
-    totals, parts = [], {k: [] for k in ("stereo+clouds", "target", "index", "icp", "fuse", "bound")}
+    vo = VisualOdometry() if cfg.perception.visual_odometry else None
+    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse", "bound")}
     for k, (f, T) in enumerate(zip(frames, poses)):
         a = time.perf_counter()
         clouds = proc(f)
         b = time.perf_counter()
-        _, st = mapper.integrate(clouds, T)
+        D = None
+        if vo is not None:
+            D_guess = np.linalg.inv(poses[k - 1]) @ T if k else np.eye(4)
+            D = vo.increment(clouds.left_grey, clouds.depth_m, clouds.K, clouds.T_body_cam, D_guess)
+        c = time.perf_counter()
+        _, st = mapper.integrate(clouds, poses[k - 1] @ D if D is not None else T,
+                                 visual=D is not None)
         e = time.perf_counter()
         if k == 0:
             continue                        # the first frame has no map to align to
         totals.append(e - a)
         parts["stereo+clouds"].append(b - a)
+        parts["vo"].append(c - b)
         for key in ("target", "index", "icp", "fuse", "bound"):
             parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
     desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
-    print(f"whole frame (rendered pair -> SGBM -> clouds -> ICP -> fusion -> bound), "
+    print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound), "
           f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms)")
 
 

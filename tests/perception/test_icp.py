@@ -240,7 +240,7 @@ def test_tilt_prior_and_returned_information():
     assert A.shape == (6, 6) and np.allclose(A, A.T)
     ev = np.linalg.eigvalsh(A)
     assert ev[0] > -1e-9 * ev[-1] and ev[2] < 1e-9 * ev[-1] and ev[3] > 1e-3 * ev[-1]
-    G_t, g_yaw = data_share(free, IcpParams(**base))
+    G_t, g_yaw = data_share(free)
     assert abs(G_t[0, 0]) < 1e-6 and abs(G_t[1, 1]) < 1e-6 and G_t[2, 2] > 0.999
     assert abs(g_yaw) < 1e-6
     # rock terrain constrains every direction: the shares are all close to 1
@@ -248,5 +248,44 @@ def test_tilt_prior_and_returned_information():
     T = offset(np.random.default_rng(30), src_true.mean(axis=0), 0.003, 0.3)
     r = icp_point_to_plane(transform_points(np.linalg.inv(T), src_true), tgt, nrm, np.eye(4),
                            IcpParams(**base))
-    G_t, g_yaw = data_share(r, IcpParams(**base))
+    G_t, g_yaw = data_share(r)
     assert np.diag(G_t).min() > 0.95 and g_yaw > 0.95
+
+
+def test_prior_matrix_matches_numpy():
+    from perception.icp import prior_matrix
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        info, d, lever = rng.uniform(0.1, 10, 6), rng.normal(0, 0.3, 3), rng.uniform(0.05, 0.3)
+        Sd = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
+        J = np.eye(6)
+        J[3:, :3] = -Sd / lever
+        np.testing.assert_allclose(prior_matrix(info, d, lever), J.T @ np.diag(info) @ J,
+                                   rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(prior_matrix(np.arange(1.0, 7.0), np.zeros(3), 0.1),
+                               np.diag(np.arange(1.0, 7.0)))
+
+
+def test_the_prior_holds_the_guessed_body_not_the_clouds_centroid():
+    # a body 0.35 m behind and 0.14 m above the flat patch it looks at, its guessed pitch 0.3 deg
+    # off (the IMU's), its position right: the plane corrects the pitch, and the prior decides
+    # what stays put along the unobservable x
+    rng = np.random.default_rng(12)
+    tgt, nrm, src = _bare_plane(rng)
+    body = np.array([-0.1, 0.25, 0.14])
+    R = rotation([0.0, 1.0, 0.0], math.radians(0.3))
+    init = np.eye(4)
+    init[:3, :3] = R
+    init[:3, 3] = body - R @ body                          # the tilt is about the body
+    params = IcpParams(weak_ratio=0.0, prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3),
+                       residual_sigma_m=0.003)
+    moved_body = {}
+    for name, centre in (("centroid", None), ("body", body)):
+        r = icp_point_to_plane(src, tgt, nrm, init, params, prior_centre=centre)
+        tilt_deg = math.degrees(math.acos(min(1.0, r.transform[2, 2])))
+        assert r.converged and tilt_deg < 0.02, tilt_deg             # the pitch is corrected
+        # the corrected pose's body against the guess's (both start at the guessed body)
+        moved_body[name] = np.linalg.norm((r.transform @ np.linalg.inv(init))[:3] @ np.r_[body, 1] - body)
+        assert r.prior_information.shape == (6, 6)
+    assert moved_body["body"] < 1e-4, moved_body
+    assert moved_body["centroid"] > 5e-4, moved_body      # 0.3 deg over ~0.2 m

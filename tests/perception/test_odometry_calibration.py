@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from perception.icp import IcpParams, IcpResult
+from perception.icp import IcpParams, IcpResult, _prior_info, prior_matrix
 from perception.mapping import pose
 from perception.odometry_calibration import CalibrationParams, OdometryCalibrator
 
@@ -11,9 +11,14 @@ PRIOR = IcpParams(prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3), residu
                   prior_tilt_sigma_rad=math.radians(0.1))
 
 
-def icp_result(constrained=(True,) * 6, strength=1e5):
+def icp_result(constrained=(True,) * 6, strength=1e5, lever_m=0.1):
     A = np.diag([strength if c else 0.0 for c in constrained])
-    return IcpResult(np.eye(4), 0.001, 5, True, 0.1, 1.0, 0.0, 0.0, "", A, 0.1)
+    # the PRIOR on the centroid, in the solver's coordinates
+    t_info, yaw_info, tilt_info = _prior_info(PRIOR)
+    info = np.array([tilt_info, tilt_info, yaw_info, 0.0, 0.0, 0.0]) / lever_m ** 2
+    info[3:] = t_info
+    P = prior_matrix(info, np.zeros(3), lever_m)
+    return IcpResult(np.eye(4), 0.001, 5, True, 0.1, 1.0, 0.0, 0.0, "", A, lever_m, P)
 
 
 def crawl(scale, yaw_rate_rad_s, seed, n=60, constrained=(True,) * 6, icp_sigma_m=0.001,
@@ -40,7 +45,7 @@ def crawl(scale, yaw_rate_rad_s, seed, n=60, constrained=(True,) * 6, icp_sigma_
         noisy = T_true @ pose(rng.normal(0, icp_sigma_m, 3), (0, 0, rng.normal(0, icp_sigma_rad)))
         if constrained[3]:
             T_corr = noisy
-        cal.update(T_est, D_used, T_guess, T_corr, icp_result(constrained), PRIOR, dt)
+        cal.update(T_est, D_used, T_guess, T_corr, icp_result(constrained), dt)
         T_est = T_corr
         errs.append(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
     return cal, errs
@@ -96,7 +101,7 @@ def test_flat_views_teach_nothing_and_limits_hold():
     cal = OdometryCalibrator()
     cal.x[:] = (5.0, 1.0)
     cal.update(np.eye(4), pose((0.02, 0, 0)), pose((0.02, 0, 0)), pose((0.021, 0, 0)),
-               icp_result(), PRIOR, 0.5)
+               icp_result(), 0.5)
     lo, hi = CalibrationParams().scale_range
     assert lo <= cal.scale <= hi and abs(cal.yaw_rate_rad_s) <= CalibrationParams().max_yaw_rate_rad_s
 
@@ -141,7 +146,7 @@ def test_a_measured_correction_counts_where_the_icp_saw_nothing():
             D_used = cal.apply(D_odo, 0.5)
             T_guess = T_est @ D_used
             T_corr = T_est @ D_true @ pose(rng.normal(0, 0.0002, 3))
-            cal.update(T_est, D_used, T_guess, T_corr, icp_result((False,) * 6), PRIOR, 0.5,
+            cal.update(T_est, D_used, T_guess, T_corr, icp_result((False,) * 6), 0.5,
                        measured=flag)
             T_est = T_corr
     assert blind.used_along == 0 and blind.scale == 1.0

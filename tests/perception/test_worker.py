@@ -17,7 +17,7 @@ def _pipeline(learn: bool) -> OnboardPipeline:
 
 def _fit():
     A = np.diag([1e5] * 6)
-    return IcpResult(np.eye(4), 0.001, 5, True, 0.1, 1.0, 0.0, 0.0, "", A, 0.1)
+    return IcpResult(np.eye(4), 0.001, 5, True, 0.1, 1.0, 0.0, 0.0, "", A, 0.1, np.zeros((6, 6)))
 
 
 def test_the_pipeline_learns_the_controllers_stride_scale_from_its_guesses():
@@ -122,3 +122,36 @@ def test_the_cost_of_a_window_is_the_whole_maps(filled_pipeline):
     _step(nofill, (slice(50, 110), slice(40, 90)), 2)
     assert _nan_equal(nofill.cost, cost_map(nofill.heights, pipe.spec.cell_m, ignore_missing=True),
                       atol=1e-8)
+
+
+def test_frames_with_a_left_image_start_from_the_images_motion():
+    """A crawl over a flat textured floor: the controller dead-reckons with slip and adopts each
+    corrected pose. ICP alone cannot fix x, y or heading on the flat; the images can."""
+    from perception.clouds import CloudParams
+    from perception.mapping import yaw_of
+    from tests.perception.test_visual_odometry import INTR, T_BODY_CAM, render
+
+    spec = SimpleNamespace(shape=(240, 120), origin_xy=(-0.2, -0.3), cell_m=0.005)
+    finals = {}
+    for vo in (False, True):
+        rng = np.random.default_rng(5)
+        pipe = OnboardPipeline(spec, fill=False, visual_odometry=vo,
+                               cloud_params=CloudParams(coarse_stride_px=8, fine_stride_px=4,
+                                                        max_range_m=0.8))
+        T_true, T_ctrl = pose((0.0, 0.0, 0.14)), pose((0.0, 0.0, 0.14))
+        for k in range(20):
+            if k:
+                D = pose((0.02, 0.0, 0.0), (0.0, 0.0, math.radians(0.8) * math.sin(0.4 * k)))
+                T_true = T_true @ D
+                T_ctrl = T_ctrl @ D @ pose(rng.normal(0, 0.0015, 3) * [1, 1, 0],
+                                           (0, 0, rng.normal(0, math.radians(0.2))))
+            grey, depth = render(T_true)
+            job = SimpleNamespace(pose_guess=T_ctrl, t_capture_s=0.5 * k, K=INTR.K, seq=k,
+                                  T_body_cam=T_BODY_CAM, baseline_m=0.06)
+            out = pipe.process(job, depth=depth, left=grey)
+            assert out.accepted and out.stats["visual_odometry"] == (vo and k > 0)
+            T_ctrl = out.pose
+        finals[vo] = (np.linalg.norm(T_ctrl[:3, 3] - T_true[:3, 3]),
+                      abs(math.degrees(yaw_of(np.linalg.inv(T_true) @ T_ctrl))))
+    assert finals[True][0] < 0.0015 < 0.004 < finals[False][0], finals
+    assert finals[True][1] < 0.05 < finals[False][1], finals
