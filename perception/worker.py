@@ -21,6 +21,11 @@ class PipelineOutput:
     stats: dict = field(default_factory=dict)
 
 
+def stage_durations(stats: dict) -> dict:
+    """The stage durations of a pipeline's stats (keys ending in _s; rates end in _per_s)."""
+    return {k: v for k, v in stats.items() if k.endswith("_s") and not k.endswith("_per_s")}
+
+
 def depth_to_points_cam(depth: np.ndarray, K: np.ndarray, step: int = 1) -> np.ndarray:
     """(N, 3) camera-frame points of the valid (finite) pixels of a depth image, every `step` px."""
     d = depth[::step, ::step]

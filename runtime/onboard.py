@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_iface.errors import CameraError
+from perception.worker import stage_durations
 from runtime.capture import InlineCapture
 from runtime.config import Config
 from runtime.perception_proc import FrameSpec, MapSpec, PerceptionWorker
@@ -315,9 +316,8 @@ class OnboardPerception:
         self._kind |= 4
         t_cap, guess, wall0 = self._pending.pop(res.seq)
         self.latency_s.append(res.t_done_wall_s - wall0)      # trigger → cost map, wall time
-        for k, v in res.stats.items():
-            if k.endswith("_s"):          # stage durations (rates say _per_s)
-                self.stage_s.setdefault(k, []).append(v)
+        for k, v in stage_durations(res.stats).items():
+            self.stage_s.setdefault(k, []).append(v)
         self.frames += 1
         if not res.accepted:
             self.rejected += 1

@@ -34,7 +34,7 @@ def load_session(path) -> dict:
 
 
 def replay(session: dict) -> dict:
-    from perception.worker import OnboardPipeline
+    from perception.worker import OnboardPipeline, stage_durations
     from runtime.onboard import library_file, map_spec_for_course, pipeline_kwargs
 
     cfg = config.from_dict(session["config"][0]["config"])
@@ -52,9 +52,8 @@ def replay(session: dict) -> dict:
                               has_depth=f["depth"] is not None, has_stereo=f["left"] is not None,
                               prior=f.get("prior"))
         out = pipe.process(job, depth=f["depth"], left=f["left"], right=f["right"])
-        for k, v in out.stats.items():
-            if k.endswith("_s"):
-                stages.setdefault(k, []).append(v)
+        for k, v in stage_durations(out.stats).items():
+            stages.setdefault(k, []).append(v)
         ref = logged.get(f["seq"])
         if ref is not None:
             D = np.linalg.inv(ref["pose"]) @ out.pose

@@ -17,6 +17,7 @@ def register(sub) -> None:
 
 
 def write_report(session: dict, out: Path) -> list[Path]:
+    from perception.worker import stage_durations
     from runtime import figures
     from sim_backend.terrain import Terrain
 
@@ -30,9 +31,8 @@ def write_report(session: dict, out: Path) -> list[Path]:
     results = session.get("result", [])
     stages = {}
     for r in results:
-        for k, v in r["stats"].items():
-            if k.endswith("_s"):
-                stages.setdefault(k, []).append(v)
+        for k, v in stage_durations(r["stats"]).items():
+            stages.setdefault(k, []).append(v)
     if stages:
         files.append(figures.stage_bars(out / "perception_stages.png",
                                         {k: {"p50_s": float(np.median(v)), "p95_s": float(np.percentile(v, 95))}

@@ -155,3 +155,9 @@ def test_frames_with_a_left_image_start_from_the_images_motion():
                       abs(math.degrees(yaw_of(np.linalg.inv(T_true) @ T_ctrl))))
     assert finals[True][0] < 0.0015 < 0.004 < finals[False][0], finals
     assert finals[True][1] < 0.05 < finals[False][1], finals
+
+
+def test_stage_durations_leave_out_rates():
+    from perception.worker import stage_durations
+    stats = {"fill_s": 0.02, "odom_yaw_rate_rad_per_s": 1e-4, "odom_scale": 0.99, "reason": ""}
+    assert stage_durations(stats) == {"fill_s": 0.02}
