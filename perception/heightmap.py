@@ -500,11 +500,11 @@ class TerrainMapper:
         p = self.params
         tm = {}
         T_guess = np.asarray(T_world_body_guess, dtype=np.float64)
-        frame_icp = self._frame_to_frame(clouds, T_guess, tm)
         icp_params = p.icp
         if visual and p.vo_prior_sigma_m > 0 and p.vo_prior_sigma_rad > 0:
             icp_params = replace(p.icp, prior_sigma_m=p.vo_prior_sigma_m,
                                  prior_sigma_rad=p.vo_prior_sigma_rad)
+        frame_icp = self._frame_to_frame(clouds, T_guess, icp_params, tm)
         correction = np.eye(4)
         if frame_icp is not None:
             correction = frame_icp.transform
@@ -569,8 +569,8 @@ class TerrainMapper:
         p = self.params
         return p.icp_enabled and self._f2f_tried < p.f2f_frames
 
-    def _frame_to_frame(self, clouds: FrameClouds, T_guess: np.ndarray, tm: dict
-                        ) -> IcpResult | None:
+    def _frame_to_frame(self, clouds: FrameClouds, T_guess: np.ndarray, icp_params: IcpParams,
+                        tm: dict) -> IcpResult | None:
         """The frame aligned to the last fused frame's target cloud from the guess (with the
         guess's prior); None when off or past f2f_frames, without a reference, or when the fit
         did not converge, is not close enough or jumps beyond the gate."""
@@ -588,7 +588,7 @@ class TerrainMapper:
                                            np.ascontiguousarray(ref.target_normals @ T_wc[:3, :3].T),
                                            p.index_cell_m)
         src = transform_points(T_guess @ clouds.T_body_cam, clouds.coarse)
-        r = icp_point_to_plane(src, self._ref_target, init=np.eye(4), params=p.icp,
+        r = icp_point_to_plane(src, self._ref_target, init=np.eye(4), params=icp_params,
                                prior_centre=T_guess[:3, 3])
         tm["f2f_s"] = time.perf_counter() - t0
         self._f2f_tried += 1

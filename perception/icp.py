@@ -41,7 +41,9 @@ class IcpParams:
     min_points: int = 30
     min_fitness: float = 0.3        # matched fraction of the source needed to call it converged
     min_degeneracy: float = 1e-3    # below this the result is flagged degenerate (not failed)
-    weak_ratio: float = 1e-3        # steps along eigen-directions this weak are dropped
+    # steps along eigen-directions this weak are dropped; only without a prior (a prior holds
+    # those directions itself, and about its own centre, which the cut would undo)
+    weak_ratio: float = 1e-3
     coarse_every: int = 4           # the first steps use every k-th source point (1: all) ...
     coarse_min_points: int = 200    # ... if that leaves this many, until a step is below:
     coarse_step_m: float = 1e-4
@@ -70,8 +72,18 @@ class IcpResult:
     # then translations (world); in units of one point residual (divide by sigma^2 for 1/m^2)
     information: np.ndarray | None = None
     lever_m: float = float("nan")
-    # the guess's prior in the same coordinates and units (zero without a prior)
+    # the guess's prior in the same coordinates and units (zero without a prior), and where its
+    # centre (the guessed body) lies from the source centroid, m
     prior_information: np.ndarray | None = None
+    prior_offset_m: np.ndarray | None = None
+
+    def body_jacobian(self) -> np.ndarray:
+        """J mapping the solver's coordinates to the prior centre's (rotation times lever, the
+        centre's translation): the centre moves by t + w x d."""
+        d = np.zeros(3) if self.prior_offset_m is None else np.asarray(self.prior_offset_m, float)
+        J = np.eye(6)
+        J[3:, :3] = -np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]]) / self.lever_m
+        return J
 
     @property
     def degenerate(self) -> bool:
@@ -370,6 +382,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
         for a in range(3):
             d[a] = prior_centre[a] - centre[a]
     L_full = prior_matrix(info, d, lever)
+    has_prior = prior_t_info > 0.0 or prior_r_info > 0.0 or prior_tilt_info > 0.0
     frac = cur.shape[0] / n
     lp = L_full * frac
     best = cost0
@@ -411,7 +424,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
         xi = solve_spd6(M, rhs)
         if not np.isfinite(xi).all():
             break
-        if weak_ratio > 0.0:
+        if weak_ratio > 0.0 and not has_prior:
             xi = project_out_weak(xi, A, weak_ratio)
         Tn = matmul4(se3_step(xi, centre, lever), T)
         cost_n = pair_cost(cur, Tn, tgt, nrm, match_cur, kernel)
@@ -463,7 +476,7 @@ def _icp(src, init, tgt, nrm, start, lo, cell, nx, ny, nz, max_dist, max_tangent
     ev, _ = eigh_sym(A)
     degeneracy = ev[0] / ev[5] if ev[5] > 0 else 0.0
     return (T, cost / max(matched, 1), cost0, matched, cur.shape[0], rss, it, converged,
-            degeneracy, A.copy(), lever, L_full)
+            degeneracy, A.copy(), lever, L_full, d)
 
 
 @nb.njit(cache=True)
@@ -537,7 +550,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
     if len(idx) < params.min_points:
         return _failed(init, f"too few target points ({len(idx)})")
     centre = np.full(3, np.nan) if prior_centre is None else np.asarray(prior_centre, np.float64)
-    T, cost, cost0, matched, n_used, rss, it, conv, degen, info, lever, prior_info = _icp(
+    T, cost, cost0, matched, n_used, rss, it, conv, degen, info, lever, prior_info, offset = _icp(
         src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
         params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations,
         params.step_tol_m, params.step_tol_rad, params.cost_rtol, params.damping, params.weak_ratio,
@@ -553,7 +566,7 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
         reason = "degenerate"
     return IcpResult(T, math.sqrt(rss / matched) if matched else float("nan"), int(it), bool(conv),
                      float(degen), float(fitness), cost, cost0, reason, info, float(lever),
-                     prior_info)
+                     prior_info, offset)
 
 
 @nb.njit(cache=True)

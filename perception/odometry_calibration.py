@@ -51,9 +51,11 @@ class CalibrationParams:
 
 
 def data_share(result: IcpResult) -> tuple[np.ndarray, float]:
-    """(3x3 translation share matrix, yaw share) of an ICP result: I - Σ·P, with Σ the posterior
-    covariance of points and prior together and P the prior's information, both in the solver's
-    coordinates. 1 along a direction the points fixed, 0 where the prior alone held the guess."""
+    """(3x3 translation share matrix, yaw share) of an ICP result for the pose its prior is on
+    (the body): G = I - Σ·P, with Σ the posterior covariance of points and prior together and P
+    the prior's information in the solver's coordinates, taken to the body's as J G J^-1 (the
+    correction it scales is the body's). 1 along a direction the points fixed, 0 where the prior
+    alone held the guess."""
     A, P = result.information, result.prior_information
     if A is None or P is None or not (np.isfinite(A).all() and np.isfinite(P).all()):
         return np.zeros((3, 3)), 0.0
@@ -63,7 +65,8 @@ def data_share(result: IcpResult) -> tuple[np.ndarray, float]:
         S = np.linalg.inv(A + P)
     except np.linalg.LinAlgError:
         return np.zeros((3, 3)), 0.0
-    G = np.eye(6) - S @ P
+    J = result.body_jacobian()
+    G = J @ (np.eye(6) - S @ P) @ np.linalg.inv(J)
     return G[3:, 3:], float(G[2, 2])
 
 

@@ -216,8 +216,8 @@ class StereoMatcher:
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         if left.shape != right.shape:
             raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
-        l8 = _grey(left)
-        r8 = _grey(right)
+        l8 = as_grey(left)
+        r8 = as_grey(right)
         raw = self.sgbm.compute(l8, r8)
         disp = raw.astype(np.float32) / 16.0
         bad = (raw <= (self.p.min_disparity - 1) * 16) | ~self.texture_mask(l8)
@@ -249,7 +249,8 @@ class StereoMatcher:
         return z.astype(np.float32)
 
 
-def _grey(img: np.ndarray) -> np.ndarray:
+def as_grey(img: np.ndarray) -> np.ndarray:
+    """A contiguous 8-bit grey image (BGR converted, other depths clipped to 0..255)."""
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     if img.dtype != np.uint8:

@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from perception.stereo import as_grey
 
 
 @dataclass(frozen=True)
@@ -92,6 +95,7 @@ def frame_motion(prev_grey: np.ndarray, prev_depth_m: np.ndarray, cur_grey: np.n
     prev_depth_m is the last frame's depth (metres along its optical axis, NaN where unknown);
     T_guess (camera motion, the odometry's) seeds the tracker and gates the answer.
     """
+    prev_grey, cur_grey = as_grey(prev_grey), as_grey(cur_grey)
     if prev_grey.shape != cur_grey.shape or prev_grey.shape != prev_depth_m.shape:
         raise ValueError(f"visual odometry: image sizes differ (last {prev_grey.shape}, "
                          f"depth {prev_depth_m.shape}, this {cur_grey.shape})")
@@ -179,7 +183,7 @@ class VisualOdometry:
         self.last: VoResult | None = None
         self.used = 0
         self.refused: dict[str, int] = {}
-        self.times_s: list[float] = []
+        self.times_s: deque[float] = deque(maxlen=10_000)     # the latest tracking times
 
     def reset(self) -> None:
         self._prev = None

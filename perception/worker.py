@@ -304,7 +304,7 @@ class OnboardPipeline:
         tm["clouds_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         T_visual = self._visual_guess(job, left, d, K)
-        if self.vo is not None:
+        if self.vo is not None and left is not None:
             tm["vo_s"] = time.perf_counter() - t1
         visual = T_visual is not None
         T_guess = T_visual if visual else job.pose_guess

@@ -277,15 +277,27 @@ def test_the_prior_holds_the_guessed_body_not_the_clouds_centroid():
     init = np.eye(4)
     init[:3, :3] = R
     init[:3, 3] = body - R @ body                          # the tilt is about the body
-    params = IcpParams(weak_ratio=0.0, prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3),
-                       residual_sigma_m=0.003)
     moved_body = {}
-    for name, centre in (("centroid", None), ("body", body)):
+    # the weak-direction cut is off under a prior (it would undo the body's hold)
+    for name, centre, weak in (("centroid", None, 0.0), ("body", body, 0.0), ("body weak", body, 1e-3)):
+        params = IcpParams(weak_ratio=weak, prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3),
+                           residual_sigma_m=0.003)
         r = icp_point_to_plane(src, tgt, nrm, init, params, prior_centre=centre)
         tilt_deg = math.degrees(math.acos(min(1.0, r.transform[2, 2])))
         assert r.converged and tilt_deg < 0.02, tilt_deg             # the pitch is corrected
         # the corrected pose's body against the guess's (both start at the guessed body)
         moved_body[name] = np.linalg.norm((r.transform @ np.linalg.inv(init))[:3] @ np.r_[body, 1] - body)
         assert r.prior_information.shape == (6, 6)
-    assert moved_body["body"] < 1e-4, moved_body
-    assert moved_body["centroid"] > 5e-4, moved_body      # 0.3 deg over ~0.2 m
+    assert moved_body["body"] < 1e-4 and moved_body["body weak"] < 1e-4, moved_body
+    assert moved_body["centroid"] > 5e-4, moved_body      # 0.3 deg times the body's 0.14 m height
+    # the data's share is the body's: on the plane its height is fixed, x, y and heading are not
+    from perception.odometry_calibration import data_share
+    G_t, g_yaw = data_share(r)
+    assert abs(G_t[0, 0]) < 1e-3 and abs(G_t[1, 1]) < 1e-3 and G_t[2, 2] > 0.99 and abs(g_yaw) < 1e-3
+    # ... and it is the share of the prior and points expressed on the body: I - (A_b + D)^-1 D
+    J = r.body_jacobian()
+    Ji = np.linalg.inv(J)
+    A_b, D = Ji.T @ r.information @ Ji, Ji.T @ r.prior_information @ Ji
+    assert np.allclose(D, np.diag(np.diag(D)), atol=1e-9 * np.abs(D).max())
+    G_b = np.eye(6) - np.linalg.solve(A_b + D, D)
+    np.testing.assert_allclose(G_t, G_b[3:, 3:], atol=1e-9)

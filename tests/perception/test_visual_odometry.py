@@ -140,6 +140,20 @@ def test_a_crawl_over_a_flat_floor_keeps_its_position_with_the_images():
     e_dr, yaw_dr, _ = finals[False]
     e_vo, yaw_vo, used = finals[True]
     assert used == n - 1
-    # measured: 12.2 mm of dead reckoning against 2.0 mm with the images over 0.5 m
-    assert e_dr > 0.008 and e_vo < 0.003, finals
+    # measured: 10.7 mm of dead reckoning against 0.59 mm with the images over 0.5 m (2.0 mm
+    # while the ICP prior held the cloud's centroid: a corrected tilt slid the body)
+    assert e_dr > 0.008 and e_vo < 0.0012, finals
     assert yaw_vo < 0.1 < yaw_dr, finals
+
+
+def test_colour_images_give_the_grey_answer():
+    T0 = pose((0.1, 0.0, 0.14))
+    D = pose((0.02, 0.0, 0.0))
+    g0, d0 = render(T0)
+    g1, _ = render(T0 @ D)
+    guess = vo.camera_motion(D, T_BODY_CAM)
+    grey = vo.frame_motion(g0, d0, g1, INTR.K, guess)
+    colour = vo.frame_motion(cv2.cvtColor(g0, cv2.COLOR_GRAY2BGR), d0,
+                             cv2.cvtColor(g1, cv2.COLOR_GRAY2BGR), INTR.K, guess)
+    assert grey.ok and colour.ok
+    np.testing.assert_allclose(colour.T_prev_cur, grey.T_prev_cur, atol=1e-12)

@@ -1,8 +1,10 @@
-"""`rockstep map --sim`: the depth cache reproduces a run, --one-step reports per-frame errors."""
+"""`rockstep map --sim`: the depth cache reproduces a run, the pictures, --one-step reports per-frame
+errors."""
+import cv2
 import numpy as np
 
 from runtime import config
-from runtime.commands.map import map_sim
+from runtime.commands.map import map_sim, write_artefacts
 
 
 def test_depth_cache_reproduces_the_run_and_one_step_reports(tmp_path, monkeypatch):
@@ -10,7 +12,12 @@ def test_depth_cache_reproduces_the_run_and_one_step_reports(tmp_path, monkeypat
     cfg = config.override(config.load(None), sim__terrain="rocks", sim__terrain_seed=1,
                           camera__stereo="ideal")
     kw = dict(drift_seed=1, length_m=0.1, progress=False, depth_cache=True)
-    first, _ = map_sim(cfg, **kw)
+    first, art = map_sim(cfg, **kw)
+    # the pictures: the map over the truth, and the paths over the map above their error plot
+    (tmp_path / "out").mkdir()
+    write_artefacts(tmp_path / "out", first, art)
+    m, p = cv2.imread(str(tmp_path / "out" / "map.png")), cv2.imread(str(tmp_path / "out" / "paths.png"))
+    assert p.shape[0] == m.shape[0] // 2 + 180 and p.shape[1] == m.shape[1]
     files = list((tmp_path / "map-depth").glob("*.npy"))
     left = [f for f in files if f.stem.endswith("-left")]
     # each frame's depth and, for visual odometry, its left image
