@@ -79,11 +79,9 @@ class IcpResult:
 
     def body_jacobian(self) -> np.ndarray:
         """J mapping the solver's coordinates to the prior centre's (rotation times lever, the
-        centre's translation): the centre moves by t + w x d."""
-        d = np.zeros(3) if self.prior_offset_m is None else np.asarray(self.prior_offset_m, float)
-        J = np.eye(6)
-        J[3:, :3] = -np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]]) / self.lever_m
-        return J
+        centre's translation)."""
+        d = np.zeros(3) if self.prior_offset_m is None else self.prior_offset_m
+        return lever_jacobian(np.ascontiguousarray(d, dtype=np.float64), float(self.lever_m))
 
     @property
     def degenerate(self) -> bool:
@@ -318,17 +316,25 @@ def _prior(L, x):
 
 
 @nb.njit(cache=True)
-def prior_matrix(info, d, lever):
-    """The guess's prior as information on the solver's coordinates (rotation about the source
-    centroid times lever, then the centroid's translation), from `info`: independent
-    information on the rotation (times lever) and on the translation of the point d (from the
-    centroid) whose pose was guessed. Rotating by w about the centroid moves that point by
-    t + w x d, so its translation is J x with J = [[I, 0], [-[d]x / lever, I]]: L = J^T diag(info) J.
-    d = 0: the prior is on the centroid itself."""
+def lever_jacobian(d, lever):
+    """J = [[I, 0], [-[d]x / lever, I]]: the solver's coordinates (rotation about the source
+    centroid times lever, the centroid's translation) to those of the point d from the centroid
+    (the same rotation, that point's translation): rotating by w about the centroid moves it by
+    t + w x d."""
     J = np.eye(6)
-    J[3, 1], J[3, 2] = d[2] / lever, -d[1] / lever      # -[d]x / lever
+    J[3, 1], J[3, 2] = d[2] / lever, -d[1] / lever
     J[4, 0], J[4, 2] = -d[2] / lever, d[0] / lever
     J[5, 0], J[5, 1] = d[1] / lever, -d[0] / lever
+    return J
+
+
+@nb.njit(cache=True)
+def prior_matrix(info, d, lever):
+    """The guess's prior as information on the solver's coordinates, from `info`: independent
+    information on the rotation (times lever) and on the translation of the point d (from the
+    centroid) whose pose was guessed: L = J^T diag(info) J with J = lever_jacobian(d, lever).
+    d = 0: the prior is on the centroid itself."""
+    J = lever_jacobian(d, lever)
     L = np.zeros((6, 6))
     for p in range(6):
         for q in range(6):
@@ -603,3 +609,4 @@ def warmup() -> None:
     icp_point_to_plane(tgt[:100], tgt, nrm, init, IcpParams(max_iterations=2))
     transform_points(init, tgt)
     solve_spd6(np.eye(6), np.ones(6))
+    lever_jacobian(np.zeros(3), 1.0)            # called from Python by IcpResult.body_jacobian
