@@ -73,6 +73,21 @@ def _backproject(depth, fx, fy, cx, cy, stride, zmin, zmax, var_k):
 
 
 @nb.njit(cache=True)
+def _unit_normal(ax, ay, az, bx, by, bz, px, py, pz):
+    """The unit normal a x b, turned towards the camera at the origin from the point p; NaNs
+    when a and b are parallel."""
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    s = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if s == 0.0:
+        return np.nan, np.nan, np.nan
+    if nx * px + ny * py + nz * pz > 0:
+        s = -s
+    return nx / s, ny / s, nz / s
+
+
+@nb.njit(cache=True)
 def _backproject_normals(depth, fx, fy, cx, cy, stride, step, zmin, zmax):
     """Points on a `stride` pixel grid with unit normals from the points `step` pixels to
     either side (cross product of the two central differences, towards the camera); pixels
@@ -98,22 +113,17 @@ def _backproject_normals(depth, fx, fy, cx, cy, stride, step, zmin, zmax):
             bx = (u - cx) * zd / fx - (u - cx) * zu / fx
             by = (v + step - cy) * zd / fy - (v - step - cy) * zu / fy
             bz = zd - zu
-            nx = ay * bz - az * by
-            ny = az * bx - ax * bz
-            nz = ax * by - ay * bx
-            s = math.sqrt(nx * nx + ny * ny + nz * nz)
-            if s == 0.0:
-                continue
             px = (u - cx) * z / fx
             py = (v - cy) * z / fy
-            if nx * px + ny * py + nz * z > 0:
-                s = -s
+            nx, ny, nz = _unit_normal(ax, ay, az, bx, by, bz, px, py, z)
+            if nx != nx:                    # NaN: no normal
+                continue
             pts[k, 0] = px
             pts[k, 1] = py
             pts[k, 2] = z
-            nrm[k, 0] = nx / s
-            nrm[k, 1] = ny / s
-            nrm[k, 2] = nz / s
+            nrm[k, 0] = nx
+            nrm[k, 1] = ny
+            nrm[k, 2] = nz
             k += 1
     return pts[:k].copy(), nrm[:k].copy()
 
@@ -182,18 +192,8 @@ def _organized_normals(P, valid, step):
             bx = P[v + step, u, 0] - P[v - step, u, 0]
             by = P[v + step, u, 1] - P[v - step, u, 1]
             bz = P[v + step, u, 2] - P[v - step, u, 2]
-            nx = ay * bz - az * by
-            ny = az * bx - ax * bz
-            nz = ax * by - ay * bx
-            s = np.sqrt(nx * nx + ny * ny + nz * nz)
-            if s == 0.0:
-                continue
-            # orient towards the camera (which sits at the origin)
-            if nx * P[v, u, 0] + ny * P[v, u, 1] + nz * P[v, u, 2] > 0:
-                s = -s
-            N[v, u, 0] = nx / s
-            N[v, u, 1] = ny / s
-            N[v, u, 2] = nz / s
+            N[v, u, 0], N[v, u, 1], N[v, u, 2] = _unit_normal(ax, ay, az, bx, by, bz, P[v, u, 0],
+                                                              P[v, u, 1], P[v, u, 2])
     return N
 
 
