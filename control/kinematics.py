@@ -314,6 +314,7 @@ def warm_kernels() -> None:
     leg_command_kernel(feet, np.zeros((4, 3)), np.zeros((4, 3)), g, -lim, lim, lim, 0.7, q, qd, tau,
                        J, tmp, ok)
     leg_gravity_kernel(q, g, link_masses(), tau)
+    fk_jac_kernel(q, g, tmp, J)        # the crawl's measured feet; inside the leg command it is inlined
     from control.body import load_split_kernel
     from control.estimator import odometry_kernel
     load_split_kernel(0.0, 0.0, feet[:, :2].copy(), np.ones(4), 27.0, np.zeros(4))

@@ -555,7 +555,10 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray | TargetCloud | No
         return _failed(init, f"too few source points ({src.shape[0]})")
     if len(idx) < params.min_points:
         return _failed(init, f"too few target points ({len(idx)})")
-    centre = np.full(3, np.nan) if prior_centre is None else np.asarray(prior_centre, np.float64)
+    # one specialisation of the kernel: a slice such as T[:3, 3] is not contiguous, and would
+    # compile a second one mid-run
+    centre = np.full(3, np.nan) if prior_centre is None else \
+        np.ascontiguousarray(prior_centre, np.float64).reshape(3)
     T, cost, cost0, matched, n_used, rss, it, conv, degen, info, lever, prior_info, offset = _icp(
         src, init, idx.points, idx.normals, idx.start, idx.lo, idx.cell_m, *idx.dims,
         params.max_dist_m, params.max_tangent_m ** 2, params.kernel_m, params.max_iterations,

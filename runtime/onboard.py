@@ -185,6 +185,7 @@ class OnboardPerception:
         self._next_health_s = 0.0
         self._prior_sent = False
         self.reject_reasons: dict[str, int] = {}
+        self.jit_compiled: list[str] = []       # kernels the worker compiled mid-frame (warm-up gaps)
         self.telemetry = telemetry     # a TelemetryWriter: frames and results, for replay
         # wall time of each on_tick, and what happened in it (preallocated: no growth per tick)
         n = cfg.loop.stats_capacity
@@ -305,7 +306,7 @@ class OnboardPerception:
         if self.lockstep:
             t_cap = self._pending[self.worker.in_flight][0]
             if t_s + 1e-9 >= t_cap + self.budget_s:
-                res = self.worker.wait(self.worker.hang_timeout_s)
+                res = self.worker.wait(self.worker.hang_limit_s)
                 if res is None:
                     self._check_health(t_s)
                     return
@@ -319,6 +320,8 @@ class OnboardPerception:
         for k, v in stage_durations(res.stats).items():
             self.stage_s.setdefault(k, []).append(v)
         self.frames += 1
+        if "jit_compiled" in res.stats:
+            self.jit_compiled.extend(str(res.stats["jit_compiled"]).split())
         if not res.accepted:
             self.rejected += 1
             why = str(res.stats.get("reason", "?")).split(" (")[0]
@@ -360,7 +363,7 @@ class OnboardPerception:
                   for k, v in self.stage_s.items()}
         return {"frames": self.frames, "rejected": self.rejected,
                 "reject_reasons": dict(self.reject_reasons), "worker_failures": self.failures,
-                "worker_restarts": self.worker.restarts,
+                "worker_restarts": self.worker.restarts, "worker_jit_compiled": list(self.jit_compiled),
                 "captures": self.scheduler.stats.triggered,
                 "skipped_unstable": self.scheduler.stats.skipped_unstable,
                 "skipped_busy": self.scheduler.stats.skipped_busy,

@@ -31,6 +31,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 MAP_LAYERS = ("heights", "bound", "cost", "measured")   # measured: fused heights before filling
+MAX_BACKOFF = 16    # the hang timeout grows to at most this multiple over repeated restarts
 RESULT_SLOTS = 3    # the current map, one the planner may still be reading, one being written
 
 
@@ -131,6 +132,8 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
     pipeline = _load_factory(factory_path)(map_spec=map_spec, **factory_kwargs)
     if hasattr(pipeline, "warmup"):
         pipeline.warmup()
+    from runtime.warmup import JitWatch
+    jit = JitWatch("perception worker")      # a kernel compiled mid-frame is a warm-up gap
     heartbeat.value = time.monotonic()
     ready.set()
     while True:
@@ -151,6 +154,9 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
             dst[name][...] = out.maps[name]
         stats = dict(out.stats)
         stats["worker_total_s"] = time.perf_counter() - t0
+        compiled = jit.check()
+        if compiled:
+            stats["jit_compiled"] = " ".join(compiled)
         outbox.put((job.seq, job.t_capture_s, out.pose, out.accepted, job.out_slot, stats,
                     time.monotonic()))
         heartbeat.value = time.monotonic()
@@ -180,6 +186,7 @@ class PerceptionWorker:
         self._seq = 0
         self.in_flight: int | None = None
         self.restarts = 0
+        self._backoff = 1               # hang timeout multiplier: doubled per restart, 1 after a result
         self.results = 0
         self.latest: Result | None = None
 
@@ -217,9 +224,13 @@ class PerceptionWorker:
         the spawn and warm-up): health() says 'starting' and nothing is accepted until it is up.
         resume: the new pipeline starts from the newest result's maps, read from its slot (the
         caller must still hold that result's views), so nothing large is pickled at the spawn."""
-        log.warning("restarting the perception worker")
         self._kill()
         self.restarts += 1
+        # each restart doubles the patience for the next frame (up to MAX_BACKOFF): a frame that
+        # is only slow (a loaded machine, a kernel compiling on a cold cache) finishes, where a
+        # fixed timeout would kill every restart at the same point
+        self._backoff = min(2 * self._backoff, MAX_BACKOFF)
+        log.warning("restarting the perception worker (hang timeout now %.1f s)", self.hang_limit_s)
         self._initial_slot = self._last_slot if resume and self._last_slot >= 0 else None
         if wait:
             self.start()
@@ -249,6 +260,11 @@ class PerceptionWorker:
                 pass
 
     @property
+    def hang_limit_s(self) -> float:
+        """The current hang timeout: `hang_timeout_s`, times the restart backoff."""
+        return self.hang_timeout_s * self._backoff
+
+    @property
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
@@ -260,7 +276,7 @@ class PerceptionWorker:
         if not self._ready.is_set():
             starting = time.monotonic() - self._spawned_at < self.start_timeout_s
             return "starting" if starting else "dead"
-        if self.in_flight is not None and time.monotonic() - self._heartbeat.value > self.hang_timeout_s:
+        if self.in_flight is not None and time.monotonic() - self._heartbeat.value > self.hang_limit_s:
             return "hung"
         return "ok"
 
@@ -311,6 +327,7 @@ class PerceptionWorker:
     def _take(self, item) -> Result:
         seq, t_cap, pose, accepted, slot, stats, t_done = item
         self.in_flight = None
+        self._backoff = 1
         self.results += 1
         maps = map_views(self._result_shm[slot].buf, self.map_spec)
         for a in maps.values():

@@ -169,6 +169,8 @@ class Walk:
                                                  capture=app.build_capture(cfg, rig.camera),
                                                  helper_cpus=app.cpu_placement(cfg)[1]).start()
             self.crawl.warm()
+            from runtime.warmup import JitWatch
+            self.jit = JitWatch("control loop")     # the service's warm-up ran before this
         except BaseException:
             self.close()
             raise
@@ -183,10 +185,12 @@ class Walk:
 
     def report(self) -> dict:
         out = self.controller.report()
+        out["jit_compiled"] = list(self.jit.compiled) + self.jit.check()
         if self.onboard is not None:
             p = self.onboard
             out["perception"] = {"frames": p.frames, "rejected": p.rejected,
-                                 "worker_failures": p.failures, "worker_restarts": p.worker.restarts}
+                                 "worker_failures": p.failures, "worker_restarts": p.worker.restarts,
+                                 "worker_jit_compiled": list(p.jit_compiled)}
         return out
 
     def close(self) -> None:

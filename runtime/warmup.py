@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import sys
 import time
 
 log = logging.getLogger(__name__)
@@ -21,6 +22,10 @@ KERNEL_MODULES: tuple[str, ...] = (
     "perception.fill_terrain",
     "perception.costmap",                  # the cost map of each frame's window
 )
+
+
+# The project's packages, whose module-level kernels `kernel_signatures` counts.
+PACKAGES = ("control", "perception", "runtime", "sim_backend", "firmware_iface")
 
 
 class WarmupError(RuntimeError):
@@ -50,3 +55,42 @@ def warm_all(modules: tuple[str, ...] | None = None) -> dict[str, float]:
     log.info("warm-up: %d kernel module(s) ready in %.3f s%s", len(names), total,
              "".join(f"; {n} {s:.3f} s" for n, s in took.items()))
     return took
+
+
+def kernel_signatures(packages: tuple[str, ...] = PACKAGES) -> dict[str, int]:
+    """Compiled specialisations of every module-level numba kernel of the loaded project modules,
+    by 'module.kernel'. A kernel called with a new input type (a non-contiguous slice, an int
+    where the warm-up passed a float) gains one: numba compiled it then and there."""
+    from numba.core.dispatcher import Dispatcher
+    out: dict[str, int] = {}
+    for name, mod in list(sys.modules.items()):
+        if mod is None or name.partition(".")[0] not in packages:
+            continue
+        for attr, v in list(vars(mod).items()):
+            if isinstance(v, Dispatcher) and v.__module__ == name:
+                out[f"{name}.{attr}"] = len(v.signatures)
+    return out
+
+
+class JitWatch:
+    """Kernels compiled since the warm-up (or the last check): each is a JIT in the loop.
+
+    Made right after the warm-up; `check()` returns the names of the kernels that gained a
+    specialisation since, and logs them. A compile takes 0.1–10 s: in the control loop it is a
+    missed deadline, in the perception worker a frame that looks hung (and on a cold cache is
+    killed before the compile can finish and be cached, again after every restart)."""
+
+    def __init__(self, where: str = "loop", packages: tuple[str, ...] = PACKAGES):
+        self.where, self.packages = where, packages
+        self._seen = kernel_signatures(packages)
+        self.compiled: list[str] = []
+
+    def check(self) -> list[str]:
+        now = kernel_signatures(self.packages)
+        new = sorted(k for k, n in now.items() if n > self._seen.get(k, 0))
+        self._seen = now
+        if new:
+            self.compiled.extend(new)
+            log.warning("%s: numba compiled %s after the warm-up (a type the warm-up did not pass)",
+                        self.where, ", ".join(new))
+        return new

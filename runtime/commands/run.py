@@ -574,6 +574,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                                         helper_cpus=app.cpu_placement(cfg)[1])
             onboard.start()
         crawl.warm()
+        from runtime.warmup import JitWatch
+        jit = JitWatch("control loop")
         rig.driver.open()
         sup = app.build_supervisor(cfg, rig.driver)
         mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
@@ -617,6 +619,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         wall = time.perf_counter() - wall0
         sim_time = world.t - sim_t0
         stats = loop.stats.summary()
+        stats["jit_compiled"] = jit.check()
         rep = crawl.report()
         fell = mon.body_contact or sup.mode == Mode.LIMP or \
             mon.max_tilt_rad > np.radians(cfg.control.max_tilt_deg)
@@ -711,3 +714,12 @@ def print_crossing(s: dict) -> None:
           f"{c['slip_per_stance_max_m'] * 1000:.1f} mm")
     print(f"        saturated ticks {c['saturated_tick_frac'] * 100:.1f} %, swing collisions "
           f"{c['swing_collisions']}, limb-terrain contact {c['limb_contact_s']:.1f} s, max tilt {c['max_tilt_deg']:.1f}°; safety {s['safety']['mode']}")
+    p = s.get("perception")
+    if p is not None:
+        print(f"camera  {p['frames']} frames, {p['rejected']} rejected, {p['worker_failures']} worker "
+              f"failures; trigger to cost map p50 {p['latency_p50_s'] * 1000:.0f} ms "
+              f"p95 {p['latency_p95_s'] * 1000:.0f} ms")
+    late = lp.get("jit_compiled", []) + (p or {}).get("worker_jit_compiled", [])
+    if late:
+        print(f"WARNING numba compiled {', '.join(sorted(set(late)))} after the warm-up: a warm-up "
+              f"does not pass the types the loop uses (runtime.warmup)")

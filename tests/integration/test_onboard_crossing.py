@@ -72,6 +72,9 @@ def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path, 
     assert grids.checked >= 2 * p["frames"] - 2        # every map's grid, both ways
     assert c["success"], c["reason"]
     assert p["frames"] >= 10 and p["corrections"] >= 5 and p["worker_failures"] == 0
+    # every kernel was compiled before the loop started, in both processes: a kernel compiled
+    # mid-frame takes seconds on a cold cache, and a loaded machine then sees a hung worker
+    assert s["loop"]["jit_compiled"] == [] and p["worker_jit_compiled"] == []
     assert p["map_rmse_measured_m"] < 0.004          # ideal depth: a few mm
     assert c["final_position_error_m"] < 0.02
     # offline replay of the logged frames reproduces the run's poses and map exactly

@@ -103,6 +103,17 @@ def test_hung_worker_is_detected(worker):
         os.kill(worker.pid, signal.SIGCONT)
     worker.restart()
     assert worker.health() == "ok"
+    # each restart doubles the patience for the next frame, so a frame that is only slow (a
+    # kernel compiling on a cold cache) gets to finish; a result brings it back
+    assert worker.hang_limit_s == pytest.approx(1.0)
+    limits = []
+    for _ in range(4):
+        worker.restart(wait=False)
+        limits.append(worker.hang_limit_s)
+    assert limits == pytest.approx([2.0, 4.0, 8.0, 8.0])     # at most 16 × the timeout
+    worker.restart()
+    assert worker.submit(flat_frame(), pose_at(0.5), 1.0) is not None
+    assert worker.wait(10.0) is not None and worker.hang_limit_s == pytest.approx(0.5)
 
 
 def test_restart_without_waiting_reports_starting_then_ok(worker):

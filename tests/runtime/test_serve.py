@@ -431,6 +431,7 @@ def test_serve_walks_with_the_worker_and_a_stop_mid_walk_settles_then_sits(tmp_p
     assert w["steps_at_sit"] - w["steps_at_stop"] <= 1           # the swing finished, no new step
     assert w["contacts_at_sit"] == [True] * 4                    # settled on four feet
     assert w["perception"]["frames"] >= 2 and w["perception"]["worker_failures"] == 0
+    assert w["jit_compiled"] == [] and w["perception"]["worker_jit_compiled"] == []   # warm before the loop
     assert w["estimated_x_m"] > 0.03
     # the telemetry shows the sequence: walking, settling after the signal, sitting, done
     records = [r for f in chronological(state) for r in read_log(f).records]

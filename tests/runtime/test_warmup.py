@@ -46,6 +46,19 @@ def test_warm_all_compiles_before_use(kernel_module, caplog):
     assert "warm-up: 1 kernel module(s) ready" in caplog.text
 
 
+def test_a_kernel_compiled_after_the_warm_up_is_named(kernel_module, caplog):
+    import numpy as np
+    warmup.warm_all(("rockstep_test_kernels",))
+    import rockstep_test_kernels as k
+    watch = warmup.JitWatch("test loop", packages=("rockstep_test_kernels",))
+    k.total(np.ones(3))                       # the warm-up's type: nothing compiles
+    assert watch.check() == []
+    k.total(np.ones(3, dtype=np.int64))       # a type the warm-up did not pass
+    assert watch.check() == ["rockstep_test_kernels.total"]
+    assert watch.check() == [] and watch.compiled == ["rockstep_test_kernels.total"]
+    assert "test loop: numba compiled rockstep_test_kernels.total after the warm-up" in caplog.text
+
+
 def test_missing_or_failing_module_is_an_error(kernel_module):
     with pytest.raises(warmup.WarmupError, match="rockstep_no_such_module"):
         warmup.warm_all(("rockstep_no_such_module",))
