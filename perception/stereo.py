@@ -182,6 +182,10 @@ class StereoParams:
     mode: str = "hh"                 # sgbm (5 paths), 3way (faster), hh (8 paths)
     edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
     edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)
+    # SGBM leaves the left min + num columns invalid (their search would leave the right image).
+    # Padding both images on the left by that much lets it match them; a match that lands in
+    # the padding (disparity > column) is dropped. A wide search then costs no columns.
+    pad_left: bool = False
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -218,9 +222,19 @@ class StereoMatcher:
             raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
         l8 = as_grey(left)
         r8 = as_grey(right)
-        raw = self.sgbm.compute(l8, r8)
+        pad = self.p.min_disparity + self.p.num_disparities if self.p.pad_left else 0
+        if pad:
+            raw = self.sgbm.compute(cv2.copyMakeBorder(l8, 0, 0, pad, 0, cv2.BORDER_REPLICATE),
+                                    cv2.copyMakeBorder(r8, 0, 0, pad, 0, cv2.BORDER_REPLICATE))[:, pad:]
+        else:
+            raw = self.sgbm.compute(l8, r8)
         disp = raw.astype(np.float32) / 16.0
         bad = (raw <= (self.p.min_disparity - 1) * 16) | ~self.texture_mask(l8)
+        if pad:
+            # matched into the padding, or with the window reaching it (a replicated edge
+            # matches anything): the right image's window must lie inside it
+            inside = np.arange(disp.shape[1], dtype=np.float32) - (self.p.block_size // 2 + 1)
+            bad |= disp > inside
         disp[bad] = np.nan
         if self.p.edge_max_jump_px > 0:
             disp[self.edge_mask(disp)] = np.nan

@@ -208,6 +208,9 @@ class PerceptionConfig:
                                             "dead-reckoning prior) ...")
     icp_vo_prior_sigma_deg: float = param(0.1, unit="deg", lo=0.0, hi=90.0,
                                           doc="... and this heading deviation")
+    stereo_pad_left: bool = param(False, doc="pad the pair on the left by min + num disparities so "
+                                             "SGBM matches the left columns too (a wide search "
+                                             "then costs no columns)")
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,23 @@ def test_depth_of_a_textured_ground_plane_within_stated_error():
     assert np.median(rel) < 0.005 and np.percentile(rel, 95) < 0.02
 
 
+def test_left_padding_matches_the_left_columns_without_wrong_depths():
+    # a near field at 150 px (0.106 m, nearer than the 96-disparity search's 0.14 m) needs a wide
+    # search; unpadded, that search leaves the left 176 columns without depth
+    left, right, d = synthetic_pair(lambda v: 150 + 0 * v)
+    wide = StereoParams(min_disparity=16, num_disparities=160, edge_max_jump_px=0)
+    plain = StereoMatcher(wide).disparity(left, right)
+    padded = StereoMatcher(StereoParams(**{**wide.__dict__, "pad_left": True})).disparity(left, right)
+    rows = slice(10, -10)
+    assert np.isnan(plain[rows, :176]).all()
+    seen = padded[rows, 155:176]                      # visible in the right image: now matched
+    assert np.isfinite(seen).mean() > 0.9 and np.nanmax(np.abs(seen - 150)) < 1.0
+    # a column left of its disparity has no match in the right image: no depth, never a wrong one
+    assert np.isnan(padded[rows, :150]).all()
+    both = np.isfinite(plain[rows, 180:-10]) & np.isfinite(padded[rows, 180:-10])
+    assert both.mean() > 0.9 and np.abs(plain[rows, 180:-10][both] - padded[rows, 180:-10][both]).max() < 0.07
+
+
 def test_masks_reject_untextured_and_out_of_range():
     left, right, _ = synthetic_pair(lambda v: 40 + 0 * v)
     left[:, 150:200] = 128
