@@ -183,8 +183,8 @@ class StereoParams:
     edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
     edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)
     # SGBM leaves the left min + num columns invalid (their search would leave the right image).
-    # Padding both images on the left by that much lets it match them; a match that lands in
-    # the padding (disparity > column) is dropped. A wide search then costs no columns.
+    # Padding both images on the left by that much lets it match them; a match whose right
+    # window reaches the padding is dropped. A wide search then costs no columns.
     pad_left: bool = False
 
 

@@ -185,7 +185,8 @@ class Walk:
 
     def report(self) -> dict:
         out = self.controller.report()
-        out["jit_compiled"] = list(self.jit.compiled) + self.jit.check()
+        self.jit.check()
+        out["jit_compiled"] = list(self.jit.compiled)
         if self.onboard is not None:
             p = self.onboard
             out["perception"] = {"frames": p.frames, "rejected": p.rejected,

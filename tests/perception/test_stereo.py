@@ -1,5 +1,6 @@
 """Stereo front end: calibration files, rectification, SGBM depth on synthetic textured pairs,
 the OpenCV camera source (with a fake capture device) and the simulated rendered pair."""
+import dataclasses
 import math
 import threading
 import time
@@ -62,7 +63,7 @@ def test_left_padding_matches_the_left_columns_without_wrong_depths():
     left, right, d = synthetic_pair(lambda v: 150 + 0 * v)
     wide = StereoParams(min_disparity=16, num_disparities=160, edge_max_jump_px=0)
     plain = StereoMatcher(wide).disparity(left, right)
-    padded = StereoMatcher(StereoParams(**{**wide.__dict__, "pad_left": True})).disparity(left, right)
+    padded = StereoMatcher(dataclasses.replace(wide, pad_left=True)).disparity(left, right)
     rows = slice(10, -10)
     assert np.isnan(plain[rows, :176]).all()
     seen = padded[rows, 155:176]                      # visible in the right image: now matched
