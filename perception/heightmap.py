@@ -46,7 +46,7 @@ class MapperParams:
     # pad: x, y, yaw) stay with dead reckoning instead of following stereo noise
     # a 1 mm Cauchy kernel: source points on walls and occlusion edges, whose surface has no
     # map cell under them, pair with the rock top or the ground beside it and pull the frame
-    # sideways (5 mm: 8.8 / 8.2 mm final error on procedural boards 0 / 2, 1 mm: 6-7 mm). The
+    # sideways (a 5 mm kernel lets them; docs/perception.md). The
     # small kernel weighs the points less against the prior, so the yaw prior is looser (0.6 deg)
     icp: IcpParams = IcpParams(kernel_m=0.001, weak_ratio=0.0, prior_sigma_m=0.003,
                                prior_sigma_rad=math.radians(0.6), residual_sigma_m=0.003,
@@ -71,13 +71,13 @@ class MapperParams:
     target_fit_step_slope: float = 0.6
     # Frame to frame first, over the first f2f_frames frames that have a previous one (0: off):
     # there the view holds only the start pad and the board's edge, and the 5 mm cells' means
-    # are not the surface the frame's points lie on (one-step, ideal depth, first 10 frames of
-    # procedural board 2: 0.26 deg yaw RMS against the map, 0.007 deg against the previous
-    # frame's own points). Each such frame is first aligned to the last fused frame's target
+    # are not the surface the frame's points lie on, while the previous frame's own points are
+    # (a precise range image aligns to them an order of magnitude better in yaw; figures in
+    # docs/results.md). Each such frame is first aligned to the last fused frame's target
     # cloud from the guess (with the guess's prior); the map ICP then starts there, with that
     # pose as a prior of f2f_prior_sigma_*. Only a fit whose robust cost per pair is that of a
     # residual under f2f_max_residual_m is used: stereo's frame-to-frame fits (~1 mm noise, and
-    # a view-dependent bias that a chain of them adds up: rendered within 1 cm 10 -> 5-8 of 12)
+    # a view-dependent bias that a chain of them adds up, so they make rendered runs worse)
     # never pass it, a precise range image's do.
     f2f_frames: int = 20
     f2f_max_residual_m: float = 0.0004
@@ -336,11 +336,11 @@ class HeightMap:
         self.cell_m = float(cell_m)
         self.origin_xy = (float(origin_xy[0]), float(origin_xy[1]))
         # a cell is known once this many frames agree on it: a stereo mismatch seen by one or two
-        # frames only is not a height (rendered stereo, true poses: 52 mm RMSE on single-view
-        # cells; map RMSE 3.6-7.5 mm with 2 views required, 2.6-2.9 mm with 3)
+        # frames only is not a height (single-view and two-view cells carry most of rendered
+        # stereo's mismatches; docs/perception.md)
         self.min_count = int(min_count)
-        # ICP targets at the cell centres with the raw cell means worked better in the crawl than
-        # at the points' centroids (mean final error 13 vs 18 mm over three boards)
+        # ICP targets at the cell centres with the raw cell means: the crawl's final error is
+        # lower than with targets at the points' centroids (docs/perception.md)
         self.target_at_centroids = False
         self.heights = np.full((nx, ny), np.nan)    # running estimate, including unconfirmed cells
         self.weight = np.zeros((nx, ny))           # sum of inverse variances, 1/m^2

@@ -236,9 +236,9 @@ class OnboardPipeline:
         Occluded cells are unknown cells a line of sight passed over; unknown cells no ray crossed
         are simply out of view and stay unknown rather than being invented. Every occluded cell
         of the window is filled afresh from the current measurements. (Keeping earlier fills
-        whose 9 x 9 patch inputs had not changed halved the filled cells, but raised the filled
-        cells' RMSE from 4.3-4.9 to 5.4-5.7 mm on a demo run's frames: an earlier fill was
-        conditioned on neighbours filled with less context.)"""
+        whose 9 x 9 patch inputs had not changed halves the work but makes the filled cells
+        worse: an earlier fill was conditioned on neighbours filled with less context;
+        docs/perception.md.)"""
         H = self.map.heights[win]
         filled = H.copy()
         if not self.fill:
