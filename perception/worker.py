@@ -238,7 +238,7 @@ class OnboardPipeline:
         of the window is filled afresh from the current measurements. (Keeping earlier fills
         whose 9 x 9 patch inputs had not changed halves the work but makes the filled cells
         worse: an earlier fill was conditioned on neighbours filled with less context;
-        docs/perception.md.)"""
+        docs/terrain.md.)"""
         H = self.map.heights[win]
         filled = H.copy()
         if not self.fill:
