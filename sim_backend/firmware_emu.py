@@ -8,7 +8,10 @@ is the firmware's side of the wire and its safety behaviour:
   hellos or anything the firmware sends itself;
 - on expiry, or on Disarm / exit motor mode: the safe output (damping, or torque off) with the
   fault latched until an explicit re-arm (Arm frame, enter-motor-mode frame);
-- fault injection on the link: drop, delay, duplicate, corrupt bytes, disconnect.
+- fault injection on the link: drop, delay, duplicate, corrupt bytes, disconnect;
+- readings saturated to what each wire can carry (a foot pressed into the ground can read more
+  than the serial protocol's 1 000 N): the value is clipped and counted, never a reason to stop
+  sending; a non-finite value is sent as 0 with Fault.BAD_READING.
 
 Real time: `Emulator.run()` steps the physics at its own rate against the wall clock and answers
 frames as they arrive (select on the pty). Lockstep: `Emulator.advance(dt)` is a SimClock hook.
@@ -30,7 +33,7 @@ import numpy as np
 
 from firmware_iface import can_protocol as cp
 from firmware_iface import protocol as P
-from firmware_iface.messages import N_JOINTS, Fault, JointCommand, RobotState
+from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, RobotState
 from sim_backend.driver import SimDriver
 from sim_backend.world import SimWorld
 
@@ -54,6 +57,100 @@ class FaultInjection:
                 raise ValueError(f"{name} must be in [0, 1], got {p}")
         if not 0.0 <= self.delay_s <= 5.0:
             raise ValueError(f"delay_s must be in [0, 5] s, got {self.delay_s}")
+
+
+def _f32_inside(lo: float, hi: float) -> tuple[float, float]:
+    """[lo, hi] shrunk to float32 values inside it: the serial wire sends float32, and a limit
+    such as 2π rounds up past itself, which the receiver refuses."""
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    if float(lo32) < lo:          # compared as float64: numpy would compare a float32 with a
+        lo32 = np.nextafter(lo32, np.float32(np.inf))       # Python float in float32
+    if float(hi32) > hi:
+        hi32 = np.nextafter(hi32, np.float32(-np.inf))
+    return float(lo32), float(hi32)
+
+
+class Saturator:
+    """Clips each reading of a RobotState into one wire's encodable range, as sensor firmware
+    saturates rather than stop reporting; counts the values it changed, per field."""
+
+    FIELDS = ("q", "qd", "tau", "foot_force", "imu_gyro", "imu_accel")
+
+    def __init__(self, wire: str, bounds: dict[str, tuple[float, float]]):
+        self.wire = wire
+        self.bounds = bounds
+        sizes = {"q": N_JOINTS, "qd": N_JOINTS, "tau": N_JOINTS, "foot_force": 3 * N_LEGS,
+                 "imu_gyro": 3, "imu_accel": 3}
+        self._sizes = [sizes[f] for f in self.FIELDS]
+        self._lo = np.concatenate([np.full(sizes[f], bounds[f][0]) for f in self.FIELDS])
+        self._hi = np.concatenate([np.full(sizes[f], bounds[f][1]) for f in self.FIELDS])
+        self.counts: collections.Counter = collections.Counter()   # values clipped per field
+        self.readings = 0          # readings with at least one value clipped or replaced
+        self.non_finite = 0        # values that were NaN or inf (sent as 0, BAD_READING)
+
+    @classmethod
+    def serial(cls) -> "Saturator":
+        L = P.WIRE_LIMITS
+        b = {f: _f32_inside(-L[k], L[k]) for f, k in (("q", "q"), ("qd", "qd"), ("tau", "tau"),
+             ("foot_force", "foot_force"), ("imu_gyro", "imu_gyro"), ("imu_accel", "imu_accel"))}
+        return cls("serial", b)
+
+    @classmethod
+    def can(cls, r: cp.MitRanges) -> "Saturator":
+        i16 = 32767
+        return cls("can", {"q": (-r.p_max_rad, r.p_max_rad), "qd": (-r.v_max_rads, r.v_max_rads),
+                           "tau": (-r.t_max_nm, r.t_max_nm),
+                           "foot_force": (-i16 * cp.FOOT_FORCE_N, i16 * cp.FOOT_FORCE_N),
+                           "imu_gyro": (-i16 * cp.GYRO_RADS, i16 * cp.GYRO_RADS),
+                           "imu_accel": (-i16 * cp.ACCEL_MS2, i16 * cp.ACCEL_MS2)})
+
+    def __call__(self, s: RobotState) -> RobotState:
+        """s, saturated in place."""
+        a = np.concatenate([s.q, s.qd, s.tau, s.foot_force.ravel(), s.imu_gyro, s.imu_accel])
+        d = a - self._lo        # argmin stops at the first NaN: one pass is the finite check too
+        quat_ok = _unit_quaternion(s.imu_quat_xyzw)
+        if d[d.argmin()] >= 0.0 and quat_ok:
+            d = self._hi - a
+            if d[d.argmin()] >= 0.0:
+                return s
+        bad = ~np.isfinite(a)
+        if bad.any():
+            self.non_finite += int(bad.sum())
+            a[bad] = 0.0
+            s.faults |= Fault.BAD_READING
+        c = np.clip(a, self._lo, self._hi)
+        changed = (c != a) | bad
+        off = 0
+        for f, n in zip(self.FIELDS, self._sizes):
+            k = int(np.count_nonzero(changed[off:off + n]))
+            if k:
+                if not self.counts[f]:
+                    log.warning("%s: %s saturated to [%g, %g] (first of its kind; counted in "
+                                "stats)", self.wire, f, *self.bounds[f])
+                self.counts[f] += k
+                setattr(s, f, c[off:off + n].reshape(np.shape(getattr(s, f))))
+            off += n
+        if not quat_ok:
+            q = np.asarray(s.imu_quat_xyzw, dtype=float)
+            n = float(np.linalg.norm(q)) if np.isfinite(q).all() else 0.0
+            if n > 0.0:
+                s.imu_quat_xyzw = q / n
+            else:
+                s.imu_quat_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
+                s.faults |= Fault.BAD_READING
+                self.non_finite += 1
+            self.counts["imu_quat_xyzw"] += 1
+        self.readings += 1
+        return s
+
+    def stats(self) -> dict:
+        return {"readings": self.readings, "values": dict(self.counts),
+                "non_finite": self.non_finite}
+
+
+def _unit_quaternion(q) -> bool:
+    x, y, z, w = np.asarray(q, dtype=float).tolist()
+    return 0.9 < x * x + y * y + z * z + w * w < 1.1    # inside what both wires accept
 
 
 @dataclass
@@ -287,6 +384,7 @@ class SerialFirmware:
         self.faults = faults or FaultInjection()
         self.info = info
         self.decoder = P.FrameDecoder()
+        self.saturate = Saturator.serial()
         self.tx_seq = 0
         self.rx_counts: collections.Counter = collections.Counter()
         self.stale_commands = 0
@@ -367,12 +465,13 @@ class SerialFirmware:
 
     def _send_state(self, now: float) -> None:
         self._last_state_t = now
-        self.send(self.core.state(), now)
+        self.send(self.saturate(self.core.state()), now)
 
     def stats(self) -> dict:
         return {"decoder": self.decoder.stats.as_dict(), "rx": dict(self.rx_counts),
                 "stale_commands": self.stale_commands, "rx_dropped": self.rx_dropped,
-                "tx_frames": self.tx_seq, "tx_dropped": self.link.tx_dropped}
+                "tx_frames": self.tx_seq, "tx_dropped": self.link.tx_dropped,
+                "saturated": self.saturate.stats()}
 
 
 # -- CAN ------------------------------------------------------------------------------------------
@@ -386,6 +485,7 @@ class CanFirmware:
         self.ids = ids or cp.CanIds()
         self.ids.check()
         self.ranges = ranges or cp.MitRanges()
+        self.saturate = Saturator.can(self.ranges)
         self.faults = faults or FaultInjection()
         self._joint_of = {nid: j for j, nid in enumerate(self.ids.joint_ids)}
         self._pending: list[int] = []
@@ -444,7 +544,7 @@ class CanFirmware:
 
     def cycle(self, now: float) -> None:
         """End of a firmware cycle: node replies, then one foot and IMU sample."""
-        s = self.core.state()
+        s = self.saturate(self.core.state())
         r = self.ranges
         for j in self._pending:
             nid = self.ids.joint_ids[j]
@@ -582,5 +682,6 @@ class Emulator:
             out["serial"] = self.serial.stats()
         if self.can is not None:
             out["can"] = {"rx_frames": self.can.rx_frames, "rx_malformed": self.can.rx_malformed,
-                          "tx_frames": self.can.tx_frames}
+                          "tx_frames": self.can.tx_frames,
+                          "saturated": self.can.saturate.stats()}
         return out

@@ -97,3 +97,121 @@ def test_torque_off_action(hub):
     send(host, P.Arm(), 0)
     run_to(emu, 0.15)
     assert emu.core.trips and np.all(emu.world.kp == 0) and np.all(emu.world.kd == 0)
+
+
+def _sink_feet(emu, depth_m=0.01):
+    """The robot's feet pressed 1 cm into the ground and held there at full stiffness: the
+    first contact step reads about 1 800 N on a foot, beyond the serial wire's 1 000 N."""
+    from control.standup import REST_Q
+
+    lim = JointLimits.littledog()
+    emu.world.reset_robot(REST_Q, (0.0, 0.0, emu.world.rest_height(REST_Q) - depth_m))
+    emu.core.arm(emu.world.t)
+    return JointCommand(q=REST_Q.copy(), kp=lim.kp_max.copy(), kd=lim.kd_max.copy())
+
+
+def test_foot_into_the_ground_is_saturated_and_counted_not_fatal(hub):
+    emu, host = hub
+    cmd = _sink_feet(emu)
+    decoder, got, truth = P.FrameDecoder(), [], []
+    for _ in range(20):
+        emu.core.command(emu.world.t, cmd)
+        run_to(emu, emu.world.t + emu.cycle_s, host, decoder, got)
+        truth.append(np.abs(emu.core.sensors.read().foot_force).max())
+    states = [m for _, m in got if hasattr(m, "foot_force")]
+    assert max(truth) > 1000.0                       # the physics read past the wire's range
+    assert emu.cycles == 20 and len(states) >= 10 and decoder.stats.rejected == 0
+    assert max(np.abs(s.foot_force).max() for s in states) == 1000.0
+    sat = emu.serial.stats()["saturated"]
+    assert sat["readings"] >= 1 and sat["values"]["foot_force"] >= 1 and sat["non_finite"] == 0
+    assert emu.summary()["serial"]["saturated"] == sat
+
+
+def test_can_readings_saturate_to_the_can_ranges():
+    import can
+
+    from firmware_iface import can_protocol as cp
+
+    cfg = config.override(config.load(None), driver__can_interface="virtual",
+                          driver__can_channel="h17c-sat")
+    bus = can.Bus(interface="virtual", channel="h17c-sat")
+    host = can.Bus(interface="virtual", channel="h17c-sat")
+    emu = app.build_emulator(cfg, serial=False, can_bus=bus)
+    try:
+        cmd = _sink_feet(emu)
+        for _ in range(5):
+            emu.core.command(emu.world.t, cmd)
+            emu.advance(emu.cycle_s)
+        forces = []
+        while (m := host.recv(timeout=0.0)) is not None:
+            if m.arbitration_id in cp.CanIds().foot_ids:
+                forces.append(np.abs(cp.unpack_foot(bytes(m.data))[0]).max())
+        assert max(forces) == pytest.approx(327.67)          # int16 of 0.01 N, full scale
+        sat = emu.summary()["can"]["saturated"]
+        assert sat["readings"] >= 1 and sat["values"]["foot_force"] >= 1
+    finally:
+        host.shutdown()
+        emu.close()
+
+
+def test_saturator_clips_to_float32_inside_the_wire_and_replaces_non_finite():
+    from firmware_iface.messages import RobotState
+    from sim_backend.firmware_emu import Saturator
+
+    sat = Saturator.serial()
+    s = RobotState()
+    s.q[0], s.qd[1], s.foot_force[2, 2], s.imu_gyro[0] = 7.0, np.nan, -5000.0, np.inf
+    s.imu_quat_xyzw = np.array([0.0, 0.0, 0.0, 3.0])
+    (_, out), = P.FrameDecoder().feed(P.encode(sat(s), 0))     # encodes; the host accepts it
+    assert out.q[0] <= 2 * np.pi and out.q[0] == np.float32(out.q[0]) and out.q[0] > 6.2831
+    assert out.qd[1] == 0.0 and out.imu_gyro[0] == 0.0 and out.foot_force[2, 2] == -1000.0
+    assert np.allclose(out.imu_quat_xyzw, [0, 0, 0, 1])
+    assert out.faults & Fault.BAD_READING
+    assert sat.stats() == {"readings": 1, "non_finite": 2,
+                           "values": {"q": 1, "qd": 1, "foot_force": 1, "imu_gyro": 1,
+                                      "imu_quat_xyzw": 1}}
+    assert sat(RobotState()).faults == Fault.NONE and sat.readings == 1   # in range: untouched
+
+
+def test_random_hostile_commands_in_lockstep_never_stop_the_hub(hub):
+    """1 s of sim time under the fuzz's hostile patterns, every frame through the wire."""
+    from runtime.commands.firmware_sim import HostileCommands
+
+    emu, host = hub
+    gen = HostileCommands(JointLimits.littledog(), seed=3)
+    decoder, got, seq = P.FrameDecoder(), [], 0
+    send(host, P.Arm(), seq)
+    while emu.world.t < 1.0:
+        if emu.core.faults:
+            seq += 1
+            send(host, P.Arm(), seq)
+        seq += 1
+        send(host, gen.next(), seq)
+        run_to(emu, emu.world.t + 0.002, host, decoder, got)
+    states = [m for _, m in got if hasattr(m, "foot_force")]
+    assert emu.cycles == 1000 and len(gen.counts) >= 2
+    assert emu.core.commands >= 450 and emu.core.clamped > 0     # it did press the hub's limits
+    assert decoder.stats.rejected == 0 and len(states) >= 450
+    assert all(np.abs(s.foot_force).max() <= 1000.0 for s in states)
+
+
+def test_fuzz_cli_runs_the_emulator_against_hostile_commands(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    report = tmp_path / "fuzz.json"
+    root = Path(__file__).resolve().parents[2]
+    p = subprocess.run([sys.executable, "-m", "runtime.cli", "--log-level", "WARNING",
+                        "firmware-sim", "--pty", "--fuzz-s", "2", "--report", str(report)],
+                       cwd=root, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "emulator ran throughout" in p.stderr and "saturated readings" in p.stderr
+    out = json.loads(report.read_text())
+    assert out["fuzz"]["emulator_error"] is None and out["fuzz"]["commands"] > 100
+    assert out["commands"] > 100 and "saturated" in out["serial"]
+    bad = subprocess.run([sys.executable, "-m", "runtime.cli", "firmware-sim", "--pty",
+                          "--fuzz-s", "3", "--duration", "1"],
+                         cwd=root, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--fuzz-s: needs --pty" in bad.stderr
