@@ -300,16 +300,39 @@ class FirmwareCore:
 
 
 # -- serial ---------------------------------------------------------------------------------------
+def check_link_path(path: str, own: str | None = None) -> None:
+    """Raise FileExistsError unless `path` may become the emulator's pty symlink: absent, our own
+    link (to `own`), or a dangling link to a /dev/pts entry (left by an emulator that died).
+    Anything else (a file, a directory, a link to a real serial port or to a live pty) belongs
+    to someone else and is never replaced or deleted."""
+    if not os.path.lexists(path):
+        return
+    if os.path.islink(path):
+        target = os.readlink(path)
+        if own is not None and target == own:
+            return
+        if target.startswith("/dev/pts/") and not os.path.exists(target):
+            return
+        raise FileExistsError(f"--link {path}: exists as a symlink to {target}, not one this "
+                              f"emulator left; remove it or choose another path")
+    kind = "directory" if os.path.isdir(path) else "file"
+    raise FileExistsError(f"--link {path}: exists as a {kind}, not a symlink this emulator made; "
+                          f"remove it or choose another path")
+
+
 class PtyLink:
     """The hub end of a pseudo-terminal: the host opens `path` (or the stable `link` symlink,
     like a udev name) with pyserial. `unplug()` closes it; `replug()` makes a new one."""
 
     def __init__(self, link: str | None = None):
+        if link:
+            check_link_path(link)
         self.link = link
         self.master = -1
         self._slave = -1
         self.path = ""
         self.tx_dropped = 0
+        self._own = None         # the pty our link points to
         self.replug()
 
     @property
@@ -319,6 +342,15 @@ class PtyLink:
     def replug(self) -> None:
         if self.connected:
             return
+        if self.link and self._own is not None:
+            # Checked again: the path was free when the emulator started, but it is replaced
+            # on every replug and something else may have taken it meanwhile. The bench then
+            # goes on without its link rather than stop.
+            try:
+                check_link_path(self.link, own=self._own)
+            except FileExistsError as e:
+                log.error("%s; the pty goes on without it", e)
+                self.link = None
         self.master, self._slave = os.openpty()
         # Raw before anyone looks: a cooked pty would echo, and rewrite \n and \r in binary frames.
         tty.setraw(self._slave)
@@ -328,15 +360,17 @@ class PtyLink:
             tmp = f"{self.link}.tmp{os.getpid()}"
             os.symlink(self.path, tmp)
             os.replace(tmp, self.link)
+            self._own = self.path
         log.info("pty %s%s", self.path, f" (link {self.link})" if self.link else "")
 
     def unplug(self) -> None:
         if not self.connected:
             return
-        if self.link:
+        if self.link and self._own is not None:
             try:
-                os.unlink(self.link)
-            except FileNotFoundError:
+                if os.readlink(self.link) == self._own:    # only the link we made
+                    os.unlink(self.link)
+            except OSError:      # gone, or no longer a symlink: not ours to remove
                 pass
         os.close(self.master)
         os.close(self._slave)

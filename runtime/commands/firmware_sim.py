@@ -36,7 +36,8 @@ def register(sub) -> None:
                    help="also serve the MIT-mode actuator nodes on this CAN channel "
                         "([driver] can_interface; socketcan vcan0 for a cross-process bench)")
     p.add_argument("--link", metavar="PATH",
-                   help="also keep a symlink at PATH to the current pty (stable across --unplug)")
+                   help="also keep a symlink at PATH to the current pty (stable across --unplug); "
+                        "PATH must be absent or a link an emulator made")
     p.add_argument("--config", help="TOML configuration file ([driver] watchdog_s, fault_action ...)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--report", metavar="FILE", help="write the emulator summary as JSON at exit")
@@ -57,7 +58,7 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.pty and not args.can:
         raise config.ConfigError("firmware-sim: choose a transport (--pty and/or --can CHANNEL)")
-    from sim_backend.firmware_emu import FaultInjection
+    from sim_backend.firmware_emu import FaultInjection, check_link_path
 
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
@@ -67,6 +68,11 @@ def run(args: argparse.Namespace) -> int:
         if not args.pty or args.duration is not None or args.unplug_at is not None:
             raise config.ConfigError("--fuzz-s: needs --pty, and takes neither --duration nor "
                                      "--unplug-at")
+    if args.link:
+        try:
+            check_link_path(args.link)
+        except FileExistsError as e:
+            raise config.ConfigError(f"firmware-sim {e}") from None
     cfg = config.load(args.config)
     try:
         faults = FaultInjection(drop_p=args.drop, duplicate_p=args.duplicate,

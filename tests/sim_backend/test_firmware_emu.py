@@ -215,3 +215,44 @@ def test_fuzz_cli_runs_the_emulator_against_hostile_commands(tmp_path):
                           "--fuzz-s", "3", "--duration", "1"],
                          cwd=root, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--fuzz-s: needs --pty" in bad.stderr
+
+
+def test_link_never_replaces_or_deletes_what_it_did_not_make(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sim_backend.firmware_emu import PtyLink
+
+    f = tmp_path / "notes.txt"
+    f.write_text("keep me\n")
+    other = tmp_path / "ttyUSB-hub"
+    other.symlink_to("/dev/null")                 # e.g. a udev name for a real port
+    for taken in (f, other, tmp_path):
+        with pytest.raises(FileExistsError, match=f"--link {taken}: exists as a"):
+            PtyLink(str(taken))
+    assert f.read_text() == "keep me\n" and os.readlink(other) == "/dev/null"
+    root = Path(__file__).resolve().parents[2]
+    p = subprocess.run([sys.executable, "-m", "runtime.cli", "firmware-sim", "--pty", "--link",
+                        str(f), "--duration", "0.5"], cwd=root, capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 2 and "exists as a file" in p.stderr
+    assert "Traceback" not in p.stderr and f.read_text() == "keep me\n"
+
+    # Absent, or left dangling by an emulator that died: taken, kept across a replug, and
+    # removed at exit only while it is still ours.
+    stale = tmp_path / "hub"
+    stale.symlink_to("/dev/pts/999999")
+    link = PtyLink(str(stale))
+    assert os.readlink(stale) == link.path
+    link.unplug()
+    assert not os.path.lexists(stale)
+    link.replug()
+    assert os.readlink(stale) == link.path
+    stale.unlink()
+    stale.write_text("someone else's now\n")
+    link.close()
+    assert stale.read_text() == "someone else's now\n"
+    link.replug()                                  # the pty comes back, without the link
+    assert link.connected and link.link is None and stale.read_text() == "someone else's now\n"
+    link.close()
