@@ -117,12 +117,12 @@ class CanDriver(RobotDriver):
             return
         now = time.perf_counter()
         if now < self._next_retry:
-            raise DriverDisconnected(f"CAN {self.channel}: bus down, retrying")
+            raise DriverDisconnected(f"CAN {self.channel}: bus down, retrying", still_down=True)
         self._next_retry = now + self.reconnect_s
         try:
             self._connect()
         except DriverOpenError as e:
-            raise DriverDisconnected(str(e)) from None
+            raise DriverDisconnected(str(e), still_down=True) from None
         self.bus_stats.reopens += 1
         log.warning("CAN %s reopened; disarmed until arm()", self.channel)
 

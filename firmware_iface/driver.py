@@ -37,7 +37,7 @@ class DriverHealth:
     bad_readings: int = 0
     rejected_commands: int = 0
     transport_errors: int = 0
-    disconnects: int = 0
+    disconnects: int = 0        # transitions from connected to lost, not refused calls
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -65,8 +65,9 @@ class RobotDriver(Openable, abc.ABC):
         timeout = self.read_timeout_s if timeout_s is None else timeout_s
         try:
             state = self._read(timeout)
-        except DriverDisconnected:
-            self.health.disconnects += 1
+        except DriverDisconnected as e:
+            if not e.still_down:
+                self.health.disconnects += 1
             raise
         except DriverError:
             self.health.transport_errors += 1
@@ -90,8 +91,9 @@ class RobotDriver(Openable, abc.ABC):
             raise
         try:
             self._write(cmd)
-        except DriverDisconnected:
-            self.health.disconnects += 1
+        except DriverDisconnected as e:
+            if not e.still_down:
+                self.health.disconnects += 1
             raise
         except DriverError:
             self.health.transport_errors += 1

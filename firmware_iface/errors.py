@@ -14,7 +14,14 @@ class DriverClosed(DriverError):
 
 
 class DriverDisconnected(DriverError):
-    """The transport went away while open (unplugged cable, closed pty, bus off)."""
+    """The transport went away while open (unplugged cable, closed pty, bus off).
+
+    `still_down` marks a call refused while the link is already known lost (waiting to retry,
+    or a reconnect that failed): one unplug is one disconnect however many calls it refuses."""
+
+    def __init__(self, message: str, still_down: bool = False):
+        super().__init__(message)
+        self.still_down = still_down
 
 
 class DriverTimeout(DriverError):

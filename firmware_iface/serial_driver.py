@@ -150,13 +150,13 @@ class SerialDriver(RobotDriver):
             return
         now = time.perf_counter()
         if now < self._next_retry:
-            raise DriverDisconnected(f"{self.port}: disconnected, retrying")
+            raise DriverDisconnected(f"{self.port}: disconnected, retrying", still_down=True)
         self._next_retry = now + self.reconnect_s
         self.link.reconnect_attempts += 1
         try:
             self._connect()
         except DriverOpenError as e:
-            raise DriverDisconnected(f"{self.port}: disconnected ({e})") from None
+            raise DriverDisconnected(f"{self.port}: disconnected ({e})", still_down=True) from None
         self.link.reconnects += 1
         log.warning("hub on %s reconnected; disarmed until arm()", self.port)
 

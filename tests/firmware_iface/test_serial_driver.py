@@ -210,3 +210,66 @@ def test_unplug_raises_typed_error_loop_goes_safe_and_reconnects_disarmed(hub):
         assert hub.core.armed.all() and not hub.core.faults
     finally:
         d.close()
+
+
+class PtyPeer:
+    """The far end of a raw pty pair: answers Hello, streams states, and can close its end."""
+
+    def __init__(self):
+        import tty
+
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.path = os.ttyname(slave)
+        os.close(slave)                      # the driver opens its own end by path
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        import select
+
+        from firmware_iface.messages import RobotState
+
+        dec, seq, next_state = P.FrameDecoder(), 0, 0.0
+        while not self.stop.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.002)
+            try:
+                msgs = dec.feed(os.read(self.master, 4096)) if r else []
+                for _, m in msgs:
+                    if isinstance(m, P.Hello):
+                        os.write(self.master, P.encode(P.Hello(role="hub", watchdog_ms=100), seq))
+                        seq += 1
+                if time.perf_counter() >= next_state:
+                    os.write(self.master, P.encode(RobotState(t_s=seq * 1e-3), seq))
+                    seq += 1
+                    next_state = time.perf_counter() + 0.002
+            except OSError:          # nobody on the other end yet
+                pass
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+        os.close(self.master)
+
+
+def test_one_unplug_is_one_disconnect_however_many_calls_it_refuses():
+    peer = PtyPeer()
+    d = SerialDriver(peer.path, read_timeout_s=0.02, reconnect_s=0.02, hello_timeout_s=1.0).open()
+    try:
+        for _ in range(5):
+            d.read()
+        peer.close()                           # the hub's end goes away, and stays away
+        refused = 0
+        t_end = time.perf_counter() + 0.3
+        while time.perf_counter() < t_end:     # a 500 Hz loop keeps reading and writing
+            for call in (d.read, lambda: d.write(JointCommand())):
+                try:
+                    call()
+                except DriverDisconnected:
+                    refused += 1
+            time.sleep(0.002)
+        assert refused > 100 and d.link.reconnect_attempts >= 5
+        assert d.health.disconnects == 1 and d.link.disconnects == 1
+    finally:
+        d.close()
