@@ -351,3 +351,17 @@ def test_1e5_mutated_frames_never_raise_never_accept_wrong_content():
     assert st.rejected > 0.6 * n_mutated
     assert accepted < 0.001 * n_mutated     # only mutations that left a frame intact
     assert st.crc_errors > 0 and st.cobs_errors > 0 and st.short > 0
+
+
+def test_frame_size_limit_is_the_worst_case_cobs_of_the_largest_body_and_the_doc_says_so():
+    import re
+    from pathlib import Path
+
+    worst = bytes(range(1, 256)) * 3                   # no zero byte: the most code bytes
+    assert len(cobs.encode(worst[:P.MAX_BODY])) == P.MAX_FRAME == 523
+    text = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    limit, = re.findall(r"encoded length exceeds (\d+) bytes", text)
+    assert int(limit) == P.MAX_FRAME
+    dec = P.FrameDecoder()
+    dec.feed(b"\x01" * P.MAX_FRAME + b"\x00" + b"\x01" * (P.MAX_FRAME + 1) + b"\x00")
+    assert dec.stats.frames == 2 and dec.stats.oversize == 1 and dec.stats.crc_errors == 1
