@@ -7,9 +7,12 @@ one msgpack `bin` of little-endian float32, which a microcontroller can memcpy i
 `encode(msg, seq)` and `FrameDecoder.feed(chunk)` are pure: no I/O, and the decoder never raises
 on bad bytes — it counts what it threw away in `decoder.stats` and carries on at the next 0x00.
 Every decoded field is checked (type, length, finite, range) before it becomes a message.
+A decoder may be given a budget per feed (frames and bytes examined); what it did not reach is
+carried over to the next feed, so a flood of garbage costs each call a bounded amount of work.
 """
 from __future__ import annotations
 
+import re
 import struct
 import zlib
 from dataclasses import asdict, dataclass
@@ -27,6 +30,13 @@ TRAILER = struct.Struct("<II")          # seq, CRC-32 (IEEE 802.3, as zlib.crc32
 MAX_BODY = MAX_PAYLOAD + TRAILER.size
 MAX_FRAME = cobs.max_encoded_len(MAX_BODY)   # without the delimiter
 DELIMITER = b"\x00"
+# The control thread's decode budget per read (SerialDriver). The costliest frames are full
+# RobotStates with a good CRC, about 6-16 µs each to decode here, the costliest bytes a stream of
+# one-byte frames (01 00, about 0.9 µs a frame): 8 frames and 2 kB stay under 0.2 ms either way,
+# and still take in four times the state stream of a 1 kHz hub read at 500 Hz.
+FEED_FRAMES = 8
+FEED_BYTES = 2048
+_RUN = re.compile(b"[^\x00]+")     # one frame (or the start of one) between delimiters
 SEQ_MOD = 1 << 32
 CRC_RESIDUE = 0x2144DF1C                # zlib.crc32(data + crc32(data) as u32 LE), any data
 
@@ -372,6 +382,7 @@ class DecoderStats:
     seq_gaps: int = 0        # accepted frames whose seq was not last + 1 (forward jump)
     lost: int = 0            # frames missing in those jumps
     repeats: int = 0         # accepted frames whose seq was not newer than the last (dup/reorder)
+    budget_stops: int = 0    # feeds that reached their budget and carried bytes over
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -382,55 +393,100 @@ class DecoderStats:
 
 
 class FrameDecoder:
-    """Stream of bytes in, list of (seq, message) out. Never raises on input bytes."""
+    """Stream of bytes in, list of (seq, message) out. Never raises on input bytes.
 
-    def __init__(self, max_frame: int = MAX_FRAME):
+    With a budget, one feed() examines at most `max_frames` non-empty frames and looks at most
+    `max_bytes` bytes ahead; the rest waits in the decoder, `backlog` is set, and the next feed
+    (new bytes or b"") goes on from there. Nothing is dropped: only when the oversize rule
+    says so, as without a budget."""
+
+    def __init__(self, max_frame: int = MAX_FRAME, max_frames: int | None = None,
+                 max_bytes: int | None = None):
+        if max_frames is not None and max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+        if max_bytes is not None and max_bytes <= max_frame:
+            # a window must hold the largest frame and its delimiter, or it would never finish
+            raise ValueError(f"max_bytes must exceed max_frame ({max_frame}), got {max_bytes}")
         self.max_frame = max_frame
+        self.max_frames = max_frames
+        self.max_bytes = max_bytes
         self.stats = DecoderStats()
-        self._buf = bytearray()
+        self.backlog = False        # the last feed stopped at its budget with bytes unexamined
+        self._buf = bytearray()     # bytes not yet examined, from the start of a frame
         self._skipping = False      # inside an oversize frame: drop bytes until the next 0x00
         self._last_seq: int | None = None
 
+    @property
+    def pending(self) -> int:
+        """Bytes received and not yet consumed (a partial frame, or the carried-over backlog)."""
+        return len(self._buf)
+
+    @property
+    def room(self) -> int | None:
+        """How many new bytes the next feed can examine (None: no byte budget)."""
+        return None if self.max_bytes is None else max(0, self.max_bytes - len(self._buf))
+
     def reset(self) -> None:
-        """Drop any partial frame and the sequence (a reopened port); the stats are kept."""
+        """Drop any partial frame and backlog and the sequence (a reopened port); the stats are
+        kept."""
         self._buf.clear()
         self._skipping = False
+        self.backlog = False
         self._last_seq = None
 
     def reset_sequence(self) -> None:
         """Forget the last seq (the peer restarted, e.g. after a Hello)."""
         self._last_seq = None
 
-    def feed(self, chunk: bytes) -> list[tuple[int, Message]]:
+    def feed(self, chunk: bytes = b"", max_frames: int | None = None) -> list[tuple[int, Message]]:
+        """Messages completed by chunk (and by the backlog); max_frames lowers this call's frame
+        budget (a caller sharing one budget among several feeds)."""
         st = self.stats
         st.bytes_in += len(chunk)
         out: list[tuple[int, Message]] = []
-        if DELIMITER not in chunk:
-            if not self._skipping:
-                self._buf += chunk
-                if len(self._buf) > self.max_frame:
-                    st.frames += 1
-                    st.oversize += 1
-                    self._buf.clear()
-                    self._skipping = True
+        buf = self._buf
+        if not buf and not self._skipping and chunk.find(0) == len(chunk) - 1 > 0:
+            self.backlog = False               # the usual case: exactly one whole frame
+            self._one(bytes(chunk[:-1]), out)
             return out
-        pieces = (bytes(self._buf) + bytes(chunk)).split(DELIMITER) if self._buf else \
-            bytes(chunk).split(DELIMITER)
-        tail = pieces.pop()
+        buf += chunk
+        n = len(buf)
+        end = n if self.max_bytes is None else min(n, self.max_bytes)
+        frames_left = self.max_frames if max_frames is None else max_frames
+        if frames_left is None:
+            frames_left = -1
+        pos = 0
         if self._skipping:
-            self._skipping = False
-            pieces[0] = b""                # the rest of an oversize frame, already counted
-        for piece in pieces:
-            if piece:
-                self._one(piece, out)
-        if self._buf:
-            self._buf.clear()
-        if len(tail) > self.max_frame:
-            st.frames += 1
-            st.oversize += 1
-            self._skipping = True
-        else:
-            self._buf += tail
+            d = buf.find(0, 0, end)
+            if d < 0:
+                pos = end                      # all of it is the oversize frame: dropped
+            else:
+                self._skipping = False
+                pos = d + 1
+        search = _RUN.search
+        while frames_left and pos < end:
+            m = search(buf, pos, end)
+            if m is None:                      # only delimiters (empty frames) up to the window
+                pos = end
+                break
+            start, stop = m.span()
+            if stop < n and buf[stop] == 0:
+                self._one(bytes(buf[start:stop]), out)
+                frames_left -= 1
+                pos = stop + 1
+            elif stop - start > self.max_frame:
+                st.frames += 1                 # too long already: drop it without buffering
+                st.oversize += 1
+                self._skipping = True
+                pos = stop
+                break
+            else:
+                pos = start                    # a frame still arriving, or past the window
+                break
+        del buf[:pos]
+        self.backlog = bool(buf) and (frames_left == 0 or end < n)
+        if self.backlog:
+            st.budget_stops += 1
         return out
 
     def _one(self, block: bytes, out: list) -> None:

@@ -2,7 +2,10 @@
 
 The hub streams RobotState frames at its telemetry rate; `read()` returns the newest one that
 arrived since the last read, waiting up to the timeout for one. Garbage on the line costs only
-the frames it hit: the decoder resynchronises at the next 0x00.
+the frames it hit: the decoder resynchronises at the next 0x00. Decoding is budgeted per read()
+(protocol.FEED_FRAMES frames, FEED_BYTES bytes): a read that spends its budget without a new
+state returns none (a read timeout) and leaves the rest, in the decoder and in the port, for the
+next read, so a flood of garbage costs each control tick a bounded amount of work.
 
 Unplug: a SerialException becomes DriverDisconnected (the loop goes to its safe state), and
 later reads and writes try to reopen the port every `reconnect_s`. After a reconnect the driver
@@ -38,6 +41,7 @@ class LinkStats:
     reconnect_attempts: int = 0
     states: int = 0
     stale_states: int = 0           # duplicates or reordered old states, dropped
+    budget_reads: int = 0           # reads that spent their decode budget without a new state
     fault_reports: int = 0
     commands_sent: int = 0
     commands_suppressed: int = 0    # not sent because the driver is disarmed
@@ -58,7 +62,7 @@ class SerialDriver(RobotDriver):
         self.hello_timeout_s = float(hello_timeout_s)
         self.write_timeout_s = float(write_timeout_s)
         self.link = LinkStats()
-        self.decoder = P.FrameDecoder()
+        self.decoder = P.FrameDecoder(max_frames=P.FEED_FRAMES, max_bytes=P.FEED_BYTES)
         self.hub: P.Hello | None = None
         self.last_fault: P.FaultReport | None = None
         self.armed = False
@@ -178,20 +182,25 @@ class SerialDriver(RobotDriver):
         except (serial.SerialException, OSError) as e:
             raise self._lost(f"write failed: {e}") from None
 
-    def _pump(self, wait_s: float) -> None:
-        """Take in what has arrived; if nothing has, wait up to wait_s for bytes first."""
+    def _pump(self, wait_s: float, max_frames: int = P.FEED_FRAMES,
+              max_bytes: int = P.FEED_BYTES) -> None:
+        """Take in what has arrived, decoding at most max_frames frames from at most max_bytes
+        new bytes; if nothing has arrived, wait up to wait_s for bytes first."""
         import serial
 
         ser = self._ser
+        dec = self.decoder
         try:
-            if wait_s > 0 and not ser.in_waiting:
+            if wait_s > 0 and not dec.backlog and not ser.in_waiting:
                 select.select([ser.fileno()], [], [], wait_s)
-            data = ser.read(65536)
+            # no more than the decoder can look at: the rest waits in the port
+            n = min(dec.room, max_bytes)
+            data = ser.read(n) if n > 0 else b""
         except (serial.SerialException, OSError, TypeError) as e:
             # TypeError: pyserial on a port closed under it
             raise self._lost(f"read failed: {e}") from None
-        if data:
-            for seq, msg in self.decoder.feed(data):
+        if data or dec.backlog:
+            for seq, msg in dec.feed(data, max_frames):
                 self._take(seq, msg)
 
     def _take(self, seq: int, msg) -> None:
@@ -219,12 +228,19 @@ class SerialDriver(RobotDriver):
     def _read(self, timeout_s: float) -> RobotState | None:
         self._ensure_connected()
         deadline = time.perf_counter() + timeout_s
+        st = self.decoder.stats
+        frames0, bytes0 = st.frames, st.bytes_in
         self._pump(0.0)
         while not self._fresh:
+            frames_left = P.FEED_FRAMES - (st.frames - frames0)
+            bytes_left = P.FEED_BYTES - (st.bytes_in - bytes0)
+            if self.decoder.backlog or frames_left <= 0 or bytes_left <= 0:
+                self.link.budget_reads += 1      # this read's decode budget is spent
+                return None
             left = deadline - time.perf_counter()
             if left <= 0:
                 return None
-            self._pump(left)
+            self._pump(left, frames_left, bytes_left)
         self._fresh = False
         s = self._newest
         if not self.armed:

@@ -6,7 +6,11 @@
 2. N mutated frames (bit flips, bursts, truncation, garbage, dropped bytes) through one decoder:
    none accepted with wrong content, the counters add up;
 3. round trips over a real pty against `rockstep firmware-sim` in its own process: Ping→Pong
-   and JointCommand→RobotState, next to a raw byte echo on a pty; target ≤ 1 ms median.
+   and JointCommand→RobotState, next to a raw byte echo on a pty; target ≤ 1 ms median;
+4. the worst-case stream (one-byte frames `01 00`, the most Python work per byte) next to a
+   normal one (RobotStates at 1 kHz), CPU time per read: the decoder fed as the old driver fed
+   it (64 kB per read, no budget) beside the budgeted one, then SerialDriver.read() itself on a
+   pty flooded by a hub thread; target ≤ 0.2 ms per read.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import random
 import select
 import subprocess
 import sys
+import threading
 import time
 import timeit
 import tty
@@ -32,6 +37,9 @@ def register(sub) -> None:
     p = sub.add_parser("protocol", help="wire protocol: codec speed, mutated frames, pty round trip")
     p.add_argument("--frames", type=int, default=1_000_000, help="mutated frames to decode")
     p.add_argument("--pings", type=int, default=2000, help="round trips per pty measurement")
+    p.add_argument("--reads", type=int, default=2000, help="reads per worst-case stream case")
+    p.add_argument("--only", choices=("codec", "mutated", "pty", "worst"),
+                   help="run one part only")
     p.set_defaults(func=run)
 
 
@@ -238,8 +246,144 @@ def bench_pty(n: int) -> None:
           f"Ping vs 1 ms target {np.median([p for p in pings if p]) / 1e-3:.2f}x")
 
 
+def _per_read(times: list[float]) -> str:
+    a = np.array(times) * 1e6
+    return f"{np.median(a):8.1f} {np.percentile(a, 99):8.1f} {a.max():8.1f}"
+
+
+def bench_worst_decoder(n_reads: int) -> None:
+    """The decoder alone, fed as a driver feeds it, per read: CPU µs median, p99, max."""
+    states = [P.encode(RobotState(t_s=k * 1e-3, q=np.full(12, 0.3)), k) for k in range(4096)]
+    flood = b"\x01\x00" * 32768
+
+    def unbudgeted(reads):
+        dec, out = P.FrameDecoder(), []
+        for chunk in reads:
+            t0 = time.thread_time()
+            dec.feed(chunk)
+            out.append(time.thread_time() - t0)
+        return out
+
+    def budgeted(source, arrivals=None):
+        # as SerialDriver._pump: read what arrived, but no more than the decoder can look at
+        dec, out, at = P.FrameDecoder(max_frames=P.FEED_FRAMES, max_bytes=P.FEED_BYTES), [], 0
+        for k in range(n_reads):
+            n = dec.room if arrivals is None else min(dec.room, arrivals[k])
+            chunk, at = source[at:at + n], at + n
+            t0 = time.thread_time()
+            dec.feed(chunk)
+            out.append(time.thread_time() - t0)
+        assert dec.pending < P.FEED_BYTES
+        return out
+
+    normal = [states[2 * k % 4096] + states[(2 * k + 1) % 4096] for k in range(n_reads)]
+    worst_reads = max(20, n_reads // 50)      # each one is a whole 64 kB flood
+    print(f"worst-case stream, decoder alone: CPU µs per read, median / p99 / max "
+          f"(budget {P.FEED_FRAMES} frames, {P.FEED_BYTES} B per read)")
+    print(f"  {'stream':40} {'median':>8} {'p99':>8} {'max':>8}")
+    print(f"  {'normal: 2 RobotStates per read':40} {_per_read(unbudgeted(normal))}")
+    print(f"  {'  budgeted':40} {_per_read(budgeted(b''.join(normal), list(map(len, normal))))}")
+    old = unbudgeted([flood] * worst_reads)
+    new = budgeted(flood * (1 + n_reads * P.FEED_BYTES // len(flood)))
+    print(f"  {'worst: 64 kB of 01 00 per read, whole':40} {_per_read(old)}")
+    print(f"  {'  budgeted (the rest carried over)':40} {_per_read(new)}   "
+          f"median ratio {np.median(old) / np.median(new):.0f}x")
+    backlog = b"".join(states)
+    print(f"  {'backlog: 1 MB of RobotStates, budgeted':40} "
+          f"{_per_read(budgeted(backlog * (1 + n_reads * P.FEED_BYTES // len(backlog))))}")
+
+
+class _FloodHub:
+    """A hub on a pty in a thread: answers Hello, sends a RobotState every millisecond and,
+    when flooding, fills the rest of the line with one-byte frames."""
+
+    def __init__(self):
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.path = os.ttyname(slave)
+        os.close(slave)
+        self.flood = False
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        dec, seq, next_state = P.FrameDecoder(), 0, 0.0
+        junk = b"\x01\x00" * 2048
+        while not self.stop.is_set():
+            r, w, _ = select.select([self.master], [self.master] if self.flood else [], [], 0.0005)
+            try:
+                for _, m in (dec.feed(os.read(self.master, 4096)) if r else []):
+                    if isinstance(m, P.Hello):
+                        os.write(self.master, P.encode(P.Hello(role="hub", watchdog_ms=100), seq))
+                        seq += 1
+                now = time.perf_counter()
+                if now >= next_state:
+                    os.write(self.master, P.encode(RobotState(t_s=seq * 1e-3), seq))
+                    seq += 1
+                    next_state = now + 1e-3
+                elif w:
+                    os.write(self.master, junk)
+            except OSError:           # the host's end not open yet, or gone
+                pass
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2)
+        os.close(self.master)
+
+
+def bench_worst_driver(n_reads: int) -> None:
+    from firmware_iface.errors import DriverTimeout
+    from firmware_iface.serial_driver import SerialDriver
+
+    hub = _FloodHub()
+    print("worst-case stream, SerialDriver.read() on a pty at 500 Hz: CPU µs per read (this "
+          "thread, kernel time included), all of read() and its decoding alone")
+    print(f"  {'stream':32} {'read() median':>13} {'p99':>7} {'max':>7}   {'decode median':>13} "
+          f"{'p99':>7} {'max':>7} {'states':>7} {'timeouts':>8} {'frames/read':>11}")
+    try:
+        with SerialDriver(hub.path, read_timeout_s=0.002, hello_timeout_s=2.0) as d:
+            feed, spent = d.decoder.feed, [0.0]
+
+            def timed_feed(*a):
+                t0 = time.thread_time()
+                try:
+                    return feed(*a)
+                finally:
+                    spent[0] += time.thread_time() - t0
+
+            d.decoder.feed = timed_feed
+            for flood in (False, True):
+                hub.flood = flood
+                time.sleep(0.1)
+                times, decode, got, timeouts = [], [], 0, 0
+                f0 = d.decoder.stats.frames
+                for _ in range(n_reads):
+                    spent[0] = 0.0
+                    t0 = time.thread_time()
+                    try:
+                        d.read()
+                        got += 1
+                    except DriverTimeout:
+                        timeouts += 1
+                    times.append(time.thread_time() - t0)
+                    decode.append(spent[0])
+                    time.sleep(0.002)
+                name = "worst: 01 00 between states" if flood else "normal: a RobotState each ms"
+                r, c = _per_read(times).split(), _per_read(decode).split()
+                print(f"  {name:32} {r[0]:>13} {r[1]:>7} {r[2]:>7}   {c[0]:>13} {c[1]:>7} "
+                      f"{c[2]:>7} {got:7d} {timeouts:8d} "
+                      f"{(d.decoder.stats.frames - f0) / n_reads:11.1f}")
+    finally:
+        hub.close()
+
+
 def run(args: argparse.Namespace) -> int:
-    bench_codec()
-    bench_mutated(args.frames)
-    bench_pty(args.pings)
+    parts = {"codec": bench_codec, "mutated": lambda: bench_mutated(args.frames),
+             "pty": lambda: bench_pty(args.pings),
+             "worst": lambda: (bench_worst_decoder(args.reads), bench_worst_driver(args.reads))}
+    for name, fn in parts.items():
+        if args.only in (None, name):
+            fn()
     return 0

@@ -365,3 +365,62 @@ def test_frame_size_limit_is_the_worst_case_cobs_of_the_largest_body_and_the_doc
     dec = P.FrameDecoder()
     dec.feed(b"\x01" * P.MAX_FRAME + b"\x00" + b"\x01" * (P.MAX_FRAME + 1) + b"\x00")
     assert dec.stats.frames == 2 and dec.stats.oversize == 1 and dec.stats.crc_errors == 1
+
+
+def _hostile_stream(rng: random.Random) -> tuple[bytes, int]:
+    """Good frames among one-byte frames (the costliest bytes), zero runs, garbage and an
+    oversize run; returns the stream and how many good frames it holds."""
+    parts, good = [], 0
+    for k in range(300):
+        kind = rng.randrange(6)
+        if kind == 0:
+            parts.append(b"\x01\x00" * rng.randint(1, 300))
+        elif kind == 1:
+            parts.append(b"\x00" * rng.randint(1, 50))
+        elif kind == 2:
+            parts.append(bytes(rng.randrange(1, 256) for _ in range(rng.randint(1, 40))) + b"\x00")
+        elif kind == 3 and k % 50 == 0:
+            parts.append(b"\x07" * (P.MAX_FRAME + rng.randint(1, 900)) + b"\x00")
+        else:
+            parts.append(P.encode(RobotState(t_s=k * 1e-3, q=np.full(12, 0.01 * k)), k))
+            good += 1
+    return b"".join(parts), good
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_budgeted_decoder_carries_the_rest_over_and_bounds_each_feed(seed):
+    rng = random.Random(seed)
+    stream, good = _hostile_stream(rng)
+    whole = P.FrameDecoder()
+    want = whole.feed(stream)
+    dec = P.FrameDecoder(max_frames=P.FEED_FRAMES, max_bytes=P.FEED_BYTES)
+    got, feeds, at = [], 0, 0
+    while at < len(stream) or dec.backlog:
+        n = min(dec.room, rng.randint(0, 3000))           # a port read: at most the room left
+        chunk, at = stream[at:at + n], at + n
+        before_frames, before = dec.stats.frames, dec.pending + len(chunk)
+        got += dec.feed(chunk)
+        feeds += 1
+        assert dec.stats.frames - before_frames <= P.FEED_FRAMES       # frames examined
+        assert before - dec.pending <= P.FEED_BYTES                     # bytes consumed
+    assert [(s, m.t_s) for s, m in got] == [(s, m.t_s) for s, m in want] and len(got) == good
+    a, b = dec.stats.as_dict(), whole.stats.as_dict()
+    assert a.pop("budget_stops") > 100 and b.pop("budget_stops") == 0
+    assert a == b and dec.stats.short > 5000                        # nothing lost, all counted
+    assert feeds >= dec.stats.frames / P.FEED_FRAMES
+
+
+def test_a_64k_flood_of_one_byte_frames_is_worked_off_a_budget_at_a_time():
+    dec = P.FrameDecoder(max_frames=P.FEED_FRAMES, max_bytes=P.FEED_BYTES)
+    flood = b"\x01\x00" * 32768
+    state = P.encode(RobotState(t_s=1.0), 5)
+    assert dec.feed(flood + state) == [] and dec.backlog
+    assert dec.stats.frames == P.FEED_FRAMES and dec.pending == len(flood) + len(state) - 16
+    calls, out = 1, []
+    while dec.backlog:
+        out += dec.feed(b"")
+        calls += 1
+    assert calls == 32768 // P.FEED_FRAMES + 1 and [s for s, _ in out] == [5]
+    assert dec.stats.short == 32768 and dec.stats.ok == 1 and dec.pending == 0
+    with pytest.raises(ValueError, match="max_bytes must exceed max_frame"):
+        P.FrameDecoder(max_bytes=P.MAX_FRAME)

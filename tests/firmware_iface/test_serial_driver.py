@@ -223,6 +223,7 @@ class PtyPeer:
         self.path = os.ttyname(slave)
         os.close(slave)                      # the driver opens its own end by path
         self.stop = threading.Event()
+        self.raw: list[bytes] = []           # bytes to send between two state frames
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
 
@@ -240,6 +241,8 @@ class PtyPeer:
                     if isinstance(m, P.Hello):
                         os.write(self.master, P.encode(P.Hello(role="hub", watchdog_ms=100), seq))
                         seq += 1
+                while self.raw:
+                    os.write(self.master, self.raw.pop(0))
                 if time.perf_counter() >= next_state:
                     os.write(self.master, P.encode(RobotState(t_s=seq * 1e-3), seq))
                     seq += 1
@@ -273,3 +276,31 @@ def test_one_unplug_is_one_disconnect_however_many_calls_it_refuses():
         assert d.health.disconnects == 1 and d.link.disconnects == 1
     finally:
         d.close()
+
+
+def test_a_flood_of_one_byte_frames_costs_each_read_one_budget_and_loses_nothing():
+    from firmware_iface.errors import DriverTimeout
+
+    peer = PtyPeer()
+    d = SerialDriver(peer.path, read_timeout_s=0.02, hello_timeout_s=1.0).open()
+    try:
+        for _ in range(3):
+            d.read()
+        st = d.decoder.stats
+        states0 = d.link.states
+        peer.raw.append(b"\x01\x00" * 16384)             # 32 kB of one-byte frames, then states
+        frames, fed, t_end = [], [], time.perf_counter() + 3.0
+        while (st.short < 16384 or d.link.states < states0 + 5) and time.perf_counter() < t_end:
+            f0, b0 = st.frames, st.bytes_in
+            try:
+                d.read()
+            except DriverTimeout:
+                pass
+            frames.append(st.frames - f0)
+            fed.append(st.bytes_in - b0)
+        assert st.short == 16384 and st.rejected == 16384       # every garbage frame examined
+        assert max(frames) <= P.FEED_FRAMES and max(fed) <= P.FEED_BYTES
+        assert d.link.budget_reads >= 16384 // P.FEED_FRAMES // 2 and d.link.states >= states0 + 5
+    finally:
+        d.close()
+        peer.close()
