@@ -608,6 +608,8 @@ class Emulator:
     truth: list = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
     _unplug_window: tuple | None = None
+    _reset_requested: bool = False
+    resets: int = 0
 
     @property
     def cycle_s(self) -> float:
@@ -637,6 +639,18 @@ class Emulator:
     def stop(self) -> None:
         self._stop.set()
 
+    def reset_robot(self) -> None:
+        """Put the robot back at rest on the terrain's origin before the next cycle (the bench
+        picks up a robot that walked off the edge). Safe from any thread."""
+        self._reset_requested = True
+
+    def _reset_now(self) -> None:
+        from control.standup import REST_Q
+
+        self._reset_requested = False
+        self.world.reset_robot(REST_Q, (0.0, 0.0, self.world.rest_height(REST_Q)))
+        self.resets += 1
+
     def unplug(self, after_s: float = 0.0, for_s: float = 1.0) -> None:
         """Pull the serial cable after_s from now, for for_s seconds. Safe from any thread: the
         emulator's own loop does it between cycles."""
@@ -656,6 +670,8 @@ class Emulator:
             now = time.perf_counter()
             if duration_s is not None and now - t0 >= duration_s:
                 break
+            if self._reset_requested:
+                self._reset_now()
             window = self._unplug_window
             if self.serial is not None and window is not None:
                 link = self.serial.link
@@ -704,7 +720,7 @@ class Emulator:
         self.world.close()
 
     def summary(self) -> dict:
-        out = {"cycles": self.cycles, "late_cycles": self.late_cycles,
+        out = {"cycles": self.cycles, "late_cycles": self.late_cycles, "resets": self.resets,
                "commands": self.core.commands, "ignored_disarmed": self.core.ignored_disarmed,
                "clamped": self.core.clamped, "faults": int(self.core.faults),
                "watchdog_trips": self.core.trips,

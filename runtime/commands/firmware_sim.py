@@ -138,7 +138,9 @@ def _fuzz_and_report(emu, args) -> int:
           f"commands ({summary['clamped']} clamped by the hub), "
           f"{len(summary['watchdog_trips'])} watchdog trips, {result['arms']} arms; "
           f"saturated readings {sat['readings']} (values {sat['values']}, non-finite "
-          f"{sat['non_finite']}); host reads {result['reads']}, timeouts {result['read_timeouts']}",
+          f"{sat['non_finite']}); host reads {result['reads']}, timeouts: read "
+          f"{result['read_timeouts']}, write {result['write_timeouts']}; robot put back "
+          f"{result['robot_resets']} times",
           file=sys.stderr)
     return 1 if result["emulator_error"] else 0
 
@@ -226,23 +228,33 @@ def fuzz(emu, duration_s: float, seed: int = 0, rate_hz: float = 500.0,
         with SerialDriver(emu.serial.link.path, read_timeout_s=0.05, hello_timeout_s=2.0) as d:
             gen = HostileCommands(d.limits, seed)
             period = 1.0 / rate_hz
-            next_t = t_print = time.perf_counter()
+            next_t = t_print = next_check = time.perf_counter()
             while thread.is_alive() and time.perf_counter() - t0 < duration_s:
+                step = "read"
                 try:
                     s = d.read()
                     out["reads"] += 1
                     if s.faults & (Fault.WATCHDOG | Fault.DISARMED):
+                        step = "arm"
                         d.arm()
                         out["arms"] += 1
+                    step = "write"
                     d.write(gen.next())
                     out["commands"] += 1
-                except DriverTimeout:
-                    out["read_timeouts"] += 1
+                except DriverTimeout:         # a late hub: a read with no state, a write blocked
+                    out[f"{step}_timeouts"] += 1
                 except DriverDisconnected:
                     out["disconnects"] += 1
                 except DriverError as e:      # an Arm refused while the hub is busy: try again
                     out[type(e).__name__] += 1
                 now = time.perf_counter()
+                if now >= next_check:
+                    # Hostile commands can walk the robot off the terrain's edge into free fall,
+                    # where nothing presses on a foot any more: put it back, as a bench would.
+                    next_check = now + 1.0
+                    if emu.world.base_pose().pos[2] < emu.world.terrain.heights.min() - 0.5:
+                        emu.reset_robot()
+                        out["robot_resets"] += 1
                 if now - t_print >= progress_s:
                     t_print = now
                     sat = emu.serial.saturate
@@ -261,7 +273,8 @@ def fuzz(emu, duration_s: float, seed: int = 0, rate_hz: float = 500.0,
     result = {"elapsed_s": time.perf_counter() - t0, "seed": seed,
               "emulator_error": error[0] if error else None,
               "patterns": dict(gen.counts) if gen else {}}
-    for k in ("reads", "commands", "arms", "read_timeouts", "disconnects"):
+    for k in ("reads", "commands", "arms", "read_timeouts", "write_timeouts", "disconnects",
+              "robot_resets"):
         result[k] = out.pop(k, 0)
     result["other_errors"] = dict(out)
     return result

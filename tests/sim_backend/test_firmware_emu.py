@@ -210,6 +210,7 @@ def test_fuzz_cli_runs_the_emulator_against_hostile_commands(tmp_path):
     assert "emulator ran throughout" in p.stderr and "saturated readings" in p.stderr
     out = json.loads(report.read_text())
     assert out["fuzz"]["emulator_error"] is None and out["fuzz"]["commands"] > 100
+    assert out["fuzz"]["robot_resets"] == out["resets"] == 0         # 2 s: still on the terrain
     assert out["commands"] > 100 and "saturated" in out["serial"]
     bad = subprocess.run([sys.executable, "-m", "runtime.cli", "firmware-sim", "--pty",
                           "--fuzz-s", "3", "--duration", "1"],
