@@ -30,12 +30,14 @@ TRAILER = struct.Struct("<II")          # seq, CRC-32 (IEEE 802.3, as zlib.crc32
 MAX_BODY = MAX_PAYLOAD + TRAILER.size
 MAX_FRAME = cobs.max_encoded_len(MAX_BODY)   # without the delimiter
 DELIMITER = b"\x00"
-# The control thread's decode budget per read (SerialDriver). The costliest frames are full
-# RobotStates with a good CRC, about 6-16 µs each to decode here, the costliest bytes a stream of
-# one-byte frames (01 00, about 0.9 µs a frame): 8 frames and 2 kB stay under 0.2 ms either way,
-# and still take in four times the state stream of a 1 kHz hub read at 500 Hz.
-FEED_FRAMES = 8
-FEED_BYTES = 2048
+# The control thread's decode budget per read (SerialDriver). The costliest bytes are a stream of
+# one-byte frames (01 00, about 1 µs a frame), the costliest frames full RobotStates with a good
+# CRC (6 µs each on a quiet machine, 2-3 times that under load). 16 frames and 4 kB keep a flood
+# of either near 0.1 ms, and take in eight times the state stream of a 1 kHz hub read at 500 Hz:
+# a host starved to a fraction of its rate still catches up with the stream instead of reading
+# ever older states.
+FEED_FRAMES = 16
+FEED_BYTES = 4096
 _RUN = re.compile(b"[^\x00]+")     # one frame (or the start of one) between delimiters
 SEQ_MOD = 1 << 32
 CRC_RESIDUE = 0x2144DF1C                # zlib.crc32(data + crc32(data) as u32 LE), any data

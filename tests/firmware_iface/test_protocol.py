@@ -415,7 +415,8 @@ def test_a_64k_flood_of_one_byte_frames_is_worked_off_a_budget_at_a_time():
     flood = b"\x01\x00" * 32768
     state = P.encode(RobotState(t_s=1.0), 5)
     assert dec.feed(flood + state) == [] and dec.backlog
-    assert dec.stats.frames == P.FEED_FRAMES and dec.pending == len(flood) + len(state) - 16
+    assert dec.stats.frames == P.FEED_FRAMES
+    assert dec.pending == len(flood) + len(state) - 2 * P.FEED_FRAMES
     calls, out = 1, []
     while dec.backlog:
         out += dec.feed(b"")
