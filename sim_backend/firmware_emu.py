@@ -8,7 +8,10 @@ is the firmware's side of the wire and its safety behaviour:
   hellos or anything the firmware sends itself;
 - on expiry, or on Disarm / exit motor mode: the safe output (damping, or torque off) with the
   fault latched until an explicit re-arm (Arm frame, enter-motor-mode frame);
-- fault injection on the link: drop, delay, duplicate, corrupt bytes, disconnect.
+- fault injection on the link: drop, delay, duplicate, corrupt bytes, disconnect;
+- readings saturated to what each wire can carry (a foot pressed into the ground can read more
+  than the serial protocol's 1 000 N): the value is clipped and counted, never a reason to stop
+  sending; a non-finite value is sent as 0 with Fault.BAD_READING.
 
 Real time: `Emulator.run()` steps the physics at its own rate against the wall clock and answers
 frames as they arrive (select on the pty). Lockstep: `Emulator.advance(dt)` is a SimClock hook.
@@ -30,7 +33,7 @@ import numpy as np
 
 from firmware_iface import can_protocol as cp
 from firmware_iface import protocol as P
-from firmware_iface.messages import N_JOINTS, Fault, JointCommand, RobotState
+from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, RobotState
 from sim_backend.driver import SimDriver
 from sim_backend.world import SimWorld
 
@@ -54,6 +57,100 @@ class FaultInjection:
                 raise ValueError(f"{name} must be in [0, 1], got {p}")
         if not 0.0 <= self.delay_s <= 5.0:
             raise ValueError(f"delay_s must be in [0, 5] s, got {self.delay_s}")
+
+
+def _f32_inside(lo: float, hi: float) -> tuple[float, float]:
+    """[lo, hi] shrunk to float32 values inside it: the serial wire sends float32, and a limit
+    such as 2π rounds up past itself, which the receiver refuses."""
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    if float(lo32) < lo:          # compared as float64: numpy would compare a float32 with a
+        lo32 = np.nextafter(lo32, np.float32(np.inf))       # Python float in float32
+    if float(hi32) > hi:
+        hi32 = np.nextafter(hi32, np.float32(-np.inf))
+    return float(lo32), float(hi32)
+
+
+class Saturator:
+    """Clips each reading of a RobotState into one wire's encodable range, as sensor firmware
+    saturates rather than stop reporting; counts the values it changed, per field."""
+
+    FIELDS = ("q", "qd", "tau", "foot_force", "imu_gyro", "imu_accel")
+
+    def __init__(self, wire: str, bounds: dict[str, tuple[float, float]]):
+        self.wire = wire
+        self.bounds = bounds
+        sizes = {"q": N_JOINTS, "qd": N_JOINTS, "tau": N_JOINTS, "foot_force": 3 * N_LEGS,
+                 "imu_gyro": 3, "imu_accel": 3}
+        self._sizes = [sizes[f] for f in self.FIELDS]
+        self._lo = np.concatenate([np.full(sizes[f], bounds[f][0]) for f in self.FIELDS])
+        self._hi = np.concatenate([np.full(sizes[f], bounds[f][1]) for f in self.FIELDS])
+        self.counts: collections.Counter = collections.Counter()   # values clipped per field
+        self.readings = 0          # readings with at least one value clipped or replaced
+        self.non_finite = 0        # values that were NaN or inf (sent as 0, BAD_READING)
+
+    @classmethod
+    def serial(cls) -> "Saturator":
+        L = P.WIRE_LIMITS
+        b = {f: _f32_inside(-L[k], L[k]) for f, k in (("q", "q"), ("qd", "qd"), ("tau", "tau"),
+             ("foot_force", "foot_force"), ("imu_gyro", "imu_gyro"), ("imu_accel", "imu_accel"))}
+        return cls("serial", b)
+
+    @classmethod
+    def can(cls, r: cp.MitRanges) -> "Saturator":
+        i16 = 32767
+        return cls("can", {"q": (-r.p_max_rad, r.p_max_rad), "qd": (-r.v_max_rads, r.v_max_rads),
+                           "tau": (-r.t_max_nm, r.t_max_nm),
+                           "foot_force": (-i16 * cp.FOOT_FORCE_N, i16 * cp.FOOT_FORCE_N),
+                           "imu_gyro": (-i16 * cp.GYRO_RADS, i16 * cp.GYRO_RADS),
+                           "imu_accel": (-i16 * cp.ACCEL_MS2, i16 * cp.ACCEL_MS2)})
+
+    def __call__(self, s: RobotState) -> RobotState:
+        """s, saturated in place."""
+        a = np.concatenate([s.q, s.qd, s.tau, s.foot_force.ravel(), s.imu_gyro, s.imu_accel])
+        d = a - self._lo        # argmin stops at the first NaN: one pass is the finite check too
+        quat_ok = _unit_quaternion(s.imu_quat_xyzw)
+        if d[d.argmin()] >= 0.0 and quat_ok:
+            d = self._hi - a
+            if d[d.argmin()] >= 0.0:
+                return s
+        bad = ~np.isfinite(a)
+        if bad.any():
+            self.non_finite += int(bad.sum())
+            a[bad] = 0.0
+            s.faults |= Fault.BAD_READING
+        c = np.clip(a, self._lo, self._hi)
+        changed = (c != a) | bad
+        off = 0
+        for f, n in zip(self.FIELDS, self._sizes):
+            k = int(np.count_nonzero(changed[off:off + n]))
+            if k:
+                if not self.counts[f]:
+                    log.warning("%s: %s saturated to [%g, %g] (first of its kind; counted in "
+                                "stats)", self.wire, f, *self.bounds[f])
+                self.counts[f] += k
+                setattr(s, f, c[off:off + n].reshape(np.shape(getattr(s, f))))
+            off += n
+        if not quat_ok:
+            q = np.asarray(s.imu_quat_xyzw, dtype=float)
+            n = float(np.linalg.norm(q)) if np.isfinite(q).all() else 0.0
+            if n > 0.0:
+                s.imu_quat_xyzw = q / n
+            else:
+                s.imu_quat_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
+                s.faults |= Fault.BAD_READING
+                self.non_finite += 1
+            self.counts["imu_quat_xyzw"] += 1
+        self.readings += 1
+        return s
+
+    def stats(self) -> dict:
+        return {"readings": self.readings, "values": dict(self.counts),
+                "non_finite": self.non_finite}
+
+
+def _unit_quaternion(q) -> bool:
+    x, y, z, w = np.asarray(q, dtype=float).tolist()
+    return 0.9 < x * x + y * y + z * z + w * w < 1.1    # inside what both wires accept
 
 
 @dataclass
@@ -203,16 +300,39 @@ class FirmwareCore:
 
 
 # -- serial ---------------------------------------------------------------------------------------
+def check_link_path(path: str, own: str | None = None) -> None:
+    """Raise FileExistsError unless `path` may become the emulator's pty symlink: absent, our own
+    link (to `own`), or a dangling link to a /dev/pts entry (left by an emulator that died).
+    Anything else (a file, a directory, a link to a real serial port or to a live pty) belongs
+    to someone else and is never replaced or deleted."""
+    if not os.path.lexists(path):
+        return
+    if os.path.islink(path):
+        target = os.readlink(path)
+        if own is not None and target == own:
+            return
+        if target.startswith("/dev/pts/") and not os.path.exists(target):
+            return
+        raise FileExistsError(f"--link {path}: exists as a symlink to {target}, not one this "
+                              f"emulator left; remove it or choose another path")
+    kind = "directory" if os.path.isdir(path) else "file"
+    raise FileExistsError(f"--link {path}: exists as a {kind}, not a symlink this emulator made; "
+                          f"remove it or choose another path")
+
+
 class PtyLink:
     """The hub end of a pseudo-terminal: the host opens `path` (or the stable `link` symlink,
     like a udev name) with pyserial. `unplug()` closes it; `replug()` makes a new one."""
 
     def __init__(self, link: str | None = None):
+        if link:
+            check_link_path(link)
         self.link = link
         self.master = -1
         self._slave = -1
         self.path = ""
         self.tx_dropped = 0
+        self._own = None         # the pty our link points to
         self.replug()
 
     @property
@@ -222,6 +342,15 @@ class PtyLink:
     def replug(self) -> None:
         if self.connected:
             return
+        if self.link and self._own is not None:
+            # Checked again: the path was free when the emulator started, but it is replaced
+            # on every replug and something else may have taken it meanwhile. The bench then
+            # goes on without its link rather than stop.
+            try:
+                check_link_path(self.link, own=self._own)
+            except FileExistsError as e:
+                log.error("%s; the pty goes on without it", e)
+                self.link = None
         self.master, self._slave = os.openpty()
         # Raw before anyone looks: a cooked pty would echo, and rewrite \n and \r in binary frames.
         tty.setraw(self._slave)
@@ -231,15 +360,17 @@ class PtyLink:
             tmp = f"{self.link}.tmp{os.getpid()}"
             os.symlink(self.path, tmp)
             os.replace(tmp, self.link)
+            self._own = self.path
         log.info("pty %s%s", self.path, f" (link {self.link})" if self.link else "")
 
     def unplug(self) -> None:
         if not self.connected:
             return
-        if self.link:
+        if self.link and self._own is not None:
             try:
-                os.unlink(self.link)
-            except FileNotFoundError:
+                if os.readlink(self.link) == self._own:    # only the link we made
+                    os.unlink(self.link)
+            except OSError:      # gone, or no longer a symlink: not ours to remove
                 pass
         os.close(self.master)
         os.close(self._slave)
@@ -287,6 +418,7 @@ class SerialFirmware:
         self.faults = faults or FaultInjection()
         self.info = info
         self.decoder = P.FrameDecoder()
+        self.saturate = Saturator.serial()
         self.tx_seq = 0
         self.rx_counts: collections.Counter = collections.Counter()
         self.stale_commands = 0
@@ -367,12 +499,13 @@ class SerialFirmware:
 
     def _send_state(self, now: float) -> None:
         self._last_state_t = now
-        self.send(self.core.state(), now)
+        self.send(self.saturate(self.core.state()), now)
 
     def stats(self) -> dict:
         return {"decoder": self.decoder.stats.as_dict(), "rx": dict(self.rx_counts),
                 "stale_commands": self.stale_commands, "rx_dropped": self.rx_dropped,
-                "tx_frames": self.tx_seq, "tx_dropped": self.link.tx_dropped}
+                "tx_frames": self.tx_seq, "tx_dropped": self.link.tx_dropped,
+                "saturated": self.saturate.stats()}
 
 
 # -- CAN ------------------------------------------------------------------------------------------
@@ -386,6 +519,7 @@ class CanFirmware:
         self.ids = ids or cp.CanIds()
         self.ids.check()
         self.ranges = ranges or cp.MitRanges()
+        self.saturate = Saturator.can(self.ranges)
         self.faults = faults or FaultInjection()
         self._joint_of = {nid: j for j, nid in enumerate(self.ids.joint_ids)}
         self._pending: list[int] = []
@@ -444,7 +578,7 @@ class CanFirmware:
 
     def cycle(self, now: float) -> None:
         """End of a firmware cycle: node replies, then one foot and IMU sample."""
-        s = self.core.state()
+        s = self.saturate(self.core.state())
         r = self.ranges
         for j in self._pending:
             nid = self.ids.joint_ids[j]
@@ -474,6 +608,8 @@ class Emulator:
     truth: list = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
     _unplug_window: tuple | None = None
+    _reset_requested: bool = False
+    resets: int = 0
 
     @property
     def cycle_s(self) -> float:
@@ -503,6 +639,18 @@ class Emulator:
     def stop(self) -> None:
         self._stop.set()
 
+    def reset_robot(self) -> None:
+        """Put the robot back at rest on the terrain's origin before the next cycle (the bench
+        picks up a robot that walked off the edge). Safe from any thread."""
+        self._reset_requested = True
+
+    def _reset_now(self) -> None:
+        from control.standup import REST_Q
+
+        self._reset_requested = False
+        self.world.reset_robot(REST_Q, (0.0, 0.0, self.world.rest_height(REST_Q)))
+        self.resets += 1
+
     def unplug(self, after_s: float = 0.0, for_s: float = 1.0) -> None:
         """Pull the serial cable after_s from now, for for_s seconds. Safe from any thread: the
         emulator's own loop does it between cycles."""
@@ -522,6 +670,8 @@ class Emulator:
             now = time.perf_counter()
             if duration_s is not None and now - t0 >= duration_s:
                 break
+            if self._reset_requested:
+                self._reset_now()
             window = self._unplug_window
             if self.serial is not None and window is not None:
                 link = self.serial.link
@@ -570,7 +720,7 @@ class Emulator:
         self.world.close()
 
     def summary(self) -> dict:
-        out = {"cycles": self.cycles, "late_cycles": self.late_cycles,
+        out = {"cycles": self.cycles, "late_cycles": self.late_cycles, "resets": self.resets,
                "commands": self.core.commands, "ignored_disarmed": self.core.ignored_disarmed,
                "clamped": self.core.clamped, "faults": int(self.core.faults),
                "watchdog_trips": self.core.trips,
@@ -582,5 +732,6 @@ class Emulator:
             out["serial"] = self.serial.stats()
         if self.can is not None:
             out["can"] = {"rx_frames": self.can.rx_frames, "rx_malformed": self.can.rx_malformed,
-                          "tx_frames": self.can.tx_frames}
+                          "tx_frames": self.can.tx_frames,
+                          "saturated": self.can.saturate.stats()}
         return out
