@@ -9,6 +9,13 @@ Bus errors are counted and surfaced: error frames, malformed or unexpected frame
 sends go into `bus` counters, and the next reading carries Fault.COMMS. Arming is explicit
 (`arm()` sends enter-motor-mode to every node); after a bus failure the driver reopens the bus
 but stays disarmed.
+
+Sensors stream on their own: each foot and each of the IMU's three frames is stamped when it
+arrives, and a reading whose IMU or foot sample is older than `imu_stale_s` / `foot_stale_s`
+carries Fault.STALE (the values are still the last ones received). MIT replies carry no fault
+bits, so a node's command timeout is inferred: with `node_watchdog_s` set, a gap between two
+commands close to it (a stalled host) latches WATCHDOG | DISARMED, sends exit-motor-mode to
+every node so that all of them agree, and keeps the driver disarmed until `arm()`.
 """
 from __future__ import annotations
 
@@ -22,6 +29,10 @@ from firmware_iface import can_protocol as cp
 from firmware_iface.driver import RobotDriver
 from firmware_iface.errors import DriverDisconnected, DriverOpenError
 from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, JointLimits, RobotState
+
+# A command gap this close to the nodes' timeout may already have tripped them: frames queue on
+# the bus and a node's cycle is not the host's.
+NODE_WATCHDOG_MARGIN = 0.8
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +57,14 @@ class CanDriver(RobotDriver):
     def __init__(self, interface: str = "socketcan", channel: str = "can0",
                  ids: cp.CanIds | None = None, ranges: cp.MitRanges | None = None,
                  read_timeout_s: float = 0.05, limits: JointLimits | None = None,
-                 reconnect_s: float = 0.2, clock=None):
+                 reconnect_s: float = 0.2, clock=None, imu_stale_s: float = 0.03,
+                 foot_stale_s: float = 0.03, node_watchdog_s: float | None = None):
         super().__init__(limits, read_timeout_s)
+        if not (imu_stale_s > 0 and foot_stale_s > 0):
+            raise ValueError("imu_stale_s and foot_stale_s must be > 0")
+        self.imu_stale_s = float(imu_stale_s)
+        self.foot_stale_s = float(foot_stale_s)
+        self.node_watchdog_s = node_watchdog_s or None
         # MIT replies carry no time: readings are stamped with the host's clock when read.
         self._now = clock.now if clock is not None else time.perf_counter
         self.interface = interface
@@ -72,6 +89,10 @@ class CanDriver(RobotDriver):
         self.accel = np.zeros(3)
         self._errors_seen = 0
         self._next_retry = 0.0
+        self.foot_t = np.full(N_LEGS, -np.inf)     # host time each foot's newest frame arrived
+        self.imu_t = np.full(3, -np.inf)           # ... and the IMU's quaternion, gyro, accel
+        self.latched = Fault.NONE
+        self._last_cmd_t: float | None = None
 
     # -- bus ------------------------------------------------------------------------------------
     def _open(self) -> None:
@@ -164,12 +185,16 @@ class CanDriver(RobotDriver):
             elif aid in self._foot_of:
                 k = self._foot_of[aid]
                 self.foot_force[k], self.foot_contact[k], _ = cp.unpack_foot(data)
+                self.foot_t[k] = self._now()
             elif aid == ids.imu_id:
                 self.quat = cp.unpack_quat(data)
+                self.imu_t[0] = self._now()
             elif aid == ids.imu_id + 1:
                 self.gyro = cp.unpack_vec3(data, cp.GYRO_RADS)
+                self.imu_t[1] = self._now()
             elif aid == ids.imu_id + 2:
                 self.accel = cp.unpack_vec3(data, cp.ACCEL_MS2)
+                self.imu_t[2] = self._now()
             elif aid in self._joint_of:
                 pass     # another host's command to a node (or our own echo): not a reading
             else:
@@ -212,11 +237,15 @@ class CanDriver(RobotDriver):
                 return None
             self._drain(left)
         self.fresh[:] = False
-        faults = Fault.NONE if self.armed else Fault.DISARMED
+        faults = (Fault.NONE if self.armed else Fault.DISARMED) | self.latched
         if self._errors != self._errors_seen:
             faults |= Fault.COMMS
             self._errors_seen = self._errors
-        return RobotState(t_s=self._now(), q=self.q.copy(), qd=self.qd.copy(),
+        now = self._now()
+        if (now - self.imu_t).max() > self.imu_stale_s or (now - self.foot_t).max() > self.foot_stale_s:
+            faults |= Fault.STALE
+            self.health.stale_readings += 1
+        return RobotState(t_s=now, q=self.q.copy(), qd=self.qd.copy(),
                           tau=self.tau.copy(), foot_contact=self.foot_contact.copy(),
                           foot_force=self.foot_force.copy(), imu_quat_xyzw=self.quat.copy(),
                           imu_gyro=self.gyro.copy(), imu_accel=self.accel.copy(), faults=faults)
@@ -225,6 +254,17 @@ class CanDriver(RobotDriver):
         self._ensure_bus()
         r = self.ranges
         self.fresh[:] = False
+        if self.armed and self.node_watchdog_s is not None:
+            now = self._now()
+            gap = now - self._last_cmd_t
+            if gap >= NODE_WATCHDOG_MARGIN * self.node_watchdog_s:
+                self.health.firmware_faults += 1
+                self.latched |= Fault.WATCHDOG | Fault.DISARMED
+                self.armed = False
+                log.error("CAN %s: %.0f ms since the last command, the nodes' watchdog is %.0f ms: "
+                          "treated as tripped; exit motor mode, disarmed until arm()",
+                          self.channel, gap * 1e3, self.node_watchdog_s * 1e3)
+            self._last_cmd_t = now
         if not self.armed:
             # Nodes out of motor mode ignore commands but still answer: poll them with a
             # frame that cannot move anything.
@@ -241,6 +281,8 @@ class CanDriver(RobotDriver):
         self._ensure_bus()
         self._broadcast(cp.ENTER_MOTOR_MODE)
         self.armed = True
+        self.latched = Fault.NONE
+        self._last_cmd_t = self._now()           # the nodes' watchdog counts from the arm
         log.info("CAN %s: all %d nodes in motor mode", self.channel, N_JOINTS)
 
     def disarm(self) -> None:

@@ -35,6 +35,8 @@ class DriverHealth:
     writes: int = 0
     read_timeouts: int = 0
     bad_readings: int = 0
+    stale_readings: int = 0         # readings with an IMU or foot sample past its freshness limit
+    firmware_faults: int = 0        # latched firmware faults (watchdog, disarm, e-stop) while armed
     rejected_commands: int = 0
     transport_errors: int = 0
     disconnects: int = 0

@@ -32,6 +32,20 @@ class Fault(enum.IntFlag):
     ESTOP = 1 << 5
     DISARMED = 1 << 6           # torque off until an explicit arm
     COMMS = 1 << 7              # transport-level trouble (CRC storm, gaps)
+    STALE = 1 << 8              # host: an IMU or foot sample older than its freshness limit
+
+
+# Faults after which the motors are (or must be) in the firmware's safe output until an explicit
+# arm: the supervisor stops the controller for good on any of them. BAD_READING, COMMS and STALE
+# are the host's judgement of one reading and clear with the next good one.
+LATCHING_FAULTS = (Fault.WATCHDOG | Fault.HOST_SKIPPED | Fault.OVER_TORQUE | Fault.OVER_TEMPERATURE
+                   | Fault.ESTOP | Fault.DISARMED)
+
+
+def fault_names(faults: int) -> str:
+    """'WATCHDOG|DISARMED' for a set of fault bits ('NONE' for none)."""
+    names = [f.name for f in Fault if f and int(faults) & f]
+    return "|".join(names) if names else "NONE"
 
 
 def _vec(n: int):

@@ -8,6 +8,14 @@ Unplug: a SerialException becomes DriverDisconnected (the loop goes to its safe 
 later reads and writes try to reopen the port every `reconnect_s`. After a reconnect the driver
 is disarmed: it sends no command until `arm()` is called again, and the hub's latched watchdog
 fault keeps the motors in their safe output until then too.
+
+A fault the hub latches while armed (a FaultReport, or a state carrying a LATCHING_FAULTS bit)
+disarms the driver the same way: every later reading carries DISARMED and the hub's bits, so the
+supervisor stops the run; only `arm()` clears them. Only a Hello from a hub (role, protocol,
+joint count, a command watchdog) is accepted, on connect and mid-session: a port that echoes
+the host's own Hello back is refused. The hub samples every sensor into its state frame, whose
+`t_s` is the sample time: a state whose hub time has not moved on within the freshness limit
+(the lower of imu_stale_s and foot_stale_s) carries Fault.STALE.
 """
 from __future__ import annotations
 
@@ -19,13 +27,33 @@ from dataclasses import asdict, dataclass
 from firmware_iface import protocol as P
 from firmware_iface.driver import RobotDriver
 from firmware_iface.errors import DriverDisconnected, DriverError, DriverOpenError, DriverTimeout
-from firmware_iface.messages import N_JOINTS, Fault, JointCommand, JointLimits, RobotState
+from firmware_iface.messages import (LATCHING_FAULTS, N_JOINTS, Fault, JointCommand, JointLimits,
+                                     RobotState, fault_names)
 
 log = logging.getLogger(__name__)
 
 
 class ArmRefused(DriverError):
     """The hub did not confirm an Arm (a fault it will not clear, or no answer)."""
+
+
+PUMP_MAX_BYTES = 65536          # bytes taken in per pump (the rest waits for the next)
+TTY_CHUNK = 4095                # a read this long found the tty's line buffer full
+MAX_HUB_WATCHDOG_MS = 2000      # a dead host's last setpoint must not drive the robot longer
+
+
+def hello_problem(h: P.Hello) -> str | None:
+    """Why a Hello is not one this host can drive motors behind, or None when it is."""
+    if h.role != "hub":
+        return (f"the peer's Hello has role {h.role!r}, not 'hub': the port echoes what it is "
+                "sent (a loopback, a tty with echo on) or another host is on it")
+    if h.version != P.PROTOCOL_VERSION or h.n_joints != N_JOINTS:
+        return (f"hub speaks protocol {h.version} with {h.n_joints} joints; this build needs "
+                f"{P.PROTOCOL_VERSION} with {N_JOINTS}")
+    if not 0 < h.watchdog_ms <= MAX_HUB_WATCHDOG_MS:
+        return (f"hub reports a command watchdog of {h.watchdog_ms} ms; a hub must stop the "
+                f"motors within 1 .. {MAX_HUB_WATCHDOG_MS} ms of the last command")
+    return None
 
 
 @dataclass
@@ -39,6 +67,7 @@ class LinkStats:
     states: int = 0
     stale_states: int = 0           # duplicates or reordered old states, dropped
     fault_reports: int = 0
+    refused_hellos: int = 0         # Hellos not from a hub (an echo, another host) or unusable
     commands_sent: int = 0
     commands_suppressed: int = 0    # not sent because the driver is disarmed
     arms: int = 0
@@ -50,8 +79,13 @@ class LinkStats:
 class SerialDriver(RobotDriver):
     def __init__(self, port: str, baud: int = 1_000_000, read_timeout_s: float = 0.05,
                  limits: JointLimits | None = None, reconnect_s: float = 0.2,
-                 hello_timeout_s: float = 0.5, write_timeout_s: float = 0.02):
+                 hello_timeout_s: float = 0.5, write_timeout_s: float = 0.02,
+                 imu_stale_s: float = 0.03, foot_stale_s: float = 0.03):
         super().__init__(limits, read_timeout_s)
+        if not (imu_stale_s > 0 and foot_stale_s > 0):
+            raise ValueError("imu_stale_s and foot_stale_s must be > 0")
+        # IMU and feet share the state frame's sample time: the stricter limit holds for both
+        self.stale_s = min(float(imu_stale_s), float(foot_stale_s))
         self.port = port
         self.baud = int(baud)
         self.reconnect_s = float(reconnect_s)
@@ -61,6 +95,7 @@ class SerialDriver(RobotDriver):
         self.decoder = P.FrameDecoder()
         self.hub: P.Hello | None = None
         self.last_fault: P.FaultReport | None = None
+        self.latched = Fault.NONE         # hub fault bits seen since the last arm()
         self.armed = False
         self._ser = None
         self._seq = 0
@@ -70,6 +105,8 @@ class SerialDriver(RobotDriver):
         self._next_retry = 0.0
         self._pongs: dict[int, float] = {}
         self._rejected_seen = 0
+        self._sample_t: float | None = None      # newest hub sample time used ...
+        self._sample_host_t = 0.0                # ... and the host time it first arrived
 
     # -- connection -----------------------------------------------------------------------------
     def _open(self) -> None:
@@ -87,6 +124,7 @@ class SerialDriver(RobotDriver):
         self._ser = ser
         self.decoder.reset()
         self._newest, self._newest_seq, self._fresh = None, None, False
+        self._sample_t = None
         self.hub = None
         self.armed = False
         try:
@@ -113,11 +151,6 @@ class SerialDriver(RobotDriver):
             self._drop()
             raise DriverOpenError(f"{self.port}: {e}") from None
         h = self.hub
-        if h.version != P.PROTOCOL_VERSION or h.n_joints != N_JOINTS:
-            self._drop()
-            raise DriverOpenError(f"{self.port}: hub speaks protocol {h.version} with "
-                                  f"{h.n_joints} joints; this build needs {P.PROTOCOL_VERSION} "
-                                  f"with {N_JOINTS}")
         log.info("hub on %s: %s, protocol %d, watchdog %d ms", self.port, h.info, h.version,
                  h.watchdog_ms)
 
@@ -186,7 +219,14 @@ class SerialDriver(RobotDriver):
         try:
             if wait_s > 0 and not ser.in_waiting:
                 select.select([ser.fileno()], [], [], wait_s)
-            data = ser.read(65536)
+            data = chunk = ser.read(PUMP_MAX_BYTES)
+            # A tty hands over at most its line buffer (4 KB) per read and refills it a moment
+            # later: after a stall, take the whole backlog now, so that the newest state (and a
+            # fault report) is used this tick rather than 4 KB of old ones per tick.
+            while len(chunk) >= TTY_CHUNK and len(data) < PUMP_MAX_BYTES:
+                select.select([ser.fileno()], [], [], 0.002)
+                chunk = ser.read(PUMP_MAX_BYTES - len(data))
+                data += chunk
         except (serial.SerialException, OSError, TypeError) as e:
             # TypeError: pyserial on a port closed under it
             raise self._lost(f"read failed: {e}") from None
@@ -201,19 +241,36 @@ class SerialDriver(RobotDriver):
                 return
             self.link.states += 1
             self._newest, self._newest_seq, self._fresh = msg, seq, True
+            if msg.faults & LATCHING_FAULTS and self.armed:
+                self._latch(msg.faults & LATCHING_FAULTS, "in its state")
         elif isinstance(msg, P.FaultReport):
             self.link.fault_reports += 1
             self.last_fault = msg
-            log.warning("hub fault %s: %s", msg.faults, msg.reason)
+            # a report means a fault latched, whatever its bits: the hub is in its safe output
+            self._latch(msg.faults | Fault.DISARMED, f"reported: {msg.reason}")
         elif isinstance(msg, P.Hello):
+            problem = hello_problem(msg)
+            if problem is not None:
+                self.link.refused_hellos += 1
+                if self.hub is None:
+                    raise DriverOpenError(f"{self.port}: {problem}")
+                raise self._lost(f"Hello mid-session refused: {problem}")
             if self.hub is not None:
-                log.warning("hub on %s restarted (new Hello); disarmed", self.port)
-                self.armed = False
+                self._latch(Fault.DISARMED, "the hub restarted: a new Hello")
             self.hub = msg
             self.decoder.reset_sequence()
             self._newest_seq = None
+            self._sample_t = None              # a restarted hub's clock starts again
         elif isinstance(msg, P.Pong):
             self._pongs[msg.nonce] = time.perf_counter()
+
+    def _latch(self, faults: Fault, how: str) -> None:
+        if self.armed:
+            self.health.firmware_faults += 1
+            log.error("hub on %s latched %s (%s): disarmed until arm()", self.port,
+                      fault_names(faults), how)
+        self.armed = False
+        self.latched |= faults
 
     # -- RobotDriver hooks ----------------------------------------------------------------------
     def _read(self, timeout_s: float) -> RobotState | None:
@@ -227,8 +284,15 @@ class SerialDriver(RobotDriver):
             self._pump(left)
         self._fresh = False
         s = self._newest
+        now = time.perf_counter()
+        if self._sample_t is None or s.t_s > self._sample_t:
+            self._sample_t, self._sample_host_t = s.t_s, now
+        elif now - self._sample_host_t > self.stale_s:
+            s.faults |= Fault.STALE             # new frames, but the hub's sample is old
+            self.health.stale_readings += 1
         if not self.armed:
             s.faults |= Fault.DISARMED
+        s.faults |= self.latched
         rejected = self.decoder.stats.rejected
         if rejected != self._rejected_seen:
             s.faults |= Fault.COMMS           # frames were lost to corruption since the last read
@@ -262,6 +326,7 @@ class SerialDriver(RobotDriver):
             if self._fresh and s is not None and not s.faults & (Fault.DISARMED | Fault.WATCHDOG):
                 break
         self.armed = True
+        self.latched = Fault.NONE
         self.link.arms += 1
         log.info("hub on %s armed", self.port)
 

@@ -168,11 +168,14 @@ def build_driver(cfg: Config, clock: Clock | None = None) -> RobotDriver:
     if d.kind == "serial":
         from firmware_iface.serial_driver import SerialDriver
         return SerialDriver(d.port, baud=d.baud, read_timeout_s=d.read_timeout_s,
-                            reconnect_s=d.reconnect_s, hello_timeout_s=d.hello_timeout_s)
+                            reconnect_s=d.reconnect_s, hello_timeout_s=d.hello_timeout_s,
+                            imu_stale_s=d.imu_stale_s, foot_stale_s=d.foot_stale_s)
     if d.kind == "can":
         from firmware_iface.can_driver import CanDriver
         return CanDriver(d.can_interface, d.can_channel, ids=can_ids(cfg), ranges=mit_ranges(cfg),
-                         read_timeout_s=d.read_timeout_s, reconnect_s=d.reconnect_s, clock=clock)
+                         read_timeout_s=d.read_timeout_s, reconnect_s=d.reconnect_s, clock=clock,
+                         imu_stale_s=d.imu_stale_s, foot_stale_s=d.foot_stale_s,
+                         node_watchdog_s=d.can_node_watchdog_s or None)
     raise ConfigError(f"[driver] kind: {d.kind!r} has no hardware driver (use build_sim_rig)")
 
 

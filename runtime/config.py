@@ -74,6 +74,15 @@ class DriverConfig:
                               doc="MIT fixed-point damping span 0 .. kd_max")
     can_t_max_nm: float = param(2.0, unit="N·m", lo=0.01, hi=200.0,
                                 doc="MIT fixed-point torque span ±t_max")
+    imu_stale_s: float = param(0.03, unit="s", lo=0.001, hi=1.0,
+                               doc="serial/CAN: a reading whose IMU sample is older than this is "
+                                   "stale (Fault.STALE: hold, then limp)")
+    foot_stale_s: float = param(0.03, unit="s", lo=0.001, hi=1.0,
+                                doc="serial/CAN: ... and likewise for any foot sensor's sample")
+    can_node_watchdog_s: float = param(0.1, unit="s", lo=0.0, hi=2.0,
+                                       doc="CAN: the actuator nodes' command timeout (their replies "
+                                           "carry no fault bits, so a command gap near it is taken "
+                                           "as a trip: limp until re-armed); 0: nodes have none")
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,11 @@
 """Safety supervisor between the controller and the driver.
 
-It decides, every tick, whether the controller's command may go out. A bad or missing reading
-holds the last good setpoint for a short grace period, then goes limp; a tilted body (a fall)
-goes limp at once. Whatever happens, the command sent is finite and inside the joint limits.
+It decides, every tick, whether the controller's command may go out. A bad, stale or missing
+reading holds the last good setpoint for a short grace period, then goes limp; a tilted body (a
+fall) goes limp at once; a latched firmware fault (watchdog, disarm, e-stop: LATCHING_FAULTS)
+goes limp at once and for good, recorded in `latched`: only a new run (the service's restart,
+whose start-up arms the hub explicitly) drives the motors again. Whatever happens, the command
+sent is finite and inside the joint limits.
 """
 from __future__ import annotations
 
@@ -12,7 +15,8 @@ import math
 
 import numpy as np
 
-from firmware_iface.messages import N_JOINTS, Fault, JointCommand, JointLimits, RobotState
+from firmware_iface.messages import (LATCHING_FAULTS, N_JOINTS, Fault, JointCommand, JointLimits,
+                                     RobotState, fault_names)
 
 log = logging.getLogger(__name__)
 
@@ -41,19 +45,35 @@ class Supervisor:
         self.mode = Mode.RUN
         self.reason = ""
         self.faults = 0
+        self.latched = Fault.NONE       # the firmware fault that stopped this run, if any
         self._bad_streak = 0
         self._last_good_q: np.ndarray | None = None
         self._last_cmd: JointCommand | None = None
 
     def reading_ok(self, state: RobotState | None) -> bool:
         """Update the mode from a reading (None = missing). True when the controller may run."""
-        if state is None or state.faults & Fault.BAD_READING:
+        if state is not None and state.faults & LATCHING_FAULTS:
+            if not self.latched:
+                self.latched = Fault(state.faults & LATCHING_FAULTS)
+                self.faults += 1
+                log.error("safety: firmware fault %s; the controller stops for this run",
+                          fault_names(self.latched))
+                self._enter(Mode.LIMP, f"firmware fault {fault_names(self.latched)}: motors in "
+                                       "the firmware's safe output until re-armed")
+            if np.isfinite(state.q).all():
+                self._last_good_q = state.q.copy()     # limp where the robot is now
+            return False
+        if self.latched:
+            return False
+        if state is None or state.faults & (Fault.BAD_READING | Fault.STALE):
             self.faults += 1
             self._bad_streak += 1
+            what = "stale sensor" if state is not None and state.faults & Fault.STALE else \
+                "bad or missing reading"
             if self._bad_streak > self.hold_ticks:
-                self._enter(Mode.LIMP, "readings bad or missing for too long")
+                self._enter(Mode.LIMP, f"{what}s for too long")
             elif self.mode == Mode.RUN:
-                self._enter(Mode.HOLD, "bad or missing reading")
+                self._enter(Mode.HOLD, what)
             return False
         self._bad_streak = 0
         self._last_good_q = state.q.copy()

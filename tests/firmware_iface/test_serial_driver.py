@@ -210,3 +210,148 @@ def test_unplug_raises_typed_error_loop_goes_safe_and_reconnects_disarmed(hub):
         assert hub.core.armed.all() and not hub.core.faults
     finally:
         d.close()
+
+
+def _fake_peer(answer):
+    """A raw pty whose far end runs answer(data) -> bytes on everything the host sends."""
+    import tty
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+
+    def serve():
+        import select
+        while not stop.is_set():
+            r, _, _ = select.select([master], [], [], 0.01)
+            if r:
+                try:
+                    data = os.read(master, 4096)
+                except OSError:
+                    return
+                out = answer(data)
+                if out:
+                    os.write(master, out)
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+
+    def close():
+        stop.set()
+        t.join(1)
+        os.close(master)
+        os.close(slave)
+    return os.ttyname(slave), close
+
+
+def test_a_port_that_echoes_its_input_is_refused_naming_the_echo():
+    path, close = _fake_peer(lambda data: data)        # a loopback: our own Hello comes back
+    try:
+        d = SerialDriver(path, hello_timeout_s=0.5)
+        with pytest.raises(DriverOpenError, match="role 'host', not 'hub'.*echoes"):
+            d.open()
+        assert d.link.refused_hellos == 1 and not d.connected
+    finally:
+        close()
+
+
+@pytest.mark.parametrize("hello, words", [
+    (P.Hello(role="hub", watchdog_ms=0), "watchdog of 0 ms"),
+    (P.Hello(role="hub", watchdog_ms=5000), "watchdog of 5000 ms"),
+    (P.Hello(role="hub", watchdog_ms=100, n_joints=8), "with 8 joints"),
+])
+def test_a_hub_without_a_usable_watchdog_or_layout_is_refused(hello, words):
+    path, close = _fake_peer(lambda data: P.encode(hello, 0))
+    try:
+        with pytest.raises(DriverOpenError, match=words):
+            SerialDriver(path, hello_timeout_s=0.5).open()
+    finally:
+        close()
+
+
+def test_a_hello_mid_session_is_checked_again(hub):
+    d = SerialDriver(hub.link_path, read_timeout_s=0.1).open()
+    try:
+        d.arm()
+        d.read()
+        # something that is not the hub speaks on the line (the emulator's end of the pty)
+        hub.emu.serial.link.write(P.encode(P.Hello(role="host", info="not a hub"), 7))
+        with pytest.raises(DriverDisconnected, match="Hello mid-session refused: .*role 'host'"):
+            for _ in range(50):
+                d.read()
+        assert d.link.refused_hellos == 1 and not d.armed
+    finally:
+        d.close()
+
+
+def test_a_hub_whose_samples_stop_advancing_gives_stale_readings(hub):
+    """New frames keep coming but carry the same sample time (the hub's sensor loop froze):
+    after the freshness limit every reading carries Fault.STALE."""
+    d = SerialDriver(hub.link_path, read_timeout_s=0.1, imu_stale_s=0.03, foot_stale_s=0.05).open()
+    try:
+        s = d.read()
+        assert not s.faults & Fault.STALE
+        core = hub.core
+        live = core.state
+        frozen_t = live().t_s
+
+        def frozen():
+            st = live()
+            st.t_s = frozen_t
+            return st
+        core.state = frozen
+        t0 = time.perf_counter()
+        first_stale = None
+        while time.perf_counter() - t0 < 0.3:
+            s = d.read()
+            if s.faults & Fault.STALE and first_stale is None:
+                first_stale = time.perf_counter() - t0
+        assert first_stale is not None and 0.02 < first_stale < 0.1, first_stale
+        assert s.faults & Fault.STALE and d.health.stale_readings > 5
+        core.state = live
+        assert wait_for(lambda: not d.read().faults & Fault.STALE, 0.5)
+    finally:
+        d.close()
+
+
+def test_a_stalled_host_leaves_run_on_the_tick_that_reads_the_hub_fault(hub):
+    """The host's loop stalls 0.3 s (a GC pause, a starved core): the hub's 100 ms watchdog
+    latches. The tick that reads its report takes the supervisor out of run, for good; the
+    driver sends nothing more until an explicit arm()."""
+    d = SerialDriver(hub.link_path, read_timeout_s=0.05).open()
+
+    class Hold:
+        done = False
+
+        def step(self, state, t_s):
+            return hold(state)
+
+    from runtime.safety import Supervisor
+    sup = Supervisor(d.limits, max_tilt_rad=1.5, hold_ticks=10)
+    loop = ControlLoop(WallClock(0.0002), d, Hold(), sup, rate_hz=200.0, stats_capacity=4096)
+    ticks = []
+
+    def on_tick(i, state, cmd):
+        seen = state is not None and bool(state.faults & Fault.WATCHDOG)
+        ticks.append((d.link.fault_reports, seen, sup.mode))
+        if i == 60:
+            time.sleep(0.3)                     # the stall
+    loop.on_tick = on_tick
+    try:
+        loop.prepare()                          # the gc work before the arm, as serve does
+        d.arm()
+        loop.run(0.9)
+        assert len(hub.core.trips) == 1 and hub.core.faults & Fault.WATCHDOG
+        first = next(k for k, (reports, seen, _) in enumerate(ticks) if reports or seen)
+        assert first == 61                      # the first tick after the stall reads it
+        assert all(mode == Mode.RUN for _, _, mode in ticks[:first])
+        assert all(mode == Mode.LIMP for _, _, mode in ticks[first:])
+        assert sup.latched & Fault.WATCHDOG and "WATCHDOG" in sup.reason
+        assert d.health.firmware_faults == 1 and not d.armed and d.latched & Fault.WATCHDOG
+        n = hub.core.commands
+        assert d.link.commands_suppressed >= len(ticks) - first - 1
+        s = d.read()
+        assert s.faults & Fault.WATCHDOG and s.faults & Fault.DISARMED
+        d.arm()                                 # the explicit re-arm clears it
+        assert not d.read().faults & (Fault.WATCHDOG | Fault.DISARMED) and not d.latched
+        assert hub.core.commands == n
+    finally:
+        d.close()

@@ -117,6 +117,33 @@ def test_fall_goes_limp():
     assert (drv.sent[-1].kp == 0).all()
 
 
+def test_a_latched_firmware_fault_goes_limp_in_the_same_tick_and_for_good():
+    """A watchdog latch in the hub's state takes the supervisor out of run on the tick that reads
+    it; good readings afterwards (a hub re-armed behind its back) never bring it back."""
+    from firmware_iface.messages import Fault
+    tripped = RobotState(faults=Fault.WATCHDOG | Fault.DISARMED)
+    drv = ScriptedDriver([RobotState()] * 3 + [tripped] + [RobotState()] * 20)
+    loop, sup = make_loop(drv, HoldController(), ticks_hold=5)
+    modes = []
+    loop.on_tick = lambda i, state, cmd: modes.append(sup.mode)
+    loop.run(duration_s=24 / 500)
+    assert modes[:3] == [Mode.RUN] * 3 and set(modes[3:]) == {Mode.LIMP}
+    assert sup.latched == Fault.WATCHDOG | Fault.DISARMED and "WATCHDOG|DISARMED" in sup.reason
+    assert all((c.kp == 0).all() and (c.tau_ff == 0).all() for c in drv.sent[3:])
+
+
+def test_a_stale_sensor_holds_then_limps():
+    from firmware_iface.messages import Fault
+    stale = [RobotState(faults=Fault.STALE) for _ in range(20)]
+    drv = ScriptedDriver([RobotState()] * 3 + stale)
+    loop, sup = make_loop(drv, HoldController(), ticks_hold=5)
+    modes = []
+    loop.on_tick = lambda i, state, cmd: modes.append(sup.mode)
+    loop.run(duration_s=23 / 500)
+    assert modes[3:8] == [Mode.HOLD] * 5 and modes[8] == Mode.LIMP == modes[-1]
+    assert "stale" in sup.reason and not sup.latched
+
+
 def test_loop_stats_count_ticks():
     drv = ScriptedDriver([])
     loop, _ = make_loop(drv, HoldController())
