@@ -287,3 +287,130 @@ def test_real_time_nodes_in_a_thread():
         emu.stop()
         t.join(5)
         emu.close()
+
+
+def _silence(nodes, arb_ids):
+    """Fault injection on the emulated bus: frames on these ids are no longer sent."""
+    send = nodes.emu.can._send
+
+    def filtered(arb_id, data):
+        if arb_id not in arb_ids:
+            send(arb_id, data)
+    nodes.emu.can._send = filtered
+
+
+def _roll_run(nodes, silence_imu: bool):
+    """The host holds the resting robot; at 0.1 s the body starts to roll, to 90° over 0.1 s,
+    with the IMU silenced at the same moment or not. Per tick: (t, stale, mode)."""
+    from runtime.loop import ControlLoop
+    from runtime.safety import Supervisor
+
+    d = CanDriver("virtual", nodes.channel, clock=nodes.clock, read_timeout_s=0.01,
+                  imu_stale_s=0.03, foot_stale_s=0.03).open()
+    nodes.tick()
+    d.arm()
+    nodes.tick()
+    q0 = d.read().q
+    d.write(hold(JointCommand(q=q0)))          # every node answers it: the first tick reads
+
+    class Hold:
+        done = False
+
+        def step(self, state, t_s):
+            return hold(state)
+
+    sup = Supervisor(d.limits, max_tilt_rad=np.radians(35), hold_ticks=50)
+    loop = ControlLoop(nodes.clock, d, Hold(), sup, 500.0, 4096)
+    world = nodes.emu.world
+    rows = []
+
+    def on_tick(i, state, cmd):
+        t = i * 0.002
+        if t >= 0.1:
+            if silence_imu and not rows[-1][3]:
+                _silence(nodes, {0x30, 0x31, 0x32})
+            roll = np.radians(90) * min(1.0, (t - 0.1) / 0.1)   # evaluation: the true roll
+            pos = world.base_pose().pos
+            world.reset_robot(np.clip(q0, LIMITS.q_min, LIMITS.q_max), (pos[0], pos[1], 0.1),
+                              (np.sin(roll / 2), 0.0, 0.0, np.cos(roll / 2)))
+        stale = state is not None and bool(state.faults & Fault.STALE)
+        rows.append((t, stale, sup.mode, t >= 0.1))
+    loop.on_tick = on_tick
+    try:
+        loop.run(0.4)
+    finally:
+        d.close()
+    return rows, sup, d
+
+
+def test_a_silent_imu_while_the_robot_rolls_over_is_a_stale_fault_within_0_1_s(nodes):
+    """Before: the last quaternion was used as fresh (host tilt 0°, true roll 90°, no fault)."""
+    rows, sup, d = _roll_run(nodes, silence_imu=True)
+    t_stale = next(t for t, stale, _, _ in rows if stale)
+    t_left_run = next(t for t, _, mode, _ in rows if mode.value != "run")
+    assert 0.1 + 0.03 <= t_stale <= 0.1 + 0.03 + 0.006      # the limit, within a tick or two
+    assert t_left_run == t_stale and t_left_run - 0.1 < 0.1
+    assert sup.mode.value == "limp" and "stale" in sup.reason   # 0.1 s of stale readings
+    assert d.health.stale_readings > 100
+    from runtime.safety import tilt_rad
+    assert abs(tilt_rad(d.quat)[0]) < np.radians(5)         # the host still has the old attitude
+
+
+def test_the_same_roll_with_the_imu_talking_trips_the_fall_detector(nodes):
+    rows, sup, d = _roll_run(nodes, silence_imu=False)
+    assert not any(stale for _, stale, _, _ in rows)
+    t_limp = next(t for t, _, mode, _ in rows if mode.value == "limp")
+    assert t_limp - 0.1 < 0.1 and "tilt" in sup.reason
+
+
+def test_a_silent_foot_sensor_is_stale(nodes):
+    with CanDriver("virtual", nodes.channel, clock=nodes.clock, read_timeout_s=0.01,
+                   foot_stale_s=0.02) as d:
+        nodes.tick()
+        s = d.read()
+        assert not s.faults & Fault.STALE
+        _silence(nodes, {0x23})                 # HL's foot
+        faults = []
+        for _ in range(20):
+            d.write(hold(s))
+            nodes.tick()
+            s = d.read()
+            faults.append(bool(s.faults & Fault.STALE))
+        # stale once its last frame is over 20 ms old: from the 11th 2 ms tick on
+        assert faults.index(True) in (9, 10, 11) and all(faults[faults.index(True):])
+
+
+def test_a_command_gap_near_the_node_watchdog_is_a_latched_fault(nodes):
+    """MIT replies carry no fault bits: a host stalled past the nodes' timeout must not go on
+    commanding nodes that left motor mode (before: the supervisor stayed in run)."""
+    from runtime.safety import Supervisor
+    d = CanDriver("virtual", nodes.channel, clock=nodes.clock, read_timeout_s=0.01,
+                  node_watchdog_s=0.1).open()
+    try:
+        nodes.tick()
+        d.arm()
+        nodes.tick()
+        s = d.read()
+        sup = Supervisor(d.limits, max_tilt_rad=1.0)
+        for _ in range(10):
+            assert sup.reading_ok(s)
+            d.write(hold(s))
+            nodes.tick()
+            s = d.read()
+        nodes.tick(60)                          # the host stalls 120 ms: the nodes trip
+        assert len(nodes.emu.core.trips) == 1
+        d.write(hold(s))                        # the first command after the stall
+        nodes.tick()
+        s = d.read()
+        assert s.faults & Fault.WATCHDOG and s.faults & Fault.DISARMED
+        assert not sup.reading_ok(s) and sup.mode.value == "limp" and sup.latched
+        assert d.health.firmware_faults == 1 and not d.armed
+        n = nodes.emu.core.commands
+        d.write(hold(s))                        # a poll, not a command
+        nodes.tick()
+        assert nodes.emu.core.commands == n and d.read().faults & Fault.WATCHDOG
+        d.arm()
+        nodes.tick()
+        assert not d.read().faults and nodes.emu.core.armed.all()
+    finally:
+        d.close()
