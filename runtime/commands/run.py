@@ -1,4 +1,10 @@
-"""`rockstep run`: bring the robot up under the fixed-rate control loop and report on it."""
+"""`rockstep run`: bring the robot up under the fixed-rate control loop and report on it.
+
+SIGINT (Ctrl-C) or SIGTERM during the stand-up or the walk is taken as `serve` takes SIGTERM:
+the robot sits down, goes limp and the command exits 0 (limp at the latest after [service]
+stop_timeout_s; a second signal: limp at once). A firmware fault (the hub's watchdog latched, a
+disarm) ends the run limp, with the fault in the summary, and exits 1.
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,7 +13,9 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -97,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
             summary = run_walk(cfg, duration_s=args.duration)
             print_walk(summary)
             ok = summary["walk"]["sat_down"] and summary["safety"]["mode"] != "limp"
+            ok = ok and not summary["safety"]["firmware_fault"]
         elif mode != "off":
             summary = run_crossing(cfg, duration_s=args.duration, figures_dir=args.report,
                                    log_path=args.log or (Path(args.report) / "telemetry.msgpack"
@@ -106,7 +115,10 @@ def run(args: argparse.Namespace) -> int:
         else:
             summary = run_standup(cfg, duration_s=args.duration)
             print_summary(summary)
-            ok = summary["standup"]["stood"]
+            st = summary["standup"]
+            # stopped by a signal: a clean stop is sitting down, whether or not it stood yet
+            ok = (st["sat_down"] if summary.get("stopped_by") else st["stood"]) and \
+                not summary["safety"]["firmware_fault"]
     except DriverError as e:
         print(f"rockstep: driver: {e}", file=sys.stderr)
         return 1
@@ -116,6 +128,58 @@ def run(args: argparse.Namespace) -> int:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         print(f"report: {out / 'summary.json'}")
     return 0 if ok else 1
+
+
+class SignalStop:
+    """SIGINT and SIGTERM while the robot moves, as `serve` takes them: the first asks the
+    controller to sit down (limp after timeout_s at the latest, or at once when the supervisor
+    is limp), a second goes limp at once. Installed only in the main thread (signal handlers
+    live there); `poll` runs in the loop's tick hook."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, controller, timeout_s: float):
+        self.controller = controller
+        self.timeout_s = timeout_s
+        self.loop: ControlLoop | None = None
+        self.signal: str | None = None
+        self.count = 0
+        self.stop_at: float | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "SignalStop":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._on_signal) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+
+    def _on_signal(self, signum, frame) -> None:
+        name = signal.Signals(signum).name
+        self.count += 1
+        if self.count == 1:
+            self.signal = name
+            self.stop_at = time.monotonic() + self.timeout_s
+            log.warning("%s: sitting down, then limp (at most %.1f s)", name, self.timeout_s)
+            self.controller.request_sit()
+        else:
+            log.warning("%s again: going limp now", name)
+            if self.loop is not None:
+                self.loop.stop()
+
+    def poll(self, sup) -> None:
+        from runtime.safety import Mode
+        if self.stop_at is not None and self.loop is not None and \
+                (sup.mode == Mode.LIMP or time.monotonic() > self.stop_at):
+            self.loop.stop()
+
+
+def _safety(sup) -> dict:
+    from firmware_iface.messages import fault_names
+    return {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults,
+            "firmware_fault": fault_names(sup.latched) if sup.latched else None}
 
 
 def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
@@ -129,21 +193,33 @@ def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
         hold_err = []
         hold_height = []
 
+        last_q = [None]
+        stop = SignalStop(controller, cfg.service.stop_timeout_s)
+
         def on_tick(i, state, cmd):
+            if state is not None:
+                last_q[0] = state.q
+            if sup.latched:
+                loop.stop()             # the firmware takes no more commands: end the run limp
+            stop.poll(sup)
             # evaluation only: joint tracking and the true body height while holding the stand
             if controller.phase == "hold" and state is not None:
                 hold_err.append(float(np.abs(state.q - cmd.q).max()))
                 hold_height.append(float(world.base_pose().pos[2]) if world is not None
                                    else _height_from_legs(state.q))
 
-        loop = ControlLoop(rig.clock, rig.driver, controller, sup, cfg.loop.rate_hz,
-                           cfg.loop.stats_capacity, on_tick=on_tick)
+        loop = stop.loop = ControlLoop(rig.clock, rig.driver, controller, sup, cfg.loop.rate_hz,
+                                       cfg.loop.stats_capacity, on_tick=on_tick)
         loop.prepare()
-        # the operator started the run: the one explicit arm, just before the first command
-        rig.driver.arm()
-        sim_t0, wall0 = (world.t if world is not None else 0.0), time.perf_counter()
-        loop.run(duration_s if duration_s is not None else controller.duration_s + 0.1)
-        wall = time.perf_counter() - wall0
+        with stop:
+            # the operator started the run: the one explicit arm, just before the first command
+            rig.driver.arm()
+            sim_t0, wall0 = (world.t if world is not None else 0.0), time.perf_counter()
+            loop.run(duration_s if duration_s is not None else controller.duration_s + 0.1)
+            wall = time.perf_counter() - wall0
+            if hardware:
+                from runtime.commands.serve import send_limp
+                send_limp(rig.driver, last_q[0], loop.period_s)
         sim_time = world.t - sim_t0 if world is not None else wall
         stats = loop.stats.summary()
         err = np.array(hold_err) if hold_err else np.array([np.nan])
@@ -153,8 +229,9 @@ def run_standup(cfg: config.Config, duration_s: float | None = None) -> dict:
             "loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz, "clock": cfg.loop.clock,
                      **stats},
             "driver": rig.driver.health.as_dict(),
-            "safety": {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults},
-            "standup": {"stood": stood, "phase": controller.phase,
+            "safety": _safety(sup),
+            "stopped_by": stop.signal,
+            "standup": {"stood": stood, "phase": controller.phase, "sat_down": bool(controller.done),
                         "hold_joint_error_max_rad": float(np.nanmax(err)),
                         "hold_joint_error_p50_rad": float(np.nanmedian(err)),
                         "hold_body_height_m": float(np.nanmedian(height)),
@@ -191,27 +268,34 @@ def run_walk(cfg: config.Config, duration_s: float | None = None) -> dict:
             cfg.control.stand_s + 5.0 + cfg.planner.goal_x_m / 0.01
         sit_tick = int(round(walk_s * cfg.loop.rate_hz))
         loop = None
+        last_q = [None]
+        stop = SignalStop(ctl, cfg.service.stop_timeout_s)
 
         def on_tick(i, state, cmd):
             if state is not None:
                 walk.on_tick(state.t_s)
+                last_q[0] = state.q
             if i == sit_tick:
                 ctl.request_sit()
             if sup.mode == Mode.LIMP:
                 loop.stop()
+            stop.poll(sup)
 
-        loop = ControlLoop(rig.clock, rig.driver, ctl, sup, cfg.loop.rate_hz,
-                           cfg.loop.stats_capacity, on_tick=on_tick)
+        loop = stop.loop = ControlLoop(rig.clock, rig.driver, ctl, sup, cfg.loop.rate_hz,
+                                       cfg.loop.stats_capacity, on_tick=on_tick)
         loop.prepare()
-        rig.driver.arm()      # the operator started the run: the one explicit arm
-        with on_cores(app.cpu_placement(cfg)[0], cfg.service.rt_priority):
-            loop.run(walk_s + cfg.service.stop_timeout_s + 1.0)
+        with stop:
+            rig.driver.arm()      # the operator started the run: the one explicit arm
+            with on_cores(app.cpu_placement(cfg)[0], cfg.service.rt_priority):
+                loop.run(walk_s + cfg.service.stop_timeout_s + 1.0)
+            from runtime.commands.serve import send_limp
+            send_limp(rig.driver, last_q[0], loop.period_s)
         rep = walk.report()
         rep["sat_down"] = bool(ctl.done)
         return {"loop": {"period_s": loop.period_s, "rate_hz": cfg.loop.rate_hz,
                          "clock": cfg.loop.clock, **loop.stats.summary()},
                 "driver": rig.driver.health.as_dict(),
-                "safety": {"mode": sup.mode.value, "reason": sup.reason, "faults": sup.faults},
+                "safety": _safety(sup), "stopped_by": stop.signal,
                 "walk": rep, "transport": rig.driver.stats()}
     finally:
         if walk is not None:
@@ -225,9 +309,16 @@ def print_walk(s: dict) -> None:
     print(f"loop    {lp['rate_hz']:.0f} Hz ({lp['clock']} clock), {lp['ticks']} ticks, "
           f"{lp['missed']} missed deadlines")
     print(f"walk    {w['steps']} steps, estimated x {w['estimated_x_m']:.2f} m, "
-          f"{'sat down' if w['sat_down'] else 'did NOT sit down'}; safety {s['safety']['mode']}")
+          f"{'sat down' if w['sat_down'] else 'did NOT sit down'}; safety {_safety_text(s)}")
     print(f"camera  {p.get('frames', 0)} frames, {p.get('rejected', 0)} rejected, "
           f"{p.get('worker_failures', 0)} worker failures")
+
+
+def _safety_text(s: dict) -> str:
+    sf = s["safety"]
+    if sf.get("firmware_fault"):
+        return f"{sf['mode']}, FIRMWARE FAULT {sf['firmware_fault']} (the hub must be re-armed)"
+    return sf["mode"] + (f" ({sf['reason']})" if sf["mode"] != "run" and sf.get("reason") else "")
 
 
 def _height_from_legs(q: np.ndarray) -> float:
@@ -253,7 +344,9 @@ def print_summary(s: dict) -> None:
         print(f"driver  {s['driver']}")
     print(f"stand   {'stood' if st['stood'] else 'FAILED to stand'}: body height "
           f"{st['hold_body_height_m'] * 100:.1f} cm, hold joint error max "
-          f"{st['hold_joint_error_max_rad']:.4f} rad; safety {s['safety']['mode']}")
+          f"{st['hold_joint_error_max_rad']:.4f} rad; safety {_safety_text(s)}")
+    if s.get("stopped_by"):
+        print(f"stop    {s['stopped_by']}: {'sat down, then limp' if st['sat_down'] else 'limp'}")
 
 
 # -- crossing (perception oracle) ------------------------------------------------------------------

@@ -5,9 +5,14 @@ until every joint reports, start the control thread (real-time set-up inside it)
 the loop has ticked on a good reading send READY=1. The robot then stands up and holds. WATCHDOG=1
 comes from the loop itself while it meets its deadlines; STATUS= carries the health counters.
 SIGTERM or SIGINT sits the robot down, goes limp and exits 0 (a second signal: limp at once).
+A firmware fault (the hub's watchdog latched, a disarm, an e-stop: the supervisor's `latched`)
+ends the run at once: limp, STATUS= names the fault, last-run.json records it, exit 6 whatever
+signal came too, so that systemd's Restart=on-failure starts the service again; its start-up is
+the one explicit re-arm.
 
 Exit codes: 0 clean stop, 1 control failure, 2 configuration, 3 driver or device,
-4 kernel warm-up, 5 joints did not all report. Only 0 follows a READY=1 (or a stop before it).
+4 kernel warm-up, 5 joints did not all report, 6 firmware fault. Only 0 follows a READY=1 (or a
+stop before it).
 """
 from __future__ import annotations
 
@@ -22,7 +27,7 @@ import time
 import numpy as np
 
 from firmware_iface.errors import DriverError, DriverTimeout
-from firmware_iface.messages import JOINT_NAMES, Fault, JointCommand
+from firmware_iface.messages import JOINT_NAMES, Fault, JointCommand, fault_names
 from runtime import app, config, logfiles, rt, warmup
 from runtime.loop import ControlLoop
 from runtime.safety import Mode
@@ -31,6 +36,7 @@ from runtime.sdnotify import Heartbeat, Notifier, watchdog_timeout_s
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_DRIVER, EXIT_WARMUP, EXIT_NOT_READY = 0, 1, 2, 3, 4, 5
+EXIT_FIRMWARE_FAULT = 6
 LIMP_S = 0.05          # limp commands are repeated this long: a lost frame must not leave torque on
 
 
@@ -253,6 +259,12 @@ class Service:
                  "compute p99 %.0f µs; %s", s["ticks"], s["missed"], s["lateness_p99_s"] * 1e6,
                  s["lateness_max_s"] * 1e6, s["compute_p99_s"] * 1e6, self.status_line())
         self._write_summary(telemetry_dir, s, rig, realtime)
+        if sup.latched:
+            why = self.fault_text()
+            log.error("stopped on a firmware fault: %s; limp. Restart the service to re-arm", why)
+            self.notifier.status(f"FIRMWARE FAULT {why}: limp, exit {EXIT_FIRMWARE_FAULT}; "
+                                 "a restart re-arms")
+            return EXIT_FIRMWARE_FAULT
         if self.thread_error is not None:
             return EXIT_FAILED
         if not self.stopping:
@@ -267,7 +279,10 @@ class Service:
                             "read_timeouts": self.loop.read_timeouts,
                             "driver_errors": self.loop.driver_errors},
                    "driver": rig.driver.health.as_dict(),
-                   "safety": {"mode": self.supervisor.mode.value, "faults": self.supervisor.faults},
+                   "safety": {"mode": self.supervisor.mode.value, "reason": self.supervisor.reason,
+                              "faults": self.supervisor.faults,
+                              "firmware_fault": self.fault_text() if self.supervisor.latched
+                              else None},
                    "phase": self.controller.phase,
                    "watchdog": {"interval_s": hb.interval_s if hb else None,
                                 "pings": hb.pings if hb else 0, "withheld": hb.withheld if hb else 0},
@@ -284,13 +299,16 @@ class Service:
     def _on_tick(self, i: int, state, cmd: JointCommand) -> None:
         """Runs in the control thread after every tick: keep it short and allocation-light."""
         loop = self.loop
+        latched = bool(self.supervisor.latched)
+        if latched:
+            loop.stop()         # the firmware no longer takes commands: end the run (limp, exit 6)
         if self.walk is not None and state is not None:
             self.walk.on_tick(state.t_s)       # after the command went out: never in the tick
         if state is not None:
             self.last_q = state.q
             if not self.first_tick.is_set() and self.supervisor.mode == Mode.RUN:
                 self.first_tick.set()
-        if self.heartbeat is not None and self.first_tick.is_set():
+        if self.heartbeat is not None and self.first_tick.is_set() and not latched:
             self.heartbeat.tick(i + 1, loop.stats.missed)
         if self._decimation and i % self._decimation == 0:
             rec = {"tick": i, "mode": self.supervisor.mode.value, "phase": self.controller.phase,
@@ -301,23 +319,13 @@ class Service:
             self.telemetry.put(rec)
 
     def _go_limp(self, rig: app.Rig, loop: ControlLoop) -> None:
-        """Zero stiffness at the last measured pose, sent for LIMP_S (a frame may be lost)."""
-        lim = rig.driver.limits
-        q = self.last_q if self.last_q is not None else 0.5 * (lim.q_min + lim.q_max)
-        cmd = JointCommand.limp(np.clip(np.nan_to_num(q), lim.q_min, lim.q_max))
-        t_end = time.monotonic() + LIMP_S
-        sent = 0
-        while True:
-            try:
-                rig.driver.write(cmd)
-                sent += 1
-            except DriverError as e:
-                log.error("limp command failed: %s", e)
-                break
-            if time.monotonic() >= t_end:
-                break
-            time.sleep(loop.period_s)
-        log.info("limp (%d commands)", sent)
+        send_limp(rig.driver, self.last_q, loop.period_s)
+
+    def fault_text(self) -> str:
+        """The latched firmware fault, with the hub's own reason where it sent one."""
+        text = fault_names(self.supervisor.latched)
+        report = getattr(self.loop.driver, "last_fault", None)
+        return f"{text} ({report.reason})" if report is not None and report.reason else text
 
     def status_line(self) -> str:
         loop, sup = self.loop, getattr(self, "supervisor", None)
@@ -329,12 +337,35 @@ class Service:
         if self.walk is not None:
             w = self.walk.report()
             walk = f", steps {w['steps']} x {w['estimated_x_m']:.2f} m"
-        return (f"{self.controller.phase}{walk}, safety {sup.mode.value}: ticks {loop.ticks} "
+        fault = f" FIRMWARE FAULT {self.fault_text()}" if sup.latched else ""
+        return (f"{self.controller.phase}{walk}, safety {sup.mode.value}{fault}: ticks {loop.ticks} "
                 f"missed {loop.stats.missed} read_timeouts {loop.read_timeouts} "
                 f"driver_errors {loop.driver_errors} faults {sup.faults} "
                 f"bad_readings {h.bad_readings} rejected {h.rejected_commands} "
                 f"disconnects {h.disconnects} telemetry_dropped {self.telemetry.dropped} "
                 f"watchdog_withheld {hb.withheld if hb else 0}")
+
+
+def send_limp(driver, q_last, period_s: float) -> int:
+    """Zero stiffness at the last measured pose q_last (None: mid-range), sent for LIMP_S (a
+    frame may be lost); the number of commands that went out."""
+    lim = driver.limits
+    q = q_last if q_last is not None else 0.5 * (lim.q_min + lim.q_max)
+    cmd = JointCommand.limp(np.clip(np.nan_to_num(q), lim.q_min, lim.q_max))
+    t_end = time.monotonic() + LIMP_S
+    sent = 0
+    while True:
+        try:
+            driver.write(cmd)
+            sent += 1
+        except DriverError as e:
+            log.error("limp command failed: %s", e)
+            break
+        if time.monotonic() >= t_end:
+            break
+        time.sleep(period_s)
+    log.info("limp (%d commands)", sent)
+    return sent
 
 
 def load_config(path: str) -> config.Config:

@@ -87,8 +87,9 @@ def test_cli_errors_name_the_problem(tmp_path):
 
 
 class HubThread:
-    def __init__(self, tmp_path):
-        self.emu = app.build_emulator(config.load(None), pty_link=str(tmp_path / "hub"))
+    def __init__(self, tmp_path, **driver_keys):
+        cfg = config.override(config.load(None), **{f"driver__{k}": v for k, v in driver_keys.items()})
+        self.emu = app.build_emulator(cfg, pty_link=str(tmp_path / "hub"))
         self.link = str(tmp_path / "hub")
         self.t = threading.Thread(target=self.emu.run, daemon=True)
         self.t.start()
@@ -185,3 +186,129 @@ def test_controller_kill_9_torque_off_within_watchdog_and_latched_until_rearm(tm
             d.close()
     finally:
         hub.close()
+
+
+SERVE_SERIAL = """
+[driver]
+kind = "serial"
+port = "{port}"
+[control]
+stand_s = 0.5
+sit_s = 0.5
+[service]
+rt_priority = 0
+mlock = false
+loop_cpu = -1
+worker_cpu = -1
+stop_timeout_s = 3.0
+watchdog_max_miss_ratio = 1.0
+telemetry_hz = 0
+telemetry_dir = "{state}"
+"""
+
+
+def _serve_then_stall(tmp_path, notify):
+    """`rockstep serve` on the emulated hub; SIGSTOP it for 0.3 s once it stands, then SIGCONT
+    and SIGTERM at once. None when the hub's watchdog tripped before the stall (a controller
+    starved by a loaded machine)."""
+    tmp_path.mkdir()
+    hub = HubThread(tmp_path)
+    state = tmp_path / "state"
+    cfg = tmp_path / "serve.toml"
+    cfg.write_text(SERVE_SERIAL.format(port=hub.link, state=state))
+    err = open(tmp_path / "stderr.txt", "w+")
+    env = {**os.environ, "NOTIFY_SOCKET": notify.path, "WATCHDOG_USEC": "2000000"}
+    p = subprocess.Popen([sys.executable, "-m", "runtime.cli", "serve", "--config", str(cfg)],
+                         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err, text=True)
+    try:
+        notify.collect(90.0, until=lambda m: "READY=1" in m.split("\n"))
+        assert notify.times("READY=1"), Path(err.name).read_text()
+        notify.collect(1.0)                     # standing up
+        if hub.emu.core.trips or p.poll() is not None:
+            return None
+        n_before = len(notify.messages)
+        os.kill(p.pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(p.pid, signal.SIGCONT)
+        os.kill(p.pid, signal.SIGTERM)          # an operator's stop right after: still no exit 0
+        t_cont = time.monotonic()
+        rc = p.wait(timeout=15)
+        exit_s = time.monotonic() - t_cont
+        notify.collect(0.3)
+        return hub, rc, exit_s, notify.messages[n_before:], state, Path(err.name).read_text()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+        hub.close()
+
+
+def test_serve_stalled_past_the_hub_watchdog_goes_limp_records_the_fault_and_exits_6(tmp_path):
+    """Before: the supervisor stayed in run, STATUS said 'safety run', WATCHDOG=1 kept flowing,
+    SIGTERM exited 0 and last-run.json said run, while the hub ignored every command."""
+    from tests.runtime.test_serve import NotifySocket
+    from runtime.commands.serve import EXIT_FIRMWARE_FAULT
+    for attempt in range(3):
+        notify = NotifySocket(tmp_path / f"notify{attempt}")
+        try:
+            out = _serve_then_stall(tmp_path / f"attempt{attempt}", notify)
+        finally:
+            notify.close()
+        if out is not None:
+            break
+        print(f"attempt {attempt}: watchdog tripped before the stall (machine too loaded)")
+    else:
+        pytest.fail("serve could not keep the 100 ms watchdog fed in 3 attempts")
+    hub, rc, exit_s, after, state, err = out
+    core = hub.emu.core
+    assert rc == EXIT_FIRMWARE_FAULT, err[-3000:]
+    assert len(core.trips) == 1 and core.trips[0]["latency_s"] >= core.watchdog_s
+    # nothing the host sent after the trip reached the servo as a command (before: 2 500+)
+    assert core.ignored_disarmed <= 1, core.ignored_disarmed
+    fields = [f for _, m in after for f in m.split("\n")]
+    assert "WATCHDOG=1" not in fields                     # systemd is never told all is well
+    status = [f for f in fields if f.startswith("STATUS=FIRMWARE FAULT WATCHDOG")]
+    assert status and "a restart re-arms" in status[-1], fields
+    last = json.loads((state / "last-run.json").read_text())
+    assert last["safety"]["mode"] == "limp", last["safety"]
+    assert last["safety"]["firmware_fault"].startswith("WATCHDOG|DISARMED")
+    assert last["driver"]["firmware_faults"] == 1
+    assert "firmware fault" in err and exit_s < 5.0
+    print(f"exit {rc} {exit_s:.2f} s after SIGCONT; trip {core.trips[0]['latency_s'] * 1e3:.0f} ms "
+          f"after the last command; {core.ignored_disarmed} commands ignored by the hub")
+
+
+def test_ctrl_c_on_run_driver_serial_sits_down_goes_limp_and_exits_0(tmp_path):
+    """Before: SIGINT raised KeyboardInterrupt in the loop; the driver closed with a Disarm at
+    once (the robot dropped) and a traceback was printed."""
+    hub = HubThread(tmp_path, watchdog_s=0.5)     # the sit, not a starved loop, is tested here
+    hub.emu.truth_every = 10
+    cfg_file = tmp_path / "long.toml"
+    cfg_file.write_text("[control]\nstand_s = 1.0\nhold_s = 30.0\nsit_s = 1.0\n")
+    core = hub.emu.core
+    ctl = subprocess.Popen([sys.executable, "-m", "runtime.cli", "run", "--driver", "serial",
+                            "--port", hub.link, "--config", str(cfg_file)], cwd=ROOT, text=True,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        # standing: the true body height (evaluation only) near the target
+        assert wait_for(lambda: hub.emu.truth and hub.emu.truth[-1][1] > 0.8 * 0.14, 60), \
+            "never stood up"
+        time.sleep(0.3)
+        n0 = core.commands
+        t_int, t_sim = time.perf_counter(), hub.emu.world.t
+        ctl.send_signal(signal.SIGINT)
+        out, err = ctl.communicate(timeout=20)
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+            ctl.wait(10)
+        hub.close()
+    assert ctl.returncode == 0, out + err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert "SIGINT: sitting down" in err and "stop    SIGINT: sat down, then limp" in out
+    disarm = [e for e in core.events if e.what == "disarm"]
+    assert disarm and disarm[-1].t_s - t_int >= 0.8, "disarmed before sitting down"
+    assert core.commands - n0 >= 0.8 * 500 * 1.0          # it kept commanding through the sit
+    assert core.trips == [] and np.all(core.kp == 0)      # the last command was limp
+    late = [z for t, z in hub.emu.truth if t_sim + 0.2 <= t <= t_sim + 0.3]
+    assert late and min(late) > 0.1, late                 # not dropped: lowered

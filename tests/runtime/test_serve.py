@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from firmware_iface.driver import RobotDriver
-from firmware_iface.messages import RobotState
+from firmware_iface.messages import Fault, RobotState
 from runtime import app, config
 from runtime.commands.serve import NotReady, wait_for_joints
 from runtime.telemetry import read_log
@@ -285,6 +285,7 @@ class ScriptedRobot(RobotDriver):
         from control.standup import REST_Q
         self.q = REST_Q.copy()
         self.tilt = False
+        self.faults = Fault.NONE
         self.sent: list = []
 
     def _open(self):
@@ -294,7 +295,7 @@ class ScriptedRobot(RobotDriver):
         pass
 
     def _read(self, timeout_s):
-        s = RobotState(t_s=time.perf_counter(), q=self.q.copy())
+        s = RobotState(t_s=time.perf_counter(), q=self.q.copy(), faults=self.faults)
         if self.tilt:
             s.imu_quat_xyzw = np.array([np.sin(0.5), 0.0, 0.0, np.cos(0.5)])   # 57° roll
         return s
@@ -344,6 +345,38 @@ def test_a_fallen_robot_goes_limp_at_once_on_stop(tmp_path, monkeypatch):
     assert time.monotonic() - service.t_stop < 1.0          # no 2 s sit for a robot on its side
     last = robot.sent[-1]
     assert not last.kp.any() and not last.tau_ff.any()     # limp: no stiffness, no torque
+
+
+def test_a_firmware_fault_ends_the_run_limp_with_exit_6_even_after_a_sigterm(tmp_path, monkeypatch):
+    """The hub latches its watchdog: the service leaves run on that tick, sends only limp
+    commands, stops pinging systemd's watchdog, records the fault and exits 6 (Restart=on-failure
+    re-arms through a fresh start-up), though a SIGTERM came too."""
+    from runtime.commands.serve import EXIT_FIRMWARE_FAULT
+    from runtime.sdnotify import Heartbeat
+    robot = ScriptedRobot()
+
+    def trip(service):
+        time.sleep(0.4)
+        service.heartbeat = Heartbeat(service.notifier, 1e-3, service.loop.period_s, 1.0)
+        time.sleep(0.05)
+        pings = service.heartbeat.pings + service.heartbeat.withheld
+        service.n_before = len(robot.sent)
+        robot.faults = Fault.WATCHDOG | Fault.DISARMED
+        service.on_signal(signal.SIGTERM, None)
+        time.sleep(0.3)
+        service.checks = (pings, service.heartbeat.pings + service.heartbeat.withheld)
+
+    rc, service = run_service(tmp_path, monkeypatch, robot, act=trip)
+    assert rc == EXIT_FIRMWARE_FAULT
+    sup = service.supervisor
+    assert sup.mode.value == "limp" and sup.latched == Fault.WATCHDOG | Fault.DISARMED
+    after = robot.sent[service.n_before + 1:]         # one tick may have read before the trip
+    assert after and all(not c.kp.any() and not c.tau_ff.any() for c in after)
+    before, later = service.checks
+    assert later - before <= 1                         # no heartbeat after the fault's tick
+    last = json.loads((tmp_path / "last-run.json").read_text())
+    assert last["safety"]["mode"] == "limp" and last["safety"]["firmware_fault"] == "WATCHDOG|DISARMED"
+    assert "FIRMWARE FAULT WATCHDOG|DISARMED" in service.status_line()
 
 
 def test_stop_sits_down_then_limp_and_records_the_run(tmp_path, monkeypatch):
