@@ -2,7 +2,8 @@
 
 Serve talks to telemetry through `TelemetrySink` only: the control thread calls `put()` (never
 blocks; a full queue drops and counts). `open_telemetry` backs it with the crash-safe msgpack
-log of runtime.telemetry (bounded queue, writer thread, size-based rotation).
+log of runtime.telemetry (bounded queue, writer thread, size-based rotation, CRC per record);
+each service start begins a new file, the previous run's rotated aside.
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ class MsgpackTelemetry:
         from runtime.telemetry import TelemetryWriter
         self.path = Path(directory) / TELEMETRY_NAME
         self._w = TelemetryWriter(self.path, queue_size=queue_size, rotate_bytes=max_bytes,
-                                  keep_files=keep).start()
+                                  keep_files=keep, header={"source": "serve"}).start()
 
     @property
     def written(self) -> int:

@@ -81,3 +81,23 @@ def test_journal_stream_detection(tmp_path):
     assert not logfiles.stderr_is_journal({"JOURNAL_STREAM": "1:2"}, fd=f.fileno())
     assert not logfiles.stderr_is_journal({}, fd=f.fileno())
     f.close()
+
+
+def test_a_restart_after_a_torn_tail_keeps_every_record_of_the_new_run(tmp_path):
+    """The service killed mid-write, then started again in the same state directory."""
+    from runtime.telemetry import read_run
+    first = MsgpackTelemetry(tmp_path, max_bytes=1 << 20, keep=4)
+    for i in range(145):
+        first.put({"tick": i, "q": np.zeros(12)})
+    first.close()
+    f = tmp_path / logfiles.TELEMETRY_NAME
+    f.write_bytes(f.read_bytes()[:-30])
+    second = MsgpackTelemetry(tmp_path, max_bytes=1 << 20, keep=4)
+    for i in range(80):
+        second.put({"tick": 1000 + i, "q": np.ones(12)})
+    second.close()
+    run = read_run(f)
+    assert [r["tick"] for r in run.records] == [1000 + i for i in range(80)]
+    assert run.header["source"] == "serve" and not run.truncated and not run.damaged
+    old = read_log(tmp_path / "telemetry.1.msgpack")
+    assert old.truncated and [r["tick"] for r in old.records] == list(range(144))

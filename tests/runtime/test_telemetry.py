@@ -22,7 +22,7 @@ def test_round_trip_with_arrays(tmp_path):
             assert w.put("tick", i * 0.002, q=q * i, mode="run", n=i)
         w.put("frame", 0.5, depth=img, stages={"icp_s": 0.003})
     log = read_log(path)
-    assert not log.truncated and log.header["rockstep_log"] == 1
+    assert not log.truncated and log.header["rockstep_log"] == 2
     ticks = [r for r in log.records if r["kind"] == "tick"]
     assert len(ticks) == 100
     np.testing.assert_array_equal(ticks[7]["q"], q * 7)
@@ -85,3 +85,103 @@ def test_survives_kill_9_of_the_writer_process(tmp_path):
     assert len(ts) > 300
     assert ts == [float(i) for i in range(len(ts))]    # contiguous: nothing lost before the flush
     np.testing.assert_array_equal(log.records[-1]["q"], np.full(12, ts[-1]))
+
+
+# -- runs, per-record check, format versions --------------------------------------------------
+def _write_run(path, n, start=0, **kw):
+    with TelemetryWriter(path, **kw) as w:
+        for i in range(start, start + n):
+            w.put("tick", float(i), q=np.full(12, float(i)))
+    return w
+
+
+def test_a_new_run_after_a_torn_tail_is_read_in_full(tmp_path):
+    path = tmp_path / "t.msgpack"
+    first = _write_run(path, 145)
+    path.write_bytes(path.read_bytes()[:-23])          # killed mid-write
+    second = _write_run(path, 60, start=1000)
+    new = read_log(path)
+    assert [r["t_s"] for r in new.records] == [float(i) for i in range(1000, 1060)]
+    assert not new.truncated and not new.damaged and new.header["run"] == second.run_id
+    old = read_log(tmp_path / "t.1.msgpack")            # the earlier run, set aside, tear reported
+    assert old.truncated and len(old.records) == 144 and old.header["run"] == first.run_id
+
+
+def test_reader_resynchronises_after_a_tear_inside_one_file(tmp_path):
+    """Bytes of two runs back to back (an appending writer, `cat a b`): the second run after the
+    tear is read, its header marks the boundary, and the torn record is reported."""
+    a, b = tmp_path / "a.msgpack", tmp_path / "b.msgpack"
+    _write_run(a, 145)
+    _write_run(b, 50, start=500)
+    joined = tmp_path / "joined.msgpack"
+    joined.write_bytes(a.read_bytes()[:-23] + b.read_bytes())
+    log = read_log(joined)
+    ts = [r["t_s"] for r in log.records]
+    assert ts == [float(i) for i in range(144)] + [float(i) for i in range(500, 550)]
+    assert len(log.headers) == 2 and log.run_starts == [0, 144]
+    assert len(log.damaged) == 1 and log.damaged[0].lost is None    # the torn tail, not a record
+
+
+def test_twelve_bit_flips_are_each_detected_and_the_rest_read(tmp_path):
+    path = tmp_path / "t.msgpack"
+    _write_run(path, 400)
+    data = bytearray(path.read_bytes())
+    clean = read_log(path)
+    # record boundaries from the framing: a flip into 12 distinct tick records, anywhere in them
+    starts, pos = [], 0
+    while pos < len(data):
+        length = int.from_bytes(data[pos + 8:pos + 12], "little")
+        starts.append((pos, 16 + length))
+        pos += 16 + length
+    rng = np.random.default_rng(17)
+    hit = sorted(rng.choice(np.arange(1, len(starts)), 12, replace=False))
+    for seq in hit:
+        off, size = starts[seq]
+        byte = off + int(rng.integers(size))
+        data[byte] ^= 1 << int(rng.integers(8))
+    path.write_bytes(bytes(data))
+    log = read_log(path)
+    assert len(log.damaged) == 12
+    assert [d.lost for d in log.damaged] == [(int(s), int(s)) for s in hit]
+    assert all("lost" in d.describe() for d in log.damaged)
+    assert len(log.records) == 400 - 12 and not log.truncated
+    lost_t = {float(s - 1) for s in hit}                 # seq k holds tick k - 1 (seq 0: header)
+    assert [r["t_s"] for r in log.records] == [float(i) for i in range(400) if i not in lost_t]
+    for r in log.records:
+        np.testing.assert_array_equal(r["q"], np.full(12, r["t_s"]))
+    assert len(clean.records) == 400
+
+
+def test_writing_twice_to_one_path_keeps_two_separate_runs(tmp_path):
+    path = tmp_path / "run.msgpack"
+    a = _write_run(path, 30)
+    b = _write_run(path, 40, start=100)
+    assert a.run_id != b.run_id
+    newest, older = read_log(path), read_log(tmp_path / "run.1.msgpack")
+    assert [r["t_s"] for r in newest.records] == [float(i) for i in range(100, 140)]
+    assert [r["t_s"] for r in older.records] == [float(i) for i in range(30)]
+
+
+def test_read_run_joins_the_parts_of_one_run_only(tmp_path):
+    from runtime.telemetry import read_run
+    path = tmp_path / "t.msgpack"
+    _write_run(path, 50, start=900)                      # an earlier run in the same place
+    w = _write_run(path, 400, rotate_bytes=8_000, keep_files=20)
+    run = read_run(path)
+    assert [r["t_s"] for r in run.records] == [float(i) for i in range(400)]
+    assert len(run.files) == w.stats.files > 3 and run.header["run"] == w.run_id
+
+
+def test_version_1_logs_still_read_and_unknown_versions_are_named(tmp_path):
+    import msgpack
+    import pytest
+    from runtime.telemetry import LogError, pack
+    old = tmp_path / "old.msgpack"
+    old.write_bytes(pack({"kind": "header", "t_s": 0.0, "rockstep_log": 1}) +
+                    b"".join(pack({"kind": "tick", "t_s": float(i), "q": np.zeros(3)}) for i in range(5)))
+    log = read_log(old)
+    assert log.version == 1 and [r["t_s"] for r in log.records] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    future = tmp_path / "future.msgpack"
+    future.write_bytes(msgpack.packb({"kind": "header", "t_s": 0.0, "rockstep_log": 7}))
+    with pytest.raises(LogError, match="format version 7"):
+        read_log(future)
