@@ -18,6 +18,9 @@ import numpy as np
 from firmware_iface.camera import CameraIntrinsics
 
 MATRIX_KEYS = ("K1", "D1", "K2", "D2", "R", "T")
+# A stereo head a small legged robot carries: T is in metres, so a millimetre calibration
+# (|T| of tens) is caught, and so is the 0.1 mm of a degenerate one.
+BASELINE_RANGE_M = (1e-3, 1.0)
 
 
 class CalibrationError(ValueError):
@@ -71,10 +74,18 @@ class StereoCalibration:
             if not (K[0, 0] > 0 and K[1, 1] > 0 and 0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
                 raise CalibrationError(f"{source}: {k} (fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, "
                                        f"cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}) does not fit a {w}x{h} image")
-        if abs(np.linalg.det(self.R) - 1.0) > 1e-3:
-            raise CalibrationError(f"{source}: R is not a rotation (det {np.linalg.det(self.R):.4f})")
-        if not self.baseline_m > 1e-4:
-            raise CalibrationError(f"{source}: baseline |T| = {self.baseline_m:g} m is too small")
+        # a rotation is orthonormal with det +1: diag(2, 0.5, 1) has det 1 and is none
+        ortho = float(np.abs(self.R.T @ self.R - np.eye(3)).max())
+        if ortho > 1e-3 or abs(np.linalg.det(self.R) - 1.0) > 1e-3:
+            raise CalibrationError(f"{source}: R is not a rotation (|R^T R - I| max {ortho:.4f}, "
+                                   f"det {np.linalg.det(self.R):.4f})")
+        if not self.baseline_m > BASELINE_RANGE_M[0]:
+            raise CalibrationError(f"{source}: baseline |T| = {self.baseline_m:g} m is too small "
+                                   f"(at least {BASELINE_RANGE_M[0]} m)")
+        if self.baseline_m > BASELINE_RANGE_M[1]:
+            raise CalibrationError(f"{source}: baseline |T| = {self.baseline_m:g} m is over "
+                                   f"{BASELINE_RANGE_M[1]} m: T must be in metres (in "
+                                   f"millimetres? then it is {self.baseline_m / 1000:g} m)")
 
     # -- FileStorage YAML -------------------------------------------------------------------
     def save(self, path: str | Path) -> None:
@@ -118,8 +129,13 @@ class StereoCalibration:
                 if node.empty():
                     missing.append(k)
                     size.append(0)
-                else:
-                    size.append(int(node.real()))
+                    continue
+                v = node.real() if (node.isInt() or node.isReal()) else None
+                if v is None or not math.isfinite(v) or v != int(v) or v <= 0:
+                    got = "a string" if node.isString() else repr(v) if v is not None else "no number"
+                    raise CalibrationError(f"{p}: {k} must be a positive whole number of pixels, "
+                                           f"got {got}")
+                size.append(int(v))
             if missing:
                 raise CalibrationError(f"{p}: missing keys {', '.join(missing)} "
                                        f"(expected {', '.join(MATRIX_KEYS)}, image_width, image_height)")

@@ -40,7 +40,8 @@ class DriverConfig:
     kind: str = param("sim", choices=("sim", "serial", "can"), doc="robot transport")
     read_timeout_s: float = param(0.05, unit="s", lo=0.001, hi=1.0, doc="driver read timeout")
     port: str = param("/dev/rockstep-hub", doc="serial device of the motor hub (kind = serial)")
-    baud: int = param(1_000_000, unit="baud", lo=9600, hi=12_000_000, doc="serial baud rate")
+    baud: int = param(2_000_000, unit="baud", lo=9600, hi=12_000_000,
+                      doc="serial baud rate (a UART must carry [loop] rate_hz frames each way)")
     can_interface: str = param("socketcan", choices=("socketcan", "virtual"),
                                doc="python-can interface (kind = can)")
     can_channel: str = param("can0", doc="CAN channel (kind = can)")
@@ -288,9 +289,10 @@ class GaitConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    kp: tuple = param((7.5, 7.5, 6.7), unit="N·m/rad", length=3,
+    kp: tuple = param((7.5, 7.5, 6.7), unit="N·m/rad", length=3, lo=0.5, hi=50.0,
                       doc="servo stiffness (hip roll, hip pitch, knee), the vendor walker's gains")
-    kd: tuple = param((0.32, 0.32, 0.32), unit="N·m·s/rad", length=3, doc="servo damping")
+    kd: tuple = param((0.32, 0.32, 0.32), unit="N·m·s/rad", length=3, lo=0.01, hi=2.0,
+                      doc="servo damping")
     gravity_comp: bool = param(True, doc="stance legs carry the body weight as feed-forward torque")
     stand_s: float = param(2.0, unit="s", lo=0.2, hi=20.0, doc="lying-to-standing duration")
     hold_s: float = param(2.0, unit="s", lo=0.0, hi=3600.0, doc="stand-up demo: time held standing")
@@ -407,6 +409,11 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
     lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(repr, choices))}")
+    if isinstance(value, tuple):      # a range on a list applies to each of its values
+        if any(lo is not None and v < lo or hi is not None and v > hi for v in value):
+            rng = f"{lo if lo is not None else '-inf'} .. {hi if hi is not None else 'inf'}"
+            raise ConfigError(f"{key}: {list(value)!r} has values out of range {rng}{unit}")
+        return value
     if lo is not None and value < lo or hi is not None and value > hi:
         rng = f"{lo if lo is not None else '-inf'} .. {hi if hi is not None else 'inf'}"
         raise ConfigError(f"{key}: {value!r} is out of range {rng}{unit}")
@@ -436,26 +443,95 @@ def _post_checks(cfg: Config) -> None:
                           f"[loop] rate_hz ({cfg.loop.rate_hz})")
 
 
+# Worst-case serial frames on the wire, COBS overhead and delimiter included (a RobotState of a
+# hub up for days: a 64-bit t_us); tests/runtime/test_config_check.py checks them against
+# firmware_iface.protocol.
+COMMAND_FRAME_B = 254
+STATE_FRAME_B = 259
+UART_BITS_PER_BYTE = 10          # 8N1
+LINK_MAX_LOAD = 0.9              # a link run at its limit loses frames to any jitter
+
+
+def _range_checks(cfg: Config) -> list[str]:
+    """Cross-key checks of values the robot would otherwise fail on after start-up."""
+    errors = []
+    d = cfg.driver
+    ids = {}
+    for key, values in (("can_joint_ids", d.can_joint_ids), ("can_foot_ids", d.can_foot_ids),
+                        ("can_imu_id", (d.can_imu_id, d.can_imu_id + 1, d.can_imu_id + 2)),
+                        ("can_host_id", (d.can_host_id,))):
+        for v in values:
+            if key in ("can_joint_ids", "can_foot_ids") and not 0 <= v <= 0x7FF:
+                errors.append(f"[driver] {key}: id {v} is not an 11-bit CAN id (0 .. 2047)")
+            elif v in ids:
+                where = "twice" if ids[v] == key else f"also in [driver] {ids[v]}"
+                errors.append(f"[driver] {key}: CAN id {v} ({v:#x}) appears {where}")
+            else:
+                ids[v] = key
+    if d.kind == "can":
+        c = cfg.control
+        if max(c.kp) > d.can_kp_max:
+            errors.append(f"[control] kp: {max(c.kp)} N·m/rad is above [driver] can_kp_max "
+                          f"{d.can_kp_max} (the nodes' fixed-point span would clip it)")
+        if max(c.kd) > d.can_kd_max:
+            errors.append(f"[control] kd: {max(c.kd)} N·m·s/rad is above [driver] can_kd_max "
+                          f"{d.can_kd_max} (the nodes' fixed-point span would clip it)")
+    if d.kind == "serial":
+        # host to hub: one command per tick; hub to host: a state per command, or its idle stream
+        capacity = d.baud / UART_BITS_PER_BYTE * LINK_MAX_LOAD
+        for what, hz, nbytes in (("commands", cfg.loop.rate_hz, COMMAND_FRAME_B),
+                                 ("states", max(cfg.loop.rate_hz, d.telemetry_hz), STATE_FRAME_B)):
+            need = hz * nbytes
+            if need > capacity:
+                errors.append(
+                    f"[driver] baud: {d.baud} baud carries {capacity:.0f} B/s at "
+                    f"{LINK_MAX_LOAD:.0%} load, but {hz:g} {what}/s of {nbytes} B need {need:.0f} "
+                    f"B/s (at least {need * UART_BITS_PER_BYTE / LINK_MAX_LOAD:.0f} baud, or lower "
+                    "[loop] rate_hz" + (" / [driver] telemetry_hz" if what == "states" else "") + ")")
+    for key in ("map_x_m", "map_y_m"):
+        lo, hi = getattr(cfg.perception, key)
+        if not lo < hi:
+            errors.append(f"[perception] {key}: from {lo} must be below to {hi}")
+    return errors
+
+
 def from_dict(data: dict) -> Config:
-    """Validate a parsed TOML document (sections of keys) into a Config."""
+    """Validate a parsed TOML document (sections of keys) into a Config; every bad key of the
+    document is reported at once, in one line."""
     if not isinstance(data, dict):
         raise ConfigError("configuration must be a table of sections")
     sections = {}
+    errors = []
     for name, table in data.items():
         if name not in SECTIONS:
-            raise ConfigError(f"[{name}]: unknown section; sections are {', '.join(SECTIONS)}")
+            errors.append(f"[{name}]: unknown section; sections are {', '.join(SECTIONS)}")
+            continue
         if not isinstance(table, dict):
-            raise ConfigError(f"[{name}]: expected a table of keys, got {table!r}")
+            errors.append(f"[{name}]: expected a table of keys, got {table!r}")
+            continue
         cls = SECTIONS[name]
         known = {f.name: f for f in fields(cls)}
         values = {}
         for key, value in table.items():
             if key not in known:
-                raise ConfigError(f"[{name}] {key}: unknown key; keys are {', '.join(known)}")
-            values[key] = _check_value(name, known[key], value)
+                errors.append(f"[{name}] {key}: unknown key; keys are {', '.join(known)}")
+                continue
+            try:
+                values[key] = _check_value(name, known[key], value)
+            except ConfigError as e:
+                errors.append(str(e))
         sections[name] = cls(**values)
-    cfg = Config(**sections)
-    _post_checks(cfg)
+    if not errors:
+        cfg = Config(**sections)
+        try:
+            _post_checks(cfg)
+        except ConfigError as e:
+            errors.append(str(e))
+        errors += _range_checks(cfg)
+    if len(errors) == 1:
+        raise ConfigError(errors[0])
+    if errors:
+        raise ConfigError(f"{len(errors)} errors: " + "; ".join(errors))
     return cfg
 
 
@@ -467,7 +543,17 @@ def load(path: str | Path | None = None) -> Config:
     if not p.is_file():
         raise ConfigError(f"{p}: no such configuration file")
     try:
-        data = tomllib.loads(p.read_text())
+        raw = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot be read: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        raise ConfigError(f"{p}: line {line}: byte {raw[e.start]:#04x} is not UTF-8 (TOML files are "
+                          "UTF-8; save it as UTF-8)") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     try:

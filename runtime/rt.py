@@ -53,11 +53,23 @@ def libc():
     return _libc
 
 
-def check_config(svc: ServiceConfig) -> None:
-    """Cross-key checks of [service] that the section's ranges cannot express."""
+# After stop_timeout_s the service still sends limp commands, stops its worker and writes its
+# summary: systemd's SIGKILL must not come before that.
+STOP_MARGIN_S = 1.0
+
+
+def check_config(svc: ServiceConfig, unit_paths=None) -> None:
+    """Cross-key checks of [service] that the section's ranges cannot express, and the stop
+    timeout against the systemd unit's TimeoutStopSec (installed, else shipped)."""
+    from runtime import sdnotify
     if svc.loop_cpu >= 0 and svc.loop_cpu == svc.worker_cpu:
         raise ConfigError(f"[service] worker_cpu: {svc.worker_cpu} must differ from loop_cpu "
                           "(the perception worker would steal the control loop's core)")
+    found = sdnotify.unit_timeout_stop_s(sdnotify.UNIT_PATHS if unit_paths is None else unit_paths)
+    if found is not None and svc.stop_timeout_s + STOP_MARGIN_S > found[0]:
+        raise ConfigError(f"[service] stop_timeout_s: {svc.stop_timeout_s} s (+ {STOP_MARGIN_S} s "
+                          f"to go limp and exit) is beyond TimeoutStopSec={found[0]:g}s of "
+                          f"{found[1]}: systemd would kill the controller before it is limp")
 
 
 class RealTime:

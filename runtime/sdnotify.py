@@ -3,13 +3,17 @@
 The socket is non-blocking and every send is best effort: an absent, missing or broken socket
 never stops the controller (one warning, then counted silently). `Heartbeat` decides, from the
 control loop's own counters, whether a WATCHDOG=1 is deserved, and sends at most one per interval.
+`unit_timeout_stop_s` reads the unit's TimeoutStopSec, which the stop sequence must fit in.
 """
 from __future__ import annotations
 
 import logging
+import math
 import os
+import re
 import socket
 import time
+from pathlib import Path
 from typing import Callable
 
 log = logging.getLogger(__name__)
@@ -142,3 +146,53 @@ class Heartbeat:
             self.withheld += 1
             log.warning("watchdog: withheld WATCHDOG=1, %d deadlines missed in %.2f s (allowed %.0f)",
                         missed_now, self.interval_s, self.max_missed)
+
+
+# -- the unit's stop timeout ---------------------------------------------------------------------
+# The installed unit (and its drop-ins) wins; a source checkout has the shipped one.
+UNIT_PATHS = (Path("/etc/systemd/system/rockstep.service"),
+              Path(__file__).resolve().parents[1] / "deploy" / "rockstep.service")
+_TIME_UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "sec": 1.0, "m": 60.0, "min": 60.0,
+               "h": 3600.0, "hr": 3600.0, "": 1.0}
+
+
+def systemd_seconds(value: str) -> float | None:
+    """systemd's time span syntax ("10s", "1min 30s", "90", "infinity"); None if unreadable."""
+    v = value.strip()
+    if v == "infinity":
+        return math.inf
+    parts = re.findall(r"(\d+(?:\.\d+)?)\s*([a-z]*)", v)
+    if not parts or re.sub(r"[\d.\sa-z]", "", v):
+        return None
+    total = 0.0
+    for num, unit in parts:
+        if unit not in _TIME_UNITS:
+            return None
+        total += float(num) * _TIME_UNITS[unit]
+    return total
+
+
+def unit_timeout_stop_s(paths=UNIT_PATHS) -> tuple[float, Path] | None:
+    """TimeoutStopSec of the first unit file found (its `.d/*.conf` drop-ins applied), with the
+    file it came from; None when no unit is found or it does not set one."""
+    for path in map(Path, paths):
+        if not path.is_file():
+            continue
+        found = None
+        files = [path] + sorted(path.with_name(path.name + ".d").glob("*.conf"))
+        for f in files:
+            try:
+                text = f.read_text(errors="replace")
+            except OSError:
+                continue
+            section = None
+            for line in text.splitlines():
+                line = line.strip()
+                if line.startswith("["):
+                    section = line
+                elif section == "[Service]" and re.match(r"Timeout(Stop)?Sec\s*=", line):
+                    s = systemd_seconds(line.split("=", 1)[1])
+                    if s is not None:
+                        found = (s, f)
+        return found
+    return None

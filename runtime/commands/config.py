@@ -19,7 +19,10 @@ def register(sub) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
-    config.load(args.file)
+    from runtime import app, rt
+    cfg = config.load(args.file)
+    rt.check_config(cfg.service)
+    app.check_camera(cfg)          # the calibration file it names must load (no device opened)
     print(f"{args.file}: ok")
     return 0
 

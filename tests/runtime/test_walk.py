@@ -113,9 +113,8 @@ def test_the_onboard_map_extent_is_configuration_and_covers_the_simulated_course
             "map_spec_for_course(config.load(None)); print('pybullet' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
-    bad = config.override(config.load(None), perception__map_x_m=(1.0, 0.5))
-    with pytest.raises(config.ConfigError, match="map_x_m"):
-        map_spec_for_course(bad)
+    with pytest.raises(config.ConfigError, match="map_x_m"):     # reversed: the config refuses it
+        config.override(config.load(None), perception__map_x_m=(1.0, 0.5))
     short = config.override(config.load(None), perception__map_x_m=(-0.4, 1.0))
     with pytest.raises(config.ConfigError, match="goal_x_m"):
         map_spec_for_course(short)
