@@ -8,7 +8,9 @@ import pkgutil
 import sys
 
 from runtime import commands
+from runtime.commands import UsageError
 from runtime.config import ConfigError
+from runtime.telemetry import LogError
 
 EXIT_CONFIG = 2
 
@@ -35,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"rockstep: configuration error: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except (LogError, UsageError) as e:
+        print(f"rockstep: {e}", file=sys.stderr)
         return EXIT_CONFIG
 
 

@@ -2,7 +2,9 @@
 
 The same pipeline the worker ran, fed the same frames, pose guesses and priors in order, in this
 process; it reports how far the replayed poses and map are from what was logged (zero for a
-lockstep run: the pipeline is deterministic) and the stage timings of the replay.
+lockstep run: the pipeline is deterministic) and the stage timings of the replay. A log of the
+service (`rockstep serve`, $STATE_DIRECTORY/telemetry.msgpack) has no frames to re-run: replay
+then prints what the run did (modes, faults, joint tracking), from all parts of that run.
 """
 from __future__ import annotations
 
@@ -14,33 +16,175 @@ from types import SimpleNamespace
 import numpy as np
 
 from runtime import config
-from runtime.telemetry import read_log
+from runtime.telemetry import LogError, read_run
 
 
 def register(sub) -> None:
     p = sub.add_parser("replay", help="re-run perception offline on a telemetry log's frames")
-    p.add_argument("log", help="telemetry log of a crossing (rockstep run --report DIR)")
+    p.add_argument("log", help="telemetry log of a crossing (rockstep run --report DIR) or of the "
+                               "service (its state directory's telemetry.msgpack)")
     p.set_defaults(func=run)
 
 
+# -- what each record kind must hold before replay or report reads it ------------------------
+def _num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _array(*shape):
+    def ok(v) -> bool:
+        return (isinstance(v, np.ndarray) and v.dtype.kind in "fiub" and v.ndim == len(shape)
+                and all(s is None or s == n for s, n in zip(shape, v.shape)))
+    dims = "x".join("N" if s is None else str(s) for s in shape)
+    ok.what = f"a {dims} numeric array"
+    return ok
+
+
+def _optional(check):
+    def ok(v) -> bool:
+        return v is None or check(v)
+    ok.what = f"{getattr(check, 'what', 'a value')} or nil"
+    return ok
+
+
+def _is(kind, what):
+    def ok(v) -> bool:
+        return isinstance(v, kind) and not isinstance(v, bool)
+    ok.what = what
+    return ok
+
+
+_num.what = "a number"
+_INT = _is(int, "an integer")
+_DICT = _is(dict, "a table")
+_STR = _is(str, "a string")
+_XY = _is(list, "a list of 2 numbers")
+_IMAGE = _optional(lambda v: isinstance(v, np.ndarray) and v.ndim in (2, 3) and v.dtype.kind in "fiu")
+_IMAGE.what = "an image array or nil"
+
+CROSSING_SCHEMA = {
+    "config": {"config": _DICT},
+    "frame": {"seq": _INT, "t_s": _num, "pose_guess": _array(4, 4), "K": _array(3, 3),
+              "T_body_cam": _array(4, 4), "baseline_m": _num, "depth": _IMAGE, "left": _IMAGE,
+              "right": _IMAGE},
+    "result": {"seq": _INT, "pose": _array(4, 4), "stats": _DICT},
+    "tick": {"t_s": _num, "lateness_s": _num, "compute_s": _num, "est_pos": _optional(_array(3)),
+             "true_pos": _optional(_array(3)), "feet": _optional(_array(4, 3)),
+             "stance": _optional(_array(4))},
+    "map": {"heights": _array(None, None), "cost": _array(None, None),
+            "measured": _optional(_array(None, None)), "cell_m": _num, "origin_xy": _XY},
+    "truth": {"heights": _array(None, None), "cell_m": _num, "origin_xy": _XY},
+    "summary": {"summary": _DICT},
+}
+SERVICE_SCHEMA = {
+    "tick": {"tick": _INT, "mode": _STR, "phase": _STR, "q_cmd": _array(12), "kp": _array(12),
+             "tau_ff": _array(12)},
+}
+_SERVICE_OPTIONAL = {"t_s": _num, "q": _array(12), "qd": _array(12), "tau": _array(12),
+                     "faults": _INT}
+
+
+def _check_records(path, kind: str, recs: list, schema: dict, optional: dict = {}) -> None:
+    for i, r in enumerate(recs):
+        for key, ok in schema.items():
+            if key not in r:
+                raise LogError(f"{path}: {kind} record {i + 1} of {len(recs)} has no {key!r} "
+                               f"(keys: {', '.join(map(str, r))})")
+            if not ok(r[key]):
+                raise LogError(f"{path}: {kind} record {i + 1} of {len(recs)}: {key!r} is not "
+                               f"{ok.what}")
+        for key, ok in optional.items():
+            if key in r and not ok(r[key]):
+                raise LogError(f"{path}: {kind} record {i + 1} of {len(recs)}: {key!r} is not "
+                               f"{ok.what}")
+
+
 def load_session(path) -> dict:
-    log = read_log(path)
+    """The records of a log by kind, checked against what replay and report read.
+
+    session["source"] is "crossing" (rockstep run) or "serve"; LogError names what is wrong."""
+    log = read_run(path)
     by_kind: dict[str, list] = {}
-    for r in log.records:
+    for i, r in enumerate(log.records):
+        if not isinstance(r, dict) or not isinstance(r.get("kind"), str):
+            keys = ", ".join(map(str, r)) if isinstance(r, dict) else type(r).__name__
+            raise LogError(f"{path}: record {i + 1} has no 'kind' ({keys})")
         by_kind.setdefault(r["kind"], []).append(r)
-    if "config" not in by_kind:
-        raise config.ConfigError(f"{path}: not a crossing log (no config record)")
-    return {"truncated": log.truncated, **by_kind}
+    source = (log.header or {}).get("source")
+    if source == "serve":
+        _check_records(path, "tick", by_kind.get("tick", []), SERVICE_SCHEMA["tick"],
+                       _SERVICE_OPTIONAL)
+    elif "config" in by_kind:
+        source = "crossing"
+        for kind, schema in CROSSING_SCHEMA.items():
+            _check_records(path, kind, by_kind.get(kind, []), schema)
+        try:
+            config.from_dict(by_kind["config"][0]["config"])
+        except config.ConfigError as e:
+            raise LogError(f"{path}: its config record is not a valid configuration: {e}") from None
+    else:
+        raise LogError(f"{path}: a telemetry log, but neither a crossing's (no config record) nor "
+                       "the service's (no 'source' in its header)")
+    return {"truncated": log.truncated, "damaged": log.damaged, "files": log.files,
+            "header": log.header, "source": source, **by_kind}
+
+
+def damage_lines(session: dict) -> list[str]:
+    """One line per damaged stretch (a record that failed its CRC), and the torn tail."""
+    lines = [f"{f.name}: {d.describe()}" for f, d in session.get("damaged", [])]
+    if session.get("truncated"):
+        lines.append("the last record is torn (the run was killed); what is complete is used")
+    return lines
+
+
+def service_summary(session: dict) -> dict:
+    """What a service run did, from its tick records."""
+    ticks = session.get("tick", [])
+    modes: dict[str, int] = {}
+    phases: dict[str, int] = {}
+    faults = 0
+    err = []
+    for t in ticks:
+        modes[t["mode"]] = modes.get(t["mode"], 0) + 1
+        phases[t["phase"]] = phases.get(t["phase"], 0) + 1
+        faults |= int(t.get("faults", 0))
+        if t.get("q") is not None and t["mode"] == "run":
+            err.append(float(np.nanmax(np.abs(t["q_cmd"] - t["q"]))))
+    ts = [t["t_s"] for t in ticks if "t_s" in t and math.isfinite(t["t_s"])]
+    return {"records": len(ticks), "first_tick": ticks[0]["tick"] if ticks else None,
+            "last_tick": ticks[-1]["tick"] if ticks else None,
+            "duration_s": (ts[-1] - ts[0]) if len(ts) > 1 else 0.0, "modes": modes,
+            "phases": phases, "faults": faults,
+            "tracking_err_p50_rad": float(np.median(err)) if err else float("nan"),
+            "tracking_err_max_rad": max(err, default=float("nan")),
+            "run": (session.get("header") or {}).get("run"), "files": len(session.get("files", []))}
+
+
+def print_service(path, session: dict) -> None:
+    from firmware_iface.messages import Fault
+    s = service_summary(session)
+    print(f"{path}: service telemetry of run {s['run']} ({s['files']} file(s)): {s['records']} "
+          f"tick records, ticks {s['first_tick']}..{s['last_tick']}, {s['duration_s']:.1f} s")
+    share = lambda d: ", ".join(f"{k} {v / max(s['records'], 1):.0%}" for k, v in d.items())  # noqa: E731
+    print(f"  safety modes: {share(s['modes']) or '-'}")
+    print(f"  phases: {share(s['phases']) or '-'}")
+    names = [f.name for f in Fault if f.value and s["faults"] & f.value]
+    print(f"  faults seen: {' '.join(names) if names else 'none'}")
+    print(f"  joint tracking |q_cmd - q| in run: p50 {s['tracking_err_p50_rad']:.4f} rad, "
+          f"max {s['tracking_err_max_rad']:.4f} rad")
+    print("  no camera frames in a service log: nothing to re-run")
 
 
 def replay(session: dict) -> dict:
     from perception.worker import OnboardPipeline, stage_durations
     from runtime.onboard import library_file, map_spec_for_course, pipeline_kwargs
 
+    if session.get("source") != "crossing":
+        raise LogError("not a crossing log: there are no camera frames to re-run")
     cfg = config.from_dict(session["config"][0]["config"])
     frames = sorted(session.get("frame", []), key=lambda r: r["seq"])
     if not frames:
-        raise config.ConfigError("the log has no camera frames (a crossing with onboard perception?)")
+        raise LogError("the log has no camera frames (was it a crossing with onboard perception?)")
     library = library_file(cfg) if cfg.perception.mode == "onboard" else None
     pipe = OnboardPipeline(map_spec_for_course(cfg), **pipeline_kwargs(cfg, library))
     logged = {r["seq"]: r for r in session.get("result", [])}
@@ -76,8 +220,11 @@ def replay(session: dict) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     session = load_session(args.log)
-    if session["truncated"]:
-        print(f"{args.log}: the last record is torn (the run was killed); replaying what is complete")
+    for line in damage_lines(session):
+        print(f"damaged: {line}")
+    if session["source"] == "serve":
+        print_service(args.log, session)
+        return 0
     r = replay(session)
     print(f"replayed {r['frames']} frames in {r['wall_s']:.1f} s; compared {r['compared']} with the log")
     print(f"pose difference vs the logged run: max {r['pose_diff_max_m'] * 1000:.3f} mm, "

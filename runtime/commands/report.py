@@ -1,4 +1,5 @@
-"""`rockstep report LOG --out DIR`: pictures and a short Markdown summary of a crossing log."""
+"""`rockstep report LOG --out DIR`: pictures and a short Markdown summary of a crossing log, or a
+Markdown summary of a service log (modes, faults, joint tracking, damaged records)."""
 from __future__ import annotations
 
 import argparse
@@ -6,12 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.commands.replay import load_session
+from runtime.commands import UsageError
+from runtime.commands.replay import damage_lines, load_session, service_summary
 
 
 def register(sub) -> None:
     p = sub.add_parser("report", help="PNGs and a Markdown summary from a telemetry log")
-    p.add_argument("log", help="telemetry log of a crossing")
+    p.add_argument("log", help="telemetry log of a crossing or of the service")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
 
@@ -83,15 +85,46 @@ def _markdown(session, path: Path, files, lat, comp, stages, est, tru) -> Path:
     if len(est):
         err = np.linalg.norm(est[:, :2] - tru[:, :2], axis=1)
         lines += [f"- estimated vs true path: median {np.median(err) * 1000:.1f} mm, max {err.max() * 1000:.1f} mm"]
-    if session.get("truncated"):
-        lines += ["- the log's last record was torn (the run was killed)"]
+    lines += [f"- log: {line}" for line in damage_lines(session)]
     lines += ["", "## Pictures", ""] + [f"![{f.stem}]({f.name})" for f in files]
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
+def write_service_report(session: dict, out: Path) -> list[Path]:
+    from firmware_iface.messages import Fault
+    out.mkdir(parents=True, exist_ok=True)
+    s = service_summary(session)
+    n = max(s["records"], 1)
+    lines = ["# Service run report", "",
+             f"- run {s['run']}, {s['files']} telemetry file(s), {s['records']} tick records "
+             f"(ticks {s['first_tick']}..{s['last_tick']}, {s['duration_s']:.1f} s)",
+             f"- joint tracking |q_cmd - q| while running: p50 {s['tracking_err_p50_rad']:.4f} rad, "
+             f"max {s['tracking_err_max_rad']:.4f} rad",
+             "- faults seen: " + (" ".join(f.name for f in Fault if f.value and s["faults"] & f.value)
+                                  or "none")]
+    lines += [f"- log: {line}" for line in damage_lines(session)]
+    lines += ["", "| safety mode | share of records |", "|---|---|"]
+    lines += [f"| {k} | {v / n:.1%} |" for k, v in s["modes"].items()]
+    lines += ["", "| phase | share of records |", "|---|---|"]
+    lines += [f"| {k} | {v / n:.1%} |" for k, v in s["phases"].items()]
+    path = out / "summary.md"
+    path.write_text("\n".join(lines) + "\n")
+    return [path]
+
+
 def run(args: argparse.Namespace) -> int:
-    files = write_report(load_session(args.log), Path(args.out))
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    session = load_session(args.log)
+    try:
+        if session["source"] == "serve":
+            files = write_service_report(session, out)
+        else:
+            files = write_report(session, out)
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot write the report: {e.strerror or e}") from None
     for f in files:
         print(f"{f}  ({f.stat().st_size / 1024:.0f} KiB)")
     return 0
