@@ -227,6 +227,9 @@ class Damage:
     lost: tuple[int, int] | None = None   # seqs [first, last] of the records lost, when known
 
     def describe(self) -> str:
+        if self.reason == "torn":
+            return (f"bytes {self.offset}-{self.offset + self.nbytes - 1}: the last record of a run, "
+                    "torn (or damaged), before the next run's header")
         what = ("no record lost" if self.lost is None or self.lost[1] < self.lost[0] else
                 f"record {self.lost[0]} lost" if self.lost[0] == self.lost[1] else
                 f"records {self.lost[0]}-{self.lost[1]} lost")
@@ -281,6 +284,7 @@ def _unpack(path: Path, payload: bytes, where: str) -> Any:
 def _read_v2(path: Path, data: bytes) -> LogContents:
     out = LogContents([], False, None)
     n = len(data)
+    view = memoryview(data)            # payloads are checked and decoded without a copy
     pos, expect = 0, 0
     pending: Damage | None = None      # a damaged stretch whose lost seqs the next record tells
 
@@ -311,8 +315,8 @@ def _read_v2(path: Path, data: bytes) -> LogContents:
             damage(pos, "length")
             pos = n if nxt < 0 else nxt
             continue
-        payload = data[pos + _FRAME.size:end]
-        if zlib.crc32(payload, zlib.crc32(data[pos + 4:pos + 12])) != crc:
+        payload = view[pos + _FRAME.size:end]
+        if zlib.crc32(payload, zlib.crc32(view[pos + 4:pos + 12])) != crc:
             damage(pos, "crc")
             pos = resync(pos)
             continue
@@ -322,6 +326,8 @@ def _read_v2(path: Path, data: bytes) -> LogContents:
             pending.nbytes = pos - pending.offset
             if not (is_header and seq == 0) and seq >= expect:
                 pending.lost = (expect, seq - 1)
+            elif is_header and seq == 0:
+                pending.reason = "torn"       # the end of an earlier run, then another run's file
             out.damaged.append(pending)
             pending = None
         elif seq > expect:

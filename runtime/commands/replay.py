@@ -104,6 +104,8 @@ def load_session(path) -> dict:
 
     session["source"] is "crossing" (rockstep run) or "serve"; LogError names what is wrong."""
     log = read_run(path)
+    if log.header is None and not log.records:
+        raise LogError(f"{path}: an empty telemetry log (its run wrote nothing)")
     by_kind: dict[str, list] = {}
     for i, r in enumerate(log.records):
         if not isinstance(r, dict) or not isinstance(r.get("kind"), str):

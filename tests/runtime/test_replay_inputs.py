@@ -38,6 +38,7 @@ def bad_inputs(tmp_path) -> dict:
     """Each case: the argv of a command on a bad path or file, and what its one line must name."""
     d = tmp_path
     (d / "c.toml").write_text("[loop]\nrate_hz = 500.0\n")
+    (d / "empty.msgpack").write_bytes(b"")
     (d / "random.bin").write_bytes(np.random.default_rng(5).bytes(4096))
     crossing_log(d / "renamed.msgpack", rename=("pose_guess", "pose_gues"))
     (d / "nokind.msgpack").write_bytes(         # intact records (CRC right), one key renamed
@@ -61,6 +62,7 @@ def bad_inputs(tmp_path) -> dict:
         "replay a directory": (["replay", str(d)], "is a directory"),
         "replay a TOML file": (["replay", str(d / "c.toml")], "not a rockstep telemetry log"),
         "replay random bytes": (["replay", str(d / "random.bin")], "not a rockstep telemetry log"),
+        "replay an empty file": (["replay", str(d / "empty.msgpack")], "empty telemetry log"),
         "replay a renamed key": (["replay", str(d / "renamed.msgpack")], "has no 'pose_guess'"),
         "replay a renamed kind": (["replay", str(d / "nokind.msgpack")], "has no 'kind'"),
         "replay an unknown dtype": (["replay", str(d / "dtype.msgpack")], "dtype '<q9'"),
@@ -94,6 +96,7 @@ def cases(tmp_path):
 
 
 NAMES = ["replay a missing file", "replay a directory", "replay a TOML file", "replay random bytes",
+         "replay an empty file",
          "replay a renamed key", "replay a renamed kind", "replay an unknown dtype",
          "replay an unknown dtype, version 1", "report on a missing file",
          "report --out an existing file", "config not UTF-8", "calibration image_width .nan",

@@ -120,6 +120,7 @@ def test_reader_resynchronises_after_a_tear_inside_one_file(tmp_path):
     assert ts == [float(i) for i in range(144)] + [float(i) for i in range(500, 550)]
     assert len(log.headers) == 2 and log.run_starts == [0, 144]
     assert len(log.damaged) == 1 and log.damaged[0].lost is None    # the torn tail, not a record
+    assert log.damaged[0].reason == "torn" and "torn" in log.damaged[0].describe()
 
 
 def test_twelve_bit_flips_are_each_detected_and_the_rest_read(tmp_path):
