@@ -186,3 +186,10 @@ def test_version_1_logs_still_read_and_unknown_versions_are_named(tmp_path):
     future.write_bytes(msgpack.packb({"kind": "header", "t_s": 0.0, "rockstep_log": 7}))
     with pytest.raises(LogError, match="format version 7"):
         read_log(future)
+
+
+def test_bench_telemetry_smoke(capsys):
+    from runtime.cli import main
+    assert main(["bench", "telemetry", "--records", "200", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "format 1:" in out and "format 2:" in out and "size 1.0" in out
