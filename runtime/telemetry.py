@@ -390,6 +390,11 @@ def read_log(path: str | Path) -> LogContents:
         first = next(unpacker)
     except (StopIteration, ValueError, TypeError, msgpack.UnpackException, msgpack.ExtraData):
         first = None
+    if not (isinstance(first, dict) and first.get("kind") == "header") and SYNC in data:
+        # a version-2 file whose first record start is damaged: read on from the next one
+        contents = _read_v2(path, data)
+        if contents.records or contents.header is not None:
+            return contents
     _check_header(path, first)
     return _read_v1(path, data)
 

@@ -113,6 +113,9 @@ def load_session(path) -> dict:
             raise LogError(f"{path}: record {i + 1} has no 'kind' ({keys})")
         by_kind.setdefault(r["kind"], []).append(r)
     source = (log.header or {}).get("source")
+    ticks = by_kind.get("tick", [])
+    if log.header is None and ticks and all("q_cmd" in t and "mode" in t for t in ticks[:10]):
+        source = "serve"               # its header was lost to damage: the records tell
     if source == "serve":
         _check_records(path, "tick", by_kind.get("tick", []), SERVICE_SCHEMA["tick"],
                        _SERVICE_OPTIONAL)

@@ -178,3 +178,13 @@ def test_run_log_twice_keeps_two_runs(tmp_path):
     for contents in (newest, older):
         kinds = [r["kind"] for r in contents.records]
         assert kinds.count("config") == 1 and kinds.count("summary") == 1   # one run per file
+
+
+def test_a_service_log_whose_header_is_damaged_still_reads(tmp_path, capsys):
+    log = service_log(tmp_path / "state", n=30, files_bytes=1 << 20)
+    data = bytearray(log.read_bytes())
+    data[1] ^= 0x04                                     # inside the header's sync word
+    log.write_bytes(bytes(data))
+    assert main(["replay", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert "record 0 lost" in out and "30 tick records" in out

@@ -193,3 +193,23 @@ def test_bench_telemetry_smoke(capsys):
     assert main(["bench", "telemetry", "--records", "200", "--rounds", "1"]) == 0
     out = capsys.readouterr().out
     assert "format 1:" in out and "format 2:" in out and "size 1.0" in out
+
+
+def test_random_damage_never_breaks_the_reader_and_never_passes_a_bad_record(tmp_path):
+    path = tmp_path / "t.msgpack"
+    _write_run(path, 100)
+    base = path.read_bytes()
+    rng = np.random.default_rng(3)
+    header_lost = 0
+    for _ in range(150):
+        data = bytearray(base)
+        for _ in range(int(rng.integers(1, 30))):
+            data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+        if rng.random() < 0.3:
+            data = data[:int(rng.integers(len(data)))]
+        path.write_bytes(bytes(data))
+        log = read_log(path)                      # never raises: the first record may go too
+        header_lost += log.header is None
+        for r in log.records:
+            np.testing.assert_array_equal(r["q"], np.full(12, r["t_s"]))
+    assert header_lost > 0
