@@ -23,6 +23,7 @@ import numpy as np
 
 from firmware_iface.errors import DriverError
 from runtime import app, config
+from runtime.commands import UsageError
 from runtime.loop import ControlLoop
 
 log = logging.getLogger(__name__)
@@ -77,6 +78,10 @@ def run(args: argparse.Namespace) -> int:
     args.sim = cfg.driver.kind == "sim"
     if args.duration is not None and not args.duration > 0:
         raise config.ConfigError(f"--duration: must be > 0 seconds, got {args.duration}")
+    if args.log and Path(args.log).is_dir():
+        raise UsageError(f"--log {args.log}: is a directory; name the log file")
+    if args.report and Path(args.report).exists() and not Path(args.report).is_dir():
+        raise UsageError(f"--report {args.report}: exists and is not a directory")
     if not args.sim:
         if args.clock == "sim":
             raise config.ConfigError("--clock sim: lockstep needs the simulated robot (--sim)")

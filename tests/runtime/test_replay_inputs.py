@@ -76,6 +76,10 @@ def bad_inputs(tmp_path) -> dict:
                                          "image_width must be a positive whole number"),
         "calibration image_width quoted": (["config", "check", str(d / "cam_quoted.toml")],
                                            "got a string"),
+        "run --log a directory": (["run", "--sim", "--duration", "1", "--log", str(d)],
+                                  "is a directory"),
+        "run --report an existing file": (["run", "--sim", "--duration", "1", "--report",
+                                           str(d / "existing.txt")], "exists and is not a directory"),
     }
 
 
@@ -100,7 +104,7 @@ NAMES = ["replay a missing file", "replay a directory", "replay a TOML file", "r
          "replay a renamed key", "replay a renamed kind", "replay an unknown dtype",
          "replay an unknown dtype, version 1", "report on a missing file",
          "report --out an existing file", "config not UTF-8", "calibration image_width .nan",
-         "calibration image_width quoted"]
+         "calibration image_width quoted", "run --log a directory", "run --report an existing file"]
 
 
 @pytest.mark.parametrize("name", NAMES)
