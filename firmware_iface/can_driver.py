@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from firmware_iface import can_protocol as cp
-from firmware_iface.driver import RobotDriver
-from firmware_iface.errors import DriverDisconnected, DriverOpenError
+from firmware_iface.driver import Counters, RobotDriver
+from firmware_iface.errors import DriverOpenError
 from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, JointLimits, RobotState
 
 # A command gap this close to the nodes' timeout may already have tripped them: frames queue on
@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class BusStats:
+class BusStats(Counters):
     frames_in: int = 0
     replies: int = 0
     error_frames: int = 0
@@ -49,17 +49,26 @@ class BusStats:
     missing_replies: int = 0    # joints that did not answer within a read timeout
     reopens: int = 0
 
-    def as_dict(self) -> dict:
-        return asdict(self)
-
 
 class CanDriver(RobotDriver):
+    """MIT-mode nodes, feet and IMU on one bus: RobotDriver's link and arming hooks over CAN."""
+
+    needs_arm = True
+    TEXT = {**RobotDriver.TEXT,
+            "retrying": "CAN {name}: bus down, retrying",
+            "reconnect_failed": "{error}",
+            "reconnected": "CAN {name} reopened; disarmed until arm()",
+            "lost": None,                # counted in BusStats by what failed
+            "lost_error": "CAN {name}: {why}",
+            "latched": "CAN {name}: {why}: treated as tripped; exit motor mode, disarmed until arm()",
+            "armed": f"CAN {{name}}: all {N_JOINTS} nodes in motor mode"}
+
     def __init__(self, interface: str = "socketcan", channel: str = "can0",
                  ids: cp.CanIds | None = None, ranges: cp.MitRanges | None = None,
                  read_timeout_s: float = 0.05, limits: JointLimits | None = None,
                  reconnect_s: float = 0.2, clock=None, imu_stale_s: float = 0.03,
                  foot_stale_s: float = 0.03, node_watchdog_s: float | None = None):
-        super().__init__(limits, read_timeout_s)
+        super().__init__(limits, read_timeout_s, reconnect_s)
         if not (imu_stale_s > 0 and foot_stale_s > 0):
             raise ValueError("imu_stale_s and foot_stale_s must be > 0")
         self.imu_stale_s = float(imu_stale_s)
@@ -72,9 +81,7 @@ class CanDriver(RobotDriver):
         self.ids = ids or cp.CanIds()
         self.ids.check()
         self.ranges = ranges or cp.MitRanges()
-        self.reconnect_s = reconnect_s
         self.bus_stats = BusStats()
-        self.armed = False
         self._bus = None
         self._joint_of = {nid: j for j, nid in enumerate(self.ids.joint_ids)}
         self._foot_of = {fid: k for k, fid in enumerate(self.ids.foot_ids)}
@@ -88,18 +95,14 @@ class CanDriver(RobotDriver):
         self.gyro = np.zeros(3)
         self.accel = np.zeros(3)
         self._errors_seen = 0
-        self._next_retry = 0.0
         self.foot_t = np.full(N_LEGS, -np.inf)     # host time each foot's newest frame arrived
         self.imu_t = np.full(3, -np.inf)           # ... and the IMU's quaternion, gyro, accel
-        self.latched = Fault.NONE
         self._last_cmd_t: float | None = None
 
-    # -- bus ------------------------------------------------------------------------------------
-    def _open(self) -> None:
-        try:
-            self._connect()
-        except DriverDisconnected as e:
-            raise DriverOpenError(str(e)) from None
+    # -- bus (RobotDriver's link hooks) ---------------------------------------------------------
+    @property
+    def link_name(self) -> str:
+        return self.channel
 
     def _connect(self) -> None:
         try:
@@ -111,41 +114,24 @@ class CanDriver(RobotDriver):
                                 receive_own_messages=False)
         except (can.CanError, OSError, ValueError, ImportError) as e:
             raise DriverOpenError(f"cannot open CAN {self.interface}:{self.channel}: {e}") from None
-        self.armed = False
         self.fresh[:] = False
         # Exit motor mode on every node: a safe start, and each node answers with its state.
         self._broadcast(cp.EXIT_MOTOR_MODE)
 
-    def _close(self) -> None:
-        if self._bus is not None:
-            try:
-                self._broadcast(cp.EXIT_MOTOR_MODE)
-            except DriverDisconnected:
-                pass
-            self._drop()
-
     def _drop(self) -> None:
         bus, self._bus = self._bus, None
-        self.armed = False
         if bus is not None:
             try:
                 bus.shutdown()
             except Exception:  # a dead bus can fail to shut down in backend-specific ways
                 log.debug("CAN shutdown failed", exc_info=True)
 
-    def _ensure_bus(self) -> None:
-        if self._bus is not None:
-            return
-        now = time.perf_counter()
-        if now < self._next_retry:
-            raise DriverDisconnected(f"CAN {self.channel}: bus down, retrying", still_down=True)
-        self._next_retry = now + self.reconnect_s
-        try:
-            self._connect()
-        except DriverOpenError as e:
-            raise DriverDisconnected(str(e), still_down=True) from None
-        self.bus_stats.reopens += 1
-        log.warning("CAN %s reopened; disarmed until arm()", self.channel)
+    def _link_up(self) -> bool:
+        return self._bus is not None
+
+    def _count(self, event: str) -> None:
+        if event == "reconnects":
+            self.bus_stats.reopens += 1
 
     def _send(self, arb_id: int, data: bytes) -> None:
         import can
@@ -154,9 +140,7 @@ class CanDriver(RobotDriver):
             self._bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
         except can.CanError as e:
             self.bus_stats.send_errors += 1
-            self._drop()
-            self._next_retry = time.perf_counter() + self.reconnect_s
-            raise DriverDisconnected(f"CAN {self.channel}: send failed: {e}") from None
+            raise self._lost(f"send failed: {e}") from None
 
     def _broadcast(self, data: bytes) -> None:
         self.fresh[:] = False
@@ -214,9 +198,7 @@ class CanDriver(RobotDriver):
                 msg = bus.recv(timeout=0.0)
         except can.CanError as e:
             self.bus_stats.recv_errors += 1
-            self._drop()
-            self._next_retry = time.perf_counter() + self.reconnect_s
-            raise DriverDisconnected(f"CAN {self.channel}: receive failed: {e}") from None
+            raise self._lost(f"receive failed: {e}") from None
 
     @property
     def _errors(self) -> int:
@@ -225,7 +207,6 @@ class CanDriver(RobotDriver):
 
     # -- RobotDriver hooks ----------------------------------------------------------------------
     def _read(self, timeout_s: float) -> RobotState | None:
-        self._ensure_bus()
         deadline = time.perf_counter() + timeout_s
         self._drain(0.0)
         while not self.fresh.all():
@@ -237,7 +218,7 @@ class CanDriver(RobotDriver):
                 return None
             self._drain(left)
         self.fresh[:] = False
-        faults = (Fault.NONE if self.armed else Fault.DISARMED) | self.latched
+        faults = Fault.NONE
         if self._errors != self._errors_seen:
             faults |= Fault.COMMS
             self._errors_seen = self._errors
@@ -251,19 +232,15 @@ class CanDriver(RobotDriver):
                           imu_gyro=self.gyro.copy(), imu_accel=self.accel.copy(), faults=faults)
 
     def _write(self, cmd: JointCommand) -> None:
-        self._ensure_bus()
         r = self.ranges
         self.fresh[:] = False
         if self.armed and self.node_watchdog_s is not None:
             now = self._now()
             gap = now - self._last_cmd_t
             if gap >= NODE_WATCHDOG_MARGIN * self.node_watchdog_s:
-                self.health.firmware_faults += 1
-                self.latched |= Fault.WATCHDOG | Fault.DISARMED
-                self.armed = False
-                log.error("CAN %s: %.0f ms since the last command, the nodes' watchdog is %.0f ms: "
-                          "treated as tripped; exit motor mode, disarmed until arm()",
-                          self.channel, gap * 1e3, self.node_watchdog_s * 1e3)
+                self._latch(Fault.WATCHDOG | Fault.DISARMED,
+                            f"{gap * 1e3:.0f} ms since the last command, the nodes' watchdog is "
+                            f"{self.node_watchdog_s * 1e3:.0f} ms")
             self._last_cmd_t = now
         if not self.armed:
             # Nodes out of motor mode ignore commands but still answer: poll them with a
@@ -274,22 +251,13 @@ class CanDriver(RobotDriver):
             self._send(nid, cp.pack_command(cmd.q[j], cmd.qd[j], cmd.kp[j], cmd.kd[j],
                                             cmd.tau_ff[j], r))
 
-    # -- arming ---------------------------------------------------------------------------------
-    def arm(self) -> None:
+    def _arm(self, timeout_s: float) -> None:
         """Enter motor mode on every node (each answers; the next read collects it)."""
-        self._require_open()
-        self._ensure_bus()
         self._broadcast(cp.ENTER_MOTOR_MODE)
-        self.armed = True
-        self.latched = Fault.NONE
         self._last_cmd_t = self._now()           # the nodes' watchdog counts from the arm
-        log.info("CAN %s: all %d nodes in motor mode", self.channel, N_JOINTS)
 
-    def disarm(self) -> None:
-        self._require_open()
-        self.armed = False
-        if self._bus is not None:
-            self._broadcast(cp.EXIT_MOTOR_MODE)
+    def _disarm(self) -> None:
+        self._broadcast(cp.EXIT_MOTOR_MODE)
 
-    def stats(self) -> dict:
-        return {"health": self.health.as_dict(), "bus": self.bus_stats.as_dict()}
+    def _stats(self) -> dict:
+        return {"bus": self.bus_stats.as_dict()}

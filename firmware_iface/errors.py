@@ -24,6 +24,10 @@ class DriverDisconnected(DriverError):
         self.still_down = still_down
 
 
+class ArmRefused(DriverError):
+    """The actuators did not confirm an arm (a fault they will not clear, or no answer)."""
+
+
 class DriverTimeout(DriverError):
     """No complete reading arrived within the timeout."""
 

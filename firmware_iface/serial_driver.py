@@ -25,19 +25,17 @@ from __future__ import annotations
 import logging
 import select
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 from firmware_iface import protocol as P
-from firmware_iface.driver import RobotDriver
-from firmware_iface.errors import DriverDisconnected, DriverError, DriverOpenError, DriverTimeout
+from firmware_iface.driver import Counters, RobotDriver
+from firmware_iface.errors import ArmRefused, DriverError, DriverOpenError, DriverTimeout
 from firmware_iface.messages import (LATCHING_FAULTS, N_JOINTS, Fault, JointCommand, JointLimits,
-                                     RobotState, fault_names)
+                                     RobotState)
+
+__all__ = ["ArmRefused", "LinkStats", "SerialDriver", "hello_problem"]
 
 log = logging.getLogger(__name__)
-
-
-class ArmRefused(DriverError):
-    """The hub did not confirm an Arm (a fault it will not clear, or no answer)."""
 
 
 MAX_HUB_WATCHDOG_MS = 2000      # a dead host's last setpoint must not drive the robot longer
@@ -58,7 +56,7 @@ def hello_problem(h: P.Hello) -> str | None:
 
 
 @dataclass
-class LinkStats:
+class LinkStats(Counters):
     """Transport counters beyond the base's DriverHealth."""
 
     connects: int = 0
@@ -74,46 +72,48 @@ class LinkStats:
     commands_suppressed: int = 0    # not sent because the driver is disarmed
     arms: int = 0
 
-    def as_dict(self) -> dict:
-        return asdict(self)
-
 
 class SerialDriver(RobotDriver):
+    """The motor hub on `port`: RobotDriver's link and arming hooks over the serial protocol."""
+
+    needs_arm = True
+    TEXT = {**RobotDriver.TEXT,
+            "reconnected": "hub on {name} reconnected; disarmed until arm()",
+            "lost": "hub on {name} lost: {why}",
+            "latched": "hub on {name} latched {faults} ({why}): disarmed until arm()",
+            "armed": "hub on {name} armed"}
+
     def __init__(self, port: str, baud: int = 1_000_000, read_timeout_s: float = 0.05,
                  limits: JointLimits | None = None, reconnect_s: float = 0.2,
                  hello_timeout_s: float = 0.5, write_timeout_s: float = 0.02,
                  imu_stale_s: float = 0.03, foot_stale_s: float = 0.03):
-        super().__init__(limits, read_timeout_s)
+        super().__init__(limits, read_timeout_s, reconnect_s)
         if not (imu_stale_s > 0 and foot_stale_s > 0):
             raise ValueError("imu_stale_s and foot_stale_s must be > 0")
         # IMU and feet share the state frame's sample time: the stricter limit holds for both
         self.stale_s = min(float(imu_stale_s), float(foot_stale_s))
         self.port = port
         self.baud = int(baud)
-        self.reconnect_s = float(reconnect_s)
         self.hello_timeout_s = float(hello_timeout_s)
         self.write_timeout_s = float(write_timeout_s)
         self.link = LinkStats()
         self.decoder = P.FrameDecoder(max_frames=P.FEED_FRAMES, max_bytes=P.FEED_BYTES)
         self.hub: P.Hello | None = None
         self.last_fault: P.FaultReport | None = None
-        self.latched = Fault.NONE         # hub fault bits seen since the last arm()
-        self.armed = False
         self._ser = None
         self._seq = 0
         self._newest: RobotState | None = None
         self._newest_seq: int | None = None
         self._fresh = False
-        self._next_retry = 0.0
         self._pongs: dict[int, float] = {}
         self._rejected_seen = 0
         self._sample_t: float | None = None      # newest hub sample time used ...
         self._sample_host_t = 0.0                # ... and the host time it first arrived
 
-    # -- connection -----------------------------------------------------------------------------
-    def _open(self) -> None:
-        self._connect()
-        self.link.connects += 1
+    # -- connection (RobotDriver's link hooks) --------------------------------------------------
+    @property
+    def link_name(self) -> str:
+        return self.port
 
     def _connect(self) -> None:
         import serial
@@ -128,7 +128,6 @@ class SerialDriver(RobotDriver):
         self._newest, self._newest_seq, self._fresh = None, None, False
         self._sample_t = None
         self.hub = None
-        self.armed = False
         try:
             ser.reset_input_buffer()
             t0 = time.perf_counter()
@@ -156,48 +155,20 @@ class SerialDriver(RobotDriver):
         log.info("hub on %s: %s, protocol %d, watchdog %d ms", self.port, h.info, h.version,
                  h.watchdog_ms)
 
-    def _close(self) -> None:
-        if self._ser is not None:
-            try:
-                self._send(P.Disarm())
-            except DriverError:
-                pass
-        self._drop()
-
     def _drop(self) -> None:
         ser, self._ser = self._ser, None
-        self.armed = False
         if ser is not None:
             try:
                 ser.close()
             except Exception:  # closing a vanished device can fail in several ways
                 log.debug("closing %s failed", self.port, exc_info=True)
 
-    def _lost(self, why: str) -> DriverDisconnected:
-        self._drop()
-        self.link.disconnects += 1
-        self._next_retry = time.perf_counter() + self.reconnect_s
-        log.error("hub on %s lost: %s", self.port, why)
-        return DriverDisconnected(f"{self.port}: {why}")
-
-    def _ensure_connected(self) -> None:
-        if self._ser is not None:
-            return
-        now = time.perf_counter()
-        if now < self._next_retry:
-            raise DriverDisconnected(f"{self.port}: disconnected, retrying", still_down=True)
-        self._next_retry = now + self.reconnect_s
-        self.link.reconnect_attempts += 1
-        try:
-            self._connect()
-        except DriverOpenError as e:
-            raise DriverDisconnected(f"{self.port}: disconnected ({e})", still_down=True) from None
-        self.link.reconnects += 1
-        log.warning("hub on %s reconnected; disarmed until arm()", self.port)
-
-    @property
-    def connected(self) -> bool:
+    def _link_up(self) -> bool:
         return self._ser is not None
+
+    def _count(self, event: str) -> None:
+        # the base's link events (connects, reconnects, disconnects, ...) are LinkStats fields
+        setattr(self.link, event, getattr(self.link, event) + 1)
 
     # -- bytes in and out -----------------------------------------------------------------------
     def _send(self, msg) -> None:
@@ -264,17 +235,8 @@ class SerialDriver(RobotDriver):
         elif isinstance(msg, P.Pong):
             self._pongs[msg.nonce] = time.perf_counter()
 
-    def _latch(self, faults: Fault, how: str) -> None:
-        if self.armed:
-            self.health.firmware_faults += 1
-            log.error("hub on %s latched %s (%s): disarmed until arm()", self.port,
-                      fault_names(faults), how)
-        self.armed = False
-        self.latched |= faults
-
     # -- RobotDriver hooks ----------------------------------------------------------------------
     def _read(self, timeout_s: float) -> RobotState | None:
-        self._ensure_connected()
         deadline = time.perf_counter() + timeout_s
         st = self.decoder.stats
         frames0, bytes0 = st.frames, st.bytes_in
@@ -297,9 +259,6 @@ class SerialDriver(RobotDriver):
         elif now - self._sample_host_t > self.stale_s:
             s.faults |= Fault.STALE             # new frames, but the hub's sample is old
             self.health.stale_readings += 1
-        if not self.armed:
-            s.faults |= Fault.DISARMED
-        s.faults |= self.latched
         rejected = self.decoder.stats.rejected
         if rejected != self._rejected_seen:
             s.faults |= Fault.COMMS           # frames were lost to corruption since the last read
@@ -307,18 +266,15 @@ class SerialDriver(RobotDriver):
         return s
 
     def _write(self, cmd: JointCommand) -> None:
-        self._ensure_connected()
         if not self.armed:
             self.link.commands_suppressed += 1
             return
         self._send(cmd)
         self.link.commands_sent += 1
 
-    # -- arming and diagnostics -----------------------------------------------------------------
-    def arm(self, timeout_s: float = 0.5) -> None:
-        """Explicit arm: the hub clears its latched faults and accepts commands again."""
-        self._require_open()
-        self._ensure_connected()
+    def _arm(self, timeout_s: float) -> None:
+        """The hub clears its latched faults and accepts commands again once it says so in a
+        state without DISARMED or WATCHDOG."""
         self._send(P.Arm())
         deadline = time.perf_counter() + timeout_s
         while True:
@@ -331,18 +287,15 @@ class SerialDriver(RobotDriver):
             self._pump(left)
             s = self._newest
             if self._fresh and s is not None and not s.faults & (Fault.DISARMED | Fault.WATCHDOG):
-                break
-        self.armed = True
-        self.latched = Fault.NONE
-        self.link.arms += 1
-        log.info("hub on %s armed", self.port)
+                return
 
-    def disarm(self) -> None:
-        self._require_open()
-        self.armed = False
-        if self._ser is not None:
-            self._send(P.Disarm())
+    def _disarm(self) -> None:
+        self._send(P.Disarm())
 
+    def _stats(self) -> dict:
+        return {"link": self.link.as_dict(), "decoder": self.decoder.stats.as_dict()}
+
+    # -- diagnostics ----------------------------------------------------------------------------
     def ping(self, nonce: int, timeout_s: float = 0.1) -> float | None:
         """Round trip of a Ping in seconds, or None on timeout (telemetry keeps flowing)."""
         self._require_open()
@@ -356,7 +309,3 @@ class SerialDriver(RobotDriver):
                 return None
             self._pump(left)
         return self._pongs.pop(nonce) - t0
-
-    def stats(self) -> dict:
-        return {"health": self.health.as_dict(), "link": self.link.as_dict(),
-                "decoder": self.decoder.stats.as_dict()}

@@ -3,6 +3,9 @@
 Lockstep: the SimClock advances the world by exactly one control period per tick (`advance`).
 Real time: `catch_up(deadline)` steps the world to the wall-clock deadline while the loop waits
 for it (the WallClock's idle hook), as hardware moves on its own between ticks.
+
+The simulated servos have no arming step: they follow commands from the open on. `disarm()`
+makes them limp (no gains, no torque) until `arm()`, as a disarmed hub's are.
 """
 from __future__ import annotations
 
@@ -19,6 +22,9 @@ MAX_CATCHUP_STEPS = 50      # real-time mode: never step more than this per read
 
 
 class SimDriver(RobotDriver):
+    link_name = "sim"
+    TEXT = {**RobotDriver.TEXT, "armed": None}
+
     def __init__(self, world: SimWorld, read_timeout_s: float = 0.05,
                  limits: JointLimits | None = None):
         super().__init__(limits or world.limits, read_timeout_s)
@@ -26,12 +32,9 @@ class SimDriver(RobotDriver):
         self._t0_wall = 0.0
         self._t0_sim = 0.0
 
-    def _open(self) -> None:
+    def _connect(self) -> None:
         self._t0_wall = time.perf_counter()
         self._t0_sim = self.world.t
-
-    def _close(self) -> None:
-        pass
 
     def advance(self, dt_s: float) -> None:
         """Lockstep hook: advance the physics by dt_s (a whole number of physics steps)."""
@@ -61,6 +64,10 @@ class SimDriver(RobotDriver):
             imu_accel=R.T @ (w.lin_acc + np.array([0.0, 0.0, GRAVITY])))
 
     def _write(self, cmd: JointCommand) -> None:
+        if not self.armed:
+            zero = np.zeros(len(cmd.q))
+            self.world.set_servo(np.array(cmd.q, float), zero, zero, zero, zero)
+            return
         self.world.set_servo(np.array(cmd.q, float), np.array(cmd.qd, float),
                              np.array(cmd.kp, float), np.array(cmd.kd, float),
                              np.array(cmd.tau_ff, float))

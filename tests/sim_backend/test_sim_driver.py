@@ -153,3 +153,25 @@ def test_servo_motor_torques_equal_clip_torque_bit_for_bit(bench):
         clipped = np.clip(tau, -lim.tau_max, lim.tau_max)
         kinds["hip" if not np.array_equal(clipped, ref) else "joint" if ref_sat.any() else "none"] += 1
     assert min(kinds.values()) > 10, kinds
+
+
+def test_sim_driver_arms_disarms_and_reports_through_the_base(bench):
+    """The simulator has no arming step (armed from the open), but the base's disarm makes its
+    servos limp and its readings carry DISARMED until arm(), as a hub's do."""
+    from firmware_iface import Fault
+
+    world, driver, clock = bench
+    cmd = JointCommand(q=HOME_Q.copy(), kp=KP, kd=KD)
+    driver.write(cmd)
+    assert driver.armed and driver.read().faults == Fault.NONE
+    assert np.array_equal(world.kp, KP)
+    driver.disarm()
+    driver.write(cmd)
+    assert driver.read().faults == Fault.DISARMED
+    assert np.all(world.kp == 0) and np.all(world.kd == 0) and np.all(world.tau_ff == 0)
+    driver.arm()
+    driver.write(cmd)
+    assert driver.read().faults == Fault.NONE and np.array_equal(world.kd, KD)
+    stats = driver.stats()
+    assert list(stats) == ["health"] and stats["health"]["writes"] == 3
+    assert stats["health"]["reads"] == 3 and stats["health"]["firmware_faults"] == 0
