@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass
 
 import msgpack
 import numpy as np
+from cobs import cobs
 
-from firmware_iface import cobs
 from firmware_iface.messages import N_JOINTS, N_LEGS, Fault, JointCommand, RobotState
 
 PROTOCOL_VERSION = 1
@@ -28,7 +28,7 @@ PROTOCOL_VERSION = 1
 MAX_PAYLOAD = 512                       # bytes of msgpack; the largest message is 245
 TRAILER = struct.Struct("<II")          # seq, CRC-32 (IEEE 802.3, as zlib.crc32)
 MAX_BODY = MAX_PAYLOAD + TRAILER.size
-MAX_FRAME = cobs.max_encoded_len(MAX_BODY)   # without the delimiter
+MAX_FRAME = cobs.max_encoded_length(MAX_BODY)   # without the delimiter
 DELIMITER = b"\x00"
 # The control thread's decode budget per read (SerialDriver). The costliest bytes are a stream of
 # one-byte frames (01 00, about 1 µs a frame), the costliest frames full RobotStates with a good
@@ -499,7 +499,7 @@ class FrameDecoder:
             return
         try:
             body = cobs.decode(block)
-        except cobs.CobsError:
+        except cobs.DecodeError:
             st.cobs_errors += 1
             return
         if len(body) < TRAILER.size + 1:

@@ -1,8 +1,8 @@
 """`rockstep bench protocol`: wire-protocol speed and robustness, side by side with baselines.
 
 1. encode + decode of a 12-joint JointCommand (stand-up command and an all-zero limp one, the
-   COBS worst case), and of a RobotState; target ≤ 20 µs for the command; then the COBS layer
-   alone on the same frames, next to the textbook byte loop (cobs.reference_*);
+   COBS worst case), and of a RobotState; target ≤ 15 µs for the command; then the COBS layer
+   alone on the same frames: the `cobs` package's C codec next to its pure-Python byte loop;
 2. N mutated frames (bit flips, bursts, truncation, garbage, dropped bytes) through one decoder:
    none accepted with wrong content, the counters add up;
 3. round trips over a real pty against `rockstep firmware-sim` in its own process: Ping→Pong
@@ -28,7 +28,9 @@ import tty
 
 import numpy as np
 
-from firmware_iface import cobs
+from cobs import cobs
+from cobs.cobs import _cobs_py as cobs_py      # the package's byte-loop fallback, as a baseline
+
 from firmware_iface import protocol as P
 from firmware_iface.messages import Fault, JointCommand, RobotState
 
@@ -99,7 +101,7 @@ def bench_codec() -> None:
     # the time this process was not scheduled.
     print(f"codec: median of 15 × 2000 calls (load average {os.getloadavg()[0]:.1f})")
     print(f"  {'message':28} {'bytes':>5} {'encode µs':>10} {'decode µs':>10} {'sum µs':>8} "
-          f"{'vs 20 µs':>9} {'sum, wall µs':>13}")
+          f"{'vs 15 µs':>9} {'sum, wall µs':>13}")
     for name, msg in cases:
         frame = P.encode(msg, 1)
         dec = P.FrameDecoder()
@@ -108,17 +110,17 @@ def bench_codec() -> None:
         wall = _median_us(lambda: P.encode(msg, 1)) + _median_us(lambda: dec.feed(frame))
         total = enc_us + dec_us
         print(f"  {name:28} {len(frame):5d} {enc_us:10.1f} {dec_us:10.1f} {total:8.1f} "
-              f"{total / 20.0:8.2f}x {wall:13.1f}")
-    print("COBS alone on those frames: textbook byte loop vs firmware_iface.cobs, CPU µs")
-    print(f"  {'message':28} {'zeros':>5} {'encode ref':>10} {'fast':>6} {'ratio':>6} "
-          f"{'decode ref':>10} {'fast':>6} {'ratio':>6}")
+              f"{total / 15.0:8.2f}x {wall:13.1f}")
+    print("COBS alone on those frames: the cobs package in Python vs in C, CPU µs")
+    print(f"  {'message':28} {'zeros':>5} {'encode py':>10} {'C':>6} {'ratio':>6} "
+          f"{'decode py':>10} {'C':>6} {'ratio':>6}")
     for name, msg in cases:
         block = P.encode(msg, 1)[:-1]
         body = cobs.decode(block)
-        assert cobs.reference_encode(body) == block and cobs.reference_decode(block) == body
+        assert cobs_py.encode(body) == block and cobs_py.decode(block) == body
         us = [_median_us(fn, number=500, timer=time.thread_time)
-              for fn in (lambda: cobs.reference_encode(body), lambda: cobs.encode(body),
-                         lambda: cobs.reference_decode(block), lambda: cobs.decode(block))]
+              for fn in (lambda: cobs_py.encode(body), lambda: cobs.encode(body),
+                         lambda: cobs_py.decode(block), lambda: cobs.decode(block))]
         print(f"  {name:28} {body.count(0):5d} {us[0]:10.1f} {us[1]:6.1f} {us[0] / us[1]:5.1f}x "
               f"{us[2]:10.1f} {us[3]:6.1f} {us[2] / us[3]:5.1f}x")
 

@@ -7,8 +7,8 @@ import zlib
 import msgpack
 import numpy as np
 import pytest
+from cobs import cobs
 
-from firmware_iface import cobs
 from firmware_iface import protocol as P
 from firmware_iface.messages import Fault, JointCommand, RobotState
 from runtime.benches.protocol import mutate
@@ -101,88 +101,6 @@ def test_golden_frame_structure_by_hand():
     assert P.encode(P.Arm(), 1) == cobs.encode(body) + b"\x00"
     assert zlib.crc32(body) == P.CRC_RESIDUE      # what the decoder checks instead of slicing
     assert msgpack.unpackb(payload) == [P.T_ARM]
-
-
-@pytest.mark.parametrize("data, encoded", [
-    (b"\x00", b"\x01\x01"),
-    (b"\x00\x00", b"\x01\x01\x01"),
-    (b"\x11\x22\x00\x33", b"\x03\x11\x22\x02\x33"),
-    (b"\x11\x22\x33\x44", b"\x05\x11\x22\x33\x44"),
-    (b"\x11\x00\x00\x00", b"\x02\x11\x01\x01\x01"),
-    (bytes(range(1, 255)), b"\xff" + bytes(range(1, 255))),
-    (bytes(range(0, 255)), b"\x01\xff" + bytes(range(1, 255))),
-    (bytes(range(1, 256)), b"\xff" + bytes(range(1, 255)) + b"\x02\xff"),
-])
-def test_cobs_reference_vectors(data, encoded):
-    assert cobs.encode(data) == encoded
-    assert cobs.decode(encoded) == data
-
-
-def test_cobs_round_trip_random_and_both_encoder_paths():
-    rng = random.Random(3)
-    for n in list(range(0, 600, 7)) + [253, 254, 255, 508, 509]:
-        for p0 in (0.0, 0.02, 0.5, 1.0):
-            data = bytes(0 if rng.random() < p0 else rng.randint(1, 255) for _ in range(n))
-            enc = cobs.encode(data)
-            assert 0 not in enc and cobs.decode(enc) == data
-            assert len(enc) <= cobs.max_encoded_len(n)
-            fast = cobs._encode_numpy(data)
-            assert fast is None or fast == enc
-
-
-def _cobs_inputs(rng: random.Random):
-    """Random blocks of the kinds frames hold: sparse and dense zeros, runs of zeros (a limp
-    command), and non-zero runs at and around the 254-byte block limit."""
-    for n in list(range(0, 40)) + list(range(40, 600, 13)) + [252, 253, 254, 255, 256, 508, 509]:
-        for p0 in (0.0, 0.01, 0.1, 0.5, 0.9, 1.0):
-            yield bytes(0 if rng.random() < p0 else rng.randint(1, 255) for _ in range(n))
-    for run in (253, 254, 255, 508, 509):
-        nz = bytes(rng.randint(1, 255) for _ in range(run))
-        for pre, post in ((b"", b""), (b"\x00", b""), (b"", b"\x00"), (b"\x00\x00", b"\x01\x00"),
-                          (bytes(60), b""), (b"", bytes(60))):     # zero-heavy and a long run
-            yield pre + nz + post
-    yield bytes(3000)          # longer than any frame: no fixed-size scratch buffer may leak
-    yield b"\x07" * 3000 + bytes(1500) + b"\x07"
-    for _ in range(300):       # runs of 0x00 and of 0x01 (code 1 in COBS, or just data)
-        chunks = []
-        for _ in range(rng.randint(1, 8)):
-            k = rng.choice((1, 2, 5, 23, 24, 25, 60, 300))
-            chunks.append(rng.choice((bytes(k), b"\x01" * k,
-                                      bytes(rng.randint(1, 255) for _ in range(k)))))
-        yield b"".join(chunks)
-    for _ in range(200):       # runs of zeros between non-zero runs, like float32 vectors
-        yield b"".join(bytes(rng.choice((0, rng.randint(1, 255))) for _ in range(rng.randint(1, 8)))
-                       * rng.randint(1, 40) for _ in range(rng.randint(1, 6)))
-
-
-def test_fast_cobs_agrees_with_the_reference_byte_loop():
-    rng = random.Random(5)
-    for data in _cobs_inputs(rng):
-        enc = cobs.encode(data)
-        assert enc == cobs.reference_encode(data), data.hex()
-        assert cobs.decode(enc) == data == cobs.reference_decode(enc)
-        # Corrupted blocks: the same verdict, and the same bytes when both accept.
-        for _ in range(3):
-            bad = bytearray(enc)
-            if bad:
-                bad[rng.randrange(len(bad))] = rng.randrange(256)
-            if rng.random() < 0.3:
-                del bad[rng.randrange(len(bad) + 1):]
-            try:
-                ref = cobs.reference_decode(bytes(bad))
-            except cobs.CobsError:
-                ref = None
-            try:
-                got = cobs.decode(bytes(bad))
-            except cobs.CobsError:
-                got = None
-            assert got == ref, bytes(bad).hex()
-
-
-@pytest.mark.parametrize("bad", [b"", b"\x00", b"\x05\x11", b"\x02\x11\x00"])
-def test_cobs_rejects_invalid_blocks(bad):
-    with pytest.raises(cobs.CobsError):
-        cobs.decode(bad)
 
 
 def test_round_trip_every_type_and_float32_exactness():

@@ -122,13 +122,15 @@ def test_several_errors_are_reported_at_once(tmp_path):
 
 
 def test_link_budget_frame_sizes_match_the_protocol():
-    from firmware_iface import cobs, protocol
+    from cobs import cobs
+
+    from firmware_iface import protocol
     from firmware_iface.messages import Fault, JointCommand, RobotState
 
     def worst(msg):
         n = len(protocol.encode_payload(msg)) + protocol.TRAILER.size
-        assert len(protocol.encode(msg, 0)) <= cobs.max_encoded_len(n) + 1
-        return cobs.max_encoded_len(n) + 1
+        assert len(protocol.encode(msg, 0)) <= cobs.max_encoded_length(n) + 1
+        return cobs.max_encoded_length(n) + 1
     assert config.COMMAND_FRAME_B == worst(JointCommand.limp(np.zeros(12)))
     state = RobotState(t_s=1e6, imu_quat_xyzw=np.array([0, 0, 0, 1.0]), faults=Fault(0xFE))
     assert config.STATE_FRAME_B == worst(state)
