@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import logging
 import pkgutil
 import sys
 
 from runtime import commands
 from runtime.commands import UsageError
+from runtime import config
 from runtime.config import ConfigError
 from runtime.telemetry import LogError
 
@@ -19,13 +21,44 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rockstep",
         description="Onboard controller of a LittleDog-class quadruped walking over rock terrain.")
-    parser.add_argument("--log-level", default="INFO",
-                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+    parser.add_argument("--version", action="version", version=f"rockstep {_version()}")
+    _add_global_options(parser, default="INFO")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
         module.register(sub)
+    for p in _subcommand_parsers(parser):
+        # Global options are accepted after the subcommand too; SUPPRESS keeps a subcommand
+        # that was not given one from resetting what came before it.
+        _add_global_options(p, default=argparse.SUPPRESS)
+        if "--config" in p._option_string_actions or p.prog in _FILE_COMMANDS:
+            p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                           dest="config_sets", help="override one configuration key (repeatable; "
+                           "checked as the file is)")
     return parser
+
+
+_FILE_COMMANDS = ("rockstep config check", "rockstep config show")   # a config as FILE
+
+
+def _add_global_options(parser: argparse.ArgumentParser, default) -> None:
+    parser.add_argument("--log-level", default=default,
+                        choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+
+
+def _subcommand_parsers(parser: argparse.ArgumentParser):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for p in dict.fromkeys(action.choices.values()):     # an alias maps to its parser
+                yield p
+                yield from _subcommand_parsers(p)
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("rockstep")
+    except importlib.metadata.PackageNotFoundError:     # run from a checkout, not installed
+        return "unknown (not installed)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,8 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(args.log_level)    # also when a handler was already installed
     try:
-        return int(args.func(args) or 0)
+        with config.command_line_sets(getattr(args, "config_sets", ())):
+            return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"rockstep: configuration error: {e}", file=sys.stderr)
         return EXIT_CONFIG

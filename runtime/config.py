@@ -6,10 +6,12 @@ allowed, before anything touches a simulator or a motor.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -545,10 +547,54 @@ def from_dict(data: dict) -> Config:
 
 
 def load(path: str | Path | None = None) -> Config:
-    """Defaults, or the defaults overridden by the TOML file at `path`."""
-    if path is None:
-        return from_dict({})
-    p = Path(path)
+    """Defaults, overridden by the TOML file at `path` and then by the command line's `--set`s,
+    validated together (a --set may repair what the file alone would fail on)."""
+    data = {} if path is None else _read_toml(Path(path))
+    where = [] if path is None else [str(Path(path))]
+    if _COMMAND_LINE_SETS:
+        _merge_sets(data, _COMMAND_LINE_SETS)
+        where.append("--set")
+    try:
+        return from_dict(data)
+    except ConfigError as e:
+        if not where:
+            raise
+        raise ConfigError(f"{' with '.join(where)}: {e}") from None
+
+
+# `--set section.key=value` from the command line (runtime.cli), applied by every load() while
+# the command runs, so each command that reads a config sees them without passing them along.
+_COMMAND_LINE_SETS: tuple[str, ...] = ()
+
+
+@contextlib.contextmanager
+def command_line_sets(sets: Iterable[str]) -> Iterator[None]:
+    global _COMMAND_LINE_SETS
+    saved, _COMMAND_LINE_SETS = _COMMAND_LINE_SETS, tuple(sets)
+    try:
+        yield
+    finally:
+        _COMMAND_LINE_SETS = saved
+
+
+def _merge_sets(data: dict, sets: Iterable[str]) -> None:
+    """Each `section.key=value`; value is read as a TOML value (`0.3`, `true`, `[1, 2]`,
+    `"text"`), or as a bare string when it is not one (`driver.port=/dev/ttyUSB0`)."""
+    for item in sets:
+        name, eq, text = item.partition("=")
+        section, dot, key = name.strip().partition(".")
+        if not (eq and dot and section and key):
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        table = data.setdefault(section, {})
+        if isinstance(table, dict):       # else from_dict reports the file's bad section
+            table[key.strip()] = value
+
+
+def _read_toml(p: Path) -> dict:
     if not p.is_file():
         raise ConfigError(f"{p}: no such configuration file")
     try:
@@ -562,13 +608,9 @@ def load(path: str | Path | None = None) -> Config:
         raise ConfigError(f"{p}: line {line}: byte {raw[e.start]:#04x} is not UTF-8 (TOML files are "
                           "UTF-8; save it as UTF-8)") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    try:
-        return from_dict(data)
-    except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from None
 
 
 def override(cfg: Config, **dotted: Any) -> Config:
