@@ -8,9 +8,8 @@ import logging
 import pkgutil
 import sys
 
-from runtime import commands
+from runtime import commands, config
 from runtime.commands import UsageError
-from runtime import config
 from runtime.config import ConfigError
 from runtime.telemetry import LogError
 
