@@ -311,18 +311,3 @@ def legs_clear_kernel(dil, x0, y0, cell_m, rows, body_xy, body_z, pitch, roll, f
                         <= top + oz - clearance_m - 0.005):
                     clear[t] = False
                     break
-
-
-def warmup() -> None:
-    """Compile (or load from the numba cache) for the dtypes the planner passes."""
-    from control.footholds import MapSnapshot, foothold_grid
-    from control.planner import FootstepPlanner, PlannerParams
-
-    H = np.zeros((60, 50))
-    H[30:33, 20:24] = 0.03
-    grid = foothold_grid(MapSnapshot(H, 0.005, (-0.15, -0.125)))
-    feet = np.array([[0.1, 0.075, 0.01], [0.1, -0.075, 0.01], [-0.1, 0.075, 0.01],
-                     [-0.1, -0.075, 0.01]])
-    planner = FootstepPlanner(PlannerParams(horizon_steps=2), (3, 1, 2, 0))
-    planner.kernels = True
-    planner.plan(grid, feet, 0)

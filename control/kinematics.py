@@ -303,8 +303,8 @@ def leg_gravity_kernel(q, g, m, tau):
 
 
 def warm_kernels() -> None:
-    """Compile (or load from cache) every per-tick kernel, and the footstep planner's, before
-    any control loop starts."""
+    """Compile (or load from cache) every per-tick kernel before any control loop starts (the
+    footstep planner's are control.planner's own warm-up; runtime.warmup registers both)."""
     g = geometry_array()
     feet = forward(HOME_Q)
     q, qd, tau = np.zeros(12), np.zeros(12), np.zeros(12)
@@ -322,5 +322,3 @@ def warm_kernels() -> None:
                     np.zeros((4, 2)), 0.01, feet.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4))
     from control.estimator import move_world_kernel
     move_world_kernel(feet.copy(), feet.copy(), np.zeros(3), np.zeros(3), 0.0, np.eye(3), True)
-    from control.candidates import warmup as warm_planner
-    warm_planner()

@@ -531,3 +531,18 @@ class FootstepPlanner:
             beam = expanded[:width]
         steps = beam[0][2]
         return Plan(True, steps, "", time.perf_counter() - t0, grid.version)
+
+
+def warmup() -> None:
+    """Compile (or load from the numba cache) control.candidates' kernels for the dtypes the
+    planner passes them: one small plan with the kernels on."""
+    from control.footholds import MapSnapshot, foothold_grid
+
+    H = np.zeros((60, 50))
+    H[30:33, 20:24] = 0.03
+    grid = foothold_grid(MapSnapshot(H, 0.005, (-0.15, -0.125)))
+    feet = np.array([[0.1, 0.075, 0.01], [0.1, -0.075, 0.01], [-0.1, 0.075, 0.01],
+                     [-0.1, -0.075, 0.01]])
+    planner = FootstepPlanner(PlannerParams(horizon_steps=2), (3, 1, 2, 0))
+    planner.kernels = True
+    planner.plan(grid, feet, 0)

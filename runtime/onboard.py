@@ -75,7 +75,7 @@ def map_spec_for_course(cfg: Config) -> MapSpec:
 
 
 def pipeline_kwargs(cfg: Config, library: Path | None) -> dict:
-    from runtime.commands.map import cloud_params, mapper_params, stereo_params
+    from runtime.assembly import cloud_params, mapper_params, stereo_params
     f = cfg.fill
     return dict(fill=cfg.perception.mode == "onboard", library_path=str(library) if library else None,
                 window=f.window, samples=f.samples, seed=f.seed, order=f.order,

@@ -145,7 +145,7 @@ class Walk:
 
     def __init__(self, cfg: Config, rig):
         from runtime import app
-        from runtime.commands.run import build_crawl, oracle_map_source
+        from runtime.assembly import build_crawl, oracle_map_source
 
         check_config(cfg, rig.world is not None)
         # the planner thread must not hold the GIL for a whole default 5 ms switch interval
@@ -168,9 +168,10 @@ class Walk:
                                                  lockstep=False, library=library,
                                                  capture=app.build_capture(cfg, rig.camera),
                                                  helper_cpus=app.cpu_placement(cfg)[1]).start()
+            from runtime.warmup import CONTROL_MODULES, JitWatch, warm_all
+            warm_all(CONTROL_MODULES)      # the service warmed everything; `run --driver` did not
             self.crawl.warm()
-            from runtime.warmup import JitWatch
-            self.jit = JitWatch("control loop")     # the service's warm-up ran before this
+            self.jit = JitWatch("control loop")
         except BaseException:
             self.close()
             raise

@@ -17,11 +17,15 @@ log = logging.getLogger(__name__)
 # Modules with numba kernels, each exposing warmup(). Keep in import order of cost (cheap first).
 KERNEL_MODULES: tuple[str, ...] = (
     "control.kinematics:warm_kernels",     # the crawl's per-tick kernels
-    "control.candidates",                  # the footstep planner's candidate checks
+    "control.planner",                     # the footstep planner's candidate checks
     "perception.heightmap",                # clouds, NN index, ICP, fusion, line-of-sight bound
     "perception.fill_terrain",
     "perception.costmap",                  # the cost map of each frame's window
 )
+
+
+# The control stack's share of the registry: what a crawl needs before its first tick.
+CONTROL_MODULES: tuple[str, ...] = KERNEL_MODULES[:2]
 
 
 # The project's packages, whose module-level kernels `kernel_signatures` counts.

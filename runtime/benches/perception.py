@@ -201,7 +201,8 @@ def whole_frame(cfg, n_frames: int) -> None:
     from perception.icp import transform_points
     from perception.mapping import CrawlParams, crawl_poses
     from runtime.app import camera_intrinsics
-    from runtime.commands.map import FrameProcessor, cloud_params, mapper_params
+    from runtime.assembly import cloud_params, mapper_params
+    from runtime.commands.map import FrameProcessor
     from sim_backend.camera import SimStereoCamera, mount_transform
     from sim_backend.terrain import build_course
     from sim_backend.world import SimWorld
@@ -223,7 +224,7 @@ def whole_frame(cfg, n_frames: int) -> None:
     from dataclasses import replace
 
     from perception.stereo import StereoMatcher
-    from runtime.commands.map import stereo_params
+    from runtime.assembly import stereo_params
     proc = FrameProcessor(cfg)
     w, h = cfg.camera.width, cfg.camera.height
     for nd in sorted({64, cfg.perception.stereo_num_disparities}):

@@ -104,8 +104,8 @@ def _signature(plan) -> tuple:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runtime.commands.run import build_crawl
-    from runtime.warmup import warm_all
+    from runtime.assembly import build_crawl
+    from runtime.warmup import CONTROL_MODULES, warm_all
     from sim_backend.terrain import build_course
     from control.footholds import MapSnapshot, foothold_grid
 
@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config.override(config.load(args.config), sim__terrain_height_m=args.terrain_height_m,
                           sim__terrain_seed=args.terrain_seed)
     logging.getLogger().setLevel(logging.WARNING)
-    warm_all(("control.kinematics:warm_kernels",))
+    warm_all(CONTROL_MODULES)
     rec = recorded_replans(cfg)
     s = cfg.sim
     course = build_course(s.terrain, s.terrain_seed, s.terrain_height_m)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime import config
+from runtime.assembly import cloud_params, mapper_params, stereo_params
 
 log = logging.getLogger(__name__)
 
@@ -58,47 +59,6 @@ def register(sub) -> None:
     p.add_argument("--report", metavar="DIR", default="reports/map",
                    help="output directory (default reports/map)")
     p.set_defaults(func=run)
-
-
-# -- factories from configuration (shared with `rockstep bench perception`) -----------------------
-def cloud_params(cfg: config.Config):
-    from perception.clouds import CloudParams
-    c, p = cfg.camera, cfg.perception
-    return CloudParams(coarse_stride_px=p.coarse_stride_px, fine_stride_px=p.fine_stride_px,
-                       min_range_m=c.min_range_m, max_range_m=min(c.max_range_m, p.map_max_range_m),
-                       disparity_sigma_px=p.disparity_sigma_px)
-
-
-def stereo_params(cfg: config.Config):
-    from perception.stereo import StereoParams
-    c, p = cfg.camera, cfg.perception
-    return StereoParams(num_disparities=p.stereo_num_disparities,
-                        min_disparity=p.stereo_min_disparity, block_size=p.stereo_block_size,
-                        lr_max_diff_px=p.stereo_lr_max_diff_px,
-                        uniqueness_pct=p.stereo_uniqueness_pct,
-                        texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
-                        max_range_m=c.max_range_m, mode=p.stereo_mode,
-                        edge_max_jump_px=p.stereo_edge_max_jump_px, pad_left=p.stereo_pad_left)
-
-
-def mapper_params(cfg: config.Config, icp_enabled: bool = True):
-    from perception.heightmap import FusionParams, MapperParams
-    from perception.icp import IcpParams
-    p = cfg.perception
-    icp = IcpParams(max_dist_m=p.icp_max_dist_m, max_tangent_m=p.icp_max_tangent_m,
-                    kernel_m=p.icp_kernel_m, max_iterations=p.icp_max_iterations,
-                    weak_ratio=p.icp_weak_ratio, prior_sigma_m=p.icp_prior_sigma_m,
-                    prior_sigma_rad=math.radians(p.icp_prior_sigma_deg),
-                    residual_sigma_m=p.icp_residual_sigma_m,
-                    prior_tilt_sigma_rad=math.radians(p.icp_prior_tilt_sigma_deg))
-    fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
-                          bound_stride=p.bound_stride)
-    return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
-                        jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope,
-                        target_normal_radius=p.icp_target_normal_radius,
-                        f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m,
-                        vo_prior_sigma_m=p.icp_vo_prior_sigma_m,
-                        vo_prior_sigma_rad=math.radians(p.icp_vo_prior_sigma_deg))
 
 
 class FrameProcessor:

@@ -11,7 +11,6 @@ import argparse
 import contextlib
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -23,6 +22,7 @@ import numpy as np
 
 from firmware_iface.errors import DriverError
 from runtime import app, config
+from runtime.assembly import build_crawl, oracle_map_source
 from runtime.commands import UsageError
 from runtime.loop import ControlLoop
 
@@ -355,49 +355,6 @@ def print_summary(s: dict) -> None:
 
 
 # -- crossing (perception oracle) ------------------------------------------------------------------
-def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = None):
-    """The crawl controller from the [planner], [gait] and [control] sections.
-
-    Lockstep plans at the touch-down tick itself (deterministic; that tick's time is the plan's,
-    reported apart); real time plans in a worker thread so no tick waits for it.
-    """
-    if threaded_planner is None:
-        threaded_planner = cfg.loop.clock == "wall"
-    from control.crawl import Crawl, CrawlParams
-    from control.footholds import FootholdWeights
-    from control.planner import PlannerParams
-    from firmware_iface.messages import JointLimits
-    from firmware_iface.robot import BODY
-
-    pl, g, c = cfg.planner, cfg.gait, cfg.control
-    params = CrawlParams(body_height_m=g.body_height_m, stand_s=c.stand_s, swing_s=g.swing_s,
-                         shift_s=g.shift_s, load_s=g.load_s, body_speed_m_s=g.body_speed_m_s,
-                         climb_speed_m_s=g.climb_speed_m_s, body_accel_m_s2=g.body_accel_m_s2,
-                         step_clearance_m=g.step_height_m,
-                         wait_max_s=g.lift_wait_s, lift_margin_frac=g.lift_margin_frac,
-                         reach_depth_m=g.reach_depth_m, goal_x_m=pl.goal_x_m,
-                         margin_m=pl.stability_margin_m, stride_m=g.stride_m,
-                         rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
-                         rough_swing_s=g.rough_swing_s,
-                         rough_body_accel_m_s2=g.rough_body_accel_m_s2,
-                         rough_shift_s=g.rough_shift_s,
-                         max_roll_rad=math.radians(g.max_roll_deg))
-    pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
-                            search_radius_m=pl.search_radius_m,
-                            candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
-                            kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
-                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m,
-                            max_roll_rad=math.radians(g.max_roll_deg))
-    # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
-    # features too, not only out of the perception cost map
-    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m,
-                              ignore_missing=cfg.perception.mode == "no-fill")
-    lim = JointLimits.littledog()
-    return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
-                 lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
-                 weights=weights, hip_motor_max=lim.hip_motor_tau_max)
-
-
 def write_figures(out: Path, terrain, map_source, onboard: bool, path_est, path_true) -> list[str]:
     """Evaluation pictures: the map against the truth (onboard) and the path (Fig. 10)."""
     from runtime import figures
@@ -431,20 +388,6 @@ def map_errors(snapshot, terrain, measured_heights: np.ndarray) -> dict:
     rmse_known, n_known = rms(snapshot.heights)
     return {"map_cells_measured": n_meas, "map_rmse_measured_m": rmse_meas,
             "map_cells_known": n_known, "map_rmse_known_m": rmse_known}
-
-
-def oracle_map_source(terrain):
-    """The true map as a map source; terrain cost from perception.costmap when it is available."""
-    from control.footholds import MapSnapshot, StaticMapSource
-    cost = None
-    try:
-        from perception.costmap import cost_map
-    except ImportError:
-        log.info("perception.costmap not available: foothold terms only")
-    else:
-        cost = cost_map(terrain.heights, terrain.cell_m)
-    return StaticMapSource(MapSnapshot(np.asarray(terrain.heights, float), terrain.cell_m,
-                                       tuple(terrain.origin_xy), cost=cost, version=1))
 
 
 class CrossingMonitor:
@@ -635,10 +578,10 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
     success, time, speed, margins, and the perception figures.
 
     hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults)."""
-    from control.kinematics import warm_kernels
     from runtime.safety import Mode
+    from runtime.warmup import CONTROL_MODULES, warm_all
 
-    warm_kernels()
+    warm_all(CONTROL_MODULES)
     if cfg.loop.clock == "wall":
         # the planner thread must not hold the GIL for a whole default 5 ms switch interval
         sys.setswitchinterval(2e-4)

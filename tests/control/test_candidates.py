@@ -6,6 +6,7 @@ from control import candidates
 from control.body import _BELLY_XY, belly_min_z, body_pose_from_feet_many
 from control.footholds import MapSnapshot, foothold_grid
 from control.planner import FootstepPlanner, PlannerParams
+from control.planner import warmup as planner_warmup
 
 ORDER = (3, 1, 2, 0)      # HR FR HL FL
 STAND = np.array([[0.1, 0.075, 0.0], [0.1, -0.075, 0.0], [-0.1, 0.075, 0.0], [-0.1, -0.075, 0.0]])
@@ -131,7 +132,7 @@ def test_plans_with_kernels_and_memo_are_the_numpy_plans(grids, monkeypatch):
 
 
 def test_a_replan_compiles_nothing_after_the_warm_up(grids):
-    candidates.warmup()
+    planner_warmup()
     kernels = [getattr(candidates, n) for n in dir(candidates) if n.endswith("_kernel")]
     before = {k: len(k.signatures) for k in kernels}
     planner = FootstepPlanner(PlannerParams(), ORDER)

@@ -1,0 +1,112 @@
+"""Assembly of the robot's stack from a config: the adapters from configuration sections to the
+parameters of the crawl and of perception, and the map sources. The commands, the walking
+service and the benches all build their parts here, so each is built one way."""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from runtime import config
+
+log = logging.getLogger(__name__)
+
+
+# -- the crawl ------------------------------------------------------------------------------------
+def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = None):
+    """The crawl controller from the [planner], [gait] and [control] sections.
+
+    Lockstep plans at the touch-down tick itself (deterministic; that tick's time is the plan's,
+    reported apart); real time plans in a worker thread so no tick waits for it.
+    """
+    if threaded_planner is None:
+        threaded_planner = cfg.loop.clock == "wall"
+    from control.crawl import Crawl, CrawlParams
+    from control.footholds import FootholdWeights
+    from control.planner import PlannerParams
+    from firmware_iface.messages import JointLimits
+    from firmware_iface.robot import BODY
+
+    pl, g, c = cfg.planner, cfg.gait, cfg.control
+    params = CrawlParams(body_height_m=g.body_height_m, stand_s=c.stand_s, swing_s=g.swing_s,
+                         shift_s=g.shift_s, load_s=g.load_s, body_speed_m_s=g.body_speed_m_s,
+                         climb_speed_m_s=g.climb_speed_m_s, body_accel_m_s2=g.body_accel_m_s2,
+                         step_clearance_m=g.step_height_m,
+                         wait_max_s=g.lift_wait_s, lift_margin_frac=g.lift_margin_frac,
+                         reach_depth_m=g.reach_depth_m, goal_x_m=pl.goal_x_m,
+                         margin_m=pl.stability_margin_m, stride_m=g.stride_m,
+                         rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
+                         rough_swing_s=g.rough_swing_s,
+                         rough_body_accel_m_s2=g.rough_body_accel_m_s2,
+                         rough_shift_s=g.rough_shift_s,
+                         max_roll_rad=math.radians(g.max_roll_deg))
+    pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
+                            search_radius_m=pl.search_radius_m,
+                            candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
+                            kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
+                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m,
+                            max_roll_rad=math.radians(g.max_roll_deg))
+    # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
+    # features too, not only out of the perception cost map
+    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m,
+                              ignore_missing=cfg.perception.mode == "no-fill")
+    lim = JointLimits.littledog()
+    return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
+                 lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
+                 weights=weights, hip_motor_max=lim.hip_motor_tau_max)
+
+
+def oracle_map_source(terrain):
+    """The true map as a map source; terrain cost from perception.costmap when it is available."""
+    from control.footholds import MapSnapshot, StaticMapSource
+    cost = None
+    try:
+        from perception.costmap import cost_map
+    except ImportError:
+        log.info("perception.costmap not available: foothold terms only")
+    else:
+        cost = cost_map(terrain.heights, terrain.cell_m)
+    return StaticMapSource(MapSnapshot(np.asarray(terrain.heights, float), terrain.cell_m,
+                                       tuple(terrain.origin_xy), cost=cost, version=1))
+
+
+# -- perception (shared with `rockstep map` and `rockstep bench perception`) ----------------------
+def cloud_params(cfg: config.Config):
+    from perception.clouds import CloudParams
+    c, p = cfg.camera, cfg.perception
+    return CloudParams(coarse_stride_px=p.coarse_stride_px, fine_stride_px=p.fine_stride_px,
+                       min_range_m=c.min_range_m, max_range_m=min(c.max_range_m, p.map_max_range_m),
+                       disparity_sigma_px=p.disparity_sigma_px)
+
+
+def stereo_params(cfg: config.Config):
+    from perception.stereo import StereoParams
+    c, p = cfg.camera, cfg.perception
+    return StereoParams(num_disparities=p.stereo_num_disparities,
+                        min_disparity=p.stereo_min_disparity, block_size=p.stereo_block_size,
+                        lr_max_diff_px=p.stereo_lr_max_diff_px,
+                        uniqueness_pct=p.stereo_uniqueness_pct,
+                        texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
+                        max_range_m=c.max_range_m, mode=p.stereo_mode,
+                        edge_max_jump_px=p.stereo_edge_max_jump_px, pad_left=p.stereo_pad_left)
+
+
+def mapper_params(cfg: config.Config, icp_enabled: bool = True):
+    from perception.heightmap import FusionParams, MapperParams
+    from perception.icp import IcpParams
+    p = cfg.perception
+    icp = IcpParams(max_dist_m=p.icp_max_dist_m, max_tangent_m=p.icp_max_tangent_m,
+                    kernel_m=p.icp_kernel_m, max_iterations=p.icp_max_iterations,
+                    weak_ratio=p.icp_weak_ratio, prior_sigma_m=p.icp_prior_sigma_m,
+                    prior_sigma_rad=math.radians(p.icp_prior_sigma_deg),
+                    residual_sigma_m=p.icp_residual_sigma_m,
+                    prior_tilt_sigma_rad=math.radians(p.icp_prior_tilt_sigma_deg))
+    fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
+                          bound_stride=p.bound_stride)
+    return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
+                        jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope,
+                        target_normal_radius=p.icp_target_normal_radius,
+                        f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m,
+                        vo_prior_sigma_m=p.icp_vo_prior_sigma_m,
+                        vo_prior_sigma_rad=math.radians(p.icp_vo_prior_sigma_deg))
