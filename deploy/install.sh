@@ -133,6 +133,7 @@ else
         [ $DRY -eq 1 ] || { mkdir -p "$TMP/src" &&
             tar -c --exclude=.venv --exclude=build --exclude='*.egg-info' -C "$SRC" . | tar -x -C "$TMP/src"; }
     fi
+    # No extras: the robot runs without the simulator (pybullet is the `sim` extra).
     run "$(at "$VENV")/bin/python" -m pip install "${pip_opt[@]}" --upgrade "$TMP/src"
 fi
 

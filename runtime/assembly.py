@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -69,6 +70,56 @@ def oracle_map_source(terrain):
         cost = cost_map(terrain.heights, terrain.cell_m)
     return StaticMapSource(MapSnapshot(np.asarray(terrain.heights, float), terrain.cell_m,
                                        tuple(terrain.origin_xy), cost=cost, version=1))
+
+
+
+# -- the Fill-Terrain library -----------------------------------------------------------------------
+def library_file(cfg: config.Config, progress=None) -> Path:
+    """The Fill-Terrain library: the file [fill] library_path names (the robot: read, never
+    generated, so its process needs no simulator), else the generator's, built once and cached."""
+    if cfg.fill.library_path:
+        return check_library(cfg)
+    return generated_library(cfg, progress)
+
+
+def check_library(cfg: config.Config) -> Path:
+    """[fill] library_path as a readable library of height maps, or a ConfigError naming it."""
+    path = Path(cfg.fill.library_path).expanduser()
+    try:
+        with np.load(path) as z:
+            maps = [z[k] for k in z.files]
+    except (OSError, ValueError) as e:
+        raise config.ConfigError(f"[fill] library_path: {path} is not a terrain library file "
+                                 f"({type(e).__name__}: {e}); build one with `rockstep terrain "
+                                 f"library --out FILE`") from None
+    if not maps or any(m.ndim != 2 or m.dtype.kind != "f" for m in maps):
+        raise config.ConfigError(f"[fill] library_path: {path} holds no height maps (2-D float "
+                                 f"arrays); build one with `rockstep terrain library --out FILE`")
+    return path
+
+
+def generated_library(cfg: config.Config, progress=None) -> Path:
+    """The Fill-Terrain library as one npz of height maps at the map's cell size (cached), made
+    by the simulator's rock generator."""
+    from sim_backend.rockgen import cache_root, rock_board
+
+    f, cell = cfg.fill, cfg.perception.cell_m
+    seeds = range(f.library_seed, f.library_seed + f.library_terrains)
+    path = cache_root() / "libraries" / (
+        f"lib-seed{f.library_seed}x{f.library_terrains}-{f.library_height_m * 100:.0f}cm-"
+        f"{cell * 1000:.1f}mm.npz")
+    if path.is_file():
+        return path
+    maps = {}
+    for n, s in enumerate(seeds, 1):
+        if progress:
+            progress(f"terrain library {n}/{len(seeds)} (seed {s})")
+        maps[f"t{n:03d}"] = rock_board(s, f.library_height_m, cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **maps)
+    tmp.replace(path)
+    return path
 
 
 # -- perception (shared with `rockstep map` and `rockstep bench perception`) ----------------------

@@ -239,6 +239,9 @@ class FillConfig:
                                                "library_seed .. library_seed + library_terrains - 1)")
     library_height_m: float = param(0.12, unit="m", lo=0.01, hi=0.5,
                                     doc="max height difference of the library terrains")
+    library_path: str = param("", doc="Fill-Terrain library file (`rockstep terrain library "
+                                      "--out F`; the robot needs one); empty: built from the "
+                                      "generator (simulation only) and cached")
 
 
 @dataclass(frozen=True)

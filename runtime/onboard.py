@@ -22,6 +22,7 @@ import numpy as np
 
 from firmware_iface.errors import CameraError
 from perception.worker import stage_durations
+from runtime.assembly import library_file  # noqa: F401 (the onboard stack's library)
 from runtime.capture import InlineCapture
 from runtime.config import Config
 from runtime.perception_proc import FrameSpec, MapSpec, PerceptionWorker
@@ -30,29 +31,6 @@ from runtime.scheduler import CaptureScheduler
 log = logging.getLogger(__name__)
 
 PIPELINE = "perception.worker:OnboardPipeline"
-
-
-def library_file(cfg: Config, progress=None) -> Path:
-    """The Fill-Terrain library as one npz of height maps at the map's cell size (cached)."""
-    from sim_backend.rockgen import cache_root, rock_board
-
-    f, cell = cfg.fill, cfg.perception.cell_m
-    seeds = range(f.library_seed, f.library_seed + f.library_terrains)
-    path = cache_root() / "libraries" / (
-        f"lib-seed{f.library_seed}x{f.library_terrains}-{f.library_height_m * 100:.0f}cm-"
-        f"{cell * 1000:.1f}mm.npz")
-    if path.is_file():
-        return path
-    maps = {}
-    for n, s in enumerate(seeds, 1):
-        if progress:
-            progress(f"terrain library {n}/{len(seeds)} (seed {s})")
-        maps[f"t{n:03d}"] = rock_board(s, f.library_height_m, cell)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **maps)
-    tmp.replace(path)
-    return path
 
 
 def map_spec_for_course(cfg: Config) -> MapSpec:

@@ -35,6 +35,13 @@ def check_config(cfg: Config, simulated: bool) -> None:
         if not simulated:
             from runtime.app import check_camera
             check_camera(cfg)
+    if mode == "onboard" and not simulated and not cfg.fill.library_path:
+        raise ConfigError("[fill] library_path: onboard perception on the robot needs a built "
+                          "Fill-Terrain library: `rockstep terrain library --out FILE`, then name "
+                          "FILE here")
+    if mode == "onboard" and cfg.fill.library_path:
+        from runtime.assembly import check_library
+        check_library(cfg)
 
 
 class GatedMapSource:

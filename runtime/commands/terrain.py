@@ -1,4 +1,5 @@
-"""`rockstep terrain gen`: generate one of the paper's rock terrains (cached) with a PNG preview."""
+"""`rockstep terrain gen`: generate one of the paper's rock terrains (cached) with a PNG preview;
+`rockstep terrain library`: the Fill-Terrain library as a file for the robot."""
 from __future__ import annotations
 
 import argparse
@@ -20,6 +21,36 @@ def register(sub) -> None:
     g.add_argument("--sample-m", type=float, default=0.001, help="ray-cast sampling (m)")
     g.add_argument("--out", required=True, metavar="F.npz", help="output file; F.png beside it")
     g.set_defaults(func=gen)
+    lib = tsub.add_parser("library", help="build the Fill-Terrain library of [fill] (generated rock "
+                                          "boards at [perception] cell_m) into one file, for "
+                                          "[fill] library_path on the robot")
+    lib.add_argument("--config", help="TOML configuration file (its [fill] and [perception] cell_m)")
+    lib.add_argument("--out", required=True, metavar="F.npz", help="output file")
+    lib.set_defaults(func=library)
+
+
+def library(args: argparse.Namespace) -> int:
+    import shutil
+
+    from runtime import config
+    from runtime.assembly import generated_library
+
+    cfg = config.load(args.config)
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out: the library is an .npz file, got {out}")
+    if out.is_dir():
+        raise ConfigError(f"--out: {out} is a directory")
+    src = generated_library(cfg, progress=lambda m: print(m, flush=True))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, out)
+    with np.load(out) as z:
+        n, shape = len(z.files), z[z.files[0]].shape
+    f = cfg.fill
+    print(f"wrote {out}: {n} terrains (seeds {f.library_seed}..{f.library_seed + n - 1}, "
+          f"{f.library_height_m * 100:.0f} cm), {shape[0]}x{shape[1]} cells of "
+          f"{cfg.perception.cell_m * 1000:.1f} mm; set [fill] library_path = \"{out}\"")
+    return 0
 
 
 def gen(args: argparse.Namespace) -> int:

@@ -24,6 +24,9 @@ def test_dry_run_prints_every_step_and_changes_nothing(tmp_path):
                  "/etc/systemd/system/rockstep.service", "/etc/udev/rules.d/99-rockstep.rules"):
         assert what in out, what
     assert str(tmp_path) + "/opt/rockstep/venv" in out
+    # the robot's install: rockstep without extras (no simulator, so no pybullet)
+    pip = [line for line in out.splitlines() if "pip install" in line]
+    assert len(pip) == 1 and "[" not in pip[0] and pip[0].endswith("/src"), pip
 
 
 def test_dry_run_on_this_machine_changes_nothing():
