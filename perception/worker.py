@@ -208,7 +208,7 @@ class OnboardPipeline:
         (IMU) roll and pitch; None without a left image, a last pose or an accepted motion."""
         if self.vo is None:
             return None
-        from perception.mapping import tilt_of, with_tilt
+        from perception.poses import tilt_of, with_tilt
         guess = np.asarray(job.pose_guess, float)
         D_guess = np.linalg.inv(self._T_last) @ guess if self._T_last is not None else np.eye(4)
         D = self.vo.increment(left, depth, K, job.T_body_cam, D_guess)

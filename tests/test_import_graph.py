@@ -15,8 +15,7 @@ PACKAGES = ("firmware_iface", "control", "perception", "runtime", "sim_backend")
 # The command line: parses arguments, prints, and assembles what a command needs.
 COMMAND_LINE = ("runtime.cli", "runtime.commands")
 # The lab: benches, evaluation harnesses, figures; used by the command line only.
-LAB = ("runtime.lab", "perception.lab", "runtime.benches", "runtime.latency_suite",
-       "runtime.figures")
+LAB = ("runtime.lab", "perception.lab")
 SERVICE = "runtime.commands.serve"
 
 
@@ -197,3 +196,14 @@ def test_the_service_closure_holds_no_pybullet():
     sim = sorted(m for m in closure if m.startswith("sim_backend")
                  and "pybullet" in _imports(m, False)["external"])
     assert sim == [], f"{SERVICE} loads the simulator modules {sim}"
+
+
+def test_what_the_rockstep_command_loads_before_a_command_runs_holds_no_pybullet():
+    """`rockstep serve` is the service's process: the CLI imports every command module to
+    register it, and `bench` every bench module, all before the service starts."""
+    starts = [m for m in MODULES if m == "runtime.cli" or _within(m, ("runtime.commands",))
+              or _within(m, ("runtime.lab.benches",))]
+    loaded = set().union(*(_closure(m) for m in starts))
+    pulling = sorted(m for m in loaded if "pybullet" in _imports(m, True)["external"]
+                     or m.startswith("sim_backend"))
+    assert pulling == [], f"`rockstep` loads pybullet or the simulator through {pulling}"

@@ -1,10 +1,10 @@
-"""`rockstep bench NAME`: benchmark commands, one module each in runtime.benches."""
+"""`rockstep bench NAME`: benchmark commands, one module each in runtime.lab.benches."""
 from __future__ import annotations
 
 import importlib
 import pkgutil
 
-from runtime import benches
+from runtime.lab import benches
 
 
 def register(sub) -> None:

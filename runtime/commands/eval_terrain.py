@@ -65,7 +65,7 @@ def register(sub) -> None:
 def _observation(seed, height_m, cell_m, cfg):
     """Board truth, seen mask, bound and in-view mask of one evaluation walk (cached)."""
     from runtime.app import camera_intrinsics
-    from perception import terrain_eval as te
+    from perception.lab import terrain_eval as te
     from sim_backend.camera import mount_transform
     from sim_backend.rockgen import GENERATOR_VERSION, cache_root, rock_board
     from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, rock_course
@@ -105,7 +105,7 @@ def _observation(seed, height_m, cell_m, cfg):
 
 def _figure(fills, height_m, seed, path):
     import cv2
-    from perception.terrain_eval import colourise
+    from perception.lab.terrain_eval import colourise
 
     outside = _outside(fills)
     occ = np.isnan(fills["observed"]) & ~outside
@@ -145,7 +145,7 @@ def _fmt(v, unit=""):
 
 def run(args: argparse.Namespace) -> int:
     from perception import fill_terrain as ft
-    from perception import terrain_eval as te
+    from perception.lab import terrain_eval as te
     from sim_backend.rockgen import rock_board
 
     cfg = config.load(args.config)

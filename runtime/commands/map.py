@@ -142,7 +142,7 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     from firmware_iface.camera import StereoFrame
     from perception import heightmap
     from perception.heightmap import HeightMap, TerrainMapper
-    from perception.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
+    from perception.lab.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
                                     map_errors, one_step_errors, run_crawl, run_one_step)
     from perception.odometry_calibration import OdometryCalibrator
     from perception.visual_odometry import VisualOdometry

@@ -20,7 +20,7 @@ def register(sub) -> None:
 
 def write_report(session: dict, out: Path) -> list[Path]:
     from perception.worker import stage_durations
-    from runtime import figures
+    from runtime.lab import figures
     from sim_backend.terrain import Terrain
 
     out.mkdir(parents=True, exist_ok=True)

@@ -54,7 +54,7 @@ def library(args: argparse.Namespace) -> int:
 
 
 def gen(args: argparse.Namespace) -> int:
-    from perception.terrain_eval import colourise
+    from perception.lab.terrain_eval import colourise
     from sim_backend import rockgen
     import cv2
 

@@ -11,7 +11,7 @@ import pytest
 from firmware_iface import cobs
 from firmware_iface import protocol as P
 from firmware_iface.messages import Fault, JointCommand, RobotState
-from runtime.benches.protocol import mutate
+from runtime.lab.benches.protocol import mutate
 
 
 def golden_messages():

@@ -90,7 +90,7 @@ def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path, 
     import argparse
 
     import perception.fill_terrain
-    from runtime.benches.fill import _run_log
+    from runtime.lab.benches.fill import _run_log
     capsys.readouterr()
     _run_log(argparse.Namespace(log=str(log), against=perception.fill_terrain.__file__, repeats=1))
     out = capsys.readouterr().out

@@ -337,7 +337,7 @@ def test_points_on_unmapped_walls_barely_move_the_frame():
 
 
 def test_align_leaves_the_map_and_one_step_measures_each_frame():
-    from perception.mapping import one_step_errors, run_one_step
+    from perception.lab.mapping import one_step_errors, run_one_step
     X, Y, H = rock_grid()
     m = HeightMap(H.shape, (0.0, 0.0), 0.005, min_count=1)
     mapper = TerrainMapper(m)

@@ -4,7 +4,7 @@ import math
 import numpy as np
 
 from perception.icp import IcpParams, IcpResult, _prior_info, prior_matrix
-from perception.mapping import pose
+from perception.poses import pose
 from perception.odometry_calibration import CalibrationParams, OdometryCalibrator
 
 PRIOR = IcpParams(prior_sigma_m=0.003, prior_sigma_rad=math.radians(0.3), residual_sigma_m=0.003,
@@ -107,7 +107,7 @@ def test_flat_views_teach_nothing_and_limits_hold():
 
 
 def test_imu_tilt_model_is_absolute_after_the_start_calibration():
-    from perception.mapping import DriftingOdometry, DriftParams, tilt_of, with_tilt
+    from perception.lab.mapping import DriftingOdometry, DriftParams, tilt_of, with_tilt
     T0 = pose((0, 0, 0.2), (0.01, -0.02, 0.3))
     errs = []
     for seed in range(20):

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from firmware_iface.camera import CameraIntrinsics
-from perception import terrain_eval as te
+from perception.lab import terrain_eval as te
 
 
 def test_paired_t_test_matches_scipy():

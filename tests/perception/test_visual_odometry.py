@@ -9,7 +9,7 @@ from firmware_iface.camera import CameraIntrinsics
 from perception import visual_odometry as vo
 from perception.clouds import CloudParams, clouds_from_depth
 from perception.heightmap import HeightMap, MapperParams, TerrainMapper
-from perception.mapping import DriftingOdometry, DriftParams, pose, run_crawl, yaw_of
+from perception.lab.mapping import DriftingOdometry, DriftParams, pose, run_crawl, yaw_of
 
 INTR = CameraIntrinsics.from_fov(320, 240, math.radians(62))
 # the robot's mount: 13 cm ahead, 3 cm up, pitched 40 deg down (x right, y down, z forward)

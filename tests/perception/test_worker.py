@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from perception.icp import IcpResult
-from perception.mapping import pose
+from perception.poses import pose
 from perception.worker import OnboardPipeline
 
 
@@ -128,7 +128,7 @@ def test_frames_with_a_left_image_start_from_the_images_motion():
     """A crawl over a flat textured floor: the controller dead-reckons with slip and adopts each
     corrected pose. ICP alone cannot fix x, y or heading on the flat; the images can."""
     from perception.clouds import CloudParams
-    from perception.mapping import yaw_of
+    from perception.poses import yaw_of
     from tests.perception.test_visual_odometry import INTR, T_BODY_CAM, render
 
     spec = SimpleNamespace(shape=(240, 120), origin_xy=(-0.2, -0.3), cell_m=0.005)

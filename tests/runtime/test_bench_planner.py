@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from runtime import config
-from runtime.benches import planner as bench
+from runtime.lab.benches import planner as bench
 from sim_backend.terrain import build_course
 
 STAND = np.array([[0.1, 0.075], [0.1, -0.075], [-0.1, 0.075], [-0.1, -0.075]])

@@ -2,7 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from runtime.latency_suite import compare, run_suite
+from runtime.lab.latency_suite import compare, run_suite
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -199,7 +199,7 @@ def whole_frame(cfg, n_frames: int) -> None:
     from perception.clouds import clouds_from_depth
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.icp import transform_points
-    from perception.mapping import CrawlParams, crawl_poses
+    from perception.lab.mapping import CrawlParams, crawl_poses
     from runtime.app import camera_intrinsics
     from runtime.assembly import cloud_params, mapper_params
     from runtime.commands.map import FrameProcessor

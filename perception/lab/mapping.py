@@ -14,22 +14,8 @@ import numpy as np
 from perception.clouds import FrameClouds
 from perception.heightmap import FrameStats, HeightMap, TerrainMapper
 from perception.odometry_calibration import OdometryCalibrator
+from perception.poses import pose, rpy_matrix, tilt_of, with_tilt, yaw_of  # noqa: F401
 from perception.visual_odometry import VisualOdometry
-
-
-def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def pose(xyz, rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rpy_matrix(*rpy)
-    T[:3, 3] = xyz
-    return T
 
 
 @dataclass(frozen=True)
@@ -97,22 +83,6 @@ class DriftParams:
     def none(cls) -> "DriftParams":
         return cls(0.0, 0.0, 0.0, 0.0, imu_tilt_bias_sigma_deg=0.0, imu_tilt_bias_walk_deg=0.0,
                    imu_tilt_noise_sigma_deg=0.0)
-
-
-def yaw_of(T: np.ndarray) -> float:
-    return math.atan2(T[1, 0], T[0, 0])
-
-
-def tilt_of(T: np.ndarray) -> tuple[float, float]:
-    """(roll, pitch) of a pose in the Z-Y-X convention of rpy_matrix."""
-    return (math.atan2(T[2, 1], T[2, 2]), math.asin(max(-1.0, min(1.0, -T[2, 0]))))
-
-
-def with_tilt(T: np.ndarray, roll_pitch) -> np.ndarray:
-    """T with its roll and pitch replaced (heading and position kept)."""
-    out = T.copy()
-    out[:3, :3] = rpy_matrix(roll_pitch[0], roll_pitch[1], yaw_of(T))
-    return out
 
 
 class DriftingOdometry:

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.terrain_eval import colourise
+from perception.lab.terrain_eval import colourise
 
 
 def _truth_grid(terrain, shape, cell_m, origin_xy) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""`rockstep bench latency`: the latency regression suite (see runtime.latency_suite)."""
+"""`rockstep bench latency`: the latency regression suite (see runtime.lab.latency_suite)."""
 from __future__ import annotations
 
 import argparse
@@ -27,7 +27,7 @@ def register(sub) -> None:
 
 
 def _suite(args, rounds: int, scale: float) -> dict:
-    from runtime.latency_suite import run_suite
+    from runtime.lab.latency_suite import run_suite
     return run_suite(rounds=rounds, scale=scale,
                      progress=None if args.json == "-" else lambda m: print(f"  {m}", file=sys.stderr))
 
@@ -64,7 +64,7 @@ def print_rows(rows, title_ref: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runtime.latency_suite import compare
+    from runtime.lab.latency_suite import compare
 
     scale = 0.05 if args.smoke else 1.0
     rounds = 1 if args.smoke else args.rounds
