@@ -11,7 +11,6 @@ import argparse
 import contextlib
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -23,6 +22,7 @@ import numpy as np
 
 from firmware_iface.errors import DriverError
 from runtime import app, config
+from runtime.assembly import build_crawl, oracle_map_source
 from runtime.commands import UsageError
 from runtime.loop import ControlLoop
 
@@ -355,221 +355,6 @@ def print_summary(s: dict) -> None:
 
 
 # -- crossing (perception oracle) ------------------------------------------------------------------
-def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = None):
-    """The crawl controller from the [planner], [gait] and [control] sections.
-
-    Lockstep plans at the touch-down tick itself (deterministic; that tick's time is the plan's,
-    reported apart); real time plans in a worker thread so no tick waits for it.
-    """
-    if threaded_planner is None:
-        threaded_planner = cfg.loop.clock == "wall"
-    from control.crawl import Crawl, CrawlParams
-    from control.footholds import FootholdWeights
-    from control.planner import PlannerParams
-    from firmware_iface.messages import JointLimits
-    from firmware_iface.robot import BODY
-
-    pl, g, c = cfg.planner, cfg.gait, cfg.control
-    params = CrawlParams(body_height_m=g.body_height_m, stand_s=c.stand_s, swing_s=g.swing_s,
-                         shift_s=g.shift_s, load_s=g.load_s, body_speed_m_s=g.body_speed_m_s,
-                         climb_speed_m_s=g.climb_speed_m_s, body_accel_m_s2=g.body_accel_m_s2,
-                         step_clearance_m=g.step_height_m,
-                         wait_max_s=g.lift_wait_s, lift_margin_frac=g.lift_margin_frac,
-                         reach_depth_m=g.reach_depth_m, goal_x_m=pl.goal_x_m,
-                         margin_m=pl.stability_margin_m, stride_m=g.stride_m,
-                         rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
-                         rough_swing_s=g.rough_swing_s,
-                         rough_body_accel_m_s2=g.rough_body_accel_m_s2,
-                         rough_shift_s=g.rough_shift_s,
-                         max_roll_rad=math.radians(g.max_roll_deg))
-    pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
-                            search_radius_m=pl.search_radius_m,
-                            candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
-                            kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
-                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m,
-                            max_roll_rad=math.radians(g.max_roll_deg))
-    # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
-    # features too, not only out of the perception cost map
-    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m,
-                              ignore_missing=cfg.perception.mode == "no-fill")
-    lim = JointLimits.littledog()
-    return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
-                 lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
-                 weights=weights, hip_motor_max=lim.hip_motor_tau_max)
-
-
-def write_figures(out: Path, terrain, map_source, onboard: bool, path_est, path_true) -> list[str]:
-    """Evaluation pictures: the map against the truth (onboard) and the path (Fig. 10)."""
-    from runtime import figures
-    out.mkdir(parents=True, exist_ok=True)
-    snap = map_source.latest()
-    written = []
-    if onboard:
-        written.append(figures.map_vs_truth(out / "map_vs_truth.png", snap.heights,
-                                            map_source.measured, terrain, snap.cell_m,
-                                            snap.origin_xy))
-    written.append(figures.path_figure(out / "path.png", terrain, np.array(path_est)[:, :2] if path_est else np.zeros((0, 2)),
-                                       np.array(path_true)[:, :2] if path_true else np.zeros((0, 2)),
-                                       snap.cell_m, snap.origin_xy, snap.heights.shape))
-    return [str(p) for p in written]
-
-
-def map_errors(snapshot, terrain, measured_heights: np.ndarray) -> dict:
-    """Evaluation only: the map against the true terrain, on measured cells and on all known
-    (measured or filled) cells."""
-    ox, oy = snapshot.origin_xy
-    nx, ny = snapshot.heights.shape
-    X, Y = np.meshgrid(ox + snapshot.cell_m * np.arange(nx), oy + snapshot.cell_m * np.arange(ny),
-                       indexing="ij")
-    truth = terrain.height_at(X, Y)
-
-    def rms(H):
-        m = np.isfinite(H)
-        return (float(np.sqrt(np.mean((H[m] - truth[m]) ** 2))) if m.any() else float("nan")), int(m.sum())
-
-    rmse_meas, n_meas = rms(measured_heights)
-    rmse_known, n_known = rms(snapshot.heights)
-    return {"map_cells_measured": n_meas, "map_rmse_measured_m": rmse_meas,
-            "map_cells_known": n_known, "map_rmse_known_m": rmse_known}
-
-
-def oracle_map_source(terrain):
-    """The true map as a map source; terrain cost from perception.costmap when it is available."""
-    from control.footholds import MapSnapshot, StaticMapSource
-    cost = None
-    try:
-        from perception.costmap import cost_map
-    except ImportError:
-        log.info("perception.costmap not available: foothold terms only")
-    else:
-        cost = cost_map(terrain.heights, terrain.cell_m)
-    return StaticMapSource(MapSnapshot(np.asarray(terrain.heights, float), terrain.cell_m,
-                                       tuple(terrain.origin_xy), cost=cost, version=1))
-
-
-class CrossingMonitor:
-    """Evaluation only (ground truth): slips per stance, true COM margin on swing ticks,
-    saturated ticks, body contact and tilt. It never feeds anything back to the controller.
-
-    It runs every tick, so it reads only the body's position and orientation from pybullet,
-    builds the rotation once, takes the feet from the controller's own forward-kinematics
-    kernel (the same numbers as control.kinematics.forward) and follows the four stances as
-    arrays."""
-
-    def __init__(self, world, crawl, tau_max: np.ndarray, contact_every: int = 10):
-        from control.kinematics import com_body, geometry_array
-        self._com = com_body
-        self._g = geometry_array()          # the geometry control.kinematics.forward defaults to
-        self._feet_b = np.zeros((4, 3))
-        self._J = np.zeros((4, 3, 3))
-        self.world, self.crawl, self.tau_max = world, crawl, tau_max
-        self.contact_every = contact_every
-        from firmware_iface.robot import BODY
-        bx, by, bz = BODY.size_m
-        gx, gy = np.meshgrid(np.linspace(-bx / 2, bx / 2, 9), np.linspace(-by / 2, by / 2, 3))
-        # points of the body box's bottom face and lower edges, body frame
-        self.box_pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -bz / 2)])
-        self.limb_contact_ticks = 0
-        self.ticks = 0
-        self.walk_ticks = 0
-        self.saturated_ticks = 0
-        self.body_contact = False
-        self.max_tilt_rad = 0.0
-        # per leg, the current stance: started, contact point and shank angles at its start,
-        # largest slip so far
-        self.in_stance = np.zeros(4, bool)
-        self.stance_p0 = np.zeros((4, 3))
-        self.stance_ax0 = np.zeros(4)
-        self.stance_ay0 = np.zeros(4)
-        self.stance_max = np.zeros(4)
-        self.slips_m: list[float] = []
-        self.true_margin_min = np.inf
-        self.true_margin_ticks_below = 0
-        self.swing_ticks = 0
-        self.t_walk0 = None
-        self.x_walk0 = None
-        self.t_stop = None
-        self.x_end = 0.0
-
-    @staticmethod
-    def _rotation(quat_xyzw) -> np.ndarray:
-        """Body rotation, the (strided) 3 x 3 block of a pose matrix as BasePose.matrix builds it,
-        so every product with it is the same floating-point operation as before."""
-        import pybullet as pb
-        T = np.eye(4)
-        T[:3, :3] = np.array(pb.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3)
-        return T[:3, :3]
-
-    def __call__(self, i, state, cmd) -> bool:
-        """Per tick; returns True when the run should end (a fall)."""
-        from control.kinematics import fk_jac_kernel
-        from runtime.safety import tilt_rad
-        from control.body import support_margin
-        w, crawl = self.world, self.crawl
-        self.ticks += 1
-        pos_t, quat_t = w.base_pos_quat()
-        self.x_end = float(pos_t[0])
-        roll, pitch = tilt_rad(quat_t)
-        self.max_tilt_rad = max(self.max_tilt_rad, abs(roll), abs(pitch))
-        R = None
-        if i % self.contact_every == 0 and w.body_contact():
-            # the trunk itself on the terrain is a fall; a shank brushing a rock is counted
-            R = self._rotation(quat_t)
-            pts = np.array(pos_t) + self.box_pts @ R.T
-            ground = w.terrain.height_at(pts[:, 0], pts[:, 1])
-            if np.any(ground > pts[:, 2] - 0.002):
-                self.body_contact = True
-            else:
-                self.limb_contact_ticks += self.contact_every
-        if crawl.est is None or state is None:
-            return self.body_contact
-        if self.t_walk0 is None:
-            self.t_walk0, self.x_walk0 = w.t, float(pos_t[0])
-        if crawl.seq.phase.value != "stop":
-            self.walk_ticks += 1
-            if w.saturated_now.any():
-                self.saturated_ticks += 1
-        elif self.t_stop is None:
-            self.t_stop = w.t
-        if R is None:
-            R = self._rotation(quat_t)
-        pos = np.array(pos_t)
-        feet_b = self._feet_b
-        fk_jac_kernel(state.q, self._g, feet_b, self._J)
-        feet = pos + feet_b @ R.T
-        stance = crawl.seq.stance_mask()
-        # A ball foot rolls as its shank turns; slip is what the contact point moved beyond that.
-        yaw = np.arctan2(R[1, 0], R[0, 0])
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        shank_x = roll + state.q[0::3]
-        shank_y = pitch + state.q[1::3] + state.q[2::3]
-        r = crawl.geo.foot_radius_m
-        ended = self.in_stance & ~stance
-        if ended.any():
-            self.slips_m.extend(float(v) for v in self.stance_max[ended])
-            self.in_stance[ended] = False
-        new = stance & ~self.in_stance
-        if new.any():
-            self.stance_p0[new] = feet[new]
-            self.stance_ax0[new] = shank_x[new]
-            self.stance_ay0[new] = shank_y[new]
-            self.stance_max[new] = 0.0
-            self.in_stance[new] = True
-        dx, dy = r * (shank_y - self.stance_ay0), -r * (shank_x - self.stance_ax0)
-        d = np.hypot(feet[:, 0] - self.stance_p0[:, 0] - (cy * dx - sy * dy),
-                     feet[:, 1] - self.stance_p0[:, 1] - (sy * dx + cy * dy))
-        np.maximum(self.stance_max, d, out=self.stance_max, where=stance)
-        if crawl.seq.swinging:
-            self.swing_ticks += 1
-            leg = crawl.seq.leg
-            com = pos + R @ self._com(feet_b)
-            m = support_margin(com[:2], feet[[j for j in range(4) if j != leg], :2])
-            self.true_margin_min = min(self.true_margin_min, m)
-            if m < crawl.p.margin_m:
-                self.true_margin_ticks_below += 1
-        return self.body_contact
-
-
 class CpuTimed:
     """Controller wrapper recording each step's thread CPU time: on a shared machine, wall-clock
     compute includes the time other processes held the core; CPU time is the tick's own cost."""
@@ -635,10 +420,11 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
     success, time, speed, margins, and the perception figures.
 
     hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults)."""
-    from control.kinematics import warm_kernels
+    from runtime.lab.crossing_monitor import CrossingMonitor, map_errors, write_figures
     from runtime.safety import Mode
+    from runtime.warmup import CONTROL_MODULES, warm_all
 
-    warm_kernels()
+    warm_all(CONTROL_MODULES)
     if cfg.loop.clock == "wall":
         # the planner thread must not hold the GIL for a whole default 5 ms switch interval
         sys.setswitchinterval(2e-4)
