@@ -22,7 +22,7 @@ from control import body as bodymod
 from control.body import (BodyMove, load_split_kernel, body_pose_from_feet, cog_target, incentre, inset_triangle,
                           rotation, support_margin)
 from control.estimator import DeadReckoning
-from control.footholds import FootholdGrid, FootholdWeights, foothold_grid
+from control.footholds import FootholdGrid, FootholdWeights, foothold_grid, without_discs
 from control.gait import FOUR_FEET, Phase, Sequencer
 from control.kinematics import (LITTLEDOG, com_body, com_feet_gain, fk_jac_kernel, forward, geometry_array,
                                 leg_command_kernel, warm_kernels)
@@ -63,6 +63,11 @@ class CrawlParams:
     seat_after_s: float = 0.03
     seat_speed_m_s: float = 0.05
     seat_depth_m: float = 0.03
+    # ... and one lowered that far without finding it steps again (a reflex step out of the gait
+    # order) onto a foothold away from where the ground was lost (the map is wrong there)
+    reflex: bool = True
+    reflex_hole_m: float = 0.05
+    reflex_after_s: float = 0.1     # after the seat's full depth
     # stepping about without getting anywhere is a stop too, with its reason
     progress_steps: int = 16
     progress_m: float = 0.01
@@ -109,6 +114,8 @@ class Crawl:
         self.start_yaw = start_yaw
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if threaded_planner else None
         self._grid: FootholdGrid | None = None
+        self._grid_raw: FootholdGrid | None = None     # the map's grid, before the holes
+        self.holes: list[tuple] = []         # where stance feet found no ground (world xy)
         self._future: Future | None = None
         self._plan: Plan | None = None
         # stand-up geometry (body frame)
@@ -181,8 +188,9 @@ class Crawl:
 
     def _foothold_grid(self) -> FootholdGrid:
         snap = self.map_source.latest()
-        if self._grid is None or self._grid.version != snap.version:
-            self._grid = foothold_grid(snap, self.weights, previous=self._grid)
+        if self._grid_raw is None or self._grid_raw.version != snap.version:
+            self._grid_raw = foothold_grid(snap, self.weights, previous=self._grid_raw)
+            self._grid = without_discs(self._grid_raw, self.holes, self.p.reflex_hole_m)
         return self._grid
 
     def close(self) -> None:
@@ -191,13 +199,14 @@ class Crawl:
             self._pool = None
 
     # -- planning -------------------------------------------------------------------------------
-    def _plan_job(self, feet: np.ndarray, index: int) -> Plan:
+    def _plan_job(self, feet: np.ndarray, index: int, stride_m: float | None = None) -> Plan:
         grid = self._foothold_grid()
         rough = self._roughness(grid, feet)
         if self.route:
             centre = feet[:, :2].mean(axis=0)
             self.route_y, _ = choose_route_y(grid, centre, self.route_y, float(self.start_xy[1]))
-        plan = self.planner.plan(grid, feet, index, self._gait_for(rough)[0], self.route_y)
+        stride = self._gait_for(rough)[0] if stride_m is None else stride_m
+        plan = self.planner.plan(grid, feet, index, stride, self.route_y)
         plan.rough_m = rough
         return plan
 
@@ -218,13 +227,14 @@ class Crawl:
             return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2, p.rough_shift_s
         return p.stride_m, p.swing_s, p.body_accel_m_s2, p.shift_s
 
-    def _submit_plan(self) -> None:
-        feet, index = self.est.feet_world.copy(), self.seq.index
+    def _submit_plan(self, index: int | None = None, stride_m: float | None = None) -> None:
+        feet = self.est.feet_world.copy()
+        index = self.seq.index if index is None else index
         if self._pool is None:
-            self._plan = self._plan_job(feet, index)
+            self._plan = self._plan_job(feet, index, stride_m)
             self._future = None
         else:
-            self._future = self._pool.submit(self._plan_job, feet, index)
+            self._future = self._pool.submit(self._plan_job, feet, index, stride_m)
 
     def _take_plan(self) -> Plan:
         if self._future is not None:
@@ -248,7 +258,10 @@ class Crawl:
         self._contact_t[contact] = t
         stance = self.seq.stance_mask()
         self._seat_feet(stance, contact, t)
-        est.update(self._feet_meas, state.imu_quat_xyzw, stance & ~self._lost, t, state.q)
+        odometry = stance & ~self._lost
+        if self.seq.reflex_leg is not None:
+            odometry[self.seq.reflex_leg] = False     # in the air over the hole, not an anchor
+        est.update(self._feet_meas, state.imu_quat_xyzw, odometry, t, state.q)
         self._advance(state, t)
         return self._command(t)
 
@@ -265,7 +278,8 @@ class Crawl:
         for j in range(N_LEGS):
             if not stance[j] or (unloading and j == self.seq.leg):
                 self._lost[j] = False
-                self._seat_dz[j] = 0.0
+                if not stance[j] or j != self.seq.reflex_leg:
+                    self._seat_dz[j] = 0.0     # a reflex swing starts where the foot was lowered to
                 continue
             if self._lost[j]:
                 if contact[j]:
@@ -338,6 +352,8 @@ class Crawl:
             planned = self._future is None or self._future.done()
             if ready and not self._holding and planned:
                 self.load[:] = 1.0
+                if seq.reflex_leg is not None:
+                    self.load[seq.reflex_leg] = 0.0      # no ground under it to carry anything
                 self._start_step(t)
         elif ph == Phase.SHIFT:
             self._follow_body(t)
@@ -355,6 +371,10 @@ class Crawl:
             grounded = bool((t - self._no_contact_t[others] >= p.stance_contact_s).all())
             if not grounded:
                 self.contact_wait_ticks += 1
+                reflex = self._reflex_leg(others, t)
+                if reflex is not None:
+                    self._start_reflex(reflex, t)
+                    return
             new = seq.update(t, margin_ok=grounded and m >= p.lift_margin_frac * p.margin_m)
             if new == Phase.SWING:
                 self._start_swing(t)
@@ -404,6 +424,28 @@ class Crawl:
                 seq.reach_max_s = self._reach_depth / self._reach_speed
             elif new == Phase.LOAD:
                 self._touchdown(leg, t)
+
+    def _reflex_leg(self, others, t: float) -> int | None:
+        """A stance leg lowered to the seat's full depth without finding ground, if any."""
+        p = self.p
+        if not p.reflex or self.seq.reflex_leg is not None:
+            return None
+        lowered = p.seat_after_s + p.seat_depth_m / p.seat_speed_m_s + p.reflex_after_s
+        for j in others:
+            if self._lost[j] and t - self._contact_t[j] >= lowered:
+                return j
+        return None
+
+    def _start_reflex(self, leg: int, t: float) -> None:
+        """Re-place a stance foot that lost its ground: the leg due to swing reloads, the map
+        around the lost foothold is struck off, and the lost leg steps (planned with no stride,
+        from where the feet are) before the gait order goes on."""
+        est = self.est
+        self.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1])))
+        self._grid = without_discs(self._grid_raw, self.holes, self.p.reflex_hole_m)
+        log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
+        self.seq.begin_reflex(leg, t)
+        self._submit_plan(index=self.seq.order.index(leg), stride_m=0.0)
 
     def _abort_swing(self, t: float) -> None:
         """The body tips toward the swing corner: put the swing foot down where it is, fast,
@@ -516,6 +558,9 @@ class Crawl:
         step = self._plan.steps[0]
         grid = self._grid
         start = est.feet_world[leg].copy()
+        if seq.reflex_leg is not None:
+            start = self.feet_cmd_world[leg].copy()     # lowered into the hole, not the foothold
+            self._seat_dz[leg] = 0.0
         target = step.target.copy()
         target[2] -= p.press_m
         top = grid.max_height_along(start[:2], target[:2], 0.02)
@@ -703,6 +748,7 @@ class Crawl:
             "aborted_swings": self.aborted_swings,
             "contact_wait_ticks": self.contact_wait_ticks,
             "lost_stance_feet": self.lost_feet,
+            "reflex_steps": self.seq.reflex_steps,
             "odometry_reanchors": self.est.reanchors if self.est is not None else 0,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,

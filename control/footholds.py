@@ -8,6 +8,7 @@ Height maps are H[ix, iy] with cell_m and origin_xy (world xy of cell (0, 0)), N
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -447,3 +448,31 @@ def _features_ignoring_missing(Hn: np.ndarray, unknown: np.ndarray, terrain: np.
     foot = np.where(np.isfinite(feet_n), feet_n, Hc)
     return {"cost": cost, "cost_relaxed": cost_relaxed, "heights": Hc, "dil": dil, "foot": foot,
             "slope": slope_foot, "rough": rough, "drop": drop, "rise": rise, "far": far}
+
+
+def without_discs(grid: FootholdGrid, centres_xy, radius_m: float) -> FootholdGrid:
+    """The grid with no foothold within radius_m of any of the centres (world xy): where a foot
+    found no ground the map is wrong, and the planner must not send a foot back there. The
+    grid itself is not written to (the tick or the planner thread may be reading it)."""
+    c = np.asarray(centres_xy, float).reshape(-1, 2)
+    if c.size == 0:
+        return grid
+    nx, ny = grid.cost.shape
+    xs = grid.origin_xy[0] + grid.cell_m * np.arange(nx)
+    ys = grid.origin_xy[1] + grid.cell_m * np.arange(ny)
+    out = {}
+    for name in ("cost", "cost_relaxed"):
+        a = getattr(grid, name)
+        if a is None:
+            continue
+        a = a.copy()
+        for cx, cy in c:
+            ix = np.flatnonzero(np.abs(xs - cx) <= radius_m)
+            iy = np.flatnonzero(np.abs(ys - cy) <= radius_m)
+            if ix.size == 0 or iy.size == 0:
+                continue
+            X, Y = np.meshgrid(xs[ix], ys[iy], indexing="ij")
+            block = a[ix[0]:ix[-1] + 1, iy[0]:iy[-1] + 1]
+            block[(X - cx) ** 2 + (Y - cy) ** 2 <= radius_m * radius_m] = np.inf
+        out[name] = a
+    return dataclasses.replace(grid, **out)

@@ -7,6 +7,10 @@ WAIT (body still, lift-off held until the measured COM margin is met; if it is n
 shifts again deeper into the triangle, twice at most, then the crawl stops) → SWING → REACH (lowering
 until contact, for late touch-downs) → next step's SHIFT. "Body stable" is UNLOAD and WAIT: all
 four feet down and the shift finished, the moments the capture scheduler may take a picture.
+
+A reflex step (begin_reflex) puts a stance leg that lost its ground through the same phases out of
+the gait order: the leg due to swing reloads (LOAD), the reflex leg shifts, swings and touches
+down, and the order resumes with the leg that was due.
 """
 from __future__ import annotations
 
@@ -61,16 +65,23 @@ class Sequencer:
         self.missed_touchdowns = 0
         self.early_touchdowns = 0
         self.reason = ""
+        self.reflex_leg: int | None = None   # a stance leg stepping out of the order
+        self.reflex_steps = 0
+        self._last_leg: int | None = None    # the leg that touched down last
 
     # -- queries ------------------------------------------------------------------------------
     @property
     def leg(self) -> int:
         """The leg that swings (or will swing next)."""
+        if self.reflex_leg is not None:
+            return self.reflex_leg
         return self.order[self.index]
 
     @property
     def last_leg(self) -> int:
         """The leg that swung last (the one loading during LOAD)."""
+        if self._last_leg is not None:
+            return self._last_leg
         return self.order[(self.index - 1) % N_LEGS]
 
     @property
@@ -109,6 +120,13 @@ class Sequencer:
         """Give up the swing's path: lower the foot until contact (REACH)."""
         if self.phase == Phase.SWING:
             self._enter(Phase.REACH, t_s)
+
+    def begin_reflex(self, leg: int, t_s: float) -> None:
+        """From WAIT: the leg due to swing reloads (LOAD), then `leg` steps out of the order."""
+        self._last_leg = self.leg
+        self.reflex_leg = leg
+        self.reflex_steps += 1
+        self._enter(Phase.LOAD, t_s)
 
     def stop(self, t_s: float, reason: str) -> None:
         self.reason = reason
@@ -162,6 +180,10 @@ class Sequencer:
 
     def _touchdown(self, t_s: float) -> Phase:
         self.steps += 1
-        self.index = (self.index + 1) % N_LEGS
+        self._last_leg = self.leg
+        if self.reflex_leg is not None:
+            self.reflex_leg = None          # the leg that was due swings next
+        else:
+            self.index = (self.index + 1) % N_LEGS
         self._enter(Phase.LOAD, t_s)
         return Phase.LOAD

@@ -70,6 +70,15 @@ class SimWorld:
         self._prev_lin_vel = np.zeros(3)
         self.lin_acc = np.zeros(3)
 
+    def replace_terrain(self, terrain: Terrain) -> None:
+        """Swap the ground for another height field mid-run (tests: a rock that gives way under
+        a foot). Only the truth changes; a map built from the old terrain stays as it was."""
+        friction = pb.getDynamicsInfo(self.terrain_id, -1, physicsClientId=self.client)[1]
+        pb.removeBody(self.terrain_id, physicsClientId=self.client)
+        self.terrain = terrain
+        self.terrain_id = self._load_terrain(terrain, friction)
+        self._contacts_step = -1
+
     # -- construction -------------------------------------------------------------------------
     def _load_terrain(self, terrain: Terrain, friction: float) -> int:
         c = self.client

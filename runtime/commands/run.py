@@ -532,11 +532,12 @@ def on_cores(cpus: set | None, fifo_priority: int = 0):
 
 def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=None,
                  hook=None, figures_dir: str | Path | None = None,
-                 log_path: str | Path | None = None) -> dict:
+                 log_path: str | Path | None = None, setup=None) -> dict:
     """Stand up and crawl across the course, with the true map (oracle) or onboard perception;
     success, time, speed, margins, and the perception figures.
 
-    hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults)."""
+    hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults);
+    setup(world), before the first tick (the simulated world, for faults in the terrain)."""
     from control.kinematics import warm_kernels
     from runtime.safety import Mode
 
@@ -551,6 +552,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         library = library_file(cfg, progress=log.info)
     rig = app.build_sim_rig(cfg, terrain=terrain)
     world = rig.world
+    if setup is not None:
+        setup(world)
     onboard = None
     if mode == "oracle":
         map_source = oracle_map_source(world.terrain)

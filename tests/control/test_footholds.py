@@ -168,3 +168,20 @@ def test_a_pocket_holds_the_ball_and_a_rim_does_not():
     x0, y0 = g.origin_xy[0] + 30 * CELL, g.origin_xy[1] + 30 * CELL
     assert abs(g.foot_height_at(np.array([x0]), np.array([y0]))[0] - Bp[30, 30]) < 1e-12
     assert g.height_at(np.array([x0]), np.array([y0]))[0] == 0.0
+
+
+def test_without_discs_strikes_off_footholds_near_a_lost_one_and_leaves_the_grid_alone():
+    from control.footholds import without_discs
+    H = np.zeros((80, 120))
+    grid = foothold_grid(MapSnapshot(H, CELL, ORIGIN, version=1))
+    assert np.isfinite(grid.cost).all()
+    out = without_discs(grid, [(0.0, 0.0)], 0.05)
+    xs = ORIGIN[0] + CELL * np.arange(80)
+    ys = ORIGIN[1] + CELL * np.arange(120)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    near = X ** 2 + Y ** 2 <= 0.05 ** 2
+    assert near.sum() > 250
+    assert np.isinf(out.cost[near]).all() and np.isinf(out.cost_relaxed[near]).all()
+    assert np.isfinite(out.cost[~near]).all()
+    assert np.isfinite(grid.cost).all()              # the map's own grid is not written to
+    assert without_discs(grid, [], 0.05) is grid

@@ -65,3 +65,24 @@ def test_no_margin_no_lift_off():
     # two more shifts deeper into the triangle, then it stops, never lifting the leg
     assert seq.reshifts_total == 2
     assert seq.phase == Phase.STOP and "margin" in seq.reason
+
+
+def test_a_reflex_step_goes_out_of_the_order_and_the_order_resumes():
+    seq = Sequencer(("HR", "FR", "HL", "FL"), 0.05, 0.3, 0.5, 0.4)
+    seq.index = 0                                 # HR is due
+    seq.begin_step(0.0, 0.1)
+    seq.update(0.1)
+    seq.update(0.16)
+    assert seq.phase == Phase.WAIT and seq.leg == 3
+    seq.begin_reflex(1, 0.2)                      # FR lost its ground
+    # HR reloads first, then FR takes the step
+    assert seq.phase == Phase.LOAD and seq.last_leg == 3 and seq.leg == 1
+    assert not seq.ready_for_step(0.24) and seq.ready_for_step(0.26)
+    seq.begin_step(0.26, 0.1)
+    seq.update(0.37)
+    seq.update(0.43)
+    seq.update(0.44, margin_ok=True)
+    assert seq.phase == Phase.SWING and seq.stance_mask().tolist() == [True, False, True, True]
+    seq.update(0.74, contact=True)
+    assert seq.phase == Phase.LOAD and seq.last_leg == 1 and seq.reflex_leg is None
+    assert seq.leg == 3 and seq.index == 0 and seq.steps == 1 and seq.reflex_steps == 1
