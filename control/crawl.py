@@ -438,14 +438,16 @@ class Crawl:
 
     def _start_reflex(self, leg: int, t: float) -> None:
         """Re-place a stance foot that lost its ground: the leg due to swing reloads, the map
-        around the lost foothold is struck off, and the lost leg steps (planned with no stride,
-        from where the feet are) before the gait order goes on."""
+        around the lost foothold is struck off, and the lost leg steps (planned from where the feet
+        are) before the gait order goes on."""
         est = self.est
         self.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1])))
         self._grid = without_discs(self._grid_raw, self.holes, self.p.reflex_hole_m)
         log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
         self.seq.begin_reflex(leg, t)
-        self._submit_plan(index=self.seq.order.index(leg), stride_m=0.0)
+        # planned as if it were the leg's turn: with no stride, the hole struck off leaves a
+        # hind foot little within reach behind it
+        self._submit_plan(index=self.seq.order.index(leg))
 
     def _abort_swing(self, t: float) -> None:
         """The body tips toward the swing corner: put the swing foot down where it is, fast,
