@@ -272,7 +272,7 @@ class GaitConfig:
                                doc="longest wait for the COM margin before the crawl stops")
     reach_depth_m: float = param(0.04, unit="m", lo=0.0, hi=0.1,
                                  doc="a late touch-down lowers the foot at most this far below its target")
-    body_accel_m_s2: float = param(1.5, unit="m/s²", lo=0.05, hi=10.0,
+    body_accel_m_s2: float = param(2.0, unit="m/s²", lo=0.05, hi=10.0,
                                    doc="peak body acceleration of a COG move (the feet push it by friction)")
     rough_height_m: float = param(0.025, unit="m", lo=0.0, hi=0.5,
                                   doc="terrain height span around the robot above which it steps as on rough ground")
