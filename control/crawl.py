@@ -179,6 +179,7 @@ class Crawl:
         self._holding = False          # loaded on four feet, waiting for a (fresh) map
         self._best_x, self._best_step = -math.inf, 0
         self._reach_depth = params.reach_depth_m
+        self._unseated: tuple | None = None   # (leg, t): a swing that ended without ground
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -350,6 +351,8 @@ class Crawl:
             # on the wall clock the step waits for its plan here, loaded on four feet, rather
             # than the tick blocking on the planner thread (lockstep plans inline)
             planned = self._future is None or self._future.done()
+            if ready and self._unseated is not None and not self._seated(state, t):
+                return            # held on the feet that have ground (or re-placed: _seated)
             if ready and not self._holding and planned:
                 self.load[:] = 1.0
                 if seq.reflex_leg is not None:
@@ -424,6 +427,23 @@ class Crawl:
                 seq.reach_max_s = self._reach_depth / self._reach_speed
             elif new == Phase.LOAD:
                 self._touchdown(leg, t)
+                if not contact and p.reflex:
+                    self._unseated = (leg, t)     # the search ran out: no ground under it yet
+
+    def _seated(self, state: RobotState, t: float) -> bool:
+        """After a swing that found no ground: the next step waits until the foot has it (the
+        stance seat lowers it), and re-places it by a reflex step when it never does; a shift
+        onto a foot in the air tips the body toward it."""
+        p = self.p
+        leg, t0 = self._unseated
+        if t - self._no_contact_t[leg] >= p.stance_contact_s:
+            self._unseated = None
+            return True
+        lowered = p.seat_after_s + p.seat_depth_m / p.seat_speed_m_s + p.reflex_after_s
+        if t - t0 >= lowered and self.seq.reflex_leg is None:
+            self._unseated = None
+            self._start_reflex(leg, t)
+        return False
 
     def _reflex_leg(self, others, t: float) -> int | None:
         """A stance leg lowered to the seat's full depth without finding ground, if any."""
