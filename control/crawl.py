@@ -176,10 +176,13 @@ class Crawl:
         self._seat_dz = np.zeros(N_LEGS)
         self._t_prev: float | None = None
         self.lost_feet = 0
+        self.shifts_held = 0           # COG shifts stopped for a stance foot without ground
         self._holding = False          # loaded on four feet, waiting for a (fresh) map
         self._best_x, self._best_step = -math.inf, 0
         self._reach_depth = params.reach_depth_m
         self._unseated: tuple | None = None   # (leg, t): a swing that ended without ground
+        self._shift_held: tuple | None = None  # (goal, t): a shift stopped for a lost foot
+        self._held_shift_t = -math.inf          # start of the last shift that was held
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -359,6 +362,7 @@ class Crawl:
                     self.load[seq.reflex_leg] = 0.0      # no ground under it to carry anything
                 self._start_step(t)
         elif ph == Phase.SHIFT:
+            self._hold_shift(t)
             self._follow_body(t)
             seq.update(t)
         elif ph == Phase.UNLOAD:
@@ -429,6 +433,31 @@ class Crawl:
                 self._touchdown(leg, t)
                 if not contact and p.reflex:
                     self._unseated = (leg, t)     # the search ran out: no ground under it yet
+
+    def _hold_shift(self, t: float) -> None:
+        """A stance foot that loses its ground in a COG shift (slid off a rim) stops the shift
+        where the body is, until the seat has lowered it onto ground (or as long as that may
+        take); then the shift goes on to its goal. Carried on, the COM leans on the corner that
+        has gone."""
+        p, seq = self.p, self.seq
+        if self._shift_held is None:
+            if not self._lost.any() or self._held_shift_t == seq.t_phase:
+                return                       # (once a shift: a foot that never finds ground
+            self._held_shift_t = seq.t_phase  # is for the reflex step in WAIT)
+            self._shift_held = (self.move.end.copy(), t)
+            self.move = BodyMove(self.body_vec, self.body_vec, t, 1e-3)
+            self.body_rate = np.zeros(6)
+            self.shifts_held += 1
+        goal, t0 = self._shift_held
+        lowered = p.seat_after_s + p.seat_depth_m / p.seat_speed_m_s
+        if self._lost.any() and t - t0 < lowered:
+            seq.shift_s = seq.elapsed(t) + 0.1          # the shift does not end while held
+            return
+        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
+                                     p.climb_speed_m_s, self._accel, self.geo.hips[:, :2])
+        self.move = BodyMove(self.body_vec, goal, t, dur)
+        seq.shift_s = seq.elapsed(t) + dur
+        self._shift_held = None
 
     def _seated(self, state: RobotState, t: float) -> bool:
         """After a swing that found no ground: the next step waits until the foot has it (the
@@ -771,6 +800,7 @@ class Crawl:
             "contact_wait_ticks": self.contact_wait_ticks,
             "lost_stance_feet": self.lost_feet,
             "reflex_steps": self.seq.reflex_steps,
+            "shifts_held": self.shifts_held,
             "odometry_reanchors": self.est.reanchors if self.est is not None else 0,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,

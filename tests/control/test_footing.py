@@ -29,7 +29,8 @@ def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: 
     """A short flat crossing; at the first `phase` tick after `after_steps` steps the ground under
     a stance foot is changed by make_fault(terrain, foot_xy): in a swing, under the foot with the
     longest stance ahead; on four feet, under the one the measured COM needs least. Returns the
-    summary and (leg, true foot then, t, true foot 0.5 s on, the crawl's foot then, in stance)."""
+    summary and (leg, true foot then, t, true foot at its next lift-off, the crawl's foot then,
+    the time from the fault to that lift-off)."""
     cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
                           planner__goal_x_m=goal_x_m)
     box = {}
@@ -39,10 +40,10 @@ def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: 
         box["world"] = world
 
     def hook(t_s, crawl, onboard):
-        if done and len(done[0]) == 3 and t_s >= done[0][2] + 0.5:
-            leg = done[0][0]       # half a second on: the true foot beside the crawl's own idea of it
+        if done and len(done[0]) == 3 and crawl.seq.swinging and crawl.seq.leg == done[0][0]:
+            leg = done[0][0]       # its next lift-off: the true foot beside the crawl's idea of it
             done[0] += (_foot(box["world"], leg), crawl.est.feet_world[leg].copy(),
-                        bool(crawl.seq.stance_mask()[leg]))
+                        t_s - done[0][2])
         if done or crawl.est is None or crawl.seq.steps < after_steps or crawl.phase != phase:
             return
         w = box["world"]
@@ -75,17 +76,18 @@ def test_a_stance_foot_whose_ground_is_removed_is_re_placed_and_the_crawl_goes_o
 
 def test_a_foot_sliding_off_a_rim_mid_stance_is_caught_without_a_fall():
     # the ground ahead of the foot's centre drops 2 cm while another leg swings: the loaded ball
-    # sits on the rim and slides off it, down the step; the stance foot is lowered onto the
-    # lower ground and re-anchored there, with no reflex step and no fall
+    # sits on the rim and slides off it, down the step (in that swing or in the next COG shift,
+    # which then holds until the foot has ground again); the crawl follows the foot onto the
+    # lower ground, with no reflex step and no fall
     def rim(terrain, xy):
         return _lowered(terrain, lambda X, Y: (X >= xy[0] - 0.006) & (X <= xy[0] + 0.06)
                         & (np.abs(Y - xy[1]) <= 0.04), 0.02)
-    s, (leg, p0, t_fault, p1, est1, stance1) = _fault_run(rim, phase="swing")
+    s, (leg, p0, t_fault, p1, est1, stance_s) = _fault_run(rim, phase="swing")
     c = s["crossing"]
     ctl = c["controller"]
-    assert stance1                                  # still the same stance half a second on
+    assert stance_s > 0.5                           # it stood on through a shift and more
     assert p0[2] - p1[2] > 0.015                    # the foot slid off the rim, down the step
-    assert abs(est1[2] - p1[2]) < 0.005             # and the crawl knows where it stands now
+    assert abs(est1[2] - p1[2]) < 0.005             # and the crawl knew where it stood
     assert c["success"], c["reason"]
     assert ctl["reflex_steps"] == 0
     assert c["max_tilt_deg"] < 8.0
