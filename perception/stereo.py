@@ -3,8 +3,8 @@
 A calibration is OpenCV's stereo model (K1, D1, K2, D2, R, T and the image size) in a FileStorage
 YAML. Rectification gives a pinhole pair with the right camera at +baseline along x. SGBM
 disparity is masked by the disparity search range (which is the range limit), left-right
-consistency (OpenCV's disp12MaxDiff check), texture (local grey-level deviation of the left
-image) and speckle filtering, then becomes a depth image (NaN invalid) for perception.clouds.
+consistency (OpenCV's disp12MaxDiff check), uniqueness, speckle filtering, the near side of
+disparity jumps and, optionally, texture (local grey-level deviation of the left image), then becomes a depth image (NaN invalid) for perception.clouds.
 """
 from __future__ import annotations
 
@@ -176,12 +176,19 @@ class StereoParams:
     speckle_window_px: int = 60
     speckle_range_px: int = 2
     texture_window_px: int = 7
-    texture_min_std: float = 3.0     # grey levels; flatter patches cannot be matched reliably
+    # grey levels (0: off). A flat patch's match is already refused by SGBM's own uniqueness
+    # and left-right checks; on real images (Middlebury Motorcycle) a 3-level threshold removed
+    # mostly correct pixels, and every higher one was worse
+    texture_min_std: float = 0.0
     min_range_m: float = 0.08
     max_range_m: float = 1.2
     mode: str = "hh"                 # sgbm (5 paths), 3way (faster), hh (8 paths)
     edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
     edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)
+    # at a jump drop only the pixels on its near side (disparity above the window's mid-range):
+    # SGBM's fattening gives background pixels the foreground's disparity, never the reverse,
+    # so the far side's pixels beside a jump are kept
+    edge_near_side_only: bool = True
     # SGBM leaves the left min + num columns invalid (their search would leave the right image).
     # Padding both images on the left by that much lets it match them; a match whose right
     # window reaches the padding is dropped. A wide search then costs no columns.
@@ -229,7 +236,9 @@ class StereoMatcher:
         else:
             raw = self.sgbm.compute(l8, r8)
         disp = raw.astype(np.float32) / 16.0
-        bad = (raw <= (self.p.min_disparity - 1) * 16) | ~self.texture_mask(l8)
+        bad = raw <= (self.p.min_disparity - 1) * 16
+        if self.p.texture_min_std > 0:
+            bad |= ~self.texture_mask(l8)
         if pad:
             # matched into the padding, or with the window reaching it (a replicated edge
             # matches anything): the right image's window must lie inside it
@@ -252,7 +261,11 @@ class StereoMatcher:
         hi = cv2.dilate(np.where(ok, disp, -1e6).astype(np.float32), k)
         lo = -cv2.dilate(np.where(ok, -disp, -1e6).astype(np.float32), k)
         rim = cv2.dilate((~ok).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        return ok & ((hi - lo > self.p.edge_max_jump_px) | rim)
+        jump = hi - lo > self.p.edge_max_jump_px
+        if self.p.edge_near_side_only:
+            with np.errstate(invalid="ignore"):
+                jump &= disp > 0.5 * (hi + lo)
+        return ok & (jump | rim)
 
     def depth(self, left: np.ndarray, right: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
         """(H, W) float32 depth along the optical axis, NaN where invalid or out of range."""

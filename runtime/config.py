@@ -119,8 +119,9 @@ class PerceptionConfig:
                                        doc="left-right consistency tolerance")
     stereo_uniqueness_pct: int = param(15, unit="%", lo=0, hi=100,
                                        doc="best match must beat the second best by this margin")
-    stereo_texture_min_std: float = param(3.0, unit="grey levels", lo=0.0, hi=100.0,
-                                          doc="pixels whose 7x7 grey-level deviation is lower are invalid")
+    stereo_texture_min_std: float = param(0.0, unit="grey levels", lo=0.0, hi=100.0,
+                                          doc="pixels whose 7x7 grey-level deviation is lower are "
+                                              "invalid (0: off; SGBM's uniqueness check decides)")
     disparity_sigma_px: float = param(0.25, unit="px", lo=0.01, hi=5.0,
                                       doc="stereo matching noise: depth variance = (z^2 sigma / f B)^2")
     coarse_stride_px: int = param(5, unit="px", lo=1, hi=32,

@@ -78,7 +78,7 @@ def test_masks_reject_untextured_and_out_of_range():
     left, right, _ = synthetic_pair(lambda v: 40 + 0 * v)
     left[:, 150:200] = 128
     right[:, 110:160] = 128                          # the same patch, shifted by 40 px
-    m = StereoMatcher(StereoParams(max_range_m=0.5))  # 40 px is 0.40 m: kept
+    m = StereoMatcher(StereoParams(max_range_m=0.5, texture_min_std=3.0))  # 40 px: 0.40 m, kept
     z = m.depth(left, right, F, B)
     assert np.isnan(z[20:-20, 160:190]).all()         # no texture, no depth
     assert np.isfinite(z[20:-20, 220:300]).mean() > 0.9
@@ -258,7 +258,7 @@ def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
     d = np.full((40, 60), 30.0, np.float32)
     d[:, 30:] = 45.0                                  # a rock's edge: a 15 px jump at u = 30
     d[10, 10] = np.nan                                # a hole
-    m = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5))
+    m = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5, edge_near_side_only=False))
     bad = m.edge_mask(d)
     assert bad[20, 28:32].all()                       # within the 5 px window of the jump
     assert not bad[20, 20:27].any() and not bad[20, 34:].any()
@@ -267,3 +267,13 @@ def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
     # 240 rows): kept; 5 px windows of a slope of 0.5 px/px or more count as an edge
     ground = np.tile(np.linspace(20, 38, 60, dtype=np.float32), (40, 1))
     assert not m.edge_mask(ground).any()
+
+
+def test_edge_mask_near_side_only_keeps_the_far_side_of_a_jump():
+    # SGBM fattens the foreground: pixels beside a rock take its (larger) disparity, never the
+    # reverse, so only the near side of a jump is doubtful
+    d = np.full((40, 60), 30.0, np.float32)
+    d[:, 30:] = 45.0
+    bad = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5)).edge_mask(d)
+    assert bad[20, 30:32].all() and not bad[20, 34:].any()
+    assert not bad[20, :30].any()
