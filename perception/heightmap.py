@@ -34,9 +34,21 @@ log = logging.getLogger(__name__)
 class FusionParams:
     gate_sigma: float = 4.0          # reject a cell measurement beyond this many sigmas ...
     gate_floor_m: float = 0.01       # ... and beyond this absolute difference
-    gate_min_count: int = 2          # gate only cells already seen this many times
+    # gate cells already seen this many times: 1 gates the second frame too, so a mismatch that
+    # arrived first is not averaged with the frame that contradicts it
+    gate_min_count: int = 1
     min_var_m2: float = 1e-8         # variance floor of one frame's cell measurement
     bound_stride: int = 2            # every n-th fine point casts a line-of-sight ray
+    # Never trust one view: a cell is firm (HeightMap.firm, what the planner may stand on) once
+    # a frame taken at least confirm_baseline_m from the camera of its first observation agrees
+    # with it. A mismatch repeats from the same place, not from elsewhere.
+    confirm_baseline_m: float = 0.02
+    # ... and a cell a sight line passed more than carve_tol_m below is cleared (its height is
+    # proven too high). The sight lines used for this stop carve_shorten_m (horizontally) before
+    # their point, so a wall's cells, whose points spread over the wall's height, are not
+    # cleared by the rays to the wall's own foot (0: no carving)
+    carve_tol_m: float = 0.015
+    carve_shorten_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -355,6 +367,12 @@ class HeightMap:
         self._acc_wy = np.zeros((nx, ny))
         self._acc_n = np.zeros((nx, ny), np.int32)
         self._touched = np.zeros((nx * ny, 2), np.int64)
+        # where each cell was first seen from, whether a second viewpoint confirmed it, and the
+        # lowest shortened sight line over it (for carving)
+        self.first_cam = np.full((nx, ny, 3), np.nan)
+        self.firm = np.zeros((nx, ny), bool)
+        self.free = np.full((nx, ny), np.inf)
+        self.carved = 0
 
     @classmethod
     def covering(cls, x_range_m, y_range_m, cell_m: float) -> "HeightMap":
@@ -385,6 +403,7 @@ class HeightMap:
         self.heights[k] = H[k]
         self.weight[k] = 1.0 / sigma_m ** 2
         self.count[k] = np.maximum(self.count[k], self.min_count)
+        self.firm[k] = True
         np.minimum(self.bound, bound, out=self.bound)
 
     def estimate(self) -> np.ndarray:
@@ -398,17 +417,67 @@ class HeightMap:
         return (np.floor((xy[..., 0] - self.origin_xy[0]) / self.cell_m + 0.5).astype(np.int64),
                 np.floor((xy[..., 1] - self.origin_xy[1]) / self.cell_m + 0.5).astype(np.int64))
 
-    def fuse(self, points_world: np.ndarray, var_m2: np.ndarray, p: FusionParams = FusionParams()
-             ) -> tuple[int, int]:
-        """Fold world points with per-point height variance in; returns (fused, gated) cells."""
+    def firm_heights(self) -> np.ndarray:
+        """The running heights of the firm cells (confirmed from a second viewpoint), NaN
+        elsewhere."""
+        return np.where(self.firm, self.heights, np.nan)
+
+    def fuse(self, points_world: np.ndarray, var_m2: np.ndarray, p: FusionParams = FusionParams(),
+             cam_pos_world: np.ndarray | None = None) -> tuple[int, int]:
+        """Fold world points with per-point height variance in; returns (fused, gated) cells.
+
+        With the camera's position, a cell becomes firm when a frame from at least
+        p.confirm_baseline_m away from its first one agrees with it (without it, every fused
+        cell is firm)."""
         pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
         var = np.ascontiguousarray(np.broadcast_to(np.asarray(var_m2, np.float64), (pts.shape[0],)))
+        before = self.count.copy()
         f, g = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
                      self.weight, self.offset_x, self.offset_y, self.count, self.conflict,
                      self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy, self._acc_n,
                      self._touched,
                      p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2)
+        # first observations (new, or replacing an outvoted estimate) and agreeing frames
+        started = (self.count == 1) & (before != 1)
+        agreed = (self.count > before) & (before >= 1)
+        if cam_pos_world is None:
+            self.firm |= started | agreed
+        else:
+            c = np.asarray(cam_pos_world, np.float64).reshape(3)
+            self.firm[started] = False
+            self.first_cam[started] = c
+            far = np.linalg.norm(self.first_cam[agreed] - c, axis=-1) >= p.confirm_baseline_m
+            ii, jj = np.nonzero(agreed)
+            self.firm[ii[far], jj[far]] = True
         return int(f), int(g)
+
+    def carve(self, cam_pos_world: np.ndarray, points_world: np.ndarray,
+              p: FusionParams = FusionParams()) -> int:
+        """Lower the free-space bound along the sight lines, each stopped p.carve_shorten_m
+        (horizontally) before its point, and clear every cell that lies more than p.carve_tol_m
+        above it. Returns the number of cells cleared."""
+        if p.carve_tol_m <= 0:
+            return 0
+        c = np.asarray(cam_pos_world, np.float64).reshape(3)
+        pts = np.asarray(points_world, np.float64).reshape(-1, 3)
+        d = pts - c
+        dxy = np.hypot(d[:, 0], d[:, 1])
+        keep = dxy > 2 * p.carve_shorten_m
+        s = 1.0 - p.carve_shorten_m / dxy[keep]
+        short = np.ascontiguousarray(c + d[keep] * s[:, None])
+        update_upper_bound(self.free, self.origin_xy, self.cell_m, c, short)
+        with np.errstate(invalid="ignore"):
+            bad = (self.count > 0) & (self.heights > self.free + p.carve_tol_m)
+        n = int(np.count_nonzero(bad))
+        if n:
+            self.heights[bad] = np.nan
+            self.weight[bad] = 0.0
+            self.count[bad] = 0
+            self.conflict[bad] = 0
+            self.firm[bad] = False
+            self.first_cam[bad] = np.nan
+            self.carved += n
+        return n
 
     def update_bound(self, cam_pos_world: np.ndarray, points_world: np.ndarray) -> None:
         update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
@@ -612,12 +681,15 @@ class TerrainMapper:
         T_wc = np.asarray(T_world_body, dtype=np.float64) @ clouds.T_body_cam
         t1 = time.perf_counter()
         fine_w = transform_points(T_wc, clouds.fine)
-        fused, gated = self.map.fuse(fine_w, clouds.fine_var_m2, p.fusion)
+        fused, gated = self.map.fuse(fine_w, clouds.fine_var_m2, p.fusion, T_wc[:3, 3])
         tm["fuse_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         s = max(1, p.fusion.bound_stride)
         self.map.update_bound(T_wc[:3, 3], fine_w[::s])
         tm["bound_s"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        self.map.carve(T_wc[:3, 3], fine_w[::s], p.fusion)
+        tm["carve_s"] = time.perf_counter() - t1
         return fused, gated
 
 

@@ -239,7 +239,8 @@ class OnboardPipeline:
         whose 9 x 9 patch inputs had not changed halved the filled cells, but raised the filled
         cells' RMSE from 4.3-4.9 to 5.4-5.7 mm on a demo run's frames: an earlier fill was
         conditioned on neighbours filled with less context.)"""
-        H = self.map.heights[win]
+        # a cell seen from one viewpoint only is not a measurement yet: it is filled like a shadow
+        H = np.where(self.map.firm[win], self.map.heights[win], np.nan)
         filled = H.copy()
         if not self.fill:
             return filled, 0
@@ -349,5 +350,5 @@ class OnboardPipeline:
                  **odom, **tm}
         return PipelineOutput(T, bool(st.accepted),
                               {"heights": self.heights, "bound": self.map.bound, "cost": self.cost,
-                               "measured": self.map.heights},
+                               "measured": self.map.firm_heights()},
                               stats)

@@ -164,7 +164,8 @@ def test_integrate_corrects_the_guess_and_gates_jumps():
 def test_first_frame_fuses_at_the_guess():
     X, Y, H = rock_grid(40, 30)
     m = HeightMap(H.shape, (0.0, 0.0), 0.005, min_count=1)
-    mapper = TerrainMapper(m)
+    # the stand-in cloud holds the points a real view would not see: no carving by their rays
+    mapper = TerrainMapper(m, MapperParams(fusion=FusionParams(carve_tol_m=0)))
     T = np.eye(4)
     T[2, 3] = 0.3
     T_est, st = mapper.integrate(clouds_of(X, Y, H, T, np.random.default_rng(0), 300), T)
@@ -414,3 +415,43 @@ def test_frame_to_frame_alignment_before_the_map():
     mapper.integrate(frame(0, noise_m=0.001), poses[0])
     T1, st = mapper.integrate(frame(1, noise_m=0.001), off @ poses[1])
     assert st.accepted and st.frame_icp is None and st.icp is not None
+
+
+def test_a_single_view_outlier_never_becomes_firm():
+    """A mismatch repeats from the same viewpoint; only a second viewpoint (>= 2 cm away) that
+    agrees makes a cell firm, and a contradicting one does not confirm the outlier."""
+    m = HeightMap((2, 1), (0.0, 0.0), 0.01)
+    cam0, cam1 = np.array([-0.3, 0.0, 0.3]), np.array([-0.26, 0.0, 0.3])
+    ground = np.array([[0.0, 0.0, 0.02], [0.01, 0.0, 0.02]])
+    outlier = np.array([[0.0, 0.0, 0.09], [0.01, 0.0, 0.02]])   # cell 0 mismatched, 7 cm high
+    for k in range(4):                                         # the same view, four frames
+        m.fuse(outlier, 1e-6, cam_pos_world=cam0 + [0.002 * k, 0, 0])
+    assert m.count[0, 0] == 4 and not m.firm.any()
+    assert np.isnan(m.firm_heights()).all()
+    m.fuse(ground, 1e-6, cam_pos_world=cam1)                   # the second view disagrees
+    assert not m.firm[0, 0] and m.firm[1, 0]
+    assert np.isnan(m.firm_heights()[0, 0]) and m.firm_heights()[1, 0] == pytest.approx(0.02)
+    # the outlier never becomes firm: outvoted by the second view's frames, it is replaced
+    for k in range(6):
+        m.fuse(ground, 1e-6, cam_pos_world=cam1 + [0.002 * k, 0, 0])
+    assert m.heights[0, 0] == pytest.approx(0.02)
+    m.fuse(ground, 1e-6, cam_pos_world=cam1 + [0.03, 0, 0])
+    assert m.firm[0, 0] and m.firm_heights()[0, 0] == pytest.approx(0.02)
+
+
+def test_a_sight_line_below_a_cell_clears_it():
+    m = HeightMap((40, 1), (0.0, 0.0), 0.005)
+    m.fuse(np.array([[0.10, 0.0, 0.09]]), 1e-6, cam_pos_world=np.array([0.0, 0.0, 0.3]))
+    m.fuse(np.array([[0.10, 0.0, 0.09]]), 1e-6, cam_pos_world=np.array([0.03, 0.0, 0.3]))
+    assert m.firm[20, 0]                                       # seen twice, 9 cm high (wrongly)
+    cam = np.array([0.0, 0.0, 0.3])
+    # a ray to the ground 0.18 m ahead passes the cell at 0.3 - 0.28 * 0.1 / 0.18 = 0.14 m: no proof
+    assert m.carve(cam, np.array([[0.18, 0.0, 0.02]])) == 0 and m.firm[20, 0]
+    # one from lower down passes it at 0.057 m, 3.3 cm below the cell: cleared
+    cam = np.array([0.0, 0.0, 0.12])
+    assert m.carve(cam, np.array([[0.19, 0.0, 0.0]])) == 1
+    assert not m.firm[20, 0] and m.count[20, 0] == 0 and np.isnan(m.heights[20, 0])
+    # the ray's own end is not carved: a wall's cell holds points above its foot
+    m2 = HeightMap((40, 1), (0.0, 0.0), 0.005)
+    m2.fuse(np.array([[0.10, 0.0, 0.06]]), 1e-6, cam_pos_world=cam)
+    assert m2.carve(cam, np.array([[0.10, 0.0, 0.0]])) == 0 and m2.count[20, 0] == 1

@@ -76,6 +76,7 @@ def filled_pipeline(tmp_path):
     for i0, j0 in ((30, 30), (60, 50), (80, 20)):
         H[i0:i0 + 6, j0:j0 + 8] = np.nan                  # shadows behind rocks
     pipe.map.heights[...] = H
+    pipe.map.firm[...] = np.isfinite(H)                  # confirmed from a second viewpoint
     pipe.map.bound[...] = B
     return pipe
 
@@ -117,6 +118,7 @@ def test_the_cost_of_a_window_is_the_whole_maps(filled_pipeline):
     assert np.isfinite(pipe.cost).sum() > 2000
     nofill = OnboardPipeline(pipe.spec, fill=False)
     nofill.map.heights[...] = pipe.map.heights
+    nofill.map.firm[...] = pipe.map.firm
     nofill.map.bound[...] = pipe.map.bound
     _step(nofill, (slice(20, 70), slice(15, 60)), 1)
     _step(nofill, (slice(50, 110), slice(40, 90)), 2)
@@ -161,3 +163,14 @@ def test_stage_durations_leave_out_rates():
     from perception.worker import stage_durations
     stats = {"fill_s": 0.02, "odom_yaw_rate_rad_per_s": 1e-4, "odom_scale": 0.99, "reason": ""}
     assert stage_durations(stats) == {"fill_s": 0.02}
+
+
+def test_a_cell_seen_from_one_viewpoint_is_filled_not_stood_on(filled_pipeline):
+    pipe = filled_pipeline
+    pipe.map.heights[50:54, 50:54] += 0.08               # a single-view mismatch, 8 cm high
+    pipe.map.firm[50:54, 50:54] = False
+    win = (slice(5, 100), slice(15, 95))
+    _step(pipe, win, 1)
+    truth = _rocks(pipe.spec.shape, 3)
+    # filled from its firm neighbours like a shadow: near the truth, not 8 cm up
+    assert np.abs(pipe.heights[50:54, 50:54] - truth[50:54, 50:54]).max() < 0.02
