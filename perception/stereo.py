@@ -9,7 +9,7 @@ disparity jumps and, optionally, texture (local grey-level deviation of the left
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -193,6 +193,19 @@ class StereoParams:
     # Padding both images on the left by that much lets it match them; a match whose right
     # window reaches the padding is dropped. A wide search then costs no columns.
     pad_left: bool = False
+    # The near field, nearer than f B / (min + num), is mismatched inside the search, not
+    # dropped. A second pass on the pair at half resolution (padded on the left) searches
+    # near_num_disparities from min / 2, i.e. twice as far in full-resolution pixels, for a
+    # quarter of the cost per disparity: a full-resolution match is kept only where the half-
+    # resolution one agrees within near_tol_px (full-resolution px), and a pixel the half pass
+    # puts beyond the full search (within 8 px of its end or nearer) takes the half pass's value.
+    near_pass: bool = True
+    near_num_disparities: int = 96
+    near_block_size: int = 3
+    near_tol_px: float = 2.0
+    # a full-resolution match the half pass has no value for is kept where the half pass's
+    # values within near_window_px all lie inside the full search (no near surface around it)
+    near_window_px: int = 9
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -216,6 +229,15 @@ class StereoMatcher:
             P1=8 * area, P2=32 * area, disp12MaxDiff=p.lr_max_diff_px,
             uniquenessRatio=p.uniqueness_pct, speckleWindowSize=p.speckle_window_px,
             speckleRange=p.speckle_range_px, mode=_MODES[p.mode])
+        self.near = None
+        if p.near_pass:
+            if p.near_num_disparities % 16 or p.near_num_disparities <= 0:
+                raise ValueError("near_num_disparities must be a positive multiple of 16, got "
+                                 f"{p.near_num_disparities}")
+            self.near = StereoMatcher(replace(
+                p, min_disparity=p.min_disparity // 2, num_disparities=p.near_num_disparities,
+                block_size=p.near_block_size, pad_left=True, near_pass=False,
+                speckle_window_px=max(p.speckle_window_px // 4, 1)))
 
     def texture_mask(self, left: np.ndarray) -> np.ndarray:
         img = left.astype(np.float32)
@@ -225,10 +247,35 @@ class StereoMatcher:
         return (sq - mean * mean) >= self.p.texture_min_std ** 2
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(H, W) float32 disparity in px, NaN invalid."""
         if left.shape != right.shape:
             raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
         l8 = as_grey(left)
         r8 = as_grey(right)
+        disp = self._single(l8, r8)
+        if self.near is None:
+            return disp
+        h, w = l8.shape
+        half = (w // 2, h // 2)
+        dh = self.near.disparity(cv2.resize(l8, half, interpolation=cv2.INTER_AREA),
+                                 cv2.resize(r8, half, interpolation=cv2.INTER_AREA))
+        dh = 2.0 * cv2.resize(dh, (w, h), interpolation=cv2.INTER_NEAREST)
+        top = self.p.min_disparity + self.p.num_disparities - 8
+        ok = np.isfinite(dh)
+        with np.errstate(invalid="ignore"):
+            unchecked = ~ok
+            if self.p.near_window_px > 1:
+                k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
+                around = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
+                unchecked &= (around >= 0) & (around < top)
+            # contradicted, or unchecked beside a near surface: a near pixel mismatched inside
+            # the full search looks like any other, so it is dropped
+            disp[~((np.abs(disp - dh) <= self.p.near_tol_px) | unchecked)] = np.nan
+            near = np.isnan(disp) & (dh >= top)
+        disp[near] = dh[near]
+        return disp
+
+    def _single(self, l8: np.ndarray, r8: np.ndarray) -> np.ndarray:
         pad = self.p.min_disparity + self.p.num_disparities if self.p.pad_left else 0
         if pad:
             raw = self.sgbm.compute(cv2.copyMakeBorder(l8, 0, 0, pad, 0, cv2.BORDER_REPLICATE),

@@ -277,3 +277,35 @@ def test_edge_mask_near_side_only_keeps_the_far_side_of_a_jump():
     bad = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5)).edge_mask(d)
     assert bad[20, 30:32].all() and not bad[20, 34:].any()
     assert not bad[20, :30].any()
+
+
+def near_rock_pair(d_rock=160.0, d_ground=40.0, cols=(190, 300), rows=(110, 240)):
+    """Ground at d_ground px with a rock face at d_rock px (0.10 m at 160 px: nearer than the
+    96-disparity search's 0.14 m) over the left image's cols x rows; separately textured."""
+    tex_g, tex_r = texture(H, W + 300, 1), texture(H, W + 300, 2)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    a, b = cols
+    in_rows = (v >= rows[0]) & (v < rows[1])
+    rock_l = in_rows & (u >= a) & (u < b)
+    rock_r = in_rows & (u >= a - d_rock) & (u < b - d_rock)
+    warp = lambda t, du: cv2.remap(t, u + du, v, cv2.INTER_CUBIC)
+    left = np.where(rock_l, warp(tex_r, 0), warp(tex_g, 0))
+    right = np.where(rock_r, warp(tex_r, d_rock), warp(tex_g, d_ground))
+    to8 = lambda x: np.clip(128 + 40 * x, 0, 255).astype(np.uint8)
+    return to8(left), to8(right), rock_l
+
+
+def test_a_near_rock_gets_its_depth_or_none():
+    left, right, rock = near_rock_pair()
+    z_rock, z_ground = F * B / 160.0, F * B / 40.0            # 0.10 m and 0.40 m
+    inner = cv2.erode(rock.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    ground = ~cv2.dilate(rock.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    ground[:, :140] = False                                   # the unmatched left strip
+    one = StereoMatcher(StereoParams(near_pass=False)).depth(left, right, F, B)
+    wrong = np.isfinite(one[inner]) & (np.abs(one[inner] - z_rock) > 0.005)
+    assert wrong.sum() > 200                                  # one pass: wrong depths that pass
+    z = StereoMatcher(StereoParams()).depth(left, right, F, B)
+    got = np.isfinite(z[inner])
+    assert got.mean() > 0.5 and np.abs(z[inner][got] - z_rock).max() < 0.002
+    g = np.isfinite(z[ground])
+    assert g.mean() > 0.7 and np.percentile(np.abs(z[ground][g] - z_ground), 99) < 0.005
