@@ -688,7 +688,8 @@ class TerrainMapper:
         self.map.update_bound(T_wc[:3, 3], fine_w[::s])
         tm["bound_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        self.map.carve(T_wc[:3, 3], fine_w[::s], p.fusion)
+        # half the bound's rays: a wrong cell lies under many sight lines
+        self.map.carve(T_wc[:3, 3], fine_w[::2 * s], p.fusion)
         tm["carve_s"] = time.perf_counter() - t1
         return fused, gated
 

@@ -212,6 +212,9 @@ class PerceptionConfig:
     stereo_pad_left: bool = param(False, doc="pad the pair on the left by min + num disparities so "
                                              "SGBM matches the left columns too (a wide search "
                                              "then costs no columns)")
+    stereo_near_pass: bool = param(True, doc="check every match against a half-resolution pass "
+                                             "that searches twice as near, and take its depth "
+                                             "for pixels nearer than the full search")
 
 
 @dataclass(frozen=True)

@@ -233,7 +233,8 @@ def whole_frame(cfg, n_frames: int) -> None:
             a = time.perf_counter()
             m.disparity(f.left, f.right)
             sgbm.append(time.perf_counter() - a)
-        print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {nd} disparities, with masks: "
+        print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {nd} disparities, with masks"
+              f"{' and the half-resolution near pass' if m.near is not None else ''}: "
               f"median {_ms(sgbm)} ms")
 
     # fusion of a full ideal frame (every pixel valid where the floor is in range)
@@ -256,7 +257,8 @@ def whole_frame(cfg, n_frames: int) -> None:
     from perception.visual_odometry import VisualOdometry
     mapper = TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m), mapper_params(cfg))
     vo = VisualOdometry() if cfg.perception.visual_odometry else None
-    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse", "bound")}
+    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse", "bound",
+                                                  "carve")}
     for k, (f, T) in enumerate(zip(frames, poses)):
         a = time.perf_counter()
         clouds = proc(f)
@@ -274,10 +276,11 @@ def whole_frame(cfg, n_frames: int) -> None:
         totals.append(e - a)
         parts["stereo+clouds"].append(b - a)
         parts["vo"].append(c - b)
-        for key in ("target", "index", "icp", "fuse", "bound"):
+        for key in ("target", "index", "icp", "fuse", "bound", "carve"):
             parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
     desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
-    print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound), "
+    print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound "
+          f"-> carving), "
           f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms)")
 
 

@@ -78,7 +78,8 @@ def stereo_params(cfg: config.Config):
                         uniqueness_pct=p.stereo_uniqueness_pct,
                         texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
                         max_range_m=c.max_range_m, mode=p.stereo_mode,
-                        edge_max_jump_px=p.stereo_edge_max_jump_px, pad_left=p.stereo_pad_left)
+                        edge_max_jump_px=p.stereo_edge_max_jump_px, pad_left=p.stereo_pad_left,
+                        near_pass=p.stereo_near_pass)
 
 
 def mapper_params(cfg: config.Config, icp_enabled: bool = True):
