@@ -150,6 +150,9 @@ def pose_correction(T_corrected: np.ndarray, T_guess: np.ndarray, c_world: np.nd
     return shift, yaw
 
 
+LOCKSTEP_HANG_TIMEOUT_S = 30.0
+
+
 class OnboardPerception:
     """The capture scheduler, the camera capture and the perception worker, driven per tick.
 
@@ -159,6 +162,10 @@ class OnboardPerception:
                  lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0,
                  telemetry=None, capture=None, helper_cpus: set | None = None):
         c = cfg.camera
+        if lockstep:
+            # simulated time waits for the frame, so only a stuck worker is hung: a frame slowed
+            # by a loaded machine restarting the worker made a lockstep run depend on the load
+            hang_timeout_s = max(hang_timeout_s, LOCKSTEP_HANG_TIMEOUT_S)
         self.camera = camera
         self.capture = capture if capture is not None else InlineCapture(camera)
         self.ctl = controller
