@@ -49,6 +49,10 @@ class FusionParams:
     # cleared by the rays to the wall's own foot (0: no carving)
     carve_tol_m: float = 0.015
     carve_shorten_m: float = 0.01
+    # a cell's variance stays above its best frame's over this (see _fuse; 0: no cap)
+    var_cap_ratio: float = 4.0
+    # ... and a frame this many times more precise than the cell's best replaces it (0: never)
+    override_var_ratio: float = 16.0
 
 
 @dataclass(frozen=True)
@@ -127,9 +131,16 @@ class FrameStats:
 
 # -- kernels --------------------------------------------------------------------------------------
 @nb.njit(cache=True)
-def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, acc_w, acc_wz, acc_wx, acc_wy,
-          acc_n, touched, gate_sigma, gate_floor, gate_min_count, min_var):
+def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w, acc_wz, acc_wx,
+          acc_wy, acc_n, touched, gate_sigma, gate_floor, gate_min_count, min_var, cap_ratio,
+          override_ratio):
     """Fold one frame into the map. Returns (fused cells, gated cells).
+
+    A cell's weight is capped at cap_ratio over the best (smallest) frame variance it has had
+    (0: no cap): frames from nearby viewpoints repeat each other's stereo error, so many far
+    views are not better than a few, and a nearer view must still outweigh and pass the gate.
+    A gated frame whose variance is override_ratio times below the cell's best (a view from
+    half as far at 16) replaces the cell at once (0: never).
 
     A gated measurement counts as a conflict; once a cell has had more conflicts in a row than
     agreeing frames, its estimate (a mismatch that happened to arrive first) is replaced.
@@ -176,6 +187,7 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, acc_w, acc_w
             MX[i, j] = dx_f
             MY[i, j] = dy_f
             W[i, j] = 1.0 / v_f
+            vbest[i, j] = v_f
             count[i, j] = 1
             fused += 1
             continue
@@ -185,11 +197,13 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, acc_w, acc_w
                 dz * dz > gate_sigma * gate_sigma * (v_m + v_f):
             gated += 1
             conflict[i, j] += 1
-            if conflict[i, j] > count[i, j]:
+            if conflict[i, j] > count[i, j] or (override_ratio > 0
+                                                and v_f * override_ratio < vbest[i, j]):
                 H[i, j] = z_f
                 MX[i, j] = dx_f
                 MY[i, j] = dy_f
                 W[i, j] = 1.0 / v_f
+                vbest[i, j] = v_f
                 count[i, j] = 1
                 conflict[i, j] = 0
             continue
@@ -200,6 +214,10 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, acc_w, acc_w
         MX[i, j] = (W[i, j] * MX[i, j] + w_f * dx_f) * s
         MY[i, j] = (W[i, j] * MY[i, j] + w_f * dy_f) * s
         W[i, j] += w_f
+        if v_f < vbest[i, j]:
+            vbest[i, j] = v_f
+        if cap_ratio > 0 and W[i, j] > cap_ratio / vbest[i, j]:
+            W[i, j] = cap_ratio / vbest[i, j]
         count[i, j] += 1
         fused += 1
     return fused, gated
@@ -360,6 +378,7 @@ class HeightMap:
         self.offset_y = np.zeros((nx, ny))         # centre (m)
         self.count = np.zeros((nx, ny), np.int32)
         self.conflict = np.zeros((nx, ny), np.int32)
+        self.best_var = np.full((nx, ny), np.inf)  # the smallest frame variance fused per cell
         self.bound = np.full((nx, ny), np.inf)
         self._acc_w = np.zeros((nx, ny))
         self._acc_wz = np.zeros((nx, ny))
@@ -402,6 +421,7 @@ class HeightMap:
         k = np.isfinite(H)
         self.heights[k] = H[k]
         self.weight[k] = 1.0 / sigma_m ** 2
+        self.best_var[k] = sigma_m ** 2
         self.count[k] = np.maximum(self.count[k], self.min_count)
         self.firm[k] = True
         np.minimum(self.bound, bound, out=self.bound)
@@ -434,9 +454,10 @@ class HeightMap:
         before = self.count.copy()
         f, g = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
                      self.weight, self.offset_x, self.offset_y, self.count, self.conflict,
-                     self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy, self._acc_n,
+                     self.best_var, self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy, self._acc_n,
                      self._touched,
-                     p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2)
+                     p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2,
+                     p.var_cap_ratio, p.override_var_ratio)
         # first observations (new, or replacing an outvoted estimate) and agreeing frames
         started = (self.count == 1) & (before != 1)
         agreed = (self.count > before) & (before >= 1)
@@ -472,6 +493,7 @@ class HeightMap:
         if n:
             self.heights[bad] = np.nan
             self.weight[bad] = 0.0
+            self.best_var[bad] = np.inf
             self.count[bad] = 0
             self.conflict[bad] = 0
             self.firm[bad] = False

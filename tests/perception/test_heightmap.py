@@ -11,10 +11,11 @@ from perception.heightmap import FusionParams, HeightMap, MapperParams, TerrainM
 from perception.icp import pose_error, transform_points
 
 
-def reference_fuse(H, W, count, conflict, pts, var, origin, cell, p):
-    """Plain numpy: per-cell frame mean (inverse-variance), then a gated Kalman update; a cell
-    with more conflicts in a row than agreeing frames restarts from the new measurement."""
-    H, W, count, conflict = H.copy(), W.copy(), count.copy(), conflict.copy()
+def reference_fuse(H, W, count, conflict, vbest, pts, var, origin, cell, p):
+    """Plain numpy: per-cell frame mean (inverse-variance), then a gated Kalman update whose
+    weight is capped at var_cap_ratio / (best frame variance); a cell with more conflicts in a
+    row than agreeing frames restarts from the new measurement."""
+    H, W, count, conflict, vbest = H.copy(), W.copy(), count.copy(), conflict.copy(), vbest.copy()
     i = np.floor((pts[:, 0] - origin[0]) / cell + 0.5).astype(int)
     j = np.floor((pts[:, 1] - origin[1]) / cell + 0.5).astype(int)
     ok = (i >= 0) & (i < H.shape[0]) & (j >= 0) & (j < H.shape[1])
@@ -24,27 +25,31 @@ def reference_fuse(H, W, count, conflict, pts, var, origin, cell, p):
         z_f = np.sum(w * pts[sel, 2]) / w.sum()
         v_f = max(sel.sum() / w.sum(), p.min_var_m2)
         if count[a, b] == 0:
-            H[a, b], W[a, b], count[a, b] = z_f, 1 / v_f, 1
+            H[a, b], W[a, b], count[a, b], vbest[a, b] = z_f, 1 / v_f, 1, v_f
             continue
         dz = z_f - H[a, b]
         if count[a, b] >= p.gate_min_count and abs(dz) > p.gate_floor_m and \
                 dz * dz > p.gate_sigma ** 2 * (1 / W[a, b] + v_f):
             conflict[a, b] += 1
-            if conflict[a, b] > count[a, b]:
-                H[a, b], W[a, b], count[a, b], conflict[a, b] = z_f, 1 / v_f, 1, 0
+            if conflict[a, b] > count[a, b] or (p.override_var_ratio > 0
+                                                and v_f * p.override_var_ratio < vbest[a, b]):
+                H[a, b], W[a, b], count[a, b], conflict[a, b], vbest[a, b] = z_f, 1 / v_f, 1, 0, v_f
             continue
         conflict[a, b] = 0
         H[a, b] = (W[a, b] * H[a, b] + z_f / v_f) / (W[a, b] + 1 / v_f)
         W[a, b] += 1 / v_f
+        vbest[a, b] = min(vbest[a, b], v_f)
+        if p.var_cap_ratio > 0:
+            W[a, b] = min(W[a, b], p.var_cap_ratio / vbest[a, b])
         count[a, b] += 1
-    return H, W, count, conflict
+    return H, W, count, conflict, vbest
 
 
 def test_fusion_matches_numpy_reference_over_frames():
     rng = np.random.default_rng(0)
     m = HeightMap((12, 10), (0.0, -0.02), 0.01)
     p = FusionParams(gate_floor_m=0.003)
-    ref = (m.heights.copy(), m.weight.copy(), m.count.copy(), m.conflict.copy())
+    ref = (m.heights.copy(), m.weight.copy(), m.count.copy(), m.conflict.copy(), m.best_var.copy())
     for k in range(6):
         pts = np.column_stack([rng.uniform(-0.01, 0.12, 400), rng.uniform(-0.03, 0.08, 400),
                                0.02 + 0.002 * rng.standard_normal(400)])
@@ -455,3 +460,24 @@ def test_a_sight_line_below_a_cell_clears_it():
     m2 = HeightMap((40, 1), (0.0, 0.0), 0.005)
     m2.fuse(np.array([[0.10, 0.0, 0.06]]), 1e-6, cam_pos_world=cam)
     assert m2.carve(cam, np.array([[0.10, 0.0, 0.0]])) == 0 and m2.count[20, 0] == 1
+
+
+def test_a_nearer_view_corrects_a_cell_many_far_views_agreed_on():
+    """Twenty far frames (1.5 cm sigma) agree on a height 3 cm off; the first near frame (1 mm)
+    passes the gate and outweighs them, where uncapped weights would gate it out; 8 cm off, it
+    is gated but, 16 times more precise than any frame before, replaces the cell."""
+    pt = lambda z: np.array([[0.0, 0.0, z]])
+    for off in (0.03, 0.08):
+        capped, plain = (HeightMap((1, 1), (0.0, 0.0), 0.01) for _ in range(2))
+        for m, p in ((capped, FusionParams()),
+                     (plain, FusionParams(var_cap_ratio=0, override_var_ratio=0))):
+            for _ in range(20):
+                m.fuse(pt(0.02 + off), 0.015 ** 2, p)
+            m.fuse(pt(0.02), 0.001 ** 2, p)
+        assert capped.heights[0, 0] == pytest.approx(0.02, abs=0.001)
+        assert plain.heights[0, 0] == pytest.approx(0.02 + off)
+    # a frame no more precise than the cell's best is gated, as before
+    m = HeightMap((1, 1), (0.0, 0.0), 0.01)
+    for _ in range(5):
+        m.fuse(pt(0.02), 0.001 ** 2)
+    assert m.fuse(pt(0.10), 0.0005 ** 2) == (0, 1) and m.heights[0, 0] == pytest.approx(0.02)
