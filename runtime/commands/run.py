@@ -719,6 +719,11 @@ def print_crossing(s: dict) -> None:
         print(f"camera  {p['frames']} frames, {p['rejected']} rejected, {p['worker_failures']} worker "
               f"failures; trigger to cost map p50 {p['latency_p50_s'] * 1000:.0f} ms "
               f"p95 {p['latency_p95_s'] * 1000:.0f} ms")
+        if "map_rmse_measured_m" in p:
+            # the evaluation's truth, after the run: never seen by the controller
+            print(f"map     RMSE against the true terrain {p['map_rmse_measured_m'] * 1000:.2f} mm on "
+                  f"{p['map_cells_measured']} measured cells, "
+                  f"{p['map_rmse_known_m'] * 1000:.2f} mm on {p['map_cells_known']} known cells")
     late = lp.get("jit_compiled", []) + (p or {}).get("worker_jit_compiled", [])
     if late:
         print(f"WARNING numba compiled {', '.join(sorted(set(late)))} after the warm-up: a warm-up "
