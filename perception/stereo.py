@@ -3,13 +3,13 @@
 A calibration is OpenCV's stereo model (K1, D1, K2, D2, R, T and the image size) in a FileStorage
 YAML. Rectification gives a pinhole pair with the right camera at +baseline along x. SGBM
 disparity is masked by the disparity search range (which is the range limit), left-right
-consistency (OpenCV's disp12MaxDiff check), texture (local grey-level deviation of the left
-image) and speckle filtering, then becomes a depth image (NaN invalid) for perception.clouds.
+consistency (OpenCV's disp12MaxDiff check), uniqueness, speckle filtering, the near side of
+disparity jumps and, optionally, texture (local grey-level deviation of the left image), then becomes a depth image (NaN invalid) for perception.clouds.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -192,16 +192,36 @@ class StereoParams:
     speckle_window_px: int = 60
     speckle_range_px: int = 2
     texture_window_px: int = 7
-    texture_min_std: float = 3.0     # grey levels; flatter patches cannot be matched reliably
+    # grey levels (0: off). A flat patch's match is already refused by SGBM's own uniqueness
+    # and left-right checks; on real images (Middlebury Motorcycle) a 3-level threshold removed
+    # mostly correct pixels, and every higher one was worse
+    texture_min_std: float = 0.0
     min_range_m: float = 0.08
     max_range_m: float = 1.2
     mode: str = "hh"                 # sgbm (5 paths), 3way (faster), hh (8 paths)
     edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
     edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)
+    # at a jump drop only the pixels on its near side (disparity above the window's mid-range):
+    # SGBM's fattening gives background pixels the foreground's disparity, never the reverse,
+    # so the far side's pixels beside a jump are kept
+    edge_near_side_only: bool = True
     # SGBM leaves the left min + num columns invalid (their search would leave the right image).
     # Padding both images on the left by that much lets it match them; a match whose right
     # window reaches the padding is dropped. A wide search then costs no columns.
     pad_left: bool = False
+    # The near field, nearer than f B / (min + num), is mismatched inside the search, not
+    # dropped. A second pass on the pair at half resolution (padded on the left) searches
+    # near_num_disparities from min / 2, i.e. twice as far in full-resolution pixels, for a
+    # quarter of the cost per disparity: a full-resolution match is kept only where the half-
+    # resolution one agrees within near_tol_px (full-resolution px), and a pixel the half pass
+    # puts beyond the full search (within 8 px of its end or nearer) takes the half pass's value.
+    near_pass: bool = True
+    near_num_disparities: int = 96
+    near_block_size: int = 3
+    near_tol_px: float = 2.0
+    # a full-resolution match the half pass has no value for is kept where the half pass's
+    # values within near_window_px all lie inside the full search (no near surface around it)
+    near_window_px: int = 9
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -225,6 +245,15 @@ class StereoMatcher:
             P1=8 * area, P2=32 * area, disp12MaxDiff=p.lr_max_diff_px,
             uniquenessRatio=p.uniqueness_pct, speckleWindowSize=p.speckle_window_px,
             speckleRange=p.speckle_range_px, mode=_MODES[p.mode])
+        self.near = None
+        if p.near_pass:
+            if p.near_num_disparities % 16 or p.near_num_disparities <= 0:
+                raise ValueError("near_num_disparities must be a positive multiple of 16, got "
+                                 f"{p.near_num_disparities}")
+            self.near = StereoMatcher(replace(
+                p, min_disparity=p.min_disparity // 2, num_disparities=p.near_num_disparities,
+                block_size=p.near_block_size, pad_left=True, near_pass=False,
+                speckle_window_px=max(p.speckle_window_px // 4, 1)))
 
     def texture_mask(self, left: np.ndarray) -> np.ndarray:
         img = left.astype(np.float32)
@@ -234,10 +263,35 @@ class StereoMatcher:
         return (sq - mean * mean) >= self.p.texture_min_std ** 2
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(H, W) float32 disparity in px, NaN invalid."""
         if left.shape != right.shape:
             raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
         l8 = as_grey(left)
         r8 = as_grey(right)
+        disp = self._single(l8, r8)
+        if self.near is None:
+            return disp
+        h, w = l8.shape
+        half = (w // 2, h // 2)
+        dh = self.near.disparity(cv2.resize(l8, half, interpolation=cv2.INTER_AREA),
+                                 cv2.resize(r8, half, interpolation=cv2.INTER_AREA))
+        dh = 2.0 * cv2.resize(dh, (w, h), interpolation=cv2.INTER_NEAREST)
+        top = self.p.min_disparity + self.p.num_disparities - 8
+        ok = np.isfinite(dh)
+        with np.errstate(invalid="ignore"):
+            unchecked = ~ok
+            if self.p.near_window_px > 1:
+                k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
+                around = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
+                unchecked &= (around >= 0) & (around < top)
+            # contradicted, or unchecked beside a near surface: a near pixel mismatched inside
+            # the full search looks like any other, so it is dropped
+            disp[~((np.abs(disp - dh) <= self.p.near_tol_px) | unchecked)] = np.nan
+            near = np.isnan(disp) & (dh >= top)
+        disp[near] = dh[near]
+        return disp
+
+    def _single(self, l8: np.ndarray, r8: np.ndarray) -> np.ndarray:
         pad = self.p.min_disparity + self.p.num_disparities if self.p.pad_left else 0
         if pad:
             raw = self.sgbm.compute(cv2.copyMakeBorder(l8, 0, 0, pad, 0, cv2.BORDER_REPLICATE),
@@ -245,7 +299,9 @@ class StereoMatcher:
         else:
             raw = self.sgbm.compute(l8, r8)
         disp = raw.astype(np.float32) / 16.0
-        bad = (raw <= (self.p.min_disparity - 1) * 16) | ~self.texture_mask(l8)
+        bad = raw <= (self.p.min_disparity - 1) * 16
+        if self.p.texture_min_std > 0:
+            bad |= ~self.texture_mask(l8)
         if pad:
             # matched into the padding, or with the window reaching it (a replicated edge
             # matches anything): the right image's window must lie inside it
@@ -268,7 +324,11 @@ class StereoMatcher:
         hi = cv2.dilate(np.where(ok, disp, -1e6).astype(np.float32), k)
         lo = -cv2.dilate(np.where(ok, -disp, -1e6).astype(np.float32), k)
         rim = cv2.dilate((~ok).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        return ok & ((hi - lo > self.p.edge_max_jump_px) | rim)
+        jump = hi - lo > self.p.edge_max_jump_px
+        if self.p.edge_near_side_only:
+            with np.errstate(invalid="ignore"):
+                jump &= disp > 0.5 * (hi + lo)
+        return ok & (jump | rim)
 
     def depth(self, left: np.ndarray, right: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
         """(H, W) float32 depth along the optical axis, NaN where invalid or out of range."""

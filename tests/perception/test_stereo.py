@@ -78,7 +78,7 @@ def test_masks_reject_untextured_and_out_of_range():
     left, right, _ = synthetic_pair(lambda v: 40 + 0 * v)
     left[:, 150:200] = 128
     right[:, 110:160] = 128                          # the same patch, shifted by 40 px
-    m = StereoMatcher(StereoParams(max_range_m=0.5))  # 40 px is 0.40 m: kept
+    m = StereoMatcher(StereoParams(max_range_m=0.5, texture_min_std=3.0))  # 40 px: 0.40 m, kept
     z = m.depth(left, right, F, B)
     assert np.isnan(z[20:-20, 160:190]).all()         # no texture, no depth
     assert np.isfinite(z[20:-20, 220:300]).mean() > 0.9
@@ -258,7 +258,7 @@ def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
     d = np.full((40, 60), 30.0, np.float32)
     d[:, 30:] = 45.0                                  # a rock's edge: a 15 px jump at u = 30
     d[10, 10] = np.nan                                # a hole
-    m = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5))
+    m = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5, edge_near_side_only=False))
     bad = m.edge_mask(d)
     assert bad[20, 28:32].all()                       # within the 5 px window of the jump
     assert not bad[20, 20:27].any() and not bad[20, 34:].any()
@@ -267,3 +267,45 @@ def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
     # 240 rows): kept; 5 px windows of a slope of 0.5 px/px or more count as an edge
     ground = np.tile(np.linspace(20, 38, 60, dtype=np.float32), (40, 1))
     assert not m.edge_mask(ground).any()
+
+
+def test_edge_mask_near_side_only_keeps_the_far_side_of_a_jump():
+    # SGBM fattens the foreground: pixels beside a rock take its (larger) disparity, never the
+    # reverse, so only the near side of a jump is doubtful
+    d = np.full((40, 60), 30.0, np.float32)
+    d[:, 30:] = 45.0
+    bad = StereoMatcher(StereoParams(edge_max_jump_px=2.0, edge_window_px=5)).edge_mask(d)
+    assert bad[20, 30:32].all() and not bad[20, 34:].any()
+    assert not bad[20, :30].any()
+
+
+def near_rock_pair(d_rock=160.0, d_ground=40.0, cols=(190, 300), rows=(110, 240)):
+    """Ground at d_ground px with a rock face at d_rock px (0.10 m at 160 px: nearer than the
+    96-disparity search's 0.14 m) over the left image's cols x rows; separately textured."""
+    tex_g, tex_r = texture(H, W + 300, 1), texture(H, W + 300, 2)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    a, b = cols
+    in_rows = (v >= rows[0]) & (v < rows[1])
+    rock_l = in_rows & (u >= a) & (u < b)
+    rock_r = in_rows & (u >= a - d_rock) & (u < b - d_rock)
+    warp = lambda t, du: cv2.remap(t, u + du, v, cv2.INTER_CUBIC)
+    left = np.where(rock_l, warp(tex_r, 0), warp(tex_g, 0))
+    right = np.where(rock_r, warp(tex_r, d_rock), warp(tex_g, d_ground))
+    to8 = lambda x: np.clip(128 + 40 * x, 0, 255).astype(np.uint8)
+    return to8(left), to8(right), rock_l
+
+
+def test_a_near_rock_gets_its_depth_or_none():
+    left, right, rock = near_rock_pair()
+    z_rock, z_ground = F * B / 160.0, F * B / 40.0            # 0.10 m and 0.40 m
+    inner = cv2.erode(rock.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    ground = ~cv2.dilate(rock.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    ground[:, :140] = False                                   # the unmatched left strip
+    one = StereoMatcher(StereoParams(near_pass=False)).depth(left, right, F, B)
+    wrong = np.isfinite(one[inner]) & (np.abs(one[inner] - z_rock) > 0.005)
+    assert wrong.sum() > 200                                  # one pass: wrong depths that pass
+    z = StereoMatcher(StereoParams()).depth(left, right, F, B)
+    got = np.isfinite(z[inner])
+    assert got.mean() > 0.5 and np.abs(z[inner][got] - z_rock).max() < 0.002
+    g = np.isfinite(z[ground])
+    assert g.mean() > 0.7 and np.percentile(np.abs(z[ground][g] - z_ground), 99) < 0.005
