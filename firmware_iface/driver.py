@@ -255,11 +255,20 @@ class RobotDriver(Openable, abc.ABC):
     def _latch(self, faults: Fault, why: str) -> None:
         """The firmware latched `faults` (or the host inferred it did): disarmed until arm(),
         and every reading carries the bits. Counted and logged once per armed period."""
-        if self.armed:
+        was_armed = self.armed
+        if was_armed:
             self.health.firmware_faults += 1
             self._say(self._log.error, "latched", why=why, faults=fault_names(faults))
         self.armed = False
         self.latched |= faults
+        if was_armed and self._link_up():
+            # the host no longer sends commands, so the hub must not keep holding the last stiff
+            # setpoint until its own watchdog: host and hub agree that the robot is disarmed
+            try:
+                self._disarm()
+            except DriverError as e:
+                self._log.warning("%s: could not send the disarm after a latched fault: %s",
+                                  self.link_name, e)
 
     def _text(self, what: str, **fields) -> str:
         return self.TEXT[what].format(name=self.link_name, **fields)

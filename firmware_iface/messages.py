@@ -38,8 +38,11 @@ class Fault(enum.IntFlag):
 # Faults after which the motors are (or must be) in the firmware's safe output until an explicit
 # arm: the supervisor stops the controller for good on any of them. BAD_READING, COMMS and STALE
 # are the host's judgement of one reading and clear with the next good one.
-LATCHING_FAULTS = (Fault.WATCHDOG | Fault.HOST_SKIPPED | Fault.OVER_TORQUE | Fault.OVER_TEMPERATURE
-                   | Fault.ESTOP | Fault.DISARMED)
+# HOST_SKIPPED (the hub saw one late command) is information, like COMMS.
+LATCHING_FAULTS = (Fault.WATCHDOG | Fault.OVER_TORQUE | Fault.OVER_TEMPERATURE | Fault.ESTOP
+                   | Fault.DISARMED)
+# Latched faults a restart must not clear unattended: someone has to look at the robot first.
+OPERATOR_FAULTS = Fault.ESTOP | Fault.OVER_TEMPERATURE
 
 
 def fault_names(faults: int) -> str:

@@ -275,6 +275,7 @@ class SerialDriver(RobotDriver):
     def _arm(self, timeout_s: float) -> None:
         """The hub clears its latched faults and accepts commands again once it says so in a
         state without DISARMED or WATCHDOG."""
+        self.last_fault = None          # a report names the fault of the armed period it ends
         self._send(P.Arm())
         deadline = time.perf_counter() + timeout_s
         while True:

@@ -11,8 +11,9 @@ signal came too, so that systemd's Restart=on-failure starts the service again; 
 the one explicit re-arm.
 
 Exit codes: 0 clean stop, 1 control failure, 2 configuration, 3 driver or device,
-4 kernel warm-up, 5 joints did not all report, 6 firmware fault. Only 0 follows a READY=1 (or a
-stop before it).
+4 kernel warm-up, 5 joints did not all report, 6 firmware fault (restarted: the start-up re-arms),
+7 an e-stop or over-temperature latch (not restarted: an operator re-arms). 0, 1, 6 and 7 may
+follow a READY=1.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import time
 import numpy as np
 
 from firmware_iface.errors import DriverError, DriverTimeout
-from firmware_iface.messages import JOINT_NAMES, Fault, JointCommand, fault_names
+from firmware_iface.messages import JOINT_NAMES, OPERATOR_FAULTS, Fault, JointCommand, fault_names
 from runtime import app, config, logfiles, rt, warmup
 from runtime.loop import ControlLoop
 from runtime.safety import Mode
@@ -37,6 +38,7 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_DRIVER, EXIT_WARMUP, EXIT_NOT_READY = 0, 1, 2, 3, 4, 5
 EXIT_FIRMWARE_FAULT = 6
+EXIT_OPERATOR_FAULT = 7          # an e-stop or over-temperature: not restarted (the unit)
 LIMP_S = 0.05          # limp commands are repeated this long: a lost frame must not leave torque on
 
 
@@ -261,6 +263,14 @@ class Service:
         self._write_summary(telemetry_dir, s, rig, realtime)
         if sup.latched:
             why = self.fault_text()
+            if sup.latched & OPERATOR_FAULTS:
+                # an e-stop or an overheated motor: someone must look at the robot before it
+                # moves again, so systemd does not restart this one (RestartPreventExitStatus)
+                log.error("stopped on a firmware fault: %s; limp. Check the robot, then "
+                          "`systemctl restart rockstep` to re-arm", why)
+                self.notifier.status(f"FIRMWARE FAULT {why}: limp, exit {EXIT_OPERATOR_FAULT}; "
+                                     "check the robot, then restart to re-arm")
+                return EXIT_OPERATOR_FAULT
             log.error("stopped on a firmware fault: %s; limp. Restart the service to re-arm", why)
             self.notifier.status(f"FIRMWARE FAULT {why}: limp, exit {EXIT_FIRMWARE_FAULT}; "
                                  "a restart re-arms")

@@ -196,6 +196,8 @@ def test_a_backend_of_hooks_gets_arming_and_latching_from_the_base(clock, caplog
         d._latch(Fault.WATCHDOG, "no command for 60 ms")
         d._latch(Fault.ESTOP, "e-stop pressed")
         assert not d.armed and d.health.firmware_faults == 1
+        # the hub is told too, once: it must not hold the last stiff setpoint meanwhile
+        assert d.sent[-1] == "disarm" and d.sent.count("disarm") == 1
         assert d.read().faults == Fault.WATCHDOG | Fault.ESTOP | Fault.DISARMED
         d.arm()
         assert d.read().faults == Fault.NONE and d.latched == Fault.NONE

@@ -478,3 +478,24 @@ def test_serve_walks_with_the_worker_and_a_stop_mid_walk_settles_then_sits(tmp_p
         assert set(phases[first["settle"]:first["sit"]]) == {"settle"}
     stiff = [r for r in records if r["phase"] == "sit" and "q" in r]
     assert stiff and max(np.abs(np.array(r["q"]) - np.array(r["q_cmd"])).max() for r in stiff) < 0.3
+
+
+def test_an_estop_latch_exits_7_which_systemd_does_not_restart(tmp_path, monkeypatch):
+    """An e-stop is not re-armed by an unattended restart: exit 7, in the unit's
+    RestartPreventExitStatus, where a watchdog latch exits 6 and is restarted."""
+    from runtime.commands.serve import EXIT_OPERATOR_FAULT
+    robot = ScriptedRobot()
+
+    def estop(service):
+        time.sleep(0.4)
+        robot.faults = Fault.ESTOP | Fault.DISARMED
+        time.sleep(0.3)
+
+    rc, service = run_service(tmp_path, monkeypatch, robot, act=estop)
+    assert rc == EXIT_OPERATOR_FAULT == 7
+    assert service.supervisor.latched & Fault.ESTOP
+    last = json.loads((tmp_path / "last-run.json").read_text())
+    assert last["safety"]["firmware_fault"] == "ESTOP|DISARMED"
+    unit = (ROOT / "deploy" / "rockstep.service").read_text()
+    prevent = next(l for l in unit.splitlines() if l.startswith("RestartPreventExitStatus="))
+    assert "7" in prevent.split("=", 1)[1].split() and "6" not in prevent.split("=", 1)[1].split()
