@@ -224,13 +224,15 @@ class Damage:
     offset: int                # first byte of the stretch
     nbytes: int
     reason: str                # "crc": a record failed its CRC; "sync": bytes with no record start
-    lost: tuple[int, int] | None = None   # seqs [first, last] of the records lost, when known
+    lost: tuple | None = None  # seqs [first, last] of the records lost (last None: to the end)
 
     def describe(self) -> str:
         if self.reason == "torn":
             return (f"bytes {self.offset}-{self.offset + self.nbytes - 1}: the last record of a run, "
                     "torn (or damaged), before the next run's header")
-        what = ("no record lost" if self.lost is None or self.lost[1] < self.lost[0] else
+        what = ("records from " + str(self.lost[0]) + " on may be lost (the stretch ends the file)"
+                if self.lost is not None and self.lost[1] is None else
+                "no record lost" if self.lost is None or self.lost[1] < self.lost[0] else
                 f"record {self.lost[0]} lost" if self.lost[0] == self.lost[1] else
                 f"records {self.lost[0]}-{self.lost[1]} lost")
         why = {"crc": "failed its CRC", "sync": "held no record start",
@@ -345,7 +347,9 @@ def _read_v2(path: Path, data: bytes) -> LogContents:
         pos = end
     if pending is not None:
         pending.nbytes = n - pending.offset
-        pending.lost = (expect, expect) if pending.reason == "crc" else None
+        # a CRC failure is that one record; damage of another kind at the end of the file may
+        # have taken any records after the last good one with it
+        pending.lost = (expect, expect) if pending.reason == "crc" else (expect, None)
         out.damaged.append(pending)
     return out
 
@@ -435,15 +439,19 @@ def read_run(path: str | Path) -> RunContents:
     sibling files `name.N.msgpack` whose header names the same run, read oldest first."""
     path = Path(path)
     first = read_log(path)
-    parts = [(first.header.get("part", 0) if first.header else 0, path, first)]
+    part0 = first.header.get("part", 0) if first.header else 0
+    parts = [(part0 if isinstance(part0, int) and not isinstance(part0, bool) else 0, path, first)]
     run = first.header.get("run") if first.header else None
     if run is not None:
         for sib in path.parent.glob(f"{path.stem.split('.')[0]}*{path.suffix}"):
             if sib == path or not sib.is_file():
                 continue
             h = read_header(sib)
-            if h is not None and h.get("run") == run and h.get("part", 0) != parts[0][0]:
-                parts.append((h.get("part", 0), sib, None))
+            part = h.get("part", 0) if h is not None else None
+            if not isinstance(part, int) or isinstance(part, bool):
+                continue                # not a part this reader can place in the run
+            if h.get("run") == run and part != parts[0][0]:
+                parts.append((part, sib, None))
     parts.sort(key=lambda p: p[0])
     records, damaged, files = [], [], []
     truncated = False

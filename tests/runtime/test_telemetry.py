@@ -213,3 +213,30 @@ def test_random_damage_never_breaks_the_reader_and_never_passes_a_bad_record(tmp
         for r in log.records:
             np.testing.assert_array_equal(r["q"], np.full(12, r["t_s"]))
     assert header_lost > 0
+
+
+def test_a_sibling_with_a_hostile_part_number_is_left_out_of_the_run(tmp_path):
+    """A file beside the log whose header passes its CRC but names its part with a string: the run
+    reads without it instead of raising."""
+    from runtime.telemetry import frame_record, pack, read_run
+    log = tmp_path / "t.msgpack"
+    _write_run(log, 20)
+    run = read_log(log).header["run"]
+    (tmp_path / "t.1.msgpack").write_bytes(
+        frame_record(0, pack({"kind": "header", "t_s": 0.0, "rockstep_log": 2, "run": run,
+                              "part": "x"})) +
+        frame_record(1, pack({"kind": "tick", "t_s": 99.0})))
+    contents = read_run(log)
+    assert [r["t_s"] for r in contents.records] == [float(i) for i in range(20)]
+
+
+def test_damage_that_ends_the_file_says_records_may_be_lost(tmp_path):
+    log = tmp_path / "t.msgpack"
+    _write_run(log, 20)
+    from runtime.telemetry import SYNC
+    data = bytearray(log.read_bytes())
+    last = data.rfind(SYNC)
+    data[last:last + 4] = bytes(4)                # the last record's sync word is gone
+    log.write_bytes(bytes(data))
+    out = read_log(log)
+    assert out.damaged and "may be lost" in out.damaged[-1].describe()
