@@ -56,6 +56,21 @@ def hold(state):
     return JointCommand(q=np.clip(state.q, LIMITS.q_min, LIMITS.q_max), kp=np.full(12, 2.0),
                         kd=np.full(12, 0.1))
 
+class _Hold:
+    """A controller that holds the reading it is given."""
+    done = False
+
+    def step(self, state, t_s):
+        return hold(state)
+
+
+def hold_loop(d):
+    """A 200 Hz wall-clock loop holding the robot through driver d, with its supervisor."""
+    from runtime.safety import Supervisor
+    sup = Supervisor(d.limits, max_tilt_rad=1.5, hold_ticks=10)
+    return sup, ControlLoop(WallClock(0.0002), d, _Hold(), sup, rate_hz=200.0, stats_capacity=4096)
+
+
 
 def wait_for(cond, timeout_s=2.0):
     t_end = time.perf_counter() + timeout_s
@@ -166,15 +181,7 @@ def test_unplug_raises_typed_error_loop_goes_safe_and_reconnects_disarmed(hub):
     d = SerialDriver(hub.link_path, read_timeout_s=0.05, reconnect_s=0.05).open()
     d.arm()
 
-    class Hold:
-        done = False
-
-        def step(self, state, t_s):
-            return hold(state)
-
-    from runtime.safety import Supervisor
-    sup = Supervisor(d.limits, max_tilt_rad=1.5, hold_ticks=10)
-    loop = ControlLoop(WallClock(0.0002), d, Hold(), sup, rate_hz=200.0, stats_capacity=4096)
+    sup, loop = hold_loop(d)
     errors = []
     orig_read = d._read
 
@@ -412,15 +419,7 @@ def test_a_stalled_host_leaves_run_on_the_tick_that_reads_the_hub_fault(hub):
     driver sends nothing more until an explicit arm()."""
     d = SerialDriver(hub.link_path, read_timeout_s=0.05).open()
 
-    class Hold:
-        done = False
-
-        def step(self, state, t_s):
-            return hold(state)
-
-    from runtime.safety import Supervisor
-    sup = Supervisor(d.limits, max_tilt_rad=1.5, hold_ticks=10)
-    loop = ControlLoop(WallClock(0.0002), d, Hold(), sup, rate_hz=200.0, stats_capacity=4096)
+    sup, loop = hold_loop(d)
     ticks = []
 
     def on_tick(i, state, cmd):
