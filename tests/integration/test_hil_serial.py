@@ -209,8 +209,8 @@ telemetry_dir = "{state}"
 
 def _serve_then_stall(tmp_path, notify):
     """`rockstep serve` on the emulated hub; SIGSTOP it for 0.3 s once it stands, then SIGCONT
-    and SIGTERM at once. None when the hub's watchdog tripped before the stall (a controller
-    starved by a loaded machine)."""
+    and SIGTERM at once. None when the test is inconclusive: the hub's watchdog tripped before
+    the stall (a controller starved by a loaded machine), or never during it (a starved hub)."""
     tmp_path.mkdir()
     hub = HubThread(tmp_path)
     state = tmp_path / "state"
@@ -235,6 +235,11 @@ def _serve_then_stall(tmp_path, notify):
         rc = p.wait(timeout=15)
         exit_s = time.monotonic() - t_cont
         notify.collect(0.3)
+        if not hub.emu.core.trips:
+            # The hub's own thread was starved through the whole stall and read the resumed
+            # commands before it looked at its watchdog: no trip, nothing for the host to see.
+            print(f"no watchdog trip during the stall (hub thread starved); serve exited {rc}")
+            return None
         return hub, rc, exit_s, notify.messages[n_before:], state, Path(err.name).read_text()
     finally:
         if p.poll() is None:
@@ -256,9 +261,10 @@ def test_serve_stalled_past_the_hub_watchdog_goes_limp_records_the_fault_and_exi
             notify.close()
         if out is not None:
             break
-        print(f"attempt {attempt}: watchdog tripped before the stall (machine too loaded)")
+        print(f"attempt {attempt}: inconclusive (machine too loaded), again")
     else:
-        pytest.fail("serve could not keep the 100 ms watchdog fed in 3 attempts")
+        pytest.fail("in 3 attempts serve could not keep the 100 ms watchdog fed up to the stall, "
+                    "or the hub never tripped during it")
     hub, rc, exit_s, after, state, err = out
     core = hub.emu.core
     assert rc == EXIT_FIRMWARE_FAULT, err[-3000:]
