@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime import config
+from runtime.commands import UsageError
 from runtime.config import ConfigError
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,14 @@ def register(sub) -> None:
     p.add_argument("--window", type=int, help="override [fill] window")
     p.add_argument("--samples", type=int, help="override [fill] samples")
     p.add_argument("--order", help="override [fill] order")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: this machine, one terrain at a time or --jobs processes (default); "
+                        "ray: a Ray cluster (the cluster extra; a local Ray instance without --address)")
+    p.add_argument("--address", metavar="ADDR", help="--backend ray: join this cluster (host:port, or auto)")
+    p.add_argument("--jobs", type=int, default=1, metavar="J",
+                   help="local backend: terrains evaluated in parallel processes (default 1: in this process)")
+    p.add_argument("--resume", action="store_true",
+                   help="take the terrains already in DIR/runs with the same configuration")
     p.set_defaults(func=run)
 
 
@@ -103,7 +112,7 @@ def _observation(seed, height_m, cell_m, cfg):
     return obs, False
 
 
-def _figure(fills, height_m, seed, path):
+def _figure(fills, height_m, seed) -> bytes:
     import cv2
     from perception.lab.terrain_eval import colourise
 
@@ -129,7 +138,52 @@ def _figure(fills, height_m, seed, path):
     panels = [cv2.copyMakeBorder(p, 0, h - p.shape[0] + 4, 0, w - p.shape[1] + 4,
                                  cv2.BORDER_CONSTANT, value=(255, 255, 255)) for p in panels]
     img = np.vstack([np.hstack(panels[:2]), np.hstack(panels[2:])])
-    cv2.imwrite(str(path), img)
+    ok, png = cv2.imencode(".png", img)
+    return png.tobytes()
+
+
+TASK_FN = f"{__name__}:terrain_task"
+
+
+def terrain_task(inputs: dict, shared: dict) -> dict:
+    """One evaluation terrain (a sweep task): observe it (cached in this worker's cache), fill it
+    with every method against the shared library, and its Fig. 7 picture."""
+    import tomllib
+    from perception.lab import terrain_eval as te
+    from runtime.lab.sweep import warm_kernels_once
+    cfg = config.from_dict(tomllib.loads(inputs["config"]))
+    warm_kernels_once()
+    f, cell_m = cfg.fill, cfg.perception.cell_m
+    seed, height_m = inputs["seed"], inputs["height_m"]
+    library = shared["library"]
+    kw = dict(window=f.window, samples=f.samples, seed=f.seed, order=f.order)
+    ts = time.perf_counter()
+    obs, cached = _observation(seed, height_m, cell_m, cfg)
+    t_obs = time.perf_counter() - ts
+    ts = time.perf_counter()
+    res, fills = te.evaluate_terrain(obs["truth"], obs["seen"], obs["viewed"], obs["bound"],
+                                     library, cell_m, fill_kwargs=kw)
+    t_eval = time.perf_counter() - ts
+    if inputs["compare_orders"]:
+        other = "scan" if f.order == "priority" else "priority"
+        r2, _ = te.evaluate_terrain(obs["truth"], obs["seen"], obs["viewed"], obs["bound"],
+                                    library, cell_m, fill_kwargs=dict(kw, order=other),
+                                    methods=("fill_terrain",))
+        res[f"fill_terrain_{other}"] = r2["fill_terrain"]
+    box = te.crop_box(obs["seen"] | obs["viewed"], 8)
+    fills["outside"] = ~(obs["seen"] | obs["viewed"])[box]
+    png = _figure(fills, height_m, seed)
+    return {"seed": seed, "occluded_cells": int(fills["occluded"].sum()), **res,
+            "_timing": {"observe_s": t_obs, "observe_cached": cached, "methods_s": t_eval},
+            "_files": {f"fig7_seed{seed}.png": png}}
+
+
+def _describe(row: dict) -> str:
+    r, t = row["fill_terrain"], row["_timing"]
+    return (f"seed {row['seed']}: observe {t['observe_s']:.1f} s{' (cached)' if t['observe_cached'] else ''}, "
+            f"methods {t['methods_s']:.1f} s; {row['occluded_cells']} occluded cells; Fill-Terrain cost vis "
+            f"{r['cost_visible']:.4f} occ {r['cost_occluded']:.4f}, height occ "
+            f"{r['height_occluded'] * 100:.2f} cm")
 
 
 def _outside(fills):
@@ -180,33 +234,31 @@ def run(args: argparse.Namespace) -> int:
           f"{height_m * 100:.0f} cm, {cell_m * 1000:.0f} mm cells", flush=True)
     library = ft.prepare_library([rock_board(s, height_m, cell_m) for s in lib_seeds], f.window)
     kw = dict(window=f.window, samples=f.samples, seed=f.seed, order=f.order)
-    other = "scan" if f.order == "priority" else "priority"
-    per_terrain = []
-    fill_s = []
-    for n, seed in enumerate(eval_seeds, 1):
-        ts = time.perf_counter()
-        obs, cached = _observation(seed, height_m, cell_m, cfg)
-        t_obs = time.perf_counter() - ts
-        ts = time.perf_counter()
-        res, fills = te.evaluate_terrain(obs["truth"], obs["seen"], obs["viewed"], obs["bound"],
-                                         library, cell_m, fill_kwargs=kw)
-        t_eval = time.perf_counter() - ts
-        if args.compare_orders:
-            r2, _ = te.evaluate_terrain(obs["truth"], obs["seen"], obs["viewed"], obs["bound"],
-                                        library, cell_m, fill_kwargs=dict(kw, order=other),
-                                        methods=("fill_terrain",))
-            res[f"fill_terrain_{other}"] = r2["fill_terrain"]
-        box = te.crop_box(obs["seen"] | obs["viewed"], 8)
-        fills["outside"] = ~(obs["seen"] | obs["viewed"])[box]
-        _figure(fills, height_m, seed, out / f"fig7_seed{seed}.png")
-        n_occ = int(fills["occluded"].sum())
-        per_terrain.append({"seed": seed, "occluded_cells": n_occ, **res})
-        r = res["fill_terrain"]
-        print(f"[{n}/{len(eval_seeds)}] seed {seed}: observe {t_obs:.1f} s{' (cached)' if cached else ''}, "
-              f"methods {t_eval:.1f} s; {n_occ} occluded cells; Fill-Terrain cost vis "
-              f"{r['cost_visible']:.4f} occ {r['cost_occluded']:.4f}, height occ "
-              f"{r['height_occluded'] * 100:.2f} cm", flush=True)
-        fill_s.append(t_eval)
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
+    if args.address and args.backend != "ray":
+        raise UsageError("--address is for --backend ray")
+    from runtime.lab import sweep
+    text = config.to_toml(cfg)
+    tasks = [sweep.Task(f"terrain_seed{seed}", TASK_FN,
+                        {"config": text, "seed": seed, "height_m": height_m,
+                         "compare_orders": bool(args.compare_orders)}, {"seed": seed})
+             for seed in eval_seeds]
+    backend = (sweep.RayBackend(args.address) if args.backend == "ray" else
+               sweep.InProcess() if args.jobs == 1 else sweep.LocalPool(min(args.jobs, len(tasks))))
+    # the library travels once to each worker (Ray: through its object store)
+    try:
+        done = sweep.run_sweep(tasks, backend, shared={"library": library}, report_dir=out,
+                               resume=args.resume, describe=_describe)
+    except sweep.SweepError as e:
+        raise UsageError(str(e)) from None
+    if done.interrupted:
+        return 130
+    if done.failed:
+        raise UsageError(f"{len(done.failed)} terrain(s) failed twice: " +
+                         "; ".join(f"{i}: {done.rows[i]['reason']}" for i in done.failed))
+    per_terrain = [{k: v for k, v in done.rows[t.run_id].items() if not k.startswith("_")}
+                   for t in tasks]
 
     methods = [m for m in per_terrain[0] if m not in ("seed", "occluded_cells")]
     summary = {}

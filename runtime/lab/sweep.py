@@ -80,6 +80,30 @@ def call_task(fn: str, run_id: str, inputs: dict, shared: dict) -> dict:
             pid_file.unlink(missing_ok=True)
 
 
+_WARM = False
+
+
+def warm_kernels_once() -> None:
+    """Every numba kernel compiled (or loaded from the cache) before a task's work, by one
+    process of a machine at a time: processes compiling them side by side raced for the cores
+    (an onboard run's perception process missed its start timeout)."""
+    global _WARM
+    if _WARM:
+        return
+    import fcntl
+    from runtime.warmup import warm_all
+    from sim_backend.rockgen import cache_root
+    lock = cache_root() / "warmup.lock"
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            warm_all()
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+    _WARM = True
+
+
 def _pool_worker(conn, shared: dict) -> None:
     """A local pool process: tasks in, summaries or error texts out, until told to stop."""
     from firmware_iface.lifecycle import die_with_parent
@@ -106,6 +130,40 @@ def _ray_task(fn: str, run_id: str, inputs: dict, shared: dict) -> dict:
 
 
 # -- backends ----------------------------------------------------------------------------------------
+class InProcess:
+    """One task at a time in this process (no isolation: a task that kills its process ends the
+    sweep; the finished runs are in their files)."""
+
+    name = "in-process"
+
+    def __init__(self):
+        self._queue: deque[Task] = deque()
+        self._shared: dict = {}
+
+    def start(self, shared: dict) -> None:
+        self._shared = shared
+
+    def capacity(self) -> int:
+        return 1
+
+    def submit(self, task: Task) -> None:
+        self._queue.append(task)
+
+    def running(self) -> int:
+        return len(self._queue)
+
+    def next_done(self) -> tuple[Task, dict | None, str | None]:
+        task = self._queue[0]
+        try:
+            row = call_task(task.fn, task.run_id, task.inputs, self._shared)
+        except Exception as e:
+            return self._queue.popleft(), None, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}"
+        return self._queue.popleft(), row, None
+
+    def close(self, cancel: bool = False) -> None:
+        self._queue.clear()
+
+
 class LocalPool:
     """`jobs` spawned processes on this machine; a dead one is replaced, and its task is known."""
 

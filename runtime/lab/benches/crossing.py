@@ -64,7 +64,7 @@ def crossing_task(inputs: dict, shared: dict) -> dict:
     cfg = config.from_dict(tomllib.loads(inputs["config"]))
     if cfg.perception.mode == "onboard" and "library" in shared:
         cfg = config.override(cfg, fill__library_path=str(_install_library(shared["library"])))
-    _warm_once()
+    sweep.warm_kernels_once()
     from runtime.commands.run import run_crossing
     t0 = time.perf_counter()
     labels = inputs["labels"]
@@ -103,30 +103,6 @@ def _install_library(blob: bytes) -> Path:
         tmp.write_bytes(blob)
         os.replace(tmp, path)
     return path
-
-
-_WARM = False
-
-
-def _warm_once() -> None:
-    """Every numba kernel compiled (or loaded) before a run, one process of a machine at a time:
-    runs compiling them side by side raced for the cores, and an onboard run's perception
-    process missed its start timeout."""
-    global _WARM
-    if _WARM:
-        return
-    import fcntl
-    from runtime.warmup import warm_all
-    from sim_backend.rockgen import cache_root
-    lock = cache_root() / "warmup.lock"
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            warm_all()
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-    _WARM = True
 
 
 def _heights(text: str) -> list[float]:
