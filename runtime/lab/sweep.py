@@ -80,28 +80,28 @@ def call_task(fn: str, run_id: str, inputs: dict, shared: dict) -> dict:
             pid_file.unlink(missing_ok=True)
 
 
-_WARM = False
+_WARMED: set[str] = set()
 
 
-def warm_kernels_once() -> None:
-    """Every numba kernel compiled (or loaded from the cache) before a task's work, by one
-    process of a machine at a time: processes compiling them side by side raced for the cores
-    (an onboard run's perception process missed its start timeout)."""
-    global _WARM
-    if _WARM:
-        return
+def warm_kernels_once(modules: tuple[str, ...] | None = None) -> None:
+    """The numba kernels of `modules` (default: all) compiled, or loaded from the cache, before a
+    task's work, by one process of a machine at a time: processes compiling them side by side
+    raced for the cores (an onboard run's perception process missed its start timeout)."""
     import fcntl
-    from runtime.warmup import warm_all
+    from runtime.warmup import KERNEL_MODULES, warm_all
     from sim_backend.rockgen import cache_root
+    todo = tuple(m for m in (KERNEL_MODULES if modules is None else modules) if m not in _WARMED)
+    if not todo:
+        return
     lock = cache_root() / "warmup.lock"
     lock.parent.mkdir(parents=True, exist_ok=True)
     with open(lock, "a") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
-            warm_all()
+            warm_all(todo)
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
-    _WARM = True
+    _WARMED.update(todo)
 
 
 def _pool_worker(conn, shared: dict) -> None:
@@ -270,6 +270,8 @@ class RayBackend:
             raise SweepError("--backend ray needs the cluster extra: pip install 'rockstep[cluster]'") from None
         self._ray = ray
         if not ray.is_initialized():
+            if self.address and self.address != "auto":
+                _probe(self.address)
             kw = dict(include_dashboard=False, logging_level=logging.WARNING,
                       configure_logging=True)
             try:
@@ -327,14 +329,19 @@ class RayBackend:
             self._started = False
 
 
-def make_backend(name: str, jobs: int, address: str | None = None):
-    if name == "local":
-        if address:
-            raise SweepError("--address is for --backend ray")
-        return LocalPool(jobs)
-    if name == "ray":
-        return RayBackend(address)
-    raise SweepError(f"--backend: {name!r}; expected local or ray")
+def _probe(address: str, timeout_s: float = 5.0) -> None:
+    """A clear error for a cluster address nobody answers at (ray.init would retry for minutes)."""
+    import socket
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except ValueError:
+        raise SweepError(f"--address {address!r}: expected HOST:PORT (the head's `ray start --head "
+                         "--port`), or auto") from None
+    except OSError as e:
+        raise SweepError(f"--address {address}: no Ray head answers there ({e.strerror or e}); "
+                         "start one with `ray start --head`") from None
 
 
 # -- result files ------------------------------------------------------------------------------------

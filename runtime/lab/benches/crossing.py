@@ -64,7 +64,8 @@ def crossing_task(inputs: dict, shared: dict) -> dict:
     cfg = config.from_dict(tomllib.loads(inputs["config"]))
     if cfg.perception.mode == "onboard" and "library" in shared:
         cfg = config.override(cfg, fill__library_path=str(_install_library(shared["library"])))
-    sweep.warm_kernels_once()
+    from runtime.warmup import CONTROL_MODULES
+    sweep.warm_kernels_once(CONTROL_MODULES if cfg.perception.mode == "oracle" else None)
     from runtime.commands.run import run_crossing
     t0 = time.perf_counter()
     labels = inputs["labels"]
@@ -221,9 +222,9 @@ def run(args: argparse.Namespace) -> int:
         shared["library"] = library_file(cfg, progress=lambda m: print(m, flush=True)).read_bytes()
     # compile every numba kernel into the cache once here: parallel runs that each compile them
     # on a fresh install raced for the cores, and an onboard run's worker missed its start timeout
-    from runtime.warmup import warm_all
+    from runtime.warmup import CONTROL_MODULES, warm_all
     t_warm = time.perf_counter()
-    warm_all()
+    warm_all(CONTROL_MODULES if modes == ["oracle"] else None)
     print(f"numba kernels ready in {time.perf_counter() - t_warm:.1f} s", flush=True)
     n_grid = len(_grid_points(grid))
     backend = (sweep.LocalPool(min(args.jobs, len(tasks))) if args.backend == "local"

@@ -131,7 +131,7 @@ def test_ray_and_the_local_pool_give_identical_summaries(ray_instance, local_row
 class _Killer(threading.Thread):
     """SIGKILLs the worker running `run_id` once, `after_s` after its run started."""
 
-    def __init__(self, pid_dir: Path, run_id: str, after_s: float = 1.5):
+    def __init__(self, pid_dir: Path, run_id: str, after_s: float = 1.0):
         super().__init__(daemon=True)
         self.pid_file = pid_dir / f"{run_id}.pid"
         self.after_s = after_s
