@@ -195,9 +195,14 @@ def test_an_interrupted_sweep_resumes_with_only_the_unfinished_runs(pid_dir, tmp
             time.sleep(0.02)
         os.kill(os.getpid(), signal.SIGINT)
 
-    threading.Thread(target=interrupt_after_first, daemon=True).start()
-    before = _descendants(os.getpid())
-    first = sweep.run_sweep(tasks, sweep.LocalPool(1), report_dir=tmp_path, progress=lambda m: None)
+    # a process started in the background inherits SIGINT ignored; a terminal's Ctrl-C is not
+    saved = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt_after_first, daemon=True).start()
+        before = _descendants(os.getpid())
+        first = sweep.run_sweep(tasks, sweep.LocalPool(1), report_dir=tmp_path, progress=lambda m: None)
+    finally:
+        signal.signal(signal.SIGINT, saved)
     assert first.interrupted and len(first.executed) == 1
     files = sorted(runs.glob("*.json"))
     assert [f.stem for f in files] == first.executed
