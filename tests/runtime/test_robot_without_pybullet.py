@@ -133,4 +133,7 @@ def test_pybullet_is_the_sim_extra_only():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert not [d for d in project["dependencies"] if d.startswith("pybullet")]
     assert [d for d in project["optional-dependencies"]["sim"] if d.startswith("pybullet")]
-    assert "'.[test,sim]'" in (ROOT / "Makefile").read_text()
+    assert "'.[test,sim,cluster]'" in (ROOT / "Makefile").read_text()
+    # Ray (cluster sweeps) is an extra of the lab, never of the robot's install
+    assert not [d for d in project["dependencies"] if d.startswith("ray")]
+    assert [d for d in project["optional-dependencies"]["cluster"] if d.startswith("ray")]

@@ -212,7 +212,7 @@ def test_an_interrupted_sweep_resumes_with_only_the_unfinished_runs(pid_dir, tmp
     mtime = files[0].stat().st_mtime_ns
 
     lines = []
-    second = sweep.run_sweep(tasks, sweep.LocalPool(1), report_dir=tmp_path, resume=True,
+    second = sweep.run_sweep(tasks, sweep.LocalPool(2), report_dir=tmp_path, resume=True,
                              describe=crossing._describe, progress=lines.append)
     assert not second.interrupted and second.resumed == first.executed
     assert sorted(second.executed) == sorted(set(t.run_id for t in tasks) - set(first.executed))
