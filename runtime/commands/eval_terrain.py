@@ -202,6 +202,10 @@ def run(args: argparse.Namespace) -> int:
     from perception.lab import terrain_eval as te
     from sim_backend.rockgen import rock_board
 
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
+    if args.address and args.backend != "ray":
+        raise UsageError("--address is for --backend ray")
     cfg = config.load(args.config)
     over = {}
     for name in ("window", "samples", "order"):
@@ -234,10 +238,6 @@ def run(args: argparse.Namespace) -> int:
           f"{height_m * 100:.0f} cm, {cell_m * 1000:.0f} mm cells", flush=True)
     library = ft.prepare_library([rock_board(s, height_m, cell_m) for s in lib_seeds], f.window)
     kw = dict(window=f.window, samples=f.samples, seed=f.seed, order=f.order)
-    if args.jobs < 1:
-        raise ConfigError(f"--jobs: must be >= 1, got {args.jobs}")
-    if args.address and args.backend != "ray":
-        raise UsageError("--address is for --backend ray")
     from runtime.lab import sweep
     text = config.to_toml(cfg)
     tasks = [sweep.Task(f"terrain_seed{seed}", TASK_FN,

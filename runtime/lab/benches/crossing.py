@@ -142,7 +142,10 @@ def parse_grid(items: list[str], cfg: config.Config) -> list[tuple[str, list]]:
                 value = tomllib.loads(f"v = {v.strip()}")["v"]
             except tomllib.TOMLDecodeError:
                 value = v.strip()
-            config.override(cfg, **{f"{section}__{key}": value})   # a bad value names the key
+            try:
+                config.override(cfg, **{f"{section}__{key}": value})
+            except config.ConfigError as e:
+                raise config.ConfigError(f"--grid {item!r}: {e}") from None
             values.append(value)
         grid.append((name, values))
     return grid
