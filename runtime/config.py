@@ -361,6 +361,10 @@ class ServiceConfig:
     telemetry_max_bytes: int = param(16 << 20, unit="B", lo=4096, hi=1 << 32,
                                      doc="a telemetry file rotates when it would grow beyond this")
     telemetry_keep: int = param(8, unit="files", lo=1, hi=1000, doc="rotated telemetry files kept")
+    viz: bool = param(False, doc="serve a live Foxglove view over WebSocket (needs the viz extra, "
+                                 "foxglove-sdk); `run --viz` does the same")
+    viz_host: str = param("127.0.0.1", doc="address the live view listens on (0.0.0.0: every interface)")
+    viz_port: int = param(8765, lo=0, hi=65535, doc="port of the live view; 0 picks a free one")
     behaviour: str = param("stand", choices=("stand", "walk"),
                            doc="stand: stand up and hold until stopped; walk: stand up, crawl to [planner] "
                                "goal_x_m with [perception] mode, hold there (a stop finishes the step, "

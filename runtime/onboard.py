@@ -323,8 +323,12 @@ class OnboardPerception:
             self.odom_scale = (res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_per_s"])
         self.maps.update(res.maps)
         if self.telemetry is not None:
+            # the maps only to a sink that shows them (the live view): the log stays small
+            extra = {} if not getattr(self.telemetry, "wants_maps", False) else {
+                "maps": {k: np.array(res.maps[k], np.float32) for k in ("heights", "cost")},
+                "cell_m": self.maps.spec.cell_m, "origin_xy": list(self.maps.spec.origin_xy)}
             self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,
-                               accepted=res.accepted, stats=res.stats)
+                               accepted=res.accepted, stats=res.stats, **extra)
 
     def hook_summary(self) -> dict:
         """Wall time of on_tick (µs-level figures): all ticks, result ticks, trigger ticks."""

@@ -48,6 +48,8 @@ def register(sub) -> None:
     p.add_argument("--driver", choices=("sim", "serial", "can"),
                    help="override [driver] kind (sim is the same as --sim)")
     p.add_argument("--port", metavar="PATH", help="override [driver] port (serial)")
+    p.add_argument("--viz", action="store_true",
+                   help="serve a live Foxglove view of a crossing ([service] viz; the viz extra)")
     p.set_defaults(func=run)
 
 
@@ -60,6 +62,8 @@ def apply_overrides(cfg: config.Config, args: argparse.Namespace) -> config.Conf
         over["driver__kind"] = "sim" if args.sim else args.driver
     if args.port:
         over["driver__port"] = args.port
+    if getattr(args, "viz", False):
+        over["service__viz"] = True
     if args.clock:
         over["loop__clock"] = args.clock
     if args.perception:
@@ -105,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
     if args.sim and mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
         raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
                                  f"got {cfg.camera.kind!r}")
+    if cfg.service.viz and (walking or mode == "off"):
+        raise config.ConfigError("--viz / [service] viz: `run` serves the live view of a simulated "
+                                 "crossing (--sim with --perception onboard, no-fill or oracle); "
+                                 "`serve` serves it on the robot")
     try:
         if walking:
             summary = run_walk(cfg, duration_s=args.duration)
@@ -446,10 +454,17 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         map_source = OnboardMapSource(map_spec_for_course(cfg))
     crawl = build_crawl(cfg, map_source)
     path_est, path_true = [], []
-    telemetry = None
+    telemetry = writer = live = None
     if log_path is not None:
         from runtime.telemetry import TelemetryWriter
-        telemetry = TelemetryWriter(log_path, queue_size=1 << 15).start()
+        telemetry = writer = TelemetryWriter(log_path, queue_size=1 << 15).start()
+    if cfg.service.viz:
+        from runtime.viz.live import LiveView, Tee
+        live = LiveView(cfg.service.viz_host, cfg.service.viz_port).start()
+        print(f"live view: ws://{cfg.service.viz_host}:{live.port} (Foxglove: Open connection)",
+              flush=True)
+        telemetry = Tee(writer, live)
+    if telemetry is not None:
         telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=world.terrain.name)
     try:
         if mode != "oracle":
@@ -482,14 +497,20 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 path_true.append(world.base_pose().pos)
             if telemetry is not None and i % 10 == 0 and state is not None:
                 k = (loop.stats.n - 1) % loop.stats.capacity
+                swinging = crawl.swing is not None and crawl.phase in ("swing", "reach")
+                true = world.base_pose()
                 telemetry.put("tick", state.t_s, phase=crawl.phase,
                               lateness_s=float(loop.stats.lateness_s[k]),
                               compute_s=float(loop.stats.compute_s[k]),
                               est_pos=crawl.est.pos.copy() if crawl.est is not None else None,
+                              est_R=crawl.est.R.copy() if crawl.est is not None else None,
                               feet=crawl.est.feet_world.copy() if crawl.est is not None else None,
                               stance=crawl.seq.stance_mask().copy() if crawl.est is not None else None,
+                              foothold=crawl.swing.target.copy() if swinging else None,
+                              q=state.q.copy(), qd=state.qd.copy(), tau=state.tau.copy(),
+                              mode=sup.mode.value,
                               # evaluation only (simulation): never read by the controller
-                              true_pos=world.base_pose().pos)
+                              true_pos=true.pos, true_quat=true.quat_xyzw)
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:
                 loop.stop()
 
@@ -574,8 +595,10 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
     finally:
         if onboard is not None:
             onboard.stop()
-        if telemetry is not None:
-            st = telemetry.close()
+        if live is not None:
+            live.close()
+        if writer is not None:
+            st = writer.close()
             log.info("telemetry: %d records, %d dropped, %.1f MB", st.written, st.dropped, st.bytes / 1e6)
         crawl.close()
         rig.close()

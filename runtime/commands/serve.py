@@ -206,6 +206,9 @@ class Service:
         telemetry_dir = logfiles.state_dir(svc.telemetry_dir)
         self.telemetry = logfiles.open_telemetry(telemetry_dir, svc.telemetry_hz,
                                                  svc.telemetry_max_bytes, svc.telemetry_keep)
+        if svc.viz:       # the telemetry records, live: its own thread, off the control thread
+            from runtime.viz.live import LiveSink, LiveView
+            self.telemetry = LiveSink(self.telemetry, LiveView(svc.viz_host, svc.viz_port).start())
         self._decimation = max(1, int(round(cfg.loop.rate_hz / svc.telemetry_hz))) \
             if svc.telemetry_hz > 0 else 0
 
