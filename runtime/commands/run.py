@@ -28,6 +28,8 @@ from runtime.loop import ControlLoop
 
 log = logging.getLogger(__name__)
 
+SUMMARY_VERSION = 1         # of summary.json's layout (docs/telemetry.md)
+
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run the controller: stand-up demo, or crawl across the course")
@@ -138,7 +140,14 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        # the raw estimated and true paths go beside it (docs/telemetry.md: summary.json)
+        paths = summary.pop("paths", None)
+        if paths is not None:
+            np.savez_compressed(out / "paths.npz", **{k: np.asarray(v, float).reshape(-1, 3)
+                                                      for k, v in paths.items()})
+            summary["files"] = {**summary.get("files", {}), "paths": "paths.npz"}
+        (out / "summary.json").write_text(json.dumps({"summary_version": SUMMARY_VERSION, **summary},
+                                                     indent=2) + "\n")
         print(f"report: {out / 'summary.json'}")
     return 0 if ok else 1
 

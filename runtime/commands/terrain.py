@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -54,9 +55,9 @@ def library(args: argparse.Namespace) -> int:
 
 
 def gen(args: argparse.Namespace) -> int:
-    from perception.lab.terrain_eval import colourise
+    from runtime.lab import figures
+    from runtime.progress import Progress
     from sim_backend import rockgen
-    import cv2
 
     if args.seed < 0:
         raise ConfigError(f"--seed: must be >= 0, got {args.seed}")
@@ -67,8 +68,12 @@ def gen(args: argparse.Namespace) -> int:
     if args.bodies < 1:
         raise ConfigError(f"--bodies: must be >= 1, got {args.bodies}")
     cached = rockgen._cache_path(args.seed, args.bodies, args.sample_m, None).is_file()
-    H = rockgen.rock_board(args.seed, args.height_m, args.cell_m, n_bodies=args.bodies,
-                           sample_m=args.sample_m)
+    if not cached:
+        print(f"terrain seed {args.seed}: dropping {args.bodies} rocks in pybullet (about 20 s; "
+              f"cached afterwards)", file=sys.stderr, flush=True)
+    with Progress(f"terrain seed {args.seed}"):
+        H = rockgen.rock_board(args.seed, args.height_m, args.cell_m, n_bodies=args.bodies,
+                               sample_m=args.sample_m)
     out = Path(args.out)
     if out.suffix != ".npz":
         out = out.with_suffix(".npz")
@@ -77,10 +82,9 @@ def gen(args: argparse.Namespace) -> int:
                         origin_xy=np.array([args.cell_m / 2, args.cell_m / 2]), seed=args.seed,
                         height_m=args.height_m, n_bodies=args.bodies, sample_m=args.sample_m)
     png = out.with_suffix(".png")
-    scale = max(1, int(round(600 / H.shape[0])))
-    img = colourise(H, 0.0, args.height_m, scale=scale,
-                    label=f"seed {args.seed}: 0 .. {args.height_m * 100:.1f} cm, {args.cell_m * 1000:.0f} mm cells")
-    cv2.imwrite(str(png), img)
+    figures.terrain_png(png, H, args.cell_m, (args.cell_m / 2, args.cell_m / 2), args.height_m,
+                        f"rock board, seed {args.seed}: heights 0 .. {args.height_m * 100:.1f} cm, "
+                        f"{args.cell_m * 1000:.0f} mm cells")
     print(f"terrain seed {args.seed}: {H.shape[0]}x{H.shape[1]} cells of {args.cell_m * 1000:.1f} mm, "
           f"heights 0 .. {H.max() * 100:.2f} cm (median {np.median(H) * 100:.2f} cm)"
           f"{' [cached]' if cached else ''}")
