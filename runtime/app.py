@@ -191,7 +191,8 @@ def build_hw_rig(cfg: Config) -> Rig:
 def camera_calibration(cfg: Config):
     """[camera] calibration loaded and checked against [camera] width and height (the worker's
     frame slot has that size), as ConfigErrors naming the key. Opens no device."""
-    from perception.stereo import CalibrationError, Rectifier, StereoCalibration
+    from perception.calib_io import load_calibration
+    from perception.stereo import CalibrationError, Rectifier
 
     c = cfg.camera
     if not c.calibration.strip():
@@ -199,7 +200,9 @@ def camera_calibration(cfg: Config):
                           "that `rockstep calibrate` writes")
     path = Path(c.calibration).expanduser()
     try:
-        calib = StereoCalibration.load(path)
+        # any layout perception.calib_io reads; a file without an image size takes the
+        # configured one (the worker's frame slot has that size anyway)
+        calib = load_calibration(path, image_size=(c.width, c.height))
         Rectifier(calib)
     except CalibrationError as e:
         raise ConfigError(f"[camera] calibration: {e}") from None
