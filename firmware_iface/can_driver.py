@@ -50,6 +50,32 @@ class BusStats(Counters):
     reopens: int = 0
 
 
+def bus_options(interface: str | None, channel: str | None, ids: cp.CanIds,
+                bitrate: int | None = None, receive_filters: str | None = None,
+                config_context: str | None = None) -> dict:
+    """The keyword arguments of can.Bus for this driver (pure: tested without a bus).
+
+    interface / channel None: python-can's configuration (its config file, CAN_INTERFACE, ...)
+    supplies them, from section `config_context` when given; bitrate None or 0 leaves the
+    interface's own (socketcan: `ip link`) or the configuration's. receive_filters "auto" lets
+    through only the ids the driver reads: the replies, the feet and the IMU's three frames."""
+    kw: dict = {"receive_own_messages": False}
+    if interface:
+        kw["interface"] = interface
+    if channel:
+        kw["channel"] = channel
+    if config_context:
+        kw["config_context"] = config_context
+    if bitrate:
+        kw["bitrate"] = int(bitrate)
+    if receive_filters == "auto":
+        wanted = sorted({ids.host_id, *ids.foot_ids, ids.imu_id, ids.imu_id + 1, ids.imu_id + 2})
+        kw["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in wanted]
+    elif receive_filters not in (None, "", "off"):
+        raise ValueError(f"receive_filters: 'auto' or 'off', got {receive_filters!r}")
+    return kw
+
+
 class CanDriver(RobotDriver):
     """MIT-mode nodes, feet and IMU on one bus: RobotDriver's link and arming hooks over CAN."""
 
@@ -63,11 +89,13 @@ class CanDriver(RobotDriver):
             "latched": "CAN {name}: {why}: treated as tripped; exit motor mode, disarmed until arm()",
             "armed": f"CAN {{name}}: all {N_JOINTS} nodes in motor mode"}
 
-    def __init__(self, interface: str = "socketcan", channel: str = "can0",
+    def __init__(self, interface: str | None = "socketcan", channel: str | None = "can0",
                  ids: cp.CanIds | None = None, ranges: cp.MitRanges | None = None,
                  read_timeout_s: float = 0.05, limits: JointLimits | None = None,
                  reconnect_s: float = 0.2, clock=None, imu_stale_s: float = 0.03,
-                 foot_stale_s: float = 0.03, node_watchdog_s: float | None = None):
+                 foot_stale_s: float = 0.03, node_watchdog_s: float | None = None,
+                 bitrate: int | None = None, receive_filters: str | None = None,
+                 config_context: str | None = None):
         super().__init__(limits, read_timeout_s, reconnect_s)
         if not (imu_stale_s > 0 and foot_stale_s > 0):
             raise ValueError("imu_stale_s and foot_stale_s must be > 0")
@@ -76,10 +104,12 @@ class CanDriver(RobotDriver):
         self.node_watchdog_s = node_watchdog_s or None
         # MIT replies carry no time: readings are stamped with the host's clock when read.
         self._now = clock.now if clock is not None else time.perf_counter
-        self.interface = interface
-        self.channel = channel
+        self.interface = interface or None      # None: from python-can's configuration
+        self.channel = channel or None
         self.ids = ids or cp.CanIds()
         self.ids.check()
+        self.bus_options = bus_options(self.interface, self.channel, self.ids, bitrate,
+                                       receive_filters, config_context)
         self.ranges = ranges or cp.MitRanges()
         self.bus_stats = BusStats()
         self._bus = None
@@ -102,7 +132,7 @@ class CanDriver(RobotDriver):
     # -- bus (RobotDriver's link hooks) ---------------------------------------------------------
     @property
     def link_name(self) -> str:
-        return self.channel
+        return self.channel or "(python-can configuration)"
 
     def _connect(self) -> None:
         try:
@@ -110,10 +140,12 @@ class CanDriver(RobotDriver):
         except ImportError as e:
             raise DriverOpenError(f"python-can is not available: {e}") from None
         try:
-            self._bus = can.Bus(interface=self.interface, channel=self.channel,
-                                receive_own_messages=False)
-        except (can.CanError, OSError, ValueError, ImportError) as e:
-            raise DriverOpenError(f"cannot open CAN {self.interface}:{self.channel}: {e}") from None
+            self._bus = can.Bus(**self.bus_options)
+        except (can.CanError, OSError, ValueError, ImportError, TypeError) as e:
+            # an interface python-can knows but whose hardware or vendor library is absent, or a
+            # configuration that names none, ends here: one line, the driver does not start
+            where = f"{self.interface or '(python-can configuration)'}:{self.channel or '-'}"
+            raise DriverOpenError(f"cannot open CAN {where}: {e}") from None
         self.fresh[:] = False
         # Exit motor mode on every node: a safe start, and each node answers with its state.
         self._broadcast(cp.EXIT_MOTOR_MODE)

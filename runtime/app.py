@@ -175,7 +175,9 @@ def build_driver(cfg: Config, clock: Clock | None = None) -> RobotDriver:
         return CanDriver(d.can_interface, d.can_channel, ids=can_ids(cfg), ranges=mit_ranges(cfg),
                          read_timeout_s=d.read_timeout_s, reconnect_s=d.reconnect_s, clock=clock,
                          imu_stale_s=d.imu_stale_s, foot_stale_s=d.foot_stale_s,
-                         node_watchdog_s=d.can_node_watchdog_s or None)
+                         node_watchdog_s=d.can_node_watchdog_s or None,
+                         bitrate=d.can_bitrate or None, receive_filters=d.can_filters,
+                         config_context=d.can_config_context or None)
     raise ConfigError(f"[driver] kind: {d.kind!r} has no hardware driver (use build_sim_rig)")
 
 

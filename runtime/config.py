@@ -44,9 +44,20 @@ class DriverConfig:
     port: str = param("/dev/rockstep-hub", doc="serial device of the motor hub (kind = serial)")
     baud: int = param(2_000_000, unit="baud", lo=9600, hi=12_000_000,
                       doc="serial baud rate (a UART must carry [loop] rate_hz frames each way)")
-    can_interface: str = param("socketcan", choices=("socketcan", "virtual"),
-                               doc="python-can interface (kind = can)")
-    can_channel: str = param("can0", doc="CAN channel (kind = can)")
+    can_interface: str = param("socketcan", doc="python-can interface (kind = can): socketcan, "
+                               "virtual, pcan, kvaser, slcan, … (any of can.VALID_INTERFACES); "
+                               "empty: python-can's configuration (can.conf, ~/.canrc, CAN_INTERFACE)")
+    can_channel: str = param("can0", doc="CAN channel (kind = can); empty: python-can's configuration")
+    can_bitrate: int = param(0, unit="bit/s", lo=0, hi=8_000_000,
+                             doc="CAN bit rate for interfaces that set it (pcan, kvaser, slcan, …); "
+                                 "0: the interface's own (socketcan: `ip link`) or python-can's "
+                                 "configuration")
+    can_filters: str = param("off", choices=("off", "auto"),
+                             doc="receive filters: auto passes only the ids the driver reads (node "
+                                 "replies, feet, IMU), in the controller where the interface can; "
+                                 "off counts every other id as unexpected")
+    can_config_context: str = param("", doc="section of python-can's configuration file to read "
+                                            "(empty: its [default])")
     reconnect_s: float = param(0.2, unit="s", lo=0.01, hi=10.0,
                                doc="serial/CAN: retry a lost port this often (reconnects disarmed)")
     hello_timeout_s: float = param(0.5, unit="s", lo=0.01, hi=10.0,
@@ -474,6 +485,32 @@ UART_BITS_PER_BYTE = 10          # 8N1
 LINK_MAX_LOAD = 0.9              # a link run at its limit loses frames to any jitter
 
 
+def _can_interface_errors(d: DriverConfig) -> list[str]:
+    """The interface is one python-can knows (its hardware need not be here: a bus that is
+    absent is the driver's error at start), or python-can's own configuration names one."""
+    try:
+        import can
+        from can.interfaces import VALID_INTERFACES
+    except ImportError:
+        return []              # the driver reports a missing python-can when it opens
+    if d.can_interface:
+        if d.can_interface not in VALID_INTERFACES:
+            return [f"[driver] can_interface: {d.can_interface!r} is not a python-can interface "
+                    f"(one of {', '.join(sorted(VALID_INTERFACES))})"]
+        return []
+    try:
+        found = can.util.load_config(context=d.can_config_context or None)
+    except (can.CanError, ValueError, TypeError) as e:
+        return [f"[driver] can_interface: python-can's configuration cannot be read: {e}"]
+    if not found.get("interface"):
+        return ["[driver] can_interface: empty, and python-can's configuration (can.conf, ~/.canrc, "
+                "CAN_INTERFACE) names no interface" + (f" in section [{d.can_config_context}]"
+                                                         if d.can_config_context else "")]
+    if not d.can_channel and not found.get("channel"):
+        return ["[driver] can_channel: empty, and python-can's configuration names no channel"]
+    return []
+
+
 def _range_checks(cfg: Config) -> list[str]:
     """Cross-key checks of values the robot would otherwise fail on after start-up."""
     errors = []
@@ -491,6 +528,7 @@ def _range_checks(cfg: Config) -> list[str]:
             else:
                 ids[v] = key
     if d.kind == "can":
+        errors += _can_interface_errors(d)
         c = cfg.control
         if max(c.kp) > d.can_kp_max:
             errors.append(f"[control] kp: {max(c.kp)} N·m/rad is above [driver] can_kp_max "
@@ -663,8 +701,12 @@ def to_toml(cfg: Config, with_docs: bool = False) -> str:
                 allowed = ""
                 if m.get("choices"):
                     allowed = " one of " + ", ".join(map(str, m["choices"])) + "."
-                elif m.get("lo") is not None or m.get("hi") is not None:
-                    allowed = f" range {m.get('lo', '-inf')} .. {m.get('hi', 'inf')}."
+                elif m.get("lo") is not None and m.get("hi") is not None:
+                    allowed = f" range {m['lo']} .. {m['hi']}."
+                elif m.get("lo") is not None:
+                    allowed = f" at least {m['lo']}."
+                elif m.get("hi") is not None:
+                    allowed = f" at most {m['hi']}."
                 unit = f" [{m['unit']}]" if m.get("unit") else ""
                 out.append(f"# {m.get('doc', '')}{unit}.{allowed} Default {_toml_value(f.default)}.")
             out.append(f"{f.name} = {_toml_value(getattr(section, f.name))}")

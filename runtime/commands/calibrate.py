@@ -95,8 +95,10 @@ def run(args: argparse.Namespace) -> int:
             if b is None:
                 raise ConfigError(f"--images: cannot read {rp}")
             pairs.append((a, b))
+    from runtime.progress import Progress
     try:
-        rep = calibrate_stereo(pairs, board, args.square_m)
+        with Progress(f"calibrating from {len(pairs)} pairs"):
+            rep = calibrate_stereo(pairs, board, args.square_m)
     except CalibrationError as e:
         print(f"rockstep calibrate: {e}")
         return 1

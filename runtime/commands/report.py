@@ -117,12 +117,15 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a directory")
-    session = load_session(args.log)
+    from runtime.progress import Progress
+    with Progress(f"reading {args.log}"):
+        session = load_session(args.log)
     try:
-        if session["source"] == "serve":
-            files = write_service_report(session, out)
-        else:
-            files = write_report(session, out)
+        with Progress(f"writing the report into {out}"):
+            if session["source"] == "serve":
+                files = write_service_report(session, out)
+            else:
+                files = write_report(session, out)
     except OSError as e:
         raise UsageError(f"--out {out}: cannot write the report: {e.strerror or e}") from None
     for f in files:
