@@ -69,7 +69,9 @@ def _size(fs, path: Path) -> tuple[int, int] | None:
             return None
         v = node.real() if (node.isInt() or node.isReal()) else None
         if v is None or not math.isfinite(v) or v != int(v) or v <= 0:
-            raise CalibrationError(f"{path}: {k} must be a positive whole number of pixels")
+            got = "a string" if node.isString() else repr(v) if v is not None else "no number"
+            raise CalibrationError(f"{path}: {k} must be a positive whole number of pixels, "
+                                   f"got {got}")
         out.append(int(v))
     return out[0], out[1]
 

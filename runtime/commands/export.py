@@ -25,10 +25,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--mcap {out}: is a directory; name the MCAP file")
     if not out.parent.is_dir():
         raise UsageError(f"--mcap {out}: directory {out.parent} does not exist")
-    try:
-        from runtime.viz.export import export_mcap
-    except ImportError:
-        raise UsageError("export needs foxglove-sdk: pip install 'rockstep[viz]'") from None
+    import importlib.util
+    if importlib.util.find_spec("foxglove") is None:
+        raise UsageError("export needs foxglove-sdk: pip install 'rockstep[viz]'")
+    from runtime.viz.export import export_mcap
     res = export_mcap(args.log, out, progress=log.info)
     for note in res["notes"]:
         print(f"note    {note}")

@@ -133,4 +133,8 @@ def test_pybullet_is_the_sim_extra_only():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert not [d for d in project["dependencies"] if d.startswith("pybullet")]
     assert [d for d in project["optional-dependencies"]["sim"] if d.startswith("pybullet")]
-    assert "'.[test,sim]'" in (ROOT / "Makefile").read_text()
+    import re
+    installs = re.search(r"'\.\[([a-z,]+)\]'", (ROOT / "Makefile").read_text()).group(1)
+    assert {"test", "sim", "viz"} <= set(installs.split(","))       # make test installs them
+    # the viewer is optional too: the robot's base install has no foxglove-sdk
+    assert not [d for d in project["dependencies"] if d.startswith("foxglove")]
