@@ -108,7 +108,8 @@ def _first(d: Path, names) -> Path | None:
     return next((d / n for n in names if (d / n).is_file()), None)
 
 
-def load_calibration(path: str | Path, image_size: tuple[int, int] | None = None) -> StereoCalibration:
+def load_calibration(path: str | Path,
+                     image_size: tuple[int, int] | None = None) -> StereoCalibration:
     """A stereo calibration from any layout above. `path` is a file of it (the partner file of a
     two-file layout is found beside it) or the directory holding it; `image_size` (width,
     height) stands in for a file that has none."""
@@ -162,7 +163,8 @@ def load_stereo_calib(path: str | Path, image_size=None) -> StereoCalibration:
         is_intr = "M1" in _keys(fs)
     finally:
         fs.release()
-    other = _sibling(p, *(("intrinsics", "extrinsics") if is_intr else ("extrinsics", "intrinsics")))
+    names = ("intrinsics", "extrinsics") if is_intr else ("extrinsics", "intrinsics")
+    other = _sibling(p, *names)
     if other is None or not other.is_file():
         want = "extrinsics" if is_intr else "intrinsics"
         fallback = _first(p.parent, (f"{want}.yml", f"{want}.yaml"))

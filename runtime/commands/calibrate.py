@@ -193,7 +193,9 @@ def capture(args: argparse.Namespace) -> int:
                 last_keep = now
                 print(f"pair {kept}/{args.count} kept (frame {frames}): board in both", flush=True)
             elif now - last_say >= 2.0:
-                print(f"frame {frames}: board {'in both' if all(seen) else 'not seen by ' + ' and '.join(s for s, ok in zip(('left', 'right'), seen) if not ok)}"
+                blind = [side for side, ok in zip(("left", "right"), seen) if not ok]
+                print(f"frame {frames}: board "
+                      f"{'not seen by ' + ' and '.join(blind) if blind else 'in both'}"
                       f"; {kept}/{args.count} kept", flush=True)
                 last_say = now
     finally:
