@@ -29,6 +29,7 @@ from runtime.loop import ControlLoop
 log = logging.getLogger(__name__)
 
 SUMMARY_VERSION = 1         # of summary.json's layout (docs/telemetry.md)
+PROGRESS_S = 5.0            # a crossing says where it is this often (wall time)
 
 
 def register(sub) -> None:
@@ -469,9 +470,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         telemetry = writer = TelemetryWriter(log_path, queue_size=1 << 15).start()
     if cfg.service.viz:
         from runtime.viz.live import LiveView, Tee
-        live = LiveView(cfg.service.viz_host, cfg.service.viz_port).start()
-        print(f"live view: ws://{cfg.service.viz_host}:{live.port} (Foxglove: Open connection)",
-              flush=True)
+        live = LiveView(cfg.service.viz_host, cfg.service.viz_port).start()     # logs its URL
         telemetry = Tee(writer, live)
     if telemetry is not None:
         telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=world.terrain.name)
@@ -520,9 +519,15 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                               mode=sup.mode.value,
                               # evaluation only (simulation): never read by the controller
                               true_pos=true.pos, true_quat=true.quat_xyzw)
+            if i % 500 == 0 and time.perf_counter() - said[0] >= PROGRESS_S:
+                said[0] = time.perf_counter()
+                x = crawl.est.pos[0] if crawl.est is not None else 0.0
+                log.info("crossing: %.0f s simulated, body at x = %.2f m (goal %.2f m), %s",
+                         world.t, x, cfg.planner.goal_x_m, crawl.phase)
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:
                 loop.stop()
 
+        said = [time.perf_counter()]          # progress: a line every PROGRESS_S of wall time
         timed = CpuTimed(crawl, cfg.loop.stats_capacity)
         loop = ControlLoop(rig.clock, rig.driver, timed, sup, cfg.loop.rate_hz,
                            cfg.loop.stats_capacity, on_tick=on_tick)
