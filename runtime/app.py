@@ -175,7 +175,9 @@ def build_driver(cfg: Config, clock: Clock | None = None) -> RobotDriver:
         return CanDriver(d.can_interface, d.can_channel, ids=can_ids(cfg), ranges=mit_ranges(cfg),
                          read_timeout_s=d.read_timeout_s, reconnect_s=d.reconnect_s, clock=clock,
                          imu_stale_s=d.imu_stale_s, foot_stale_s=d.foot_stale_s,
-                         node_watchdog_s=d.can_node_watchdog_s or None)
+                         node_watchdog_s=d.can_node_watchdog_s or None,
+                         bitrate=d.can_bitrate or None, receive_filters=d.can_filters,
+                         config_context=d.can_config_context or None)
     raise ConfigError(f"[driver] kind: {d.kind!r} has no hardware driver (use build_sim_rig)")
 
 
@@ -191,7 +193,8 @@ def build_hw_rig(cfg: Config) -> Rig:
 def camera_calibration(cfg: Config):
     """[camera] calibration loaded and checked against [camera] width and height (the worker's
     frame slot has that size), as ConfigErrors naming the key. Opens no device."""
-    from perception.stereo import CalibrationError, Rectifier, StereoCalibration
+    from perception.calib_io import load_calibration
+    from perception.stereo import CalibrationError, Rectifier
 
     c = cfg.camera
     if not c.calibration.strip():
@@ -199,7 +202,9 @@ def camera_calibration(cfg: Config):
                           "that `rockstep calibrate` writes")
     path = Path(c.calibration).expanduser()
     try:
-        calib = StereoCalibration.load(path)
+        # any layout perception.calib_io reads; a file without an image size takes the
+        # configured one (the worker's frame slot has that size anyway)
+        calib = load_calibration(path, image_size=(c.width, c.height))
         Rectifier(calib)
     except CalibrationError as e:
         raise ConfigError(f"[camera] calibration: {e}") from None

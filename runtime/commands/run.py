@@ -28,6 +28,9 @@ from runtime.loop import ControlLoop
 
 log = logging.getLogger(__name__)
 
+SUMMARY_VERSION = 1         # of summary.json's layout (docs/telemetry.md)
+PROGRESS_S = 5.0            # a crossing says where it is this often (wall time)
+
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="run the controller: stand-up demo, or crawl across the course")
@@ -48,6 +51,8 @@ def register(sub) -> None:
     p.add_argument("--driver", choices=("sim", "serial", "can"),
                    help="override [driver] kind (sim is the same as --sim)")
     p.add_argument("--port", metavar="PATH", help="override [driver] port (serial)")
+    p.add_argument("--viz", action="store_true",
+                   help="serve a live Foxglove view of a crossing ([service] viz; the viz extra)")
     p.set_defaults(func=run)
 
 
@@ -60,6 +65,8 @@ def apply_overrides(cfg: config.Config, args: argparse.Namespace) -> config.Conf
         over["driver__kind"] = "sim" if args.sim else args.driver
     if args.port:
         over["driver__port"] = args.port
+    if getattr(args, "viz", False):
+        over["service__viz"] = True
     if args.clock:
         over["loop__clock"] = args.clock
     if args.perception:
@@ -105,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
     if args.sim and mode in ("onboard", "no-fill") and cfg.camera.kind != "sim":
         raise config.ConfigError(f"[camera] kind: onboard perception in simulation needs 'sim', "
                                  f"got {cfg.camera.kind!r}")
+    if cfg.service.viz and (walking or mode == "off"):
+        raise config.ConfigError("--viz / [service] viz: `run` serves the live view of a simulated "
+                                 "crossing (--sim with --perception onboard, no-fill or oracle); "
+                                 "`serve` serves it on the robot")
     try:
         if walking:
             summary = run_walk(cfg, duration_s=args.duration)
@@ -130,7 +141,14 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        # the raw estimated and true paths go beside it (docs/telemetry.md: summary.json)
+        paths = summary.pop("paths", None)
+        if paths is not None:
+            np.savez_compressed(out / "paths.npz", **{k: np.asarray(v, float).reshape(-1, 3)
+                                                      for k, v in paths.items()})
+            summary["files"] = {**summary.get("files", {}), "paths": "paths.npz"}
+        (out / "summary.json").write_text(json.dumps({"summary_version": SUMMARY_VERSION, **summary},
+                                                     indent=2) + "\n")
         print(f"report: {out / 'summary.json'}")
     return 0 if ok else 1
 
@@ -446,10 +464,15 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         map_source = OnboardMapSource(map_spec_for_course(cfg))
     crawl = build_crawl(cfg, map_source)
     path_est, path_true = [], []
-    telemetry = None
+    telemetry = writer = live = None
     if log_path is not None:
         from runtime.telemetry import TelemetryWriter
-        telemetry = TelemetryWriter(log_path, queue_size=1 << 15).start()
+        telemetry = writer = TelemetryWriter(log_path, queue_size=1 << 15).start()
+    if cfg.service.viz:
+        from runtime.viz.live import LiveView, Tee
+        live = LiveView(cfg.service.viz_host, cfg.service.viz_port).start()     # logs its URL
+        telemetry = Tee(writer, live)
+    if telemetry is not None:
         telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=world.terrain.name)
     try:
         if mode != "oracle":
@@ -482,17 +505,29 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 path_true.append(world.base_pose().pos)
             if telemetry is not None and i % 10 == 0 and state is not None:
                 k = (loop.stats.n - 1) % loop.stats.capacity
+                swinging = crawl.swing is not None and crawl.phase in ("swing", "reach")
+                true = world.base_pose()
                 telemetry.put("tick", state.t_s, phase=crawl.phase,
                               lateness_s=float(loop.stats.lateness_s[k]),
                               compute_s=float(loop.stats.compute_s[k]),
                               est_pos=crawl.est.pos.copy() if crawl.est is not None else None,
+                              est_R=crawl.est.R.copy() if crawl.est is not None else None,
                               feet=crawl.est.feet_world.copy() if crawl.est is not None else None,
                               stance=crawl.seq.stance_mask().copy() if crawl.est is not None else None,
+                              foothold=crawl.swing.target.copy() if swinging else None,
+                              q=state.q.copy(), qd=state.qd.copy(), tau=state.tau.copy(),
+                              mode=sup.mode.value,
                               # evaluation only (simulation): never read by the controller
-                              true_pos=world.base_pose().pos)
+                              true_pos=true.pos, true_quat=true.quat_xyzw)
+            if i % 500 == 0 and time.perf_counter() - said[0] >= PROGRESS_S:
+                said[0] = time.perf_counter()
+                x = crawl.est.pos[0] if crawl.est is not None else 0.0
+                log.info("crossing: %.0f s simulated, body at x = %.2f m (goal %.2f m), %s",
+                         world.t, x, cfg.planner.goal_x_m, crawl.phase)
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:
                 loop.stop()
 
+        said = [time.perf_counter()]          # progress: a line every PROGRESS_S of wall time
         timed = CpuTimed(crawl, cfg.loop.stats_capacity)
         loop = ControlLoop(rig.clock, rig.driver, timed, sup, cfg.loop.rate_hz,
                            cfg.loop.stats_capacity, on_tick=on_tick)
@@ -574,8 +609,10 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
     finally:
         if onboard is not None:
             onboard.stop()
-        if telemetry is not None:
-            st = telemetry.close()
+        if live is not None:
+            live.close()
+        if writer is not None:
+            st = writer.close()
             log.info("telemetry: %d records, %d dropped, %.1f MB", st.written, st.dropped, st.bytes / 1e6)
         crawl.close()
         rig.close()

@@ -133,7 +133,11 @@ def test_pybullet_is_the_sim_extra_only():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert not [d for d in project["dependencies"] if d.startswith("pybullet")]
     assert [d for d in project["optional-dependencies"]["sim"] if d.startswith("pybullet")]
-    assert "'.[test,sim,cluster]'" in (ROOT / "Makefile").read_text()
+    import re
+    installs = re.search(r"'\.\[([a-z,]+)\]'", (ROOT / "Makefile").read_text()).group(1)
+    assert {"test", "sim", "viz", "cluster"} <= set(installs.split(","))       # make test installs them
+    # the viewer is optional too: the robot's base install has no foxglove-sdk
+    assert not [d for d in project["dependencies"] if d.startswith("foxglove")]
     # Ray (cluster sweeps) is an extra of the lab, never of the robot's install
     assert not [d for d in project["dependencies"] if d.startswith("ray")]
     assert [d for d in project["optional-dependencies"]["cluster"] if d.startswith("ray")]
