@@ -35,6 +35,21 @@ def support_margin(p_xy, tri_xy: np.ndarray) -> float:
     return best
 
 
+def support_margins(p_xy: np.ndarray, tri_xy: np.ndarray) -> np.ndarray:
+    """support_margin for many points (n, 2) at once: (n,)."""
+    p = np.asarray(p_xy, float)
+    t = np.asarray(tri_xy, float)
+    area2 = (t[1, 0] - t[0, 0]) * (t[2, 1] - t[0, 1]) - (t[1, 1] - t[0, 1]) * (t[2, 0] - t[0, 0])
+    s = 1.0 if area2 >= 0 else -1.0
+    e = np.roll(t, -1, axis=0) - t                                   # (3, 2) edges a -> b
+    n = np.hypot(e[:, 0], e[:, 1])
+    if (n < 1e-12).any():
+        return np.full(len(p), -math.inf)
+    d = s * (e[None, :, 0] * (p[:, None, 1] - t[None, :, 1])
+             - e[None, :, 1] * (p[:, None, 0] - t[None, :, 0])) / n[None, :]
+    return d.min(axis=1)
+
+
 def inradius(tri_xy: np.ndarray) -> float:
     """Radius of the largest circle inside the triangle (m)."""
     t = tri_xy
@@ -90,6 +105,55 @@ def cog_target(stance_xy: np.ndarray, desired_xy, margin_m: float) -> np.ndarray
     if inner is None:
         return None
     return project_to_triangle(desired_xy, inner)
+
+
+def clip_convex(poly_xy: np.ndarray, clip_xy: np.ndarray) -> np.ndarray:
+    """The part of convex polygon poly (n, 2) inside convex polygon clip (m, 2), either winding
+    (Sutherland–Hodgman); (0, 2) when they do not overlap."""
+    def area2(q):
+        return float(np.sum(q[:, 0] * np.roll(q[:, 1], -1) - np.roll(q[:, 0], -1) * q[:, 1]))
+    c = np.asarray(clip_xy, float)
+    sign = 1.0 if area2(c) >= 0 else -1.0
+    out = [tuple(v) for v in np.asarray(poly_xy, float)]
+    for a in range(len(c)):
+        ax, ay = c[a]
+        bx, by = c[(a + 1) % len(c)]
+
+        def side(v):
+            return sign * ((bx - ax) * (v[1] - ay) - (by - ay) * (v[0] - ax))
+        inp, out = out, []
+        for i, v in enumerate(inp):
+            w = inp[(i + 1) % len(inp)]
+            sv, sw = side(v), side(w)
+            if sv >= 0:
+                out.append(v)
+            if (sv >= 0) != (sw >= 0):
+                f = sv / (sv - sw)
+                out.append((v[0] + f * (w[0] - v[0]), v[1] + f * (w[1] - v[1])))
+        if not out:
+            return np.zeros((0, 2))
+    return np.array(out)
+
+
+def nearest_in_polygon(p_xy, poly_xy: np.ndarray) -> np.ndarray:
+    """Closest point of a convex polygon (n ≥ 3, 2) to p (p itself when inside)."""
+    p = np.asarray(p_xy, float)
+    q = np.asarray(poly_xy, float)
+    n = len(q)
+    sign = 1.0 if np.sum(q[:, 0] * np.roll(q[:, 1], -1) - np.roll(q[:, 0], -1) * q[:, 1]) >= 0 else -1.0
+    inside = True
+    best, best_d = p, math.inf
+    for a in range(n):
+        u, v = q[a], q[(a + 1) % n]
+        e = v - u
+        if sign * (e[0] * (p[1] - u[1]) - e[1] * (p[0] - u[0])) < 0:
+            inside = False
+        s = float(np.clip(np.dot(p - u, e) / max(np.dot(e, e), 1e-18), 0.0, 1.0))
+        c = u + s * e
+        d = float(np.dot(p - c, p - c))
+        if d < best_d:
+            best, best_d = c, d
+    return p.copy() if inside else best
 
 
 HIP_X_M = np.array([0.101, 0.101, -0.101, -0.101])   # hip x in the body frame, leg order
@@ -311,21 +375,56 @@ def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class BodyMove:
-    """Minimum-jerk move between two body poses: eval(t) -> (pose vector (5,), rate (5,))."""
+    """Move between two body poses: eval(t) -> (pose vector (6,), rate (6,)).
 
-    def __init__(self, start: np.ndarray, end: np.ndarray, t0_s: float, duration_s: float):
+    From rest to rest it is the minimum-jerk blend. With v_start / v_end (rates at the ends) it
+    is the quintic with those rates and no acceleration at either end, so a move can begin at
+    the rate the last one ended with: the COM path runs on through a COG shift into the swing
+    instead of stopping between them. After its end the pose stays at `end` (v_end is for the
+    move that follows; the caller starts it)."""
+
+    def __init__(self, start: np.ndarray, end: np.ndarray, t0_s: float, duration_s: float,
+                 v_start: np.ndarray | None = None, v_end: np.ndarray | None = None):
         self.start = np.asarray(start, float).copy()
         self.end = np.asarray(end, float).copy()
         self.delta = self.end - self.start
         self.t0 = t0_s
         self.duration = max(duration_s, 1e-6)
+        T = self.duration
+        self.m0 = None if v_start is None else np.asarray(v_start, float) * T
+        self.m1 = None if v_end is None else np.asarray(v_end, float) * T
 
     def eval(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         s = (t_s - self.t0) / self.duration
         f, df = min_jerk(s)
         if s >= 1.0 or s <= 0.0:
             df = 0.0
-        return self.start + self.delta * f, self.delta * (df / self.duration)
+        pos, rate = self.start + self.delta * f, self.delta * (df / self.duration)
+        if (self.m0 is None and self.m1 is None) or s >= 1.0:
+            return pos, rate
+        s = max(s, 0.0)
+        s2, s3 = s * s, s * s * s
+        if self.m0 is not None:
+            pos += self.m0 * (s - 6 * s3 + 8 * s3 * s - 3 * s3 * s2)
+            rate += self.m0 * ((1 - 18 * s2 + 32 * s3 - 15 * s2 * s2) / self.duration)
+        if self.m1 is not None:
+            pos += self.m1 * (-4 * s3 + 7 * s3 * s - 3 * s3 * s2)
+            rate += self.m1 * ((-12 * s2 + 28 * s3 - 15 * s2 * s2) / self.duration)
+        return pos, rate
+
+    def samples(self, n: int = 11) -> np.ndarray:
+        """Poses (n, 6) at evenly spaced phases from start to end."""
+        return np.array([self.eval(self.t0 + self.duration * k / (n - 1))[0] for k in range(n)])
+
+    def peak_accel_xy(self) -> float:
+        """Largest horizontal acceleration (m/s²) along the move (sampled at 21 phases)."""
+        s = np.linspace(0.0, 1.0, 21)[:, None]
+        a = self.delta[:2] * (60 * s - 180 * s ** 2 + 120 * s ** 3)
+        if self.m0 is not None:
+            a = a + self.m0[:2] * (-36 * s + 96 * s ** 2 - 60 * s ** 3)
+        if self.m1 is not None:
+            a = a + self.m1[:2] * (-24 * s + 84 * s ** 2 - 60 * s ** 3)
+        return float(np.hypot(a[:, 0], a[:, 1]).max()) / self.duration ** 2
 
     def finished(self, t_s: float) -> bool:
         return t_s - self.t0 >= self.duration
@@ -355,6 +454,21 @@ def shift_duration(start: np.ndarray, end: np.ndarray, base_s: float, speed_m_s:
         d_z = max(d_z, float(np.abs(hip_z(end) - hip_z(start)).max()))
     t_acc = math.sqrt(MIN_JERK_PEAK_ACC * d_xy / accel_m_s2) if accel_m_s2 < math.inf else 0.0
     return max(base_s, d_xy / speed_m_s, d_z / climb_speed_m_s, t_acc)
+
+
+def moving_duration(start: np.ndarray, end: np.ndarray, v_start, v_end, base_s: float,
+                    speed_m_s: float, climb_speed_m_s: float, accel_m_s2: float,
+                    hips_xy: np.ndarray | None = None) -> float:
+    """shift_duration for a move that begins at rate v_start and ends at v_end: the shortest
+    time (of the rest-to-rest one's fractions 0.4, 0.5, … 2) whose peak horizontal acceleration
+    is within accel_m_s2; the speed, climb and base limits as shift_duration's."""
+    rest = shift_duration(start, end, base_s, speed_m_s, climb_speed_m_s, math.inf, hips_xy)
+    t_acc = shift_duration(start, end, base_s, speed_m_s, climb_speed_m_s, accel_m_s2, hips_xy)
+    for f in (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.4, 1.7, 2.0):
+        T = max(rest, f * t_acc)
+        if BodyMove(start, end, 0.0, T, v_start, v_end).peak_accel_xy() <= accel_m_s2 * 1.001:
+            return T
+    return max(rest, 2.0 * t_acc)
 
 
 def rotation(pitch: float, yaw: float, roll: float = 0.0) -> np.ndarray:

@@ -49,6 +49,12 @@ class CrawlParams:
     body_accel_m_s2: float = 0.8   # ... and accelerate at most this much (friction at the feet)
     step_clearance_m: float = 0.03
     swing_body_advance: float = 1.0  # how far the body moves during a swing (fraction of possible)
+    # the COM path runs on from move to move (a shift ends at the rate the swing's move begins
+    # with, which starts at the unload; a touch-down does not stop the body) instead of stopping
+    continuous_com: bool = True
+    com_end_rates_m_s: tuple = (0.15, 0.1, 0.07, 0.04)   # a swing's body move may end at these rates
+    com_rate_min_shift_m: float = 0.005             # ... toward a next shift at least this long
+    com_arrive_rates_m_s: tuple = (0.25, 0.2, 0.15, 0.1)   # ... and a shift may end at these
     wait_max_s: float = 1.0
     lift_margin_frac: float = 0.75   # lift-off needs this fraction of the margin, measured
     reach_depth_m: float = 0.04
@@ -86,6 +92,17 @@ class CrawlParams:
     rough_body_accel_m_s2: float = 0.6
     rough_shift_s: float = 0.15
 
+    @property
+    def seat_search_s(self) -> float:
+        """How long a stance foot without ground is lowered before the seat gives up: its wait,
+        then the full depth at the seat's speed."""
+        return self.seat_after_s + self.seat_depth_m / self.seat_speed_m_s
+
+    @property
+    def reflex_give_up_s(self) -> float:
+        """Time without ground after which a foot is re-placed by a reflex step."""
+        return self.seat_search_s + self.reflex_after_s
+
 
 class Crawl:
     """Controller protocol: step(state, t_s) -> JointCommand, done."""
@@ -115,6 +132,7 @@ class Crawl:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if threaded_planner else None
         self._grid: FootholdGrid | None = None
         self._grid_raw: FootholdGrid | None = None     # the map's grid, before the holes
+        self._grid_key: tuple | None = None            # (map version, holes) self._grid is for
         self.holes: list[tuple] = []         # where stance feet found no ground (world xy)
         self._future: Future | None = None
         self._plan: Plan | None = None
@@ -177,12 +195,14 @@ class Crawl:
         self._t_prev: float | None = None
         self.lost_feet = 0
         self.shifts_held = 0           # COG shifts stopped for a stance foot without ground
+        self.shift_held_s = 0.0        # ... and how long they were held, all told
         self._holding = False          # loaded on four feet, waiting for a (fresh) map
         self._best_x, self._best_step = -math.inf, 0
         self._reach_depth = params.reach_depth_m
         self._unseated: tuple | None = None   # (leg, t): a swing that ended without ground
         self._shift_held: tuple | None = None  # (goal, t): a shift stopped for a lost foot
         self._held_shift_t = -math.inf          # start of the last shift that was held
+        self._swing_move: BodyMove | None = None   # the coming swing's body move, from the shift's goal
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -191,10 +211,16 @@ class Crawl:
         self._foothold_grid()
 
     def _foothold_grid(self) -> FootholdGrid:
+        """The newest map's grid with the holes struck off. Built on the planner thread (and once
+        before the loop); the tick only reads self._grid, which this replaces whole."""
         snap = self.map_source.latest()
+        holes = tuple(self.holes)          # the tick appends; a snapshot of it keys the grid
         if self._grid_raw is None or self._grid_raw.version != snap.version:
             self._grid_raw = foothold_grid(snap, self.weights, previous=self._grid_raw)
-            self._grid = without_discs(self._grid_raw, self.holes, self.p.reflex_hole_m)
+        key = (self._grid_raw.version, len(holes))
+        if key != self._grid_key:
+            self._grid = without_discs(self._grid_raw, holes, self.p.reflex_hole_m)
+            self._grid_key = key
         return self._grid
 
     def close(self) -> None:
@@ -364,11 +390,12 @@ class Crawl:
         elif ph == Phase.SHIFT:
             self._hold_shift(t)
             self._follow_body(t)
-            seq.update(t)
+            if seq.update(t) == Phase.UNLOAD:
+                self._begin_unload(t)
         elif ph == Phase.UNLOAD:
             self._follow_body(t)
             s = min(1.0, seq.elapsed(t) / p.load_s)
-            self.load[seq.leg] = 1.0 - s
+            self.load[seq.leg] = min(self.load[seq.leg], 1.0 - s)
             seq.update(t)
         elif ph == Phase.WAIT:
             self._follow_body(t)
@@ -441,7 +468,7 @@ class Crawl:
         has gone."""
         p, seq = self.p, self.seq
         if self._shift_held is None:
-            if not self._lost.any() or self._held_shift_t == seq.t_phase:
+            if not self._lost_support() or self._held_shift_t == seq.t_phase:
                 return                       # (once a shift: a foot that never finds ground
             self._held_shift_t = seq.t_phase  # is for the reflex step in WAIT)
             self._shift_held = (self.move.end.copy(), t)
@@ -449,8 +476,7 @@ class Crawl:
             self.body_rate = np.zeros(6)
             self.shifts_held += 1
         goal, t0 = self._shift_held
-        lowered = p.seat_after_s + p.seat_depth_m / p.seat_speed_m_s
-        if self._lost.any() and t - t0 < lowered:
+        if self._lost_support() and t - t0 < p.seat_search_s:
             seq.shift_s = seq.elapsed(t) + 0.1          # the shift does not end while held
             return
         dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
@@ -458,6 +484,15 @@ class Crawl:
         self.move = BodyMove(self.body_vec, goal, t, dur)
         seq.shift_s = seq.elapsed(t) + dur
         self._shift_held = None
+        self.shift_held_s += t - t0
+
+    def _lost_support(self) -> bool:
+        """A foot of the coming swing's support triangle is without ground. The leg about to
+        swing is not one of them (the shift carries the COM away from it; in a reflex step it is
+        the foot that lost its ground, and holding the shift for it would only wait out the seat)."""
+        lost = self._lost
+        leg = self.seq.leg
+        return bool(lost[:leg].any() or lost[leg + 1:].any())
 
     def _seated(self, state: RobotState, t: float) -> bool:
         """After a swing that found no ground: the next step waits until the foot has it (the
@@ -468,8 +503,7 @@ class Crawl:
         if t - self._no_contact_t[leg] >= p.stance_contact_s:
             self._unseated = None
             return True
-        lowered = p.seat_after_s + p.seat_depth_m / p.seat_speed_m_s + p.reflex_after_s
-        if t - t0 >= lowered and self.seq.reflex_leg is None:
+        if t - t0 >= p.reflex_give_up_s and self.seq.reflex_leg is None:
             self._unseated = None
             self._start_reflex(leg, t)
         return False
@@ -479,9 +513,8 @@ class Crawl:
         p = self.p
         if not p.reflex or self.seq.reflex_leg is not None:
             return None
-        lowered = p.seat_after_s + p.seat_depth_m / p.seat_speed_m_s + p.reflex_after_s
         for j in others:
-            if self._lost[j] and t - self._contact_t[j] >= lowered:
+            if self._lost[j] and t - self._contact_t[j] >= p.reflex_give_up_s:
                 return j
         return None
 
@@ -490,8 +523,8 @@ class Crawl:
         around the lost foothold is struck off, and the lost leg steps (planned from where the feet
         are) before the gait order goes on."""
         est = self.est
+        # the reflex plan's grid build strikes it off (the planner thread, not the tick)
         self.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1])))
-        self._grid = without_discs(self._grid_raw, self.holes, self.p.reflex_hole_m)
         log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
         self.seq.begin_reflex(leg, t)
         # planned as if it were the leg's turn: with no stride, the hole struck off leaves a
@@ -520,8 +553,16 @@ class Crawl:
         return support_margin(com[:2], tri)
 
     def _follow_body(self, t: float) -> None:
-        if self.move is not None:
-            self.body_vec, self.body_rate = self.move.eval(t)
+        m = self.move
+        if m is None:
+            return
+        if m.m1 is not None and m.m1.any() and m.finished(t):
+            # it ended at a rate and nothing took over (a late touch-down, a wait): brake within
+            # the acceleration limit, a few millimetres on along the way it was going
+            v = m.m1 / m.duration
+            tau = max(0.02, 1.5 * math.hypot(v[0], v[1]) / self._accel)
+            m = self.move = BodyMove(m.end, m.end + v * (0.5 * tau), m.t0 + m.duration, tau, v)
+        self.body_vec, self.body_rate = m.eval(t)
 
     def _start_step(self, t: float) -> None:
         p, seq, est = self.p, self.seq, self.est
@@ -566,7 +607,7 @@ class Crawl:
             return
         z_now, pitch_now, roll_now = self._pose_for(feet)
         z_after, pitch_after, roll_after = self._pose_for(after)
-        goal_xy = self._body_for_com(target_com, com_now, self.feet_cmd_world)
+        goal_xy = self._body_for_com(target_com, com_now)
         pitch_goal = 0.5 * (pitch_now + pitch_after)
         roll_goal = 0.5 * (roll_now + roll_after)
         z_reach = min(bodymod.reach_max_z(feet, pitch_goal, self.geo.foot_radius_m, roll_goal),
@@ -576,14 +617,45 @@ class Crawl:
         z_goal = self.planner.clear_legs_z(self._grid, feet, goal_xy, pitch_goal, z_goal, z_reach,
                                            roll=roll_goal)
         goal = np.array([goal_xy[0], goal_xy[1], z_goal, pitch_goal, self.start_yaw, roll_goal])
-        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
-                                     p.climb_speed_m_s, self._accel, self.geo.hips[:, :2])
-        self.move = BodyMove(self.body_vec, goal, t, dur)
         self._step_after = after
         self._step_tri = tri
         self._step_target_com = target_com
         self.min_margin_planned = min(self.min_margin_planned, support_margin(target_com, tri))
+        # The swing's body move (from the shift's goal on, through the unload and the swing) is
+        # planned now, so the shift can end at the rate that move begins with: the COM runs on
+        # into the swing instead of stopping in between.
+        if p.continuous_com and self._no_shift(goal):
+            # the body is (nearly) where the swing needs it: no shift, it runs on into the
+            # swing's move (planned at the unload from where it is)
+            self._swing_move = None
+            seq.begin_step(t, 0.0)
+            return
+        d = goal - self.body_vec
+        n = math.hypot(d[0], d[1])
+        arrive = None
+        if n > p.com_rate_min_shift_m:
+            arrive = np.zeros(6)
+            arrive[:2] = d[:2] / n
+        options = self._swing_body_move(goal, leg, step.target, arrive_dir=arrive)
+        v_now = self.body_rate.copy() if p.continuous_com else None
+        best = None
+        for m in options:
+            v_goal = None if not m.m0.any() else m.m0 / m.duration
+            dur = bodymod.moving_duration(self.body_vec, goal, v_now, v_goal, self._shift_s,
+                                          p.body_speed_m_s, p.climb_speed_m_s, self._accel,
+                                          self.geo.hips[:, :2])
+            if best is None or dur < best[0] - 1e-9:
+                best = (dur, m, v_goal)
+        dur, self._swing_move, v_goal = best
+        self.move = BodyMove(self.body_vec, goal, t, dur, v_now, v_goal)
         seq.begin_step(t, dur)
+
+    def _no_shift(self, goal: np.ndarray) -> bool:
+        """The shift's goal is within a few millimetres (and hundredths of a radian) of where
+        the body's present move takes it."""
+        end = self.move.end if self.move is not None else self.body_vec
+        d = np.abs(goal - end)
+        return bool(math.hypot(d[0], d[1]) < 0.003 and d[2] < 0.002 and (d[3:] < 0.01).all())
 
     def _reshift(self, t: float) -> None:
         """The measured COM fell short: move the COG to the safest point of the triangle."""
@@ -597,29 +669,70 @@ class Crawl:
         com_des = self.body_vec[:2] + self._com_offset()
         aim = target_com + (com_des - com_meas)
         goal = self.body_vec.copy()
-        goal[:2] = self._body_for_com(aim, com_des, self.feet_cmd_world)
-        dur = bodymod.shift_duration(self.body_vec, goal, self._shift_s, p.body_speed_m_s,
-                                     p.climb_speed_m_s, self._accel, self.geo.hips[:, :2])
-        self.move = BodyMove(self.body_vec, goal, t, dur)
+        goal[:2] = self._body_for_com(aim, com_des)
+        v_now = self.body_rate.copy() if p.continuous_com else None
+        dur = bodymod.moving_duration(self.body_vec, goal, v_now, None, self._shift_s,
+                                      p.body_speed_m_s, p.climb_speed_m_s, self._accel,
+                                      self.geo.hips[:, :2])
+        self.move = BodyMove(self.body_vec, goal, t, dur, v_now)
         self.seq.shift_s = dur
+        self._swing_move = None            # planned again from where this shift ends
+
+    def _begin_unload(self, t: float) -> None:
+        """The shift is done: the body goes on into the swing's move (the unload, any wait for
+        the measured margin and the swing itself all run on it)."""
+        if not self.p.continuous_com:
+            return                     # the body waits, still, for the lift-off (_start_swing)
+        m = self._swing_move
+        prev = self.move
+        if m is not None and np.array_equal(self.body_vec, m.start) and prev.finished(t):
+            # on from the shift's exact end (the tick after it), at the rate it ended with
+            t_end = prev.t0 + prev.duration
+            t0 = t_end if t - t_end <= 0.004 else t
+        else:
+            m = self._swing_body_move(self.body_vec, self.seq.leg, self._plan.steps[0].target,
+                                      v_start=self.body_rate.copy())[0]
+            t0 = t
+        self.move = BodyMove(m.start, m.end, t0, m.duration,
+                             None if m.m0 is None else m.m0 / m.duration,
+                             None if m.m1 is None else m.m1 / m.duration)
+        self._swing_move = None
 
     def _start_swing(self, t: float) -> None:
         p, seq, est = self.p, self.seq, self.est
         leg = seq.leg
         step = self._plan.steps[0]
-        grid = self._grid
         start = est.feet_world[leg].copy()
         if seq.reflex_leg is not None:
             start = self.feet_cmd_world[leg].copy()     # lowered into the hole, not the foothold
             self._seat_dz[leg] = 0.0
         target = step.target.copy()
         target[2] -= p.press_m
-        top = grid.max_height_along(start[:2], target[:2], 0.02)
+        top = self._grid.max_height_along(start[:2], target[:2], 0.02)
         apex = apex_height(top, start[2], target[2], p.step_clearance_m, self.geo.foot_radius_m)
         self.swing = SwingPath(start, target, apex, t, self._swing_s)
         self.swing_pos, self.swing_vel = start, np.zeros(3)
-        # During the swing the body moves, inside the same support triangle, toward the next
-        # swing's support triangle (from the plan's next step), so the next shift is short.
+        if not p.continuous_com:
+            m = self._swing_move
+            if m is None or not np.array_equal(self.body_vec, m.start):
+                m = self._swing_body_move(self.body_vec, leg, step.target)[0]
+            self.move = BodyMove(self.body_vec, m.end, t, m.duration)
+            self._swing_move = None
+
+    def _swing_body_move(self, b0: np.ndarray, leg: int, step_target: np.ndarray,
+                         v_start=None, arrive_dir=None) -> list[BodyMove]:
+        """The body's move for the coming unload and swing, from pose b0 (the shift's goal).
+
+        During the swing the body moves, inside the same support triangle, toward the next
+        swing's support triangle (from the plan's next step), so the next shift is short; as far
+        as the acceleration limit allows (the segment stays in the triangle). Options: the
+        move beginning at v_start (given), or at rest and at 1.5, 1 or 0.5 of the segment's
+        mean rate along it (for the shift before it to end at; the first is the one from rest)."""
+        p = self.p
+        grid = self._grid
+        start = self.est.feet_world[leg]
+        target = np.asarray(step_target, float).copy()
+        target[2] -= p.press_m
         tri = self._step_tri
         nxt = self._next_support()
         if nxt is not None:
@@ -632,32 +745,101 @@ class Crawl:
             end_com = cog_target(tri, aim, p.margin_m)
         if end_com is None:
             end_com = np.asarray(self._step_target_com, float)
+        com_now = b0[:2] + self._com_offset(b0)
+        com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
+        if p.continuous_com and nxt is not None:
+            # where this swing's and the next one's triangles overlap (both with the margin), the
+            # nearest point of the overlap: the next swing then needs no shift at all
+            inner, inner_next = (inset_triangle(tri, p.margin_m + p.margin_buffer_m),
+                                 inset_triangle(nxt, p.margin_m + p.margin_buffer_m))
+            if inner is not None and inner_next is not None:
+                both = bodymod.clip_convex(inner, inner_next)
+                if len(both) >= 3:
+                    end_com = bodymod.nearest_in_polygon(com_end_feet, both)
         z_after, pitch_after, roll_after = self._pose_for(self._step_after)
         # with the swing foot at its target, where must the body be for the COM to be at end_com
-        feet_end = self.feet_cmd_world.copy()
-        feet_end[leg] = target
-        com_now = self.body_vec[:2] + self._com_offset()
-        com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
-        end_xy = self._body_for_com(end_com, com_end_feet, feet_end)
+        end_xy = self._body_for_com(end_com, com_end_feet, b0)
         z_reach = bodymod.reach_max_z(self._step_after, pitch_after, self.geo.foot_radius_m,
                                       roll_after)
         z_after = max(z_after, min(self._belly_z(end_xy, pitch_after, roll_after), z_reach))
         z_after = self.planner.clear_legs_z(grid, self._step_after, end_xy, pitch_after, z_after,
                                             z_reach, roll=roll_after)
         end = np.array([end_xy[0], end_xy[1], z_after, pitch_after, self.start_yaw, roll_after])
-        # as far as the acceleration limit allows in one swing (the segment stays in the triangle)
-        d = math.hypot(end[0] - self.body_vec[0], end[1] - self.body_vec[1])
-        d_max = self._accel * self._swing_s ** 2 / bodymod.MIN_JERK_PEAK_ACC
-        if d > d_max:
-            f = d_max / d
-            end[:2] = self.body_vec[:2] + (end[:2] - self.body_vec[:2]) * f
-            end_com = com_end_feet + (end[:2] - self.body_vec[:2]) * (1.0 - self._com_gain)
-        self.move = BodyMove(self.body_vec, end, t, self._swing_s)
         self.min_margin_planned = min(self.min_margin_planned, support_margin(end_com, tri))
+        if not p.continuous_com:
+            # as far as the acceleration limit allows in one swing, from rest to rest
+            d = math.hypot(end[0] - b0[0], end[1] - b0[1])
+            d_max = self._accel * self._swing_s ** 2 / bodymod.MIN_JERK_PEAK_ACC
+            if d > d_max:
+                end[:2] = b0[:2] + (end[:2] - b0[:2]) * (d_max / d)
+            return [BodyMove(b0, end, 0.0, self._swing_s)]
+        # It runs from the unload to the next step's start (unload, swing, load) and ends at a
+        # rate toward where the next shift goes (that shift begins at it); as far toward its end
+        # point, and as fast at its end, as the acceleration limit allows.
+        T = self._swing_s + 2 * p.load_s
+        u = None
+        if nxt is not None:
+            nxt_com = cog_target(nxt, end_com, p.margin_m + p.margin_buffer_m)
+            if nxt_com is not None:
+                dcom = nxt_com - end_com
+                n = math.hypot(dcom[0], dcom[1])
+                if n > p.com_rate_min_shift_m:
+                    u = np.zeros(6)
+                    u[:2] = dcom / n
+        ends = (p.com_end_rates_m_s if u is not None else ()) + (0.0,)
+        v0 = np.zeros(6) if v_start is None else np.asarray(v_start, float)
+        foot_com = self._com_gain_leg * (target[:2] - start[:2])
+        s = np.linspace(0.0, 1.0, 9)
+        sigma = np.clip((s - 0.2) / 0.6, 0.0, 1.0)[:, None]     # the swing foot's travel
+        floor = p.margin_m + 0.5 * p.margin_buffer_m
 
-    def _body_for_com(self, com_target, com_now, feet_world) -> np.ndarray:
-        """Body xy that puts the COM at com_target, the feet fixed: the legs trail the body."""
-        return self.body_vec[:2] + (np.asarray(com_target) - com_now) / (1.0 - self._com_gain)
+        def ok(m: BodyMove, check_path: bool = True) -> bool:
+            if m.peak_accel_xy() > self._accel * 1.001:
+                return False
+            if not check_path:
+                return True
+            path = m.samples(len(s))[:, :2]
+            com = com_now + foot_com * sigma + (path - b0[:2]) * (1.0 - self._com_gain)
+            if m.m1 is not None and m.m1.any():
+                # where the brake (_follow_body) would take it if the swing ran late
+                v = m.m1[:2] / m.duration
+                tau = max(0.02, 1.5 * math.hypot(v[0], v[1]) / self._accel)
+                com = np.vstack([com, com[-1] + v * (0.5 * tau) * (1.0 - self._com_gain)])
+            return bool(bodymod.support_margins(com, tri).min() >= floor)
+
+        best = None
+        for f in (1.0, 0.8, 0.64, 0.5, 0.4, 0.3, 0.2):
+            e = end.copy()
+            e[:2] = b0[:2] + (end[:2] - b0[:2]) * f
+            for v in ends:
+                m = BodyMove(b0, e, 0.0, T, v0, None if v == 0.0 else u * v)
+                if ok(m, check_path=v != 0.0):
+                    best = m
+                    break
+            if best is not None:
+                break
+        if best is None:
+            best = m
+        out = [best]
+        if v_start is None:
+            # faster at its start, the shift before it ending at that rate (the caller picks):
+            # along the move, or on along the shift's way (the body swinging on into the triangle
+            # and back while the foot is in the air)
+            v1 = None if best.m1 is None else best.m1 / T
+            starts = [(best.end - b0) * (k / T) for k in (1.5, 1.0, 0.5)]
+            if arrive_dir is not None:
+                starts += [arrive_dir * v for v in p.com_arrive_rates_m_s]
+            for v in starts:
+                m = BodyMove(b0, best.end, 0.0, T, v, v1)
+                if ok(m):
+                    out.append(m)
+        return out
+
+    def _body_for_com(self, com_target, com_now, b0=None) -> np.ndarray:
+        """Body xy that puts the COM at com_target, the feet fixed: the legs trail the body
+        (com_now: the COM with the body at b0, default the commanded pose)."""
+        b0 = self.body_vec if b0 is None else b0
+        return b0[:2] + (np.asarray(com_target) - com_now) / (1.0 - self._com_gain)
 
     def _belly_z(self, body_xy, pitch: float, roll: float = 0.0) -> float:
         """Lowest body height at body_xy that keeps the trunk off the rocks (the map)."""
@@ -670,10 +852,12 @@ class Crawl:
         return body_pose_from_feet(feet_world, p.body_height_m, self.geo.foot_radius_m,
                                    p.max_pitch_rad, p.max_roll_rad)
 
-    def _com_offset(self) -> np.ndarray:
-        """COM minus body origin, world xy, for the commanded feet."""
-        R = rotation(self.body_vec[3], self.body_vec[4], self.body_vec[5])
-        return (R @ com_body(self._feet_cmd_body(), self.geo))[:2]
+    def _com_offset(self, b0=None) -> np.ndarray:
+        """COM minus body origin, world xy, for the commanded feet (body at pose b0, default
+        the commanded pose)."""
+        b0 = self.body_vec if b0 is None else b0
+        R = rotation(b0[3], b0[4], b0[5])
+        return (R @ com_body((self.feet_cmd_world - b0[:3]) @ R, self.geo))[:2]
 
     def _next_support(self) -> np.ndarray | None:
         """Support triangle (3, 2) of the swing after this one, from the plan's next step."""
@@ -687,8 +871,9 @@ class Crawl:
     def _touchdown(self, leg: int, t: float) -> None:
         self.est.touchdown(leg, self._feet_meas[leg])
         self.load[leg] = 0.0
-        self.move = BodyMove(self.body_vec, self.body_vec, t, 1e-3)
-        self.body_rate = np.zeros(6)
+        if not self.p.continuous_com:
+            self.move = BodyMove(self.body_vec, self.body_vec, t, 1e-3)
+            self.body_rate = np.zeros(6)
         self._submit_plan()
 
     def _finish(self, t: float, reason: str) -> None:
@@ -801,6 +986,7 @@ class Crawl:
             "lost_stance_feet": self.lost_feet,
             "reflex_steps": self.seq.reflex_steps,
             "shifts_held": self.shifts_held,
+            "shift_held_s": self.shift_held_s,
             "odometry_reanchors": self.est.reanchors if self.est is not None else 0,
             "clamped_values": self.clamped,
             "unreachable_ticks": self.unreachable_ticks,

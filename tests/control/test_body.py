@@ -140,3 +140,57 @@ def test_a_body_that_pitches_or_rolls_moves_as_slowly_as_its_hips_climb():
     both = nose.copy()
     both[2] += 0.03
     assert shift_duration(start, both, 0.1, 0.2, climb, hips_xy=hips) >= 0.03 / climb
+
+
+def test_a_move_with_end_rates_starts_and_ends_at_them_and_its_peak_acceleration_is_the_sampled_one():
+    from control.body import BodyMove
+    a = np.zeros(6)
+    b = np.array([0.05, 0.02, 0.01, 0.02, 0.0, 0.01])
+    v0 = np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    v1 = np.array([0.0, 0.2, 0.0, 0.0, 0.0, 0.0])
+    m = BodyMove(a, b, 1.0, 0.4, v0, v1)
+    p0, r0 = m.eval(1.0)
+    p1, r1 = m.eval(1.4 - 1e-9)
+    assert np.allclose(p0, a) and np.allclose(r0, v0)
+    assert np.allclose(p1, b, atol=1e-9) and np.allclose(r1, v1, atol=1e-6)
+    assert np.allclose(m.eval(2.0)[0], b)                  # it stays at its end after it
+    ts = np.linspace(1.0, 1.4, 4001)
+    P = np.array([m.eval(t)[0] for t in ts])
+    dt = ts[1] - ts[0]
+    assert np.allclose(np.gradient(P, dt, axis=0)[5:-5], np.array([m.eval(t)[1] for t in ts])[5:-5],
+                       atol=1e-4)
+    acc = np.diff(P[:, :2], 2, axis=0) / dt ** 2
+    assert abs(np.hypot(*acc.T).max() - m.peak_accel_xy()) < 0.01 * m.peak_accel_xy()
+    # from rest to rest it is the minimum-jerk blend
+    r = BodyMove(a, b, 0.0, 0.4)
+    z = BodyMove(a, b, 0.0, 0.4, np.zeros(6), np.zeros(6))
+    for t in (0.05, 0.2, 0.33):
+        assert np.allclose(r.eval(t)[0], z.eval(t)[0]) and np.allclose(r.eval(t)[1], z.eval(t)[1])
+
+
+def test_a_move_that_starts_at_the_rate_toward_its_goal_is_shorter_within_the_same_acceleration():
+    from control.body import BodyMove, moving_duration
+    a = np.zeros(6)
+    b = np.array([0.07, 0.0, 0.0, 0.0, 0.0, 0.0])
+    rest = shift_duration(a, b, 0.1, 0.3, 0.05, 1.5)
+    v = np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.0])
+    on = moving_duration(a, b, v, None, 0.1, 0.3, 0.05, 1.5)
+    back = moving_duration(a, b, -v, None, 0.1, 0.3, 0.05, 1.5)
+    assert on < 0.95 * rest < rest < back
+    assert BodyMove(a, b, 0.0, on, v).peak_accel_xy() <= 1.5 * 1.001
+    assert math.isclose(moving_duration(a, b, None, None, 0.1, 0.3, 0.05, 1.5), rest, rel_tol=0.15)
+
+
+def test_clipping_two_triangles_and_the_nearest_point_of_the_overlap():
+    from control.body import clip_convex, nearest_in_polygon, support_margins
+    tri = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    other = np.array([[0.5, 0.5], [-1.0, 0.5], [0.5, -1.0]])     # the other winding
+    both = clip_convex(tri, other)
+    area = 0.5 * abs(np.sum(both[:, 0] * np.roll(both[:, 1], -1) - np.roll(both[:, 0], -1) * both[:, 1]))
+    assert math.isclose(area, 0.25)                               # the square [0, 0.5]²
+    assert len(clip_convex(tri, tri + 5.0)) == 0
+    assert np.allclose(nearest_in_polygon([1.0, 1.0], tri), [0.5, 0.5])
+    assert np.allclose(nearest_in_polygon([0.1, 0.2], tri), [0.1, 0.2])
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.5, 1.5, (50, 2))
+    assert np.allclose(support_margins(pts, tri), [support_margin(p, tri) for p in pts])
