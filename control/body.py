@@ -479,3 +479,9 @@ def rotation(pitch: float, yaw: float, roll: float = 0.0) -> np.ndarray:
     return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
                      [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
                      [-sp, cp * sr, cp * cr]])
+
+
+def warmup() -> None:
+    """Compile (or load from cache) the tick's load split (registered in runtime.warmup)."""
+    feet = np.array([[0.1, 0.07, 0.0], [0.1, -0.07, 0.0], [-0.1, 0.07, 0.0], [-0.1, -0.07, 0.0]])
+    load_split_kernel(0.0, 0.0, feet, np.ones(4), 27.0, np.zeros(4))

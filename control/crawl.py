@@ -25,7 +25,7 @@ from control.estimator import DeadReckoning
 from control.footholds import FootholdGrid, FootholdWeights, foothold_grid, without_discs
 from control.gait import FOUR_FEET, Phase, Sequencer
 from control.kinematics import (LITTLEDOG, com_body, com_feet_gain, fk_jac_kernel, forward, geometry_array,
-                                leg_command_kernel, warm_kernels)
+                                leg_command_kernel)
 from control.planner import FootstepPlanner, Plan, PlannerParams, choose_route_y
 from control.standup import REST_Q, gains
 from control.swing import SwingPath, apex_height
@@ -54,6 +54,7 @@ class CrawlParams:
     continuous_com: bool = True
     com_end_rates_m_s: tuple = (0.15, 0.1, 0.07, 0.04)   # a swing's body move may end at these rates
     com_rate_min_shift_m: float = 0.005             # ... toward a next shift at least this long
+    no_shift_climb_m: float = 0.01   # no shift when the body is there but for this much hip height
     com_arrive_rates_m_s: tuple = (0.25, 0.2, 0.15, 0.1)   # ... and a shift may end at these
     wait_max_s: float = 1.0
     lift_margin_frac: float = 0.75   # lift-off needs this fraction of the margin, measured
@@ -88,8 +89,8 @@ class CrawlParams:
     # crawl takes shorter, slower steps: the legs work nearer their torque limits there
     rough_height_m: float = 0.025
     rough_stride_m: float = 0.08
-    rough_swing_s: float = 0.4
-    rough_body_accel_m_s2: float = 0.6
+    rough_swing_s: float = 0.3
+    rough_body_accel_m_s2: float = 1.0
     rough_shift_s: float = 0.15
 
     @property
@@ -206,8 +207,8 @@ class Crawl:
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
-        """Compile the kernels and build the first foothold grid before the loop starts."""
-        warm_kernels()
+        """Build the first foothold grid before the loop starts (the kernels are
+        runtime.warmup's: the caller warms its CONTROL_MODULES first)."""
         self._foothold_grid()
 
     def _foothold_grid(self) -> FootholdGrid:
@@ -651,11 +652,18 @@ class Crawl:
         seq.begin_step(t, dur)
 
     def _no_shift(self, goal: np.ndarray) -> bool:
-        """The shift's goal is within a few millimetres (and hundredths of a radian) of where
-        the body's present move takes it."""
+        """The shift's goal is within a few millimetres of where the body's present move takes
+        it, and no hip's height changes by more than a centimetre (the swing's move makes the
+        body's height and attitude changes, within the climb rate over its time)."""
         end = self.move.end if self.move is not None else self.body_vec
-        d = np.abs(goal - end)
-        return bool(math.hypot(d[0], d[1]) < 0.003 and d[2] < 0.002 and (d[3:] < 0.01).all())
+        d = goal - end
+        if math.hypot(d[0], d[1]) >= 0.003:
+            return False
+        h = self.geo.hips[:, :2]
+
+        def hip_z(v):
+            return v[2] - math.sin(v[3]) * h[:, 0] + math.cos(v[3]) * math.sin(v[5]) * h[:, 1]
+        return float(np.abs(hip_z(goal) - hip_z(end)).max()) < self.p.no_shift_climb_m
 
     def _reshift(self, t: float) -> None:
         """The measured COM fell short: move the COG to the safest point of the triangle."""

@@ -226,3 +226,13 @@ class DeadReckoning:
             self._cal_pos = self._cal_pos + step[:3]     # a correction is no progress
         if frac >= 1.0:
             self._corr_from = None
+
+
+def warmup() -> None:
+    """Compile (or load from cache) the odometry kernels (registered in runtime.warmup)."""
+    from control.kinematics import HOME_Q, forward
+    feet = forward(HOME_Q)
+    q = np.zeros(12)
+    odometry_kernel(feet, np.eye(3), q, np.ones(4, dtype=np.bool_), feet.copy(),
+                    np.zeros((4, 2)), 0.01, feet.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4))
+    move_world_kernel(feet.copy(), feet.copy(), np.zeros(3), np.zeros(3), 0.0, np.eye(3), True)

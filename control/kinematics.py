@@ -303,8 +303,8 @@ def leg_gravity_kernel(q, g, m, tau):
 
 
 def warm_kernels() -> None:
-    """Compile (or load from cache) every per-tick kernel before any control loop starts (the
-    footstep planner's are control.planner's own warm-up; runtime.warmup registers both)."""
+    """Compile (or load from cache) this module's per-tick kernels before a control loop starts
+    (registered in runtime.warmup with control.body's, control.estimator's and the planner's)."""
     g = geometry_array()
     feet = forward(HOME_Q)
     q, qd, tau = np.zeros(12), np.zeros(12), np.zeros(12)
@@ -315,10 +315,3 @@ def warm_kernels() -> None:
                        J, tmp, ok)
     leg_gravity_kernel(q, g, link_masses(), tau)
     fk_jac_kernel(q, g, tmp, J)        # the crawl's measured feet; inside the leg command it is inlined
-    from control.body import load_split_kernel
-    from control.estimator import odometry_kernel
-    load_split_kernel(0.0, 0.0, feet[:, :2].copy(), np.ones(4), 27.0, np.zeros(4))
-    odometry_kernel(feet, np.eye(3), q, np.ones(4, dtype=np.bool_), feet.copy(),
-                    np.zeros((4, 2)), 0.01, feet.copy(), np.zeros((4, 2)), np.zeros(3), np.zeros(4))
-    from control.estimator import move_world_kernel
-    move_world_kernel(feet.copy(), feet.copy(), np.zeros(3), np.zeros(3), 0.0, np.eye(3), True)

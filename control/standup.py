@@ -44,9 +44,6 @@ class StandUp:
         self._J, self._tmp = np.zeros((N_LEGS, 3, 3)), np.zeros((N_LEGS, 3))
         self._ok = np.zeros(N_LEGS, dtype=np.bool_)
         self.clamped = 0
-        # compiled (or loaded from numba's cache) here, before any loop runs this controller
-        from control.kinematics import warm_kernels
-        warm_kernels()
         self.rest_feet = forward(REST_Q, geo)
         # Rise straight up: feet keep the rest pose's footprint, so nothing slides under friction.
         self.stand_feet = self.rest_feet.copy()

@@ -131,6 +131,8 @@ def build_standup(cfg: Config, hold_s: float | None = None):
     """The stand-up behaviour; hold_s overrides [control] hold_s (math.inf: until request_sit)."""
     from control.standup import StandUp
     from firmware_iface.robot import BODY
+    from runtime.warmup import TICK_MODULES, warm_all
+    warm_all(TICK_MODULES)          # its kernels compiled (or loaded) before any loop runs it
     c = cfg.control
     hold = c.hold_s if hold_s is None else hold_s
     return StandUp(cfg.gait.body_height_m, c.stand_s, hold, c.sit_s, c.kp, c.kd,

@@ -296,8 +296,8 @@ class GaitConfig:
     rough_height_m: float = param(0.025, unit="m", lo=0.0, hi=0.5,
                                   doc="terrain height span around the robot above which it steps as on rough ground")
     rough_stride_m: float = param(0.08, unit="m", lo=0.0, hi=0.2, doc="stride on rough ground")
-    rough_swing_s: float = param(0.4, unit="s", lo=0.05, hi=5.0, doc="swing duration on rough ground")
-    rough_body_accel_m_s2: float = param(0.6, unit="m/s²", lo=0.05, hi=10.0,
+    rough_swing_s: float = param(0.3, unit="s", lo=0.05, hi=5.0, doc="swing duration on rough ground")
+    rough_body_accel_m_s2: float = param(1.0, unit="m/s²", lo=0.05, hi=10.0,
                                          doc="peak body acceleration on rough ground")
     rough_shift_s: float = param(0.15, unit="s", lo=0.01, hi=5.0,
                                  doc="shortest COG shift on rough ground")

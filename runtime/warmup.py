@@ -16,7 +16,9 @@ log = logging.getLogger(__name__)
 
 # Modules with numba kernels, each exposing warmup(). Keep in import order of cost (cheap first).
 KERNEL_MODULES: tuple[str, ...] = (
-    "control.kinematics:warm_kernels",     # the crawl's per-tick kernels
+    "control.kinematics:warm_kernels",     # the controllers' per-tick kernels: legs,
+    "control.body",                        # ... the load split,
+    "control.estimator",                   # ... the leg odometry
     "control.planner",                     # the footstep planner's candidate checks
     "perception.heightmap",                # clouds, NN index, ICP, fusion, line-of-sight bound
     "perception.fill_terrain",
@@ -24,8 +26,10 @@ KERNEL_MODULES: tuple[str, ...] = (
 )
 
 
-# The control stack's share of the registry: what a crawl needs before its first tick.
-CONTROL_MODULES: tuple[str, ...] = KERNEL_MODULES[:2]
+# What a controller's tick needs (the stand-up's, the crawl's), and the control stack's share of
+# the registry: what a crawl needs before its first tick (the tick's and the planner's).
+TICK_MODULES: tuple[str, ...] = KERNEL_MODULES[:3]
+CONTROL_MODULES: tuple[str, ...] = KERNEL_MODULES[:4]
 
 
 # The project's packages, whose module-level kernels `kernel_signatures` counts.
