@@ -414,17 +414,33 @@ class BodyMove:
 
     def samples(self, n: int = 11) -> np.ndarray:
         """Poses (n, 6) at evenly spaced phases from start to end."""
-        return np.array([self.eval(self.t0 + self.duration * k / (n - 1))[0] for k in range(n)])
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        s3 = s ** 3
+        out = self.start + self.delta * (10 * s3 - 15 * s3 * s + 6 * s3 * s * s)
+        if self.m0 is not None:
+            out = out + self.m0 * (s - 6 * s3 + 8 * s3 * s - 3 * s3 * s * s)
+        if self.m1 is not None:
+            out = out + self.m1 * (-4 * s3 + 7 * s3 * s - 3 * s3 * s * s)
+        return out
 
     def peak_accel_xy(self) -> float:
         """Largest horizontal acceleration (m/s²) along the move (sampled at 21 phases)."""
-        s = np.linspace(0.0, 1.0, 21)[:, None]
-        a = self.delta[:2] * (60 * s - 180 * s ** 2 + 120 * s ** 3)
-        if self.m0 is not None:
-            a = a + self.m0[:2] * (-36 * s + 96 * s ** 2 - 60 * s ** 3)
-        if self.m1 is not None:
-            a = a + self.m1[:2] * (-24 * s + 84 * s ** 2 - 60 * s ** 3)
-        return float(np.hypot(a[:, 0], a[:, 1]).max()) / self.duration ** 2
+        # per axis the acceleration is c1 s + c2 s² + c3 s³ (scalar code: this runs in the tick,
+        # a few dozen times when a step begins, where numpy's per-call cost would dominate)
+        c = []
+        for k in (0, 1):
+            d = float(self.delta[k])
+            u = 0.0 if self.m0 is None else float(self.m0[k])
+            w = 0.0 if self.m1 is None else float(self.m1[k])
+            c.append((60 * d - 36 * u - 24 * w, -180 * d + 96 * u + 84 * w, 120 * d - 60 * u - 60 * w))
+        (x1, x2, x3), (y1, y2, y3) = c
+        best = 0.0
+        for i in range(21):
+            s = i / 20
+            ax = s * (x1 + s * (x2 + s * x3))
+            ay = s * (y1 + s * (y2 + s * y3))
+            best = max(best, ax * ax + ay * ay)
+        return math.sqrt(best) / self.duration ** 2
 
     def finished(self, t_s: float) -> bool:
         return t_s - self.t0 >= self.duration
