@@ -92,6 +92,11 @@ class CrawlParams:
     rough_swing_s: float = 0.3
     rough_body_accel_m_s2: float = 1.0
     rough_shift_s: float = 0.15
+    # ... and over the roughest (a span above very_rough_height_m: the 12 cm boards) slower still:
+    # there the faster rough-ground swings fell and stranded the trunk more often
+    very_rough_height_m: float = 0.065
+    very_rough_swing_s: float = 0.4
+    very_rough_body_accel_m_s2: float = 0.6
 
     @property
     def seat_search_s(self) -> float:
@@ -254,6 +259,8 @@ class Crawl:
     def _gait_for(self, rough_m: float) -> tuple[float, float, float, float]:
         """(stride, swing duration, body acceleration, shortest shift) for the terrain."""
         p = self.p
+        if rough_m > p.very_rough_height_m:
+            return p.rough_stride_m, p.very_rough_swing_s, p.very_rough_body_accel_m_s2, p.rough_shift_s
         if rough_m > p.rough_height_m:
             return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2, p.rough_shift_s
         return p.stride_m, p.swing_s, p.body_accel_m_s2, p.shift_s
