@@ -903,10 +903,6 @@ class Crawl:
         self.load[:] = 1.0
 
     # -- command ----------------------------------------------------------------------------------
-    def _feet_cmd_body(self) -> np.ndarray:
-        R = rotation(self.body_vec[3], self.body_vec[4], self.body_vec[5])
-        return (self.feet_cmd_world - self.body_vec[:3]) @ R
-
     def _command(self, t: float) -> JointCommand:
         seq, est = self.seq, self.est
         if seq.phase == Phase.STOP:
