@@ -221,7 +221,14 @@ class StereoParams:
     near_tol_px: float = 2.0
     # a full-resolution match the half pass has no value for is kept where the half pass's
     # values within near_window_px all lie inside the full search (no near surface around it)
-    near_window_px: int = 9
+    # and it lies within their range (near_tol_px); the window must reach across the band the
+    # half pass's own edge mask leaves around a near rock (its 5 px at half resolution plus
+    # the rim: 12 px), or that band's mismatches stay unchecked
+    near_window_px: int = 15
+    near_range_check: bool = True
+    # and it is dropped where a near surface to its right hides its match from the right
+    # camera (the full pass's left-right check cannot see a surface beyond its search)
+    near_shadow: bool = True
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -247,6 +254,8 @@ class StereoMatcher:
             speckleRange=p.speckle_range_px, mode=_MODES[p.mode])
         self.near = None
         if p.near_pass:
+            if p.near_window_px < 1:
+                raise ValueError(f"near_window_px must be >= 1, got {p.near_window_px}")
             if p.near_num_disparities % 16 or p.near_num_disparities <= 0:
                 raise ValueError("near_num_disparities must be a positive multiple of 16, got "
                                  f"{p.near_num_disparities}")
@@ -278,18 +287,36 @@ class StereoMatcher:
         dh = 2.0 * cv2.resize(dh, (w, h), interpolation=cv2.INTER_NEAREST)
         top = self.p.min_disparity + self.p.num_disparities - 8
         ok = np.isfinite(dh)
+        tol = self.p.near_tol_px
         with np.errstate(invalid="ignore"):
-            unchecked = ~ok
-            if self.p.near_window_px > 1:
-                k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
-                around = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
-                unchecked &= (around >= 0) & (around < top)
+            k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
+            hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
+            lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
+            unchecked = ~ok & (hi >= 0) & (hi < top)
+            if self.p.near_range_check:
+                unchecked &= (disp >= lo - tol) & (disp <= hi + tol)
             # contradicted, or unchecked beside a near surface: a near pixel mismatched inside
             # the full search looks like any other, so it is dropped
-            disp[~((np.abs(disp - dh) <= self.p.near_tol_px) | unchecked)] = np.nan
-            near = np.isnan(disp) & (dh >= top)
+            disp[~((np.abs(disp - dh) <= tol) | unchecked)] = np.nan
+            near = ok & (dh >= top)
+            if self.p.near_shadow:
+                disp[self._shadowed(disp, np.where(near, dh, np.nan), tol)] = np.nan
+            near &= np.isnan(disp)
         disp[near] = dh[near]
         return disp
+
+    @staticmethod
+    def _shadowed(disp: np.ndarray, near: np.ndarray, tol: float) -> np.ndarray:
+        """Pixels whose match (column u - d of the right image) a near surface to their right
+        covers: hidden from the right camera. The full pass cannot see that surface (it lies
+        beyond its search), so its left-right check cannot find the occlusion either."""
+        u = np.arange(disp.shape[1], dtype=np.float32)
+        r_near = np.where(np.isfinite(near), u - near, np.inf)
+        # the leftmost right-image column a near surface covers, over the columns to the right
+        cover = np.minimum.accumulate(r_near[:, ::-1], axis=1)[:, ::-1]
+        cover = np.concatenate([cover[:, 1:], np.full((disp.shape[0], 1), np.inf, np.float32)], 1)
+        with np.errstate(invalid="ignore"):
+            return (u - disp) >= cover - tol
 
     def _single(self, l8: np.ndarray, r8: np.ndarray) -> np.ndarray:
         pad = self.p.min_disparity + self.p.num_disparities if self.p.pad_left else 0

@@ -309,3 +309,30 @@ def test_a_near_rock_gets_its_depth_or_none():
     assert got.mean() > 0.5 and np.abs(z[inner][got] - z_rock).max() < 0.002
     g = np.isfinite(z[ground])
     assert g.mean() > 0.7 and np.percentile(np.abs(z[ground][g] - z_ground), 99) < 0.005
+
+
+@pytest.mark.parametrize("d_rock, d_ground, cols, rows", [
+    (160.0, 40.0, (190, 300), (110, 240)),        # to the bottom of the image
+    (180.0, 40.0, (200, 290), (110, 240)),        # 0.09 m
+    (150.0, 40.0, (160, 260), (60, 200)),         # a rock with ground below it too
+])
+def test_the_whole_image_beside_a_near_rock_is_right_or_none(d_rock, d_ground, cols, rows):
+    """Every pixel, not only the rock's inside: the band the half pass's edge mask leaves
+    around the rock, and the ground left of it that the rock hides from the right camera
+    (whose left-right check the full pass cannot make), get their own disparity or none.
+    Only a 2 px band along the rock's outline may take either side's."""
+    left, right, rock = near_rock_pair(d_rock, d_ground, cols, rows)
+    k = np.ones((5, 5), np.uint8)
+    outline = (cv2.dilate(rock.astype(np.uint8), k) > 0) & ~(cv2.erode(rock.astype(np.uint8), k) > 0)
+    d = StereoMatcher(StereoParams()).disparity(left, right)
+    err = np.abs(d - np.where(rock, d_rock, d_ground))
+    got = np.isfinite(d)
+    # 2 px: 1.3 mm on the rock, 2 cm on the ground 0.4 m away (its own matching noise)
+    assert np.count_nonzero(got & ~outline & (err > 2.0)) == 0
+    either = np.minimum(np.abs(d - d_rock), np.abs(d - d_ground))
+    assert np.count_nonzero(got & outline & (either > 2.0)) == 0
+    assert got[rock].mean() > 0.8 and got[:, cols[1] + 8:].mean() > 0.7
+    # without the shadow and range checks, the hidden ground keeps wrong matches
+    loose = StereoMatcher(StereoParams(near_shadow=False, near_range_check=False)).disparity(left, right)
+    bad_loose = np.isfinite(loose) & ~outline & (np.abs(loose - np.where(rock, d_rock, d_ground)) > 2.0)
+    assert np.count_nonzero(bad_loose) > 10
