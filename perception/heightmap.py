@@ -40,13 +40,17 @@ class FusionParams:
     min_var_m2: float = 1e-8         # variance floor of one frame's cell measurement
     bound_stride: int = 2            # every n-th fine point casts a line-of-sight ray
     # Never trust one view: a cell is firm (HeightMap.firm, what the planner may stand on) once
-    # a frame taken at least confirm_baseline_m from the camera of its first observation agrees
-    # with it. A mismatch repeats from the same place, not from elsewhere.
-    confirm_baseline_m: float = 0.02
-    # ... and a cell a sight line passed more than carve_tol_m below is cleared (its height is
-    # proven too high). The sight lines used for this stop carve_shorten_m (horizontally) before
-    # their point, so a wall's cells, whose points spread over the wall's height, are not
-    # cleared by the rays to the wall's own foot (0: no carving)
+    # a frame agrees with it whose sight line to the cell differs by at least confirm_angle_deg
+    # from that of the cell's first observation. A mismatch repeats from the same viewpoint:
+    # frames from a few cm further along the same sight line see the same patches with the
+    # same perspective. The stereo pair's own two rays differ by B / z (8.6 deg at 0.4 m): a
+    # view turned that much sees the cell as differently as the right camera does the left's.
+    confirm_angle_deg: float = 8.0
+    # ... and a cell is cleared (its height proven too high) once sight lines of two frames
+    # whose viewpoints differ by confirm_angle_deg pass more than carve_tol_m below it: one
+    # frame's ray may end at a mismatch itself. The sight lines used for this stop
+    # carve_shorten_m (horizontally) before their point, so a wall's cells, whose points spread
+    # over the wall's height, are not cleared by the rays to the wall's own foot (0: no carving)
     carve_tol_m: float = 0.015
     carve_shorten_m: float = 0.01
     # a cell's variance stays above its best frame's over this (see _fuse; 0: no cap)
@@ -130,11 +134,16 @@ class FrameStats:
 
 
 # -- kernels --------------------------------------------------------------------------------------
+EV_NONE, EV_STARTED, EV_AGREED, EV_GATED = 0, 1, 2, 3
+
+
 @nb.njit(cache=True)
 def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w, acc_wz, acc_wx,
-          acc_wy, acc_n, touched, gate_sigma, gate_floor, gate_min_count, min_var, cap_ratio,
-          override_ratio):
-    """Fold one frame into the map. Returns (fused cells, gated cells).
+          acc_wy, acc_n, touched, event, gate_sigma, gate_floor, gate_min_count, min_var,
+          cap_ratio, override_ratio):
+    """Fold one frame into the map. Returns (fused cells, gated cells); event[i, j] says what
+    the frame did to each cell it touched (EV_STARTED: a first estimate, new or replacing an
+    outvoted or less precise one; EV_AGREED: fused; EV_GATED: gated, kept).
 
     A cell's weight is capped at cap_ratio over the best (smallest) frame variance it has had
     (0: no cap): frames from nearby viewpoints repeat each other's stereo error, so many far
@@ -189,6 +198,7 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w
             W[i, j] = 1.0 / v_f
             vbest[i, j] = v_f
             count[i, j] = 1
+            event[i, j] = EV_STARTED
             fused += 1
             continue
         v_m = 1.0 / W[i, j]
@@ -206,6 +216,9 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w
                 vbest[i, j] = v_f
                 count[i, j] = 1
                 conflict[i, j] = 0
+                event[i, j] = EV_STARTED
+            else:
+                event[i, j] = EV_GATED
             continue
         conflict[i, j] = 0
         w_f = 1.0 / v_f
@@ -219,6 +232,7 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w
         if cap_ratio > 0 and W[i, j] > cap_ratio / vbest[i, j]:
             W[i, j] = cap_ratio / vbest[i, j]
         count[i, j] += 1
+        event[i, j] = EV_AGREED
         fused += 1
     return fused, gated
 
@@ -386,10 +400,13 @@ class HeightMap:
         self._acc_wy = np.zeros((nx, ny))
         self._acc_n = np.zeros((nx, ny), np.int32)
         self._touched = np.zeros((nx * ny, 2), np.int64)
-        # where each cell was first seen from, whether a second viewpoint confirmed it, and the
-        # lowest shortened sight line over it (for carving)
+        self._event = np.zeros((nx, ny), np.int8)
+        # where each cell was first seen from, whether a second viewpoint confirmed it, where a
+        # frame's sight line first proved it too high, and this frame's lowest shortened sight
+        # line over each cell (for carving)
         self.first_cam = np.full((nx, ny, 3), np.nan)
         self.firm = np.zeros((nx, ny), bool)
+        self.carve_cam = np.full((nx, ny, 3), np.nan)
         self.free = np.full((nx, ny), np.inf)
         self.carved = 0
 
@@ -446,37 +463,53 @@ class HeightMap:
              cam_pos_world: np.ndarray | None = None) -> tuple[int, int]:
         """Fold world points with per-point height variance in; returns (fused, gated) cells.
 
-        With the camera's position, a cell becomes firm when a frame from at least
-        p.confirm_baseline_m away from its first one agrees with it (without it, every fused
-        cell is firm)."""
+        With the camera's position, a cell becomes firm when a frame agrees with it whose sight
+        line to the cell is p.confirm_angle_deg off that of its first observation (without it,
+        every fused cell is firm)."""
         pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
         var = np.ascontiguousarray(np.broadcast_to(np.asarray(var_m2, np.float64), (pts.shape[0],)))
-        before = self.count.copy()
+        ev = self._event
+        ev.fill(EV_NONE)
         f, g = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
                      self.weight, self.offset_x, self.offset_y, self.count, self.conflict,
                      self.best_var, self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy, self._acc_n,
-                     self._touched,
+                     self._touched, ev,
                      p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2,
                      p.var_cap_ratio, p.override_var_ratio)
-        # first observations (new, or replacing an outvoted estimate) and agreeing frames
-        started = (self.count == 1) & (before != 1)
-        agreed = (self.count > before) & (before >= 1)
+        # first observations (new, or replacing an outvoted or less precise estimate: the
+        # viewpoint that vouches for a cell is that of its current estimate) and agreeing frames
+        started = ev == EV_STARTED
+        agreed = ev == EV_AGREED
         if cam_pos_world is None:
             self.firm |= started | agreed
         else:
             c = np.asarray(cam_pos_world, np.float64).reshape(3)
             self.firm[started] = False
             self.first_cam[started] = c
-            far = np.linalg.norm(self.first_cam[agreed] - c, axis=-1) >= p.confirm_baseline_m
+            self.carve_cam[started] = np.nan
             ii, jj = np.nonzero(agreed)
-            self.firm[ii[far], jj[far]] = True
+            other = self._views_apart(ii, jj, self.first_cam[ii, jj], c, p.confirm_angle_deg)
+            self.firm[ii[other], jj[other]] = True
         return int(f), int(g)
+
+    def _views_apart(self, ii, jj, cams: np.ndarray, c: np.ndarray, angle_deg: float) -> np.ndarray:
+        """Whether the sight lines from the cells (ii, jj) at their heights to cams and to c
+        differ by at least angle_deg (False where cams is unknown)."""
+        q = np.column_stack([self.origin_xy[0] + ii * self.cell_m,
+                             self.origin_xy[1] + jj * self.cell_m, self.heights[ii, jj]])
+        a = cams - q
+        b = c - q
+        with np.errstate(invalid="ignore"):
+            cos = np.einsum("ij,ij->i", a, b) / np.sqrt(np.einsum("ij,ij->i", a, a)
+                                                        * np.einsum("ij,ij->i", b, b))
+            return cos <= math.cos(math.radians(angle_deg))
 
     def carve(self, cam_pos_world: np.ndarray, points_world: np.ndarray,
               p: FusionParams = FusionParams()) -> int:
-        """Lower the free-space bound along the sight lines, each stopped p.carve_shorten_m
-        (horizontally) before its point, and clear every cell that lies more than p.carve_tol_m
-        above it. Returns the number of cells cleared."""
+        """This frame's sight lines, each stopped p.carve_shorten_m (horizontally) before its
+        point, prove the cells more than p.carve_tol_m above them too high; a cell proven too
+        high by two frames whose sight lines to it differ by p.confirm_angle_deg is cleared.
+        Returns the number of cells cleared."""
         if p.carve_tol_m <= 0:
             return 0
         c = np.asarray(cam_pos_world, np.float64).reshape(3)
@@ -486,18 +519,24 @@ class HeightMap:
         keep = dxy > 2 * p.carve_shorten_m
         s = 1.0 - p.carve_shorten_m / dxy[keep]
         short = np.ascontiguousarray(c + d[keep] * s[:, None])
+        self.free.fill(np.inf)
         update_upper_bound(self.free, self.origin_xy, self.cell_m, c, short)
         with np.errstate(invalid="ignore"):
-            bad = (self.count > 0) & (self.heights > self.free + p.carve_tol_m)
-        n = int(np.count_nonzero(bad))
+            ii, jj = np.nonzero((self.count > 0) & (self.heights > self.free + p.carve_tol_m))
+        first = np.isnan(self.carve_cam[ii, jj, 0])
+        self.carve_cam[ii[first], jj[first]] = c
+        apart = self._views_apart(ii, jj, self.carve_cam[ii, jj], c, p.confirm_angle_deg)
+        ii, jj = ii[apart], jj[apart]
+        n = ii.size
         if n:
-            self.heights[bad] = np.nan
-            self.weight[bad] = 0.0
-            self.best_var[bad] = np.inf
-            self.count[bad] = 0
-            self.conflict[bad] = 0
-            self.firm[bad] = False
-            self.first_cam[bad] = np.nan
+            self.heights[ii, jj] = np.nan
+            self.weight[ii, jj] = 0.0
+            self.best_var[ii, jj] = np.inf
+            self.count[ii, jj] = 0
+            self.conflict[ii, jj] = 0
+            self.firm[ii, jj] = False
+            self.first_cam[ii, jj] = np.nan
+            self.carve_cam[ii, jj] = np.nan
             self.carved += n
         return n
 

@@ -1,5 +1,6 @@
 """Height-map fusion: numpy agreement, variance and gating, the ICP target, per-frame localisation
 with the jump gate, and the line-of-sight bound from real camera rays."""
+import dataclasses
 import math
 
 import numpy as np
@@ -7,15 +8,18 @@ import pytest
 
 from firmware_iface.camera import CameraIntrinsics
 from perception.clouds import FrameClouds, clouds_from_depth
-from perception.heightmap import FusionParams, HeightMap, MapperParams, TerrainMapper, warmup
+from perception.heightmap import (EV_AGREED, EV_GATED, EV_STARTED, FusionParams, HeightMap,
+                                  MapperParams, TerrainMapper, warmup)
 from perception.icp import pose_error, transform_points
 
 
 def reference_fuse(H, W, count, conflict, vbest, pts, var, origin, cell, p):
     """Plain numpy: per-cell frame mean (inverse-variance), then a gated Kalman update whose
     weight is capped at var_cap_ratio / (best frame variance); a cell with more conflicts in a
-    row than agreeing frames restarts from the new measurement."""
+    row than agreeing frames, or gated by a frame override_var_ratio times more precise than
+    its best, restarts from the new measurement. Also returns each cell's event."""
     H, W, count, conflict, vbest = H.copy(), W.copy(), count.copy(), conflict.copy(), vbest.copy()
+    event = np.zeros(H.shape, np.int8)
     i = np.floor((pts[:, 0] - origin[0]) / cell + 0.5).astype(int)
     j = np.floor((pts[:, 1] - origin[1]) / cell + 0.5).astype(int)
     ok = (i >= 0) & (i < H.shape[0]) & (j >= 0) & (j < H.shape[1])
@@ -26,14 +30,17 @@ def reference_fuse(H, W, count, conflict, vbest, pts, var, origin, cell, p):
         v_f = max(sel.sum() / w.sum(), p.min_var_m2)
         if count[a, b] == 0:
             H[a, b], W[a, b], count[a, b], vbest[a, b] = z_f, 1 / v_f, 1, v_f
+            event[a, b] = EV_STARTED
             continue
         dz = z_f - H[a, b]
         if count[a, b] >= p.gate_min_count and abs(dz) > p.gate_floor_m and \
                 dz * dz > p.gate_sigma ** 2 * (1 / W[a, b] + v_f):
             conflict[a, b] += 1
+            event[a, b] = EV_GATED
             if conflict[a, b] > count[a, b] or (p.override_var_ratio > 0
                                                 and v_f * p.override_var_ratio < vbest[a, b]):
                 H[a, b], W[a, b], count[a, b], conflict[a, b], vbest[a, b] = z_f, 1 / v_f, 1, 0, v_f
+                event[a, b] = EV_STARTED
             continue
         conflict[a, b] = 0
         H[a, b] = (W[a, b] * H[a, b] + z_f / v_f) / (W[a, b] + 1 / v_f)
@@ -42,7 +49,8 @@ def reference_fuse(H, W, count, conflict, vbest, pts, var, origin, cell, p):
         if p.var_cap_ratio > 0:
             W[a, b] = min(W[a, b], p.var_cap_ratio / vbest[a, b])
         count[a, b] += 1
-    return H, W, count, conflict, vbest
+        event[a, b] = EV_AGREED
+    return H, W, count, conflict, vbest, event
 
 
 def test_fusion_matches_numpy_reference_over_frames():
@@ -50,19 +58,30 @@ def test_fusion_matches_numpy_reference_over_frames():
     m = HeightMap((12, 10), (0.0, -0.02), 0.01)
     p = FusionParams(gate_floor_m=0.003)
     ref = (m.heights.copy(), m.weight.copy(), m.count.copy(), m.conflict.copy(), m.best_var.copy())
-    for k in range(6):
+    seen = {EV_STARTED: 0, EV_AGREED: 0, EV_GATED: 0}
+    plain = HeightMap((12, 10), (0.0, -0.02), 0.01)       # the same without the override
+    for k in range(8):
         pts = np.column_stack([rng.uniform(-0.01, 0.12, 400), rng.uniform(-0.03, 0.08, 400),
                                0.02 + 0.002 * rng.standard_normal(400)])
         if k >= 3:
             pts[:40 * (k - 2), 2] += 0.05         # outliers the gate must reject, then a change
         var = rng.uniform(1e-7, 4e-6, 400)
+        if k == 6:
+            var[:100] = 1e-10                     # a precise frame: its gated cells override
         m.fuse(pts, var, p)
-        ref = reference_fuse(*ref, pts, var, m.origin_xy, m.cell_m, p)
+        plain.fuse(pts, var, dataclasses.replace(p, override_var_ratio=0))
+        ref = reference_fuse(*ref[:5], pts, var, m.origin_xy, m.cell_m, p)
+        np.testing.assert_array_equal(m._event, ref[5])
+        for e in seen:
+            seen[e] += int(np.count_nonzero(ref[5] == e))
     np.testing.assert_allclose(m.heights, ref[0], rtol=1e-12, equal_nan=True)
     np.testing.assert_allclose(m.weight, ref[1], rtol=1e-12)
     np.testing.assert_array_equal(m.count, ref[2])
     np.testing.assert_array_equal(m.conflict, ref[3])
-    assert m.conflict.max() >= 1
+    np.testing.assert_allclose(m.best_var, ref[4], rtol=1e-12)
+    assert m.conflict.max() >= 1 and min(seen.values()) > 0
+    # the precise frame replaced cells the plain map gated it out of
+    assert np.count_nonzero(np.abs(m.heights - plain.heights) > 0.01) >= 5
 
 
 def test_a_first_mismatch_is_replaced_by_consistent_frames():
@@ -422,44 +441,87 @@ def test_frame_to_frame_alignment_before_the_map():
     assert st.accepted and st.frame_icp is None and st.icp is not None
 
 
+def cam_at(deg, dist=0.4, cell=(0.0, 0.0, 0.02)):
+    """A camera dist from the cell, its sight line deg above the horizontal (along -x)."""
+    a = math.radians(deg)
+    return np.array(cell) + dist * np.array([-math.cos(a), 0.0, math.sin(a)])
+
+
 def test_a_single_view_outlier_never_becomes_firm():
-    """A mismatch repeats from the same viewpoint; only a second viewpoint (>= 2 cm away) that
-    agrees makes a cell firm, and a contradicting one does not confirm the outlier."""
+    """A mismatch repeats from the same viewpoint; only a frame whose sight line to the cell is
+    turned by confirm_angle_deg (8) from the first one's and agrees makes a cell firm, and a
+    contradicting one does not confirm the outlier."""
     m = HeightMap((2, 1), (0.0, 0.0), 0.01)
-    cam0, cam1 = np.array([-0.3, 0.0, 0.3]), np.array([-0.26, 0.0, 0.3])
     ground = np.array([[0.0, 0.0, 0.02], [0.01, 0.0, 0.02]])
     outlier = np.array([[0.0, 0.0, 0.09], [0.01, 0.0, 0.02]])   # cell 0 mismatched, 7 cm high
-    for k in range(4):                                         # the same view, four frames
-        m.fuse(outlier, 1e-6, cam_pos_world=cam0 + [0.002 * k, 0, 0])
+    for k in range(4):                        # nearly the same view, four frames 2 deg apart
+        m.fuse(outlier, 1e-6, cam_pos_world=cam_at(30 + 2 * k))
     assert m.count[0, 0] == 4 and not m.firm.any()
     assert np.isnan(m.firm_heights()).all()
-    m.fuse(ground, 1e-6, cam_pos_world=cam1)                   # the second view disagrees
+    m.fuse(ground, 1e-6, cam_pos_world=cam_at(40))             # a view 10 deg off disagrees
     assert not m.firm[0, 0] and m.firm[1, 0]
     assert np.isnan(m.firm_heights()[0, 0]) and m.firm_heights()[1, 0] == pytest.approx(0.02)
-    # the outlier never becomes firm: outvoted by the second view's frames, it is replaced
+    # the outlier never becomes firm: outvoted by the second view's frames (the fifth, at 43
+    # deg, replaces it), and its new estimate needs a view 8 deg off the one that replaced it
     for k in range(6):
-        m.fuse(ground, 1e-6, cam_pos_world=cam1 + [0.002 * k, 0, 0])
-    assert m.heights[0, 0] == pytest.approx(0.02)
-    m.fuse(ground, 1e-6, cam_pos_world=cam1 + [0.03, 0, 0])
+        m.fuse(ground, 1e-6, cam_pos_world=cam_at(40 + k))
+    assert m.heights[0, 0] == pytest.approx(0.02) and not m.firm[0, 0]
+    np.testing.assert_allclose(m.first_cam[0, 0], cam_at(43))
+    m.fuse(ground, 1e-6, cam_pos_world=cam_at(52))
     assert m.firm[0, 0] and m.firm_heights()[0, 0] == pytest.approx(0.02)
 
 
-def test_a_sight_line_below_a_cell_clears_it():
+def test_a_cell_replaced_after_one_view_is_vouched_for_by_the_replacing_view():
+    """A cell seen once (far, imprecise) is replaced by a precise mismatch from another
+    viewpoint; a frame from next to the mismatch's viewpoint repeats it. That repetition is
+    not a second view, however far it is from the cell's first (replaced) observation."""
+    m = HeightMap((1, 1), (0.0, 0.0), 0.01)
+    pt = lambda z: np.array([[0.0, 0.0, z]])
+    m.fuse(pt(0.02), 0.01 ** 2, cam_pos_world=cam_at(20, 0.7))    # the right height, far
+    m.fuse(pt(0.09), 0.001 ** 2, cam_pos_world=cam_at(45, 0.3))   # 100x more precise: replaces
+    assert m.heights[0, 0] == pytest.approx(0.09) and m.count[0, 0] == 1
+    np.testing.assert_allclose(m.first_cam[0, 0], cam_at(45, 0.3))
+    m.fuse(pt(0.09), 0.001 ** 2, cam_pos_world=cam_at(47, 0.3))   # the same mismatch again
+    assert m.count[0, 0] == 2 and not m.firm[0, 0]
+
+
+def test_a_sight_line_below_a_cell_clears_it_once_two_views_prove_it():
     m = HeightMap((40, 1), (0.0, 0.0), 0.005)
     m.fuse(np.array([[0.10, 0.0, 0.09]]), 1e-6, cam_pos_world=np.array([0.0, 0.0, 0.3]))
-    m.fuse(np.array([[0.10, 0.0, 0.09]]), 1e-6, cam_pos_world=np.array([0.03, 0.0, 0.3]))
-    assert m.firm[20, 0]                                       # seen twice, 9 cm high (wrongly)
+    m.fuse(np.array([[0.10, 0.0, 0.09]]), 1e-6, cam_pos_world=np.array([0.07, 0.0, 0.3]))
+    assert m.firm[20, 0]                                       # seen from 2 views, 9 cm high (wrongly)
     cam = np.array([0.0, 0.0, 0.3])
     # a ray to the ground 0.18 m ahead passes the cell at 0.3 - 0.28 * 0.1 / 0.18 = 0.14 m: no proof
     assert m.carve(cam, np.array([[0.18, 0.0, 0.02]])) == 0 and m.firm[20, 0]
-    # one from lower down passes it at 0.057 m, 3.3 cm below the cell: cleared
-    cam = np.array([0.0, 0.0, 0.12])
-    assert m.carve(cam, np.array([[0.19, 0.0, 0.0]])) == 1
+    # one from lower down passes it at 0.057 m, 3.3 cm below the cell: proof from one view ...
+    low = np.array([0.0, 0.0, 0.12])
+    assert m.carve(low, np.array([[0.19, 0.0, 0.0]])) == 0 and m.firm[20, 0]
+    # ... the same again from 1 cm further (its sight line turned 2 deg) is no second view ...
+    assert m.carve(low + [0.01, 0, 0], np.array([[0.19, 0.0, 0.0]])) == 0
+    # ... one from the other side (the ray passes it at 0.05 m) is: cleared
+    other = np.array([0.30, 0.0, 0.10])
+    assert m.carve(other, np.array([[0.05, 0.0, 0.0]])) == 1
     assert not m.firm[20, 0] and m.count[20, 0] == 0 and np.isnan(m.heights[20, 0])
     # the ray's own end is not carved: a wall's cell holds points above its foot
     m2 = HeightMap((40, 1), (0.0, 0.0), 0.005)
-    m2.fuse(np.array([[0.10, 0.0, 0.06]]), 1e-6, cam_pos_world=cam)
-    assert m2.carve(cam, np.array([[0.10, 0.0, 0.0]])) == 0 and m2.count[20, 0] == 1
+    m2.fuse(np.array([[0.10, 0.0, 0.06]]), 1e-6, cam_pos_world=low)
+    assert m2.carve(low, np.array([[0.10, 0.0, 0.0]])) == 0 and m2.count[20, 0] == 1
+
+
+def test_carving_is_per_frame_an_old_frame_ray_does_not_clear_a_later_estimate():
+    """Each frame's sight lines prove only against the map as it is then: a ray of an early
+    frame (that may itself end at a mismatch) that passed under a cell before it was seen does
+    not clear the cell's later estimate, together with a later frame's ray that passes above it."""
+    m = HeightMap((40, 1), (0.0, 0.0), 0.005)
+    low = np.array([0.0, 0.0, 0.12])
+    assert m.carve(low, np.array([[0.19, 0.0, 0.0]])) == 0     # nothing there yet
+    for x in (0.0, 0.07):
+        m.fuse(np.array([[0.10, 0.0, 0.09]]), 1e-6, cam_pos_world=np.array([x, 0.0, 0.3]))
+    # a later ray from the other side passes 1 cm below the cell: within carve_tol_m, no proof
+    assert m.carve(np.array([0.30, 0.0, 0.20]), np.array([[0.0, 0.0, 0.02]])) == 0
+    assert m.firm[20, 0] and m.count[20, 0] == 2
+    # the old map's running minimum would have cleared it with the first ray
+    assert np.isnan(m.carve_cam[20, 0]).all()
 
 
 def test_a_nearer_view_corrects_a_cell_many_far_views_agreed_on():
