@@ -25,7 +25,7 @@ from perception import icp as icp_mod
 from perception import nn_index
 from perception.clouds import FrameClouds
 from perception.icp import IcpParams, IcpResult, TargetCloud, icp_point_to_plane, transform_points
-from perception.los_bound import update_upper_bound
+from perception.los_bound import update_bound_and_free, update_upper_bound
 
 log = logging.getLogger(__name__)
 
@@ -504,23 +504,34 @@ class HeightMap:
                                                         * np.einsum("ij,ij->i", b, b))
             return cos <= math.cos(math.radians(angle_deg))
 
+    def update_bound(self, cam_pos_world: np.ndarray, points_world: np.ndarray,
+                     p: FusionParams | None = None) -> int:
+        """Lower the line-of-sight bound along the sight lines to points_world and, given fusion
+        parameters that carve, carve with the same sight lines in the same walk (see carve).
+        Returns the number of cells cleared."""
+        if p is None or p.carve_tol_m <= 0:
+            update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
+            return 0
+        self.free.fill(np.inf)
+        update_bound_and_free(self.bound, self.free, p.carve_shorten_m, self.origin_xy,
+                              self.cell_m, cam_pos_world, points_world)
+        return self._carve_proven(cam_pos_world, p)
+
     def carve(self, cam_pos_world: np.ndarray, points_world: np.ndarray,
               p: FusionParams = FusionParams()) -> int:
         """This frame's sight lines, each stopped p.carve_shorten_m (horizontally) before its
         point, prove the cells more than p.carve_tol_m above them too high; a cell proven too
         high by two frames whose sight lines to it differ by p.confirm_angle_deg is cleared.
-        Returns the number of cells cleared."""
+        Returns the number of cells cleared. (update_bound does this with the bound's rays.)"""
         if p.carve_tol_m <= 0:
             return 0
-        c = np.asarray(cam_pos_world, np.float64).reshape(3)
-        pts = np.asarray(points_world, np.float64).reshape(-1, 3)
-        d = pts - c
-        dxy = np.hypot(d[:, 0], d[:, 1])
-        keep = dxy > 2 * p.carve_shorten_m
-        s = 1.0 - p.carve_shorten_m / dxy[keep]
-        short = np.ascontiguousarray(c + d[keep] * s[:, None])
         self.free.fill(np.inf)
-        update_upper_bound(self.free, self.origin_xy, self.cell_m, c, short)
+        update_bound_and_free(np.full(self.shape, np.inf), self.free, p.carve_shorten_m,
+                              self.origin_xy, self.cell_m, cam_pos_world, points_world)
+        return self._carve_proven(cam_pos_world, p)
+
+    def _carve_proven(self, cam_pos_world: np.ndarray, p: FusionParams) -> int:
+        c = np.asarray(cam_pos_world, np.float64).reshape(3)
         with np.errstate(invalid="ignore"):
             ii, jj = np.nonzero((self.count > 0) & (self.heights > self.free + p.carve_tol_m))
         first = np.isnan(self.carve_cam[ii, jj, 0])
@@ -539,9 +550,6 @@ class HeightMap:
             self.carve_cam[ii, jj] = np.nan
             self.carved += n
         return n
-
-    def update_bound(self, cam_pos_world: np.ndarray, points_world: np.ndarray) -> None:
-        update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
 
     def target(self, x_range_m=None, y_range_m=None, stride: int = 1, interior_only: bool = True,
                max_slope: float = np.inf, min_count: int | None = None, normal_radius: int = 0,
@@ -746,12 +754,9 @@ class TerrainMapper:
         tm["fuse_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         s = max(1, p.fusion.bound_stride)
-        self.map.update_bound(T_wc[:3, 3], fine_w[::s])
+        # the bound's sight lines carve too, in the same walk
+        self.map.update_bound(T_wc[:3, 3], fine_w[::s], p.fusion)
         tm["bound_s"] = time.perf_counter() - t1
-        t1 = time.perf_counter()
-        # half the bound's rays: a wrong cell lies under many sight lines
-        self.map.carve(T_wc[:3, 3], fine_w[::2 * s], p.fusion)
-        tm["carve_s"] = time.perf_counter() - t1
         return fused, gated
 
 

@@ -15,7 +15,9 @@ from numba import njit
 
 
 @njit(cache=True)
-def _ray_bound(bound, ox, oy, cell_m, cx, cy, cz, px, py, pz):
+def _ray_bound(bound, free, t_free, ox, oy, cell_m, cx, cy, cz, px, py, pz):
+    """Lower bound along the ray and, over the cells the ray has left before t_free (its
+    fraction; < 0: none), free as well."""
     nx, ny = bound.shape
     # Ray in grid units: cell (i, j) covers [i - 0.5, i + 0.5) x [j - 0.5, j + 0.5).
     ax = (cx - ox) / cell_m + 0.5
@@ -72,6 +74,7 @@ def _ray_bound(bound, ox, oy, cell_m, cx, cy, cz, px, py, pz):
     # negative-index wrap on every cell), checking only the axis that stepped.
     t = t0
     flat = bound.ravel()
+    flat_free = free.ravel()
     k = np.uint64(i * ny + j)
     dk_i = np.uint64(abs(step_i) * ny)
     dk_j = np.uint64(1)
@@ -81,6 +84,8 @@ def _ray_bound(bound, ox, oy, cell_m, cx, cy, cz, px, py, pz):
         z = cz + tm * dz
         if z < flat[k]:
             flat[k] = z
+        if t_exit <= t_free and z < flat_free[k]:
+            flat_free[k] = z
         if t_exit >= t1:
             break
         if tnx <= tny:
@@ -99,11 +104,35 @@ def _ray_bound(bound, ox, oy, cell_m, cx, cy, cz, px, py, pz):
 
 
 @njit(cache=True)
-def _update(bound, ox, oy, cell_m, cam, pts):
+def _update(bound, free, shorten, ox, oy, cell_m, cam, pts):
     for k in range(pts.shape[0]):
         px, py, pz = pts[k, 0], pts[k, 1], pts[k, 2]
         if np.isfinite(px) and np.isfinite(py) and np.isfinite(pz):
-            _ray_bound(bound, ox, oy, cell_m, cam[0], cam[1], cam[2], px, py, pz)
+            t_free = -1.0
+            if shorten >= 0.0:
+                dxy = np.hypot(px - cam[0], py - cam[1])
+                if dxy > 2.0 * shorten:
+                    t_free = 1.0 - shorten / dxy
+            _ray_bound(bound, free, t_free, ox, oy, cell_m, cam[0], cam[1], cam[2], px, py, pz)
+
+
+def _check_grid(name: str, a: np.ndarray) -> None:
+    if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 2
+            and a.flags.c_contiguous and a.flags.writeable):
+        raise ValueError(f"{name} must be a writeable C-contiguous 2-D float64 array")
+
+
+def _inputs(points_world, cam_pos_world, cell_m):
+    pts = np.ascontiguousarray(points_world, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points_world must be (N, 3), got shape {pts.shape}")
+    cam = np.ascontiguousarray(cam_pos_world, dtype=np.float64).reshape(3)
+    if not cell_m > 0:
+        raise ValueError(f"cell_m must be > 0, got {cell_m}")
+    return pts, cam
+
+
+_NO_FREE = np.full((1, 1), np.inf)
 
 
 def update_upper_bound(bound: np.ndarray, origin_xy, cell_m: float, cam_pos_world,
@@ -113,19 +142,30 @@ def update_upper_bound(bound: np.ndarray, origin_xy, cell_m: float, cam_pos_worl
     bound: (nx, ny) float64 C-contiguous, +inf where unconstrained; origin_xy: world (x, y) of the
     centre of cell (0, 0); points_world: (N, 3) world-frame measured points (NaN rows skipped).
     """
-    if not (isinstance(bound, np.ndarray) and bound.dtype == np.float64 and bound.ndim == 2
-            and bound.flags.c_contiguous and bound.flags.writeable):
-        raise ValueError("bound must be a writeable C-contiguous 2-D float64 array")
-    pts = np.ascontiguousarray(points_world, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"points_world must be (N, 3), got shape {pts.shape}")
-    cam = np.ascontiguousarray(cam_pos_world, dtype=np.float64).reshape(3)
-    if not cell_m > 0:
-        raise ValueError(f"cell_m must be > 0, got {cell_m}")
-    _update(bound, float(origin_xy[0]), float(origin_xy[1]), float(cell_m), cam, pts)
+    _check_grid("bound", bound)
+    pts, cam = _inputs(points_world, cam_pos_world, cell_m)
+    _update(bound, _NO_FREE, -1.0, float(origin_xy[0]), float(origin_xy[1]), float(cell_m), cam, pts)
+
+
+def update_bound_and_free(bound: np.ndarray, free: np.ndarray, shorten_m: float, origin_xy,
+                          cell_m: float, cam_pos_world, points_world: np.ndarray) -> None:
+    """update_upper_bound, and in one walk along the same rays lower `free` (same shape) over
+    the cells each sight line has left before it comes within shorten_m (horizontally) of its
+    point (rays shorter than 2 shorten_m: none)."""
+    _check_grid("bound", bound)
+    _check_grid("free", free)
+    if free.shape != bound.shape:
+        raise ValueError(f"free {free.shape} and bound {bound.shape} differ in shape")
+    if not shorten_m >= 0:
+        raise ValueError(f"shorten_m must be >= 0, got {shorten_m}")
+    pts, cam = _inputs(points_world, cam_pos_world, cell_m)
+    _update(bound, free, float(shorten_m), float(origin_xy[0]), float(origin_xy[1]),
+            float(cell_m), cam, pts)
 
 
 def warmup() -> None:
     """Compile (or load from the numba cache) before any control loop starts."""
     b = np.full((4, 4), np.inf)
     update_upper_bound(b, (0.0, 0.0), 0.01, np.array([0.0, 0.0, 1.0]), np.array([[0.03, 0.02, 0.0]]))
+    update_bound_and_free(b, b.copy(), 0.001, (0.0, 0.0), 0.01, np.array([0.0, 0.0, 1.0]),
+                          np.array([[0.03, 0.02, 0.0]]))

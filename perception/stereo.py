@@ -218,6 +218,7 @@ class StereoParams:
     near_pass: bool = True
     near_num_disparities: int = 96
     near_block_size: int = 3
+    near_mode: str = ""              # the half pass's SGBM variant ("": mode)
     near_tol_px: float = 2.0
     # a full-resolution match the half pass has no value for is kept where the half pass's
     # values within near_window_px all lie inside the full search (no near surface around it)
@@ -262,6 +263,7 @@ class StereoMatcher:
             self.near = StereoMatcher(replace(
                 p, min_disparity=p.min_disparity // 2, num_disparities=p.near_num_disparities,
                 block_size=p.near_block_size, pad_left=True, near_pass=False,
+                mode=p.near_mode or p.mode,
                 speckle_window_px=max(p.speckle_window_px // 4, 1)))
 
     def texture_mask(self, left: np.ndarray) -> np.ndarray:

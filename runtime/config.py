@@ -91,8 +91,9 @@ class DriverConfig:
 @dataclass(frozen=True)
 class CameraConfig:
     kind: str = param("sim", choices=("sim", "opencv", "none"), doc="stereo camera source")
-    stereo: str = param("ideal", choices=("ideal", "rendered"),
-                        doc="sim camera: ideal depth image or rendered textured stereo pair")
+    stereo: str = param("rendered", choices=("ideal", "rendered"),
+                        doc="sim camera: rendered textured stereo pair (matched by SGBM, like the "
+                            "robot's camera) or an ideal depth image (for ablations)")
     width: int = param(320, unit="px", lo=16, hi=4096, doc="image width")
     height: int = param(240, unit="px", lo=16, hi=4096, doc="image height")
     hfov_deg: float = param(62.0, unit="deg", lo=10.0, hi=150.0, doc="horizontal field of view")

@@ -421,7 +421,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
 
     hook(t_s, crawl, onboard), when given, is called after every tick (tests inject faults);
     setup(world), before the first tick (the simulated world, for faults in the terrain)."""
-    from runtime.lab.crossing_monitor import CrossingMonitor, map_errors, write_figures
+    from runtime.lab.crossing_monitor import CrossingMonitor, MapAheadMonitor, map_errors, write_figures
     from runtime.safety import Mode
     from runtime.warmup import CONTROL_MODULES, warm_all
 
@@ -466,6 +466,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         rig.driver.open()
         sup = app.build_supervisor(cfg, rig.driver)
         mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
+        ahead = MapAheadMonitor(world.terrain) if onboard is not None else None
         loop = None
         from runtime.rt import HelperThreads
         planner_thread = HelperThreads("planner")     # FIFO below the loop, where it is FIFO
@@ -480,6 +481,9 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 # evaluation only: the estimate beside the true path (Fig. 10)
                 path_est.append(crawl.est.pos.copy())
                 path_true.append(world.base_pose().pos)
+                if ahead is not None:
+                    R = world.base_pose().matrix
+                    ahead(map_source, path_true[-1], float(np.arctan2(R[1, 0], R[0, 0])))
             if telemetry is not None and i % 10 == 0 and state is not None:
                 k = (loop.stats.n - 1) % loop.stats.capacity
                 telemetry.put("tick", state.t_s, phase=crawl.phase,
@@ -558,7 +562,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         out["paths"] = {"estimated": np.array(path_est).tolist(), "true": np.array(path_true).tolist()}
         if onboard is not None:
             out["perception"] = {"mode": mode, **onboard.report(),
-                                 **map_errors(map_source.latest(), world.terrain, map_source.measured)}
+                                 **map_errors(map_source.latest(), world.terrain, map_source.measured),
+                                 **ahead.report()}
         if figures_dir is not None:
             out["figures"] = write_figures(Path(figures_dir), world.terrain, map_source,
                                            onboard is not None, path_est, path_true)
@@ -611,6 +616,9 @@ def print_crossing(s: dict) -> None:
             print(f"map     RMSE against the true terrain {p['map_rmse_measured_m'] * 1000:.2f} mm on "
                   f"{p['map_cells_measured']} measured cells, "
                   f"{p['map_rmse_known_m'] * 1000:.2f} mm on {p['map_cells_known']} known cells")
+        if "ahead_wrong_frac" in p:
+            print(f"        measured cells within 0.6 m ahead more than 2 cm off: {p['ahead_wrong']} of "
+                  f"{p['ahead_cells']} ({p['ahead_wrong_frac'] * 100:.2f} %, summed over the maps)")
     late = lp.get("jit_compiled", []) + (p or {}).get("worker_jit_compiled", [])
     if late:
         print(f"WARNING numba compiled {', '.join(sorted(set(late)))} after the warm-up: a warm-up "

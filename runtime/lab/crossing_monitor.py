@@ -43,6 +43,47 @@ def map_errors(snapshot, terrain, measured_heights: np.ndarray) -> dict:
             "map_cells_known": n_known, "map_rmse_known_m": rmse_known}
 
 
+class MapAheadMonitor:
+    """Evaluation only: over every map the worker sends, the measured cells within ahead_m in
+    front of the body (and half_width_m to either side), where the next footholds are chosen,
+    and how many of them are more than tol_m off the true terrain."""
+
+    def __init__(self, terrain, ahead_m: float = 0.6, half_width_m: float = 0.2, tol_m: float = 0.02):
+        self.terrain, self.ahead_m, self.half_width_m, self.tol_m = terrain, ahead_m, half_width_m, tol_m
+        self.version = -1
+        self.cells = 0
+        self.wrong = 0
+        self._truth = None
+
+    def __call__(self, map_source, pos_world, yaw_rad: float) -> None:
+        snap = map_source.latest()
+        if snap.version == self.version or snap.version == 0:
+            return
+        self.version = snap.version
+        H = map_source.measured
+        ox, oy = snap.origin_xy
+        nx, ny = H.shape
+        if self._truth is None:
+            X, Y = np.meshgrid(ox + snap.cell_m * np.arange(nx), oy + snap.cell_m * np.arange(ny),
+                               indexing="ij")
+            self._truth = (X, Y, self.terrain.height_at(X, Y))
+        X, Y, truth = self._truth
+        r = self.ahead_m + self.half_width_m
+        i0, i1 = (int(np.clip((pos_world[0] + s * r - ox) / snap.cell_m, 0, nx)) for s in (-1, 1))
+        j0, j1 = (int(np.clip((pos_world[1] + s * r - oy) / snap.cell_m, 0, ny)) for s in (-1, 1))
+        dx, dy = X[i0:i1 + 1, j0:j1 + 1] - pos_world[0], Y[i0:i1 + 1, j0:j1 + 1] - pos_world[1]
+        c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+        fwd, side = c * dx + s * dy, -s * dx + c * dy
+        h = H[i0:i1 + 1, j0:j1 + 1]
+        sel = (fwd > 0) & (fwd <= self.ahead_m) & (np.abs(side) <= self.half_width_m) & np.isfinite(h)
+        self.cells += int(np.count_nonzero(sel))
+        self.wrong += int(np.count_nonzero(np.abs(h[sel] - truth[i0:i1 + 1, j0:j1 + 1][sel]) > self.tol_m))
+
+    def report(self) -> dict:
+        return {"ahead_cells": self.cells, "ahead_wrong": self.wrong,
+                "ahead_wrong_frac": self.wrong / self.cells if self.cells else float("nan")}
+
+
 class CrossingMonitor:
     """Evaluation only (ground truth): slips per stance, true COM margin on swing ticks,
     saturated ticks, body contact and tilt. It never feeds anything back to the controller.

@@ -10,10 +10,12 @@ from runtime import config
 from runtime.commands.run import run_crossing
 
 
-def onboard_cfg(goal_x_m=0.9, **over):
+def onboard_cfg(goal_x_m=0.9, stereo="ideal", **over):
+    # the loop's plumbing (capture, worker, maps, restarts, replay) is what these test: the
+    # ideal-depth camera, except where a test says otherwise
     return config.override(config.load(None), perception__mode="onboard", sim__terrain="rocks",
                            sim__terrain_height_m=0.06, sim__terrain_seed=3, planner__goal_x_m=goal_x_m,
-                           fill__library_terrains=3, **over)
+                           fill__library_terrains=3, camera__stereo=stereo, **over)
 
 
 def reachable(root, limit=200_000):
@@ -67,7 +69,8 @@ def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path, 
 
     log = tmp_path / "telemetry.msgpack"
     grids = IncrementalGridCheck()
-    s = run_crossing(onboard_cfg(), log_path=log, figures_dir=tmp_path, hook=grids)
+    # the default camera: a rendered pair, matched in the worker (and again in the replay)
+    s = run_crossing(onboard_cfg(stereo="rendered"), log_path=log, figures_dir=tmp_path, hook=grids)
     c, p = s["crossing"], s["perception"]
     assert grids.checked >= 2 * p["frames"] - 2        # every map's grid, both ways
     assert c["success"], c["reason"]
@@ -75,7 +78,7 @@ def test_short_onboard_crossing_on_a_6cm_board_then_replay_and_report(tmp_path, 
     # every kernel was compiled before the loop started, in both processes: a kernel compiled
     # mid-frame takes seconds on a cold cache, and a loaded machine then sees a hung worker
     assert s["loop"]["jit_compiled"] == [] and p["worker_jit_compiled"] == []
-    assert p["map_rmse_measured_m"] < 0.004          # ideal depth: a few mm
+    assert p["map_rmse_measured_m"] < 0.004          # rendered stereo at 6 cm: a few mm
     assert c["final_position_error_m"] < 0.02
     # offline replay of the logged frames reproduces the run's poses and map exactly
     session = load_session(log)

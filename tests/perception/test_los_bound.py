@@ -75,3 +75,48 @@ def test_bad_input():
                            np.zeros(3), np.zeros((1, 3)))
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         update_upper_bound(np.full((3, 3), np.inf), (0, 0), CELL, np.zeros(3), np.zeros((4, 2)))
+
+
+def _reference_free(shape, origin, cell_m, cam, pts, shorten_m, samples=20001):
+    """The bound's mid-passage heights, over the cells each ray has left before it comes
+    within shorten_m (horizontally) of its point."""
+    f = np.full(shape, np.inf)
+    t = np.linspace(0.0, 1.0, samples)
+    for p in pts:
+        dxy = np.hypot(*(p - cam)[:2])
+        if dxy <= 2 * shorten_m:
+            continue
+        t_free = 1.0 - shorten_m / dxy
+        xyz = cam[None, :] + t[:, None] * (p - cam)[None, :]
+        i = np.floor((xyz[:, 0] - origin[0]) / cell_m + 0.5).astype(int)
+        j = np.floor((xyz[:, 1] - origin[1]) / cell_m + 0.5).astype(int)
+        inside = (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])
+        for ci, cj in set(zip(i[inside], j[inside])):
+            sel = inside & (i == ci) & (j == cj)
+            if t[sel].max() > t_free:
+                continue
+            tm = 0.5 * (t[sel].min() + t[sel].max())
+            f[ci, cj] = min(f[ci, cj], cam[2] + tm * (p[2] - cam[2]))
+    return f
+
+
+def test_free_space_walk_matches_dense_reference_and_leaves_the_bound_as_it_was():
+    from perception.los_bound import update_bound_and_free
+    rng = np.random.default_rng(2)
+    shape, origin = (23, 17), (-0.05, 0.02)
+    cam = np.array([0.04, 0.1, 0.25])
+    pts = np.column_stack([rng.uniform(-0.2, 0.3, 40), rng.uniform(-0.1, 0.3, 40),
+                           rng.uniform(-0.05, 0.05, 40)])
+    pts[3] = [0.05, 0.11, 0.0]                      # shorter than 2 shorten_m: no free cells
+    bound, free = np.full(shape, np.inf), np.full(shape, np.inf)
+    update_bound_and_free(bound, free, 0.015, origin, CELL, cam, pts)
+    alone = np.full(shape, np.inf)
+    update_upper_bound(alone, origin, CELL, cam, pts)
+    np.testing.assert_array_equal(bound, alone)
+    ref = _reference_free(shape, origin, CELL, cam, pts, 0.015)
+    np.testing.assert_array_equal(np.isinf(free), np.isinf(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(free[fin], ref[fin], atol=2e-4)
+    assert fin.sum() > 50 and (free >= bound).all()
+    with pytest.raises(ValueError, match="differ in shape"):
+        update_bound_and_free(bound, np.full((3, 3), np.inf), 0.01, origin, CELL, cam, pts)

@@ -12,11 +12,12 @@ from runtime.commands.run import run_crossing
 
 
 def wall_cfg(**over):
-    # a shared test machine: no pinning, no SCHED_FIFO; a short flat course
+    # a shared test machine: no pinning, no SCHED_FIFO; a short flat course; the ideal-depth
+    # camera (the restart is what this tests, and SGBM on the wall clock would load it more)
     return config.override(config.load(None), loop__clock="wall", perception__mode="onboard",
                            sim__terrain="flat", planner__goal_x_m=0.3, fill__library_terrains=3,
                            control__stand_s=1.0, service__loop_cpu=-1, service__worker_cpu=-1,
-                           service__rt_priority=0, **over)
+                           service__rt_priority=0, camera__stereo="ideal", **over)
 
 
 class KillAtStep:

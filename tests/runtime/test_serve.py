@@ -413,6 +413,8 @@ def test_joints_that_never_report_exit_5_without_moving(tmp_path, monkeypatch):
 
 WALK = FAST.replace("[service]\n", """[perception]
 mode = "onboard"
+[camera]
+stereo = "ideal"
 [fill]
 library_terrains = 3
 [planner]

@@ -56,7 +56,8 @@ def _one(job: tuple) -> dict:
     if "perception" in s:
         p = s["perception"]
         extra = {"latency_p95_s": p["latency_p95_s"], "map_rmse_m": p["map_rmse_measured_m"],
-                 "frames": p["frames"], "rejected": p["rejected"]}
+                 "frames": p["frames"], "rejected": p["rejected"],
+                 "ahead_cells": p.get("ahead_cells", 0), "ahead_wrong": p.get("ahead_wrong", 0)}
     return {"mode": mode, "height_m": height, "seed": seed, "success": c["success"], "reason": c["reason"],
             "rtf": s["sim"]["realtime_factor"], "final_error_m": c.get("final_position_error_m", float("nan")),
             **extra,
@@ -119,6 +120,9 @@ def run(args: argparse.Namespace) -> int:
             ok = "ok  " if r["success"] else "FAIL"
             extra = (f"{r.get('distance_m', 0):.2f} m {r.get('speed_m_s', 0) * 100:.1f} cm/s"
                      if "distance_m" in r else "")
+            if "map_rmse_m" in r:
+                extra += (f" map {r['map_rmse_m'] * 1000:.2f} mm, ahead > 2 cm "
+                          f"{r['ahead_wrong']}/{r['ahead_cells']}")
             print(f"[{len(results):3d}/{len(jobs)}] {r['mode']:8} h {r['height_m'] * 100:4.1f} cm seed {r['seed']:3d} "
                   f"{ok} {extra}  {'' if r['success'] else r['reason']}  "
                   f"({r['wall_s']:.0f} s, {time.perf_counter() - t0:.0f} s elapsed)", flush=True)

@@ -258,8 +258,8 @@ def whole_frame(cfg, n_frames: int) -> None:
     from perception.visual_odometry import VisualOdometry
     mapper = TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m), mapper_params(cfg))
     vo = VisualOdometry() if cfg.perception.visual_odometry else None
-    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse", "bound",
-                                                  "carve")}
+    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse",
+                                         "bound+carving")}
     for k, (f, T) in enumerate(zip(frames, poses)):
         a = time.perf_counter()
         clouds = proc(f)
@@ -277,11 +277,12 @@ def whole_frame(cfg, n_frames: int) -> None:
         totals.append(e - a)
         parts["stereo+clouds"].append(b - a)
         parts["vo"].append(c - b)
-        for key in ("target", "index", "icp", "fuse", "bound", "carve"):
+        for key in ("target", "index", "icp", "fuse"):
             parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
+        parts["bound+carving"].append(st.timings_s.get("bound_s", 0.0))
     desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
     print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound "
-          f"-> carving), "
+          f"and carving), "
           f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms)")
 
 
