@@ -65,6 +65,11 @@ def build_sim_rig(cfg: Config, terrain=None, spawn_xy=(0.0, 0.0)) -> Rig:
         c = cfg.camera
         kwargs = dict(baseline_m=c.baseline_m, min_range_m=c.min_range_m,
                       max_range_m=c.max_range_m, mode=c.stereo)
+        if c.calibration.strip() and c.stereo == "rendered":
+            from sim_backend.camera import SensorModel
+            kwargs["sensor"] = SensorModel(camera_calibration(cfg), c.sim_noise_grey,
+                                           c.sim_right_gain, c.sim_right_offset_grey,
+                                           seed=cfg.sim.terrain_seed)
         T_body_cam = mount_transform(c.mount_xyz_m, c.mount_pitch_deg)
         if async_capture(cfg):
             # pybullet renders holding the GIL: the camera gets a process (and a client) of its own
@@ -197,6 +202,7 @@ def camera_calibration(cfg: Config):
     if not c.calibration.strip():
         raise ConfigError("[camera] calibration: kind = 'opencv' needs the stereo calibration YAML "
                           "that `rockstep calibrate` writes")
+    # kind = sim reads it too (the rendered pair goes through it)
     path = Path(c.calibration).expanduser()
     try:
         calib = StereoCalibration.load(path)
@@ -239,6 +245,8 @@ def check_camera(cfg: Config) -> None:
     if cfg.camera.kind == "opencv":
         camera_calibration(cfg)
         camera_devices(cfg)
+    elif cfg.camera.kind == "sim" and cfg.camera.calibration.strip():
+        camera_calibration(cfg)
 
 
 def build_opencv_camera(cfg: Config):

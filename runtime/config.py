@@ -104,7 +104,16 @@ class CameraConfig:
                                    doc="camera tilt down from the body's forward axis")
     min_range_m: float = param(0.08, unit="m", lo=0.01, hi=5.0, doc="nearest valid depth")
     max_range_m: float = param(1.2, unit="m", lo=0.1, hi=20.0, doc="farthest valid depth")
-    calibration: str = param("", doc="OpenCV stereo calibration YAML (kind = opencv)")
+    calibration: str = param("", doc="OpenCV stereo calibration YAML (kind = opencv; kind = sim, "
+                                     "stereo = rendered: the simulated pair is rendered through its "
+                                     "lens distortion and camera poses and rectified as a real "
+                                     "camera's is)")
+    sim_noise_grey: float = param(0.0, unit="grey levels", lo=0.0, hi=50.0,
+                                  doc="simulated pair with a calibration: Gaussian sensor noise")
+    sim_right_gain: float = param(1.0, lo=0.5, hi=2.0,
+                                  doc="... the right image's gain against the left's")
+    sim_right_offset_grey: float = param(0.0, unit="grey levels", lo=-50.0, hi=50.0,
+                                         doc="... and its offset")
     device: str = param("", doc="capture device index or path (kind = opencv)")
     layout: str = param("side_by_side", choices=("side_by_side", "two_devices"),
                         doc="opencv camera: one side-by-side UVC frame, or device + device_right")

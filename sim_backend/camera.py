@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from dataclasses import dataclass
 
 import numpy as np
 import pybullet as pb
@@ -18,6 +19,73 @@ from firmware_iface.camera import CameraIntrinsics, StereoCamera, StereoFrame, m
 from sim_backend.world import SimWorld
 
 MODES = ("ideal", "rendered")
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """The rendered pair as a real stereo head delivers it, before the host rectifies it:
+    `calibration` (a perception.stereo.StereoCalibration) gives both physical cameras'
+    intrinsics, lens distortion and the right camera's pose; each image gets Gaussian sensor
+    noise of noise_grey, the right one a gain and offset difference. None: a pinhole pair."""
+
+    calibration: object | None = None
+    noise_grey: float = 0.0
+    right_gain: float = 1.0
+    right_offset_grey: float = 0.0
+    seed: int = 0
+
+
+class PhysicalPair:
+    """Renders the physical (distorted) pair of a calibration from pinhole renders, then
+    rectifies it with perception.stereo.Rectifier, the code the robot's OpenCVStereoCamera
+    runs. Only the rectified geometry (intrinsics, the rectified left camera on the body,
+    baseline) leaves it."""
+
+    # pinhole renders cover this much more than the physical image on every side: barrel
+    # distortion shows a physical camera more than its pinhole field of view
+    MARGIN = 0.15
+
+    def __init__(self, sensor: SensorModel, T_body_cam: np.ndarray):
+        from perception.stereo import Rectifier   # the robot's own rectification
+        import cv2
+        c = sensor.calibration
+        self.sensor = sensor
+        self.rectifier = Rectifier(c)
+        w, h = c.image_size
+        mw, mh = int(round(self.MARGIN * w)), int(round(self.MARGIN * h))
+        self.maps, self.render_K = [], []
+        for K, D in ((c.K1, c.D1), (c.K2, c.D2)):
+            Kr = CameraIntrinsics(w + 2 * mw, h + 2 * mh, float(K[0, 0]), float(K[1, 1]),
+                                  float(K[0, 2]) + mw, float(K[1, 2]) + mh)
+            v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+            n = cv2.undistortPoints(np.stack([u.ravel(), v.ravel()], -1).reshape(-1, 1, 2), K, D)
+            n = n.reshape(h, w, 2)
+            self.maps.append(((Kr.fx * n[..., 0] + Kr.cx).astype(np.float32),
+                              (Kr.fy * n[..., 1] + Kr.cy).astype(np.float32)))
+            self.render_K.append(Kr)
+        # camera 2 in camera 1's frame: OpenCV's R, T map camera-1 points to camera 2
+        self.T_left_right = np.eye(4)
+        self.T_left_right[:3, :3] = c.R.T
+        self.T_left_right[:3, 3] = -c.R.T @ c.T.reshape(3)
+        self.T_body_cam = np.asarray(T_body_cam, float) @ self.rectifier.T_left_rect
+        self.intrinsics = self.rectifier.intrinsics
+        self.baseline_m = self.rectifier.baseline_m
+        self._rng = np.random.default_rng(sensor.seed)
+
+    def images(self, render, T_world_left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """render(T_world_cam, K) -> grey pinhole image; returns the rectified (left, right)."""
+        import cv2
+        s = self.sensor
+        out = []
+        for k, T in enumerate((T_world_left, T_world_left @ self.T_left_right)):
+            img = cv2.remap(render(T, self.render_K[k]), *self.maps[k], cv2.INTER_LINEAR)
+            g = img.astype(np.float32)
+            if k == 1:
+                g = s.right_gain * g + s.right_offset_grey
+            if s.noise_grey > 0:
+                g += self._rng.normal(0.0, s.noise_grey, g.shape).astype(np.float32)
+            out.append(np.clip(np.rint(g), 0, 255).astype(np.uint8))
+        return self.rectifier.rectify(*out)
 
 
 def projection_matrix(K: CameraIntrinsics, near_m: float, far_m: float) -> list:
@@ -147,7 +215,7 @@ class SimStereoCamera(StereoCamera):
     def __init__(self, world: SimWorld, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
                  mode: str = "ideal", tiles: bool = True, own_world: bool = False,
-                 ideal_left: bool = False):
+                 ideal_left: bool = False, sensor: SensorModel | None = None):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"SimStereoCamera mode {mode!r}: expected one of {MODES}")
@@ -156,6 +224,15 @@ class SimStereoCamera(StereoCamera):
         self.T_body_cam = np.asarray(T_body_cam, float)
         self.baseline_m = baseline_m
         self.mode = mode
+        # a rendered pair through a calibration's distortion and the robot's rectification:
+        # frames carry the rectified geometry, as a real camera's do
+        self.physical = None
+        if sensor is not None and mode == "rendered" and sensor.calibration is not None:
+            self.physical = PhysicalPair(sensor, self.T_body_cam)
+            self.intrinsics = self.physical.intrinsics
+            self.T_body_cam = self.physical.T_body_cam
+            self.baseline_m = self.physical.baseline_m
+            self._T_body_physical = np.asarray(T_body_cam, float)
         self.near, self.far = min_range_m * 0.5, max_range_m * 1.5
         self.min_range_m, self.max_range_m = min_range_m, max_range_m
         self._proj = projection_matrix(intrinsics, self.near, self.far)
@@ -198,6 +275,9 @@ class SimStereoCamera(StereoCamera):
             frame.depth_m = self.render_depth(T_wc)
             if self.ideal_left:
                 frame.left = self.render_grey(T_wc)
+        elif self.physical is not None:
+            T_wl = np.asarray(T_world_body, float) @ self._T_body_physical
+            frame.left, frame.right = self.physical.images(self.render_grey, T_wl)
         else:
             T_wr = T_wc.copy()
             T_wr[:3, 3] += self.baseline_m * T_wc[:3, 0]     # right camera: +x of the left one
@@ -225,11 +305,16 @@ class SimStereoCamera(StereoCamera):
         depth[(depth < self.min_range_m) | (depth > self.max_range_m)] = np.nan
         return depth.astype(np.float32)
 
-    def render_grey(self, T_world_cam: np.ndarray) -> np.ndarray:
+    def render_grey(self, T_world_cam: np.ndarray, K: CameraIntrinsics | None = None) -> np.ndarray:
         """(H, W) uint8 luminance of the textured scene; diffuse light only, so that both
-        cameras of the pair see the same brightness (no view-dependent specular)."""
-        K = self.intrinsics
-        _, _, rgba, _, _ = pb.getCameraImage(K.width, K.height, self._view(T_world_cam), self._proj,
+        cameras of the pair see the same brightness (no view-dependent specular). K: a pinhole
+        camera other than the frames' (PhysicalPair's renders)."""
+        proj = self._proj
+        if K is None:
+            K = self.intrinsics
+        else:
+            proj = projection_matrix(K, self.near, self.far)
+        _, _, rgba, _, _ = pb.getCameraImage(K.width, K.height, self._view(T_world_cam), proj,
                                              renderer=pb.ER_TINY_RENDERER,
                                              flags=pb.ER_NO_SEGMENTATION_MASK,
                                              lightDirection=[0.4, 0.3, 1.0], shadow=0,

@@ -106,7 +106,7 @@ class SimCameraProcess(Openable):
     def __init__(self, world, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
                  mode: str = "ideal", timeout_s: float = 1.0, start_timeout_s: float = 60.0,
-                 nice: int = 0, cpus: set | None = None):
+                 nice: int = 0, cpus: set | None = None, sensor=None):
         self._world = world            # ground truth: read at the trigger, sent to the renderer only
         self.intrinsics = intrinsics
         self.T_body_cam = np.asarray(T_body_cam, float)
@@ -117,7 +117,13 @@ class SimCameraProcess(Openable):
         self._terrain_shm = None
         self._camera_kwargs = dict(intrinsics=intrinsics, T_body_cam=self.T_body_cam,
                                    baseline_m=baseline_m, min_range_m=min_range_m,
-                                   max_range_m=max_range_m, mode=mode)
+                                   max_range_m=max_range_m, mode=mode, sensor=sensor)
+        if sensor is not None and sensor.calibration is not None and mode == "rendered":
+            # the renderer's frames are rectified: they carry the rectified camera's geometry
+            from sim_backend.camera import PhysicalPair
+            geo = PhysicalPair(sensor, self.T_body_cam)
+            self.intrinsics, self.T_body_cam, self.baseline_m = (geo.intrinsics, geo.T_body_cam,
+                                                                 geo.baseline_m)
         self._ctx = mp.get_context("spawn")
         self._proc = None
         self._target = None

@@ -336,3 +336,54 @@ def test_the_whole_image_beside_a_near_rock_is_right_or_none(d_rock, d_ground, c
     loose = StereoMatcher(StereoParams(near_shadow=False, near_range_check=False)).disparity(left, right)
     bad_loose = np.isfinite(loose) & ~outline & (np.abs(loose - np.where(rock, d_rock, d_ground)) > 2.0)
     assert np.count_nonzero(bad_loose) > 10
+
+
+def test_sim_camera_through_a_calibration_is_rectified_like_a_real_one(tmp_path):
+    """The rendered pair through a calibration file's lens distortion and a right camera turned
+    by half a degree, with sensor noise and a gain difference, rectified by Rectifier (the code
+    OpenCVStereoCamera runs): depth as good as the pinhole pair's; matched unrectified, not."""
+    from firmware_iface.camera import CameraIntrinsics
+    from sim_backend.camera import SensorModel, SimStereoCamera, mount_transform
+    from sim_backend.terrain import flat_course
+    from sim_backend.world import SimWorld
+    K = np.array([[F, 0, (W - 1) / 2 + 3], [0, F * 1.01, (H - 1) / 2 - 2], [0, 0, 1]])
+    a, b = math.radians(0.5), math.radians(0.3)
+    R = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]) @ \
+        np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+    calib = StereoCalibration(K, np.array([-0.25, 0.08, 0.001, -0.001, 0.0]), K.copy(),
+                              np.array([-0.22, 0.06, 0.0, 0.001, 0.0]), R,
+                              np.array([-B, 0.001, 0.0]), (W, H))
+    calib.save(tmp_path / "stereo.yaml")
+    calib = StereoCalibration.load(tmp_path / "stereo.yaml")
+    world = SimWorld(flat_course(0.01))
+    try:
+        import pybullet as pb
+        pb.resetBasePositionAndOrientation(world.robot, [0, 0, -5], [0, 0, 0, 1],
+                                           physicsClientId=world.client)
+        intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+        T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
+        sensor = SensorModel(calib, noise_grey=1.5, right_gain=1.04, right_offset_grey=-3.0)
+        cam = SimStereoCamera(world, intr, T_bc, mode="rendered", sensor=sensor)
+        rect = Rectifier(calib)
+        assert cam.intrinsics == rect.intrinsics and cam.baseline_m == pytest.approx(rect.baseline_m)
+        np.testing.assert_allclose(cam.T_body_cam, T_bc @ rect.T_left_rect)
+        T_wb = np.eye(4)
+        T_wb[:3, 3] = (0.2, 0.0, 0.14)
+        fr = cam.frame_at(T_wb)
+        # the truth in the rectified left camera, where the frame says it is
+        zi = SimStereoCamera(world, cam.intrinsics, cam.T_body_cam, mode="ideal").frame_at(T_wb).depth_m
+        zr = depth_from_frame(fr, StereoMatcher())
+        ok = np.isfinite(zr) & np.isfinite(zi)
+        assert ok.mean() > 0.4
+        assert np.median(np.abs(zr[ok] - zi[ok])) < 0.003
+        # the physical images themselves, matched as if rectified: rows no longer correspond
+        phys = cam.physical
+        T_wl = T_wb @ T_bc
+        import cv2
+        imgs = [cv2.remap(cam.render_grey(T, phys.render_K[k]), *phys.maps[k], cv2.INTER_LINEAR)
+                for k, T in enumerate((T_wl, T_wl @ phys.T_left_right))]
+        zu = StereoMatcher().depth(*imgs, cam.intrinsics.fx, cam.baseline_m)
+        oku = np.isfinite(zu) & np.isfinite(zi)
+        assert np.median(np.abs(zu[oku] - zi[oku])) > 0.005       # 11 mm against 0.7 mm
+    finally:
+        world.close()

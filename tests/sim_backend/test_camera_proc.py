@@ -145,3 +145,34 @@ def test_terrain_tiles_render_the_heightfields_depth_and_culling_changes_no_pixe
             assert np.array_equal(full.astype(np.float32), d, equal_nan=True)
     finally:
         tiled.close()
+
+
+def test_a_calibrated_pair_from_the_process_equals_the_in_process_one(world):
+    """A sensor model (distortion, noise, gain) gives the same rectified frames, and the same
+    rectified geometry on the parent's side, from the render process as inline."""
+    from perception.stereo import StereoCalibration
+    from sim_backend.camera import SensorModel, SimStereoCamera, mount_transform
+    from sim_backend.camera_proc import SimCameraProcess
+    intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+    T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
+    calib = StereoCalibration(intr.K, np.array([-0.2, 0.05, 0, 0, 0]), intr.K.copy(),
+                              np.array([-0.2, 0.05, 0, 0, 0]), np.eye(3), np.array([-0.06, 0, 0]),
+                              (W, H))
+    sensor = SensorModel(calib, noise_grey=2.0, right_gain=1.05, seed=4)
+    shm, offsets = slot(W * H * 6)
+    proc = SimCameraProcess(world, intr, T_bc, mode="rendered", timeout_s=5.0, sensor=sensor)
+    try:
+        with proc:
+            proc.attach(shm.name, offsets)
+            ref = SimStereoCamera(world, intr, T_bc, mode="rendered", sensor=sensor).open().grab()
+            assert proc.trigger(0.5)
+            frame = proc.wait()
+            np.testing.assert_array_equal(frame.left, ref.left)
+            np.testing.assert_array_equal(frame.right, ref.right)
+            assert frame.intrinsics == ref.intrinsics and frame.baseline_m == ref.baseline_m
+            np.testing.assert_array_equal(frame.T_body_cam, ref.T_body_cam)
+            assert not np.allclose(frame.T_body_cam, T_bc) or frame.intrinsics != intr
+            frame = None
+    finally:
+        shm.close()
+        shm.unlink()
