@@ -260,8 +260,10 @@ def whole_frame(cfg, n_frames: int) -> None:
     vo = VisualOdometry() if cfg.perception.visual_odometry else None
     totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse",
                                          "bound+carving")}
+    cpu = []
     for k, (f, T) in enumerate(zip(frames, poses)):
         a = time.perf_counter()
+        a_cpu = time.process_time()
         clouds = proc(f)
         b = time.perf_counter()
         D = None
@@ -272,9 +274,11 @@ def whole_frame(cfg, n_frames: int) -> None:
         _, st = mapper.integrate(clouds, poses[k - 1] @ D if D is not None else T,
                                  visual=D is not None)
         e = time.perf_counter()
+        e_cpu = time.process_time()
         if k == 0:
             continue                        # the first frame has no map to align to
         totals.append(e - a)
+        cpu.append(e_cpu - a_cpu)
         parts["stereo+clouds"].append(b - a)
         parts["vo"].append(c - b)
         for key in ("target", "index", "icp", "fuse"):
@@ -283,7 +287,9 @@ def whole_frame(cfg, n_frames: int) -> None:
     desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
     print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound "
           f"and carving), "
-          f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms)")
+          f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms); the process's CPU time "
+          f"per frame (one thread: what a loaded machine's wall clock inflates least) median "
+          f"{_ms(cpu)} ms")
 
 
 def startup() -> None:
