@@ -79,7 +79,8 @@ def crossing_task(inputs: dict, shared: dict) -> dict:
     if "perception" in s:
         p = s["perception"]
         extra = {"latency_p95_s": p["latency_p95_s"], "map_rmse_m": p["map_rmse_measured_m"],
-                 "frames": p["frames"], "rejected": p["rejected"]}
+                 "frames": p["frames"], "rejected": p["rejected"],
+                 "ahead_cells": p.get("ahead_cells", 0), "ahead_wrong": p.get("ahead_wrong", 0)}
     return {**labels, "success": c["success"], "reason": c["reason"],
             "rtf": s["sim"]["realtime_factor"], "final_error_m": c.get("final_position_error_m", float("nan")),
             **extra,
@@ -189,6 +190,9 @@ def _describe(r: dict) -> str:
     ok = "ok  " if r["success"] else "FAIL"
     extra = (f"{r.get('distance_m', 0):.2f} m {r.get('speed_m_s', 0) * 100:.1f} cm/s"
              if "distance_m" in r else "")
+    if "map_rmse_m" in r:
+        extra += (f" map {r['map_rmse_m'] * 1000:.2f} mm, ahead > 2 cm "
+                  f"{r.get('ahead_wrong', 0)}/{r.get('ahead_cells', 0)}")
     grid = "".join(f" {k}={v}" for k, v in r.get("grid", {}).items())
     return (f"{r['mode']:8} {r.get('camera', '')} h {r['height_m'] * 100:4.1f} cm seed {r['seed']:3d}{grid} "
             f"{ok} {extra}  {'' if r['success'] else r['reason']}  ({r.get('wall_s', float('nan')):.0f} s)")
