@@ -1,10 +1,12 @@
-"""Assembly of the robot's stack from a config: the adapters from configuration sections to the
-parameters of the crawl and of perception, and the map sources. The commands, the walking
-service and the benches all build their parts here, so each is built one way."""
+"""Assembly of the robot's stack from a config and a rig: the adapters from configuration
+sections to each component's parameters, the map sources, the Fill-Terrain library, and the
+stack itself (Stack), which `rockstep serve`, `rockstep run --driver serial|can` and `rockstep
+run --sim` all run. Each part is built here, one way."""
 from __future__ import annotations
 
 import logging
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -162,3 +164,115 @@ def mapper_params(cfg: config.Config, icp_enabled: bool = True):
                         f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m,
                         vo_prior_sigma_m=p.icp_vo_prior_sigma_m,
                         vo_prior_sigma_rad=math.radians(p.icp_vo_prior_sigma_deg))
+
+
+def pipeline_kwargs(cfg: config.Config, library: Path | None) -> dict:
+    """The onboard pipeline's keyword arguments (perception.worker.OnboardPipeline)."""
+    f = cfg.fill
+    return dict(fill=cfg.perception.mode == "onboard", library_path=str(library) if library else None,
+                window=f.window, samples=f.samples, seed=f.seed, order=f.order,
+                mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
+                stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry,
+                visual_odometry=cfg.perception.visual_odometry)
+
+
+# -- the robot's stack ----------------------------------------------------------------------------
+class GatedMapSource:
+    """The crawl's view of a map source. Closed, it reports no map: the crawl starts no new step,
+    finishes the one it is in and holds loaded on four feet."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.closed = False
+
+    def latest(self):
+        return self.inner.latest()
+
+    @property
+    def ready(self) -> bool:
+        return not self.closed and getattr(self.inner, "ready", True)
+
+
+class Stack:
+    """The robot's stack on a rig (driver, camera, clock), as `rockstep serve`, `rockstep run
+    --driver serial|can` and `rockstep run --sim` all run it: the map source behind its gate,
+    the perception worker with its capture, the crawl, the planner thread's priority, the JIT
+    watch and (with `log_path`) the frame-and-result telemetry log.
+
+    The crawl is the loop's controller; `on_tick` runs after each tick. The rig's clock decides
+    the timing: lockstep (SimClock) plans at the touch-down tick and applies each frame's result
+    [perception] latency_budget_s after its capture; real time plans in a thread and never waits
+    on the camera or the worker. Nothing is opened on the driver."""
+
+    def __init__(self, cfg: config.Config, rig, log_path: str | Path | None = None):
+        from runtime import app
+        from runtime.clock import SimClock
+        from runtime.rt import HelperThreads
+        from runtime.warmup import CONTROL_MODULES, JitWatch, warm_all
+
+        self.cfg = cfg
+        self.lockstep = isinstance(rig.clock, SimClock)
+        self.mode = mode = cfg.perception.mode
+        self.onboard = None
+        self.telemetry = None
+        self.crawl = None
+        warm_all(CONTROL_MODULES)
+        if not self.lockstep:
+            # the planner thread must not hold the GIL for a whole default 5 ms switch interval
+            sys.setswitchinterval(2e-4)
+        library = library_file(cfg, progress=log.info) if mode == "onboard" else None
+        if mode == "oracle":
+            if rig.world is None:
+                raise config.ConfigError("[perception] mode: 'oracle' is the true map of the "
+                                         "simulator; the robot walks with onboard or no-fill")
+            self.maps = oracle_map_source(rig.world.terrain)
+        else:
+            from runtime.onboard import OnboardMapSource, map_spec_for_course
+            self.maps = OnboardMapSource(map_spec_for_course(cfg))
+        self.gate = GatedMapSource(self.maps)
+        self.crawl = build_crawl(cfg, self.gate, threaded_planner=not self.lockstep)
+        try:
+            if log_path is not None:
+                from runtime.telemetry import TelemetryWriter
+                self.telemetry = TelemetryWriter(log_path, queue_size=1 << 15).start()
+                terrain = rig.world.terrain.name if rig.world is not None else None
+                self.telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=terrain)
+            if mode != "oracle":
+                from runtime.onboard import OnboardPerception
+                rig.camera.open()
+                self.onboard = OnboardPerception(cfg, rig.camera, self.crawl, self.maps,
+                                                 lockstep=self.lockstep,
+                                                 pipeline=pipeline_kwargs(cfg, library),
+                                                 telemetry=self.telemetry,
+                                                 capture=app.build_capture(cfg, rig.camera),
+                                                 helper_cpus=app.cpu_placement(cfg)[1]).start()
+            self.crawl.warm()
+            self.jit = JitWatch("control loop")
+        except BaseException:
+            self.close()
+            raise
+        self.planner_thread = HelperThreads("planner")   # FIFO below the loop, where it is FIFO
+
+    def on_tick(self, t_s: float, perceive: bool = True) -> None:
+        """After a tick's command went out: the planner thread's priority, then (unless
+        `perceive` is False) the capture and the worker's results."""
+        self.planner_thread.poll()
+        if self.onboard is not None and perceive:
+            self.onboard.on_tick(t_s)
+
+    def close(self) -> None:
+        if self.onboard is not None:
+            self.onboard.stop()
+            self.onboard = None
+        if self.telemetry is not None:
+            st = self.telemetry.close()
+            self.telemetry = None
+            log.info("telemetry: %d records, %d dropped, %.1f MB", st.written, st.dropped,
+                     st.bytes / 1e6)
+        if self.crawl is not None:
+            self.crawl.close()
+
+
+def build_stack(cfg: config.Config, rig, log_path: str | Path | None = None) -> Stack:
+    """The robot's stack from a config and a rig (see Stack)."""
+    return Stack(cfg, rig, log_path=log_path)

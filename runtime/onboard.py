@@ -16,13 +16,11 @@ from __future__ import annotations
 import logging
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
 from firmware_iface.errors import CameraError
 from perception.worker import stage_durations
-from runtime.assembly import library_file  # noqa: F401 (the onboard stack's library)
 from runtime.capture import InlineCapture
 from runtime.config import Config
 from runtime.perception_proc import FrameSpec, MapSpec, PerceptionWorker
@@ -50,16 +48,6 @@ def map_spec_for_course(cfg: Config) -> MapSpec:
     nx = int(round((x1 - x0) / cell)) + 1
     ny = int(round((y1 - y0) / cell)) + 1
     return MapSpec((nx, ny), cell, (x0, y0))
-
-
-def pipeline_kwargs(cfg: Config, library: Path | None) -> dict:
-    from runtime.assembly import cloud_params, mapper_params, stereo_params
-    f = cfg.fill
-    return dict(fill=cfg.perception.mode == "onboard", library_path=str(library) if library else None,
-                window=f.window, samples=f.samples, seed=f.seed, order=f.order,
-                mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
-                stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry,
-                visual_odometry=cfg.perception.visual_odometry)
 
 
 class OnboardMapSource:
@@ -134,10 +122,11 @@ LOCKSTEP_HANG_TIMEOUT_S = 30.0
 class OnboardPerception:
     """The capture scheduler, the camera capture and the perception worker, driven per tick.
 
+    `pipeline` holds the worker pipeline's keyword arguments (runtime.assembly.pipeline_kwargs);
     `capture` is a capture source (runtime.capture protocol); None grabs `camera` inline."""
 
     def __init__(self, cfg: Config, camera, controller, map_source: OnboardMapSource,
-                 lockstep: bool, library: Path | None, hang_timeout_s: float = 2.0,
+                 lockstep: bool, pipeline: dict, hang_timeout_s: float = 2.0,
                  telemetry=None, capture=None, helper_cpus: set | None = None):
         c = cfg.camera
         if lockstep:
@@ -153,7 +142,7 @@ class OnboardPerception:
         self.camera_timeout_s = c.timeout_s
         self.scheduler = CaptureScheduler(0.5)
         self.worker = PerceptionWorker(FrameSpec(c.height, c.width), map_source.spec, PIPELINE,
-                                       pipeline_kwargs(cfg, library), hang_timeout_s=hang_timeout_s,
+                                       pipeline, hang_timeout_s=hang_timeout_s,
                                        nice=cfg.perception.helper_nice, cpus=helper_cpus)
         self._capturing: tuple | None = None     # (t_capture, pose_guess, wall trigger, prior)
         self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall trigger)

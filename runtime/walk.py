@@ -8,10 +8,10 @@ so the crawl starts no new step, finishes the one it is in and holds on four fee
 from __future__ import annotations
 
 import logging
-import sys
 
 import numpy as np
 
+from runtime.assembly import GatedMapSource
 from runtime.config import Config, ConfigError
 
 log = logging.getLogger(__name__)
@@ -42,22 +42,6 @@ def check_config(cfg: Config, simulated: bool) -> None:
     if mode == "onboard" and cfg.fill.library_path:
         from runtime.assembly import check_library
         check_library(cfg)
-
-
-class GatedMapSource:
-    """The crawl's view of a map source. Closed, it reports no map: the crawl starts no new step,
-    finishes the one it is in and holds loaded on four feet."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.closed = False
-
-    def latest(self):
-        return self.inner.latest()
-
-    @property
-    def ready(self) -> bool:
-        return not self.closed and getattr(self.inner, "ready", True)
 
 
 class WalkThenSit:
@@ -152,44 +136,16 @@ class Walk:
 
     def __init__(self, cfg: Config, rig):
         from runtime import app
-        from runtime.assembly import build_crawl, oracle_map_source
+        from runtime.assembly import build_stack
 
         check_config(cfg, rig.world is not None)
-        # the planner thread must not hold the GIL for a whole default 5 ms switch interval
-        sys.setswitchinterval(2e-4)
-        mode = cfg.perception.mode
-        self.onboard = None
-        if mode == "oracle":
-            self.maps = oracle_map_source(rig.world.terrain)
-        else:
-            from runtime.onboard import OnboardMapSource, library_file, map_spec_for_course
-            library = library_file(cfg, progress=log.info) if mode == "onboard" else None
-            self.maps = OnboardMapSource(map_spec_for_course(cfg))
-        self.gate = GatedMapSource(self.maps)
-        self.crawl = build_crawl(cfg, self.gate, threaded_planner=True)
-        try:
-            if mode != "oracle":
-                from runtime.onboard import OnboardPerception
-                rig.camera.open()
-                self.onboard = OnboardPerception(cfg, rig.camera, self.crawl, self.maps,
-                                                 lockstep=False, library=library,
-                                                 capture=app.build_capture(cfg, rig.camera),
-                                                 helper_cpus=app.cpu_placement(cfg)[1]).start()
-            from runtime.warmup import CONTROL_MODULES, JitWatch, warm_all
-            warm_all(CONTROL_MODULES)      # the service warmed everything; `run --driver` did not
-            self.crawl.warm()
-            self.jit = JitWatch("control loop")
-        except BaseException:
-            self.close()
-            raise
+        self.stack = build_stack(cfg, rig)
+        self.crawl, self.gate, self.maps = self.stack.crawl, self.stack.gate, self.stack.maps
+        self.onboard, self.jit = self.stack.onboard, self.stack.jit
         self.controller = WalkThenSit(self.crawl, self.gate, app.build_standup(cfg, hold_s=0.0))
-        from runtime.rt import HelperThreads
-        self.planner_thread = HelperThreads("planner")   # FIFO below the loop, where it is FIFO
 
     def on_tick(self, t_s: float) -> None:
-        self.planner_thread.poll()
-        if self.onboard is not None and not self.controller.sitting:
-            self.onboard.on_tick(t_s)
+        self.stack.on_tick(t_s, perceive=not self.controller.sitting)
 
     def report(self) -> dict:
         out = self.controller.report()
@@ -203,7 +159,5 @@ class Walk:
         return out
 
     def close(self) -> None:
-        if self.onboard is not None:
-            self.onboard.stop()
-            self.onboard = None
-        self.crawl.close()
+        self.onboard = None
+        self.stack.close()

@@ -182,7 +182,8 @@ def print_service(path, session: dict) -> None:
 
 def replay(session: dict) -> dict:
     from perception.worker import OnboardPipeline, stage_durations
-    from runtime.onboard import library_file, map_spec_for_course, pipeline_kwargs
+    from runtime.assembly import library_file, pipeline_kwargs
+    from runtime.onboard import map_spec_for_course
 
     if session.get("source") != "crossing":
         raise LogError("not a crossing log: there are no camera frames to re-run")

@@ -22,7 +22,7 @@ import numpy as np
 
 from firmware_iface.errors import DriverError
 from runtime import app, config
-from runtime.assembly import build_crawl, oracle_map_source
+from runtime.assembly import build_stack
 from runtime.commands import UsageError
 from runtime.loop import ControlLoop
 
@@ -423,57 +423,27 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
     setup(world), before the first tick (the simulated world, for faults in the terrain)."""
     from runtime.lab.crossing_monitor import CrossingMonitor, map_errors, write_figures
     from runtime.safety import Mode
-    from runtime.warmup import CONTROL_MODULES, warm_all
 
-    warm_all(CONTROL_MODULES)
-    if cfg.loop.clock == "wall":
-        # the planner thread must not hold the GIL for a whole default 5 ms switch interval
-        sys.setswitchinterval(2e-4)
     mode = cfg.perception.mode
-    library = None
-    if mode == "onboard":
-        from runtime.onboard import library_file
-        library = library_file(cfg, progress=log.info)
     rig = app.build_sim_rig(cfg, terrain=terrain)
     world = rig.world
-    if setup is not None:
-        setup(world)
-    onboard = None
-    if mode == "oracle":
-        map_source = oracle_map_source(world.terrain)
-    else:
-        from runtime.onboard import OnboardMapSource, map_spec_for_course
-        map_source = OnboardMapSource(map_spec_for_course(cfg))
-    crawl = build_crawl(cfg, map_source)
-    path_est, path_true = [], []
-    telemetry = None
-    if log_path is not None:
-        from runtime.telemetry import TelemetryWriter
-        telemetry = TelemetryWriter(log_path, queue_size=1 << 15).start()
-        telemetry.put("config", 0.0, config=config.to_dict(cfg), terrain=world.terrain.name)
+    stack = None
     try:
-        if mode != "oracle":
-            from runtime.onboard import OnboardPerception
-            rig.camera.open()
-            onboard = OnboardPerception(cfg, rig.camera, crawl, map_source,
-                                        lockstep=cfg.loop.clock == "sim", library=library,
-                                        telemetry=telemetry, capture=app.build_capture(cfg, rig.camera),
-                                        helper_cpus=app.cpu_placement(cfg)[1])
-            onboard.start()
-        crawl.warm()
-        from runtime.warmup import JitWatch
-        jit = JitWatch("control loop")
+        if setup is not None:
+            setup(world)
+        stack = build_stack(cfg, rig, log_path=log_path)
+        crawl, map_source, onboard, telemetry = stack.crawl, stack.maps, stack.onboard, stack.telemetry
+        path_est, path_true = [], []
         rig.driver.open()
         sup = app.build_supervisor(cfg, rig.driver)
         mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
         loop = None
-        from runtime.rt import HelperThreads
-        planner_thread = HelperThreads("planner")     # FIFO below the loop, where it is FIFO
 
         def on_tick(i, state, cmd):
-            planner_thread.poll()
-            if onboard is not None and state is not None:
-                onboard.on_tick(state.t_s)
+            if state is not None:
+                stack.on_tick(state.t_s)
+            else:
+                stack.planner_thread.poll()
             if hook is not None and state is not None:
                 hook(state.t_s, crawl, onboard)
             if i % 50 == 0 and crawl.est is not None:
@@ -506,7 +476,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         wall = time.perf_counter() - wall0
         sim_time = world.t - sim_t0
         stats = loop.stats.summary()
-        stats["jit_compiled"] = jit.check()
+        stats["jit_compiled"] = stack.jit.check()
         rep = crawl.report()
         fell = mon.body_contact or sup.mode == Mode.LIMP or \
             mon.max_tilt_rad > np.radians(cfg.control.max_tilt_deg)
@@ -572,12 +542,8 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
             telemetry.put("summary", world.t, summary={k: v for k, v in out.items() if k != "paths"})
         return out
     finally:
-        if onboard is not None:
-            onboard.stop()
-        if telemetry is not None:
-            st = telemetry.close()
-            log.info("telemetry: %d records, %d dropped, %.1f MB", st.written, st.dropped, st.bytes / 1e6)
-        crawl.close()
+        if stack is not None:
+            stack.close()
         rig.close()
 
 

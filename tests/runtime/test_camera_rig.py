@@ -59,7 +59,7 @@ def scene(tmp_path_factory):
 
 def test_hardware_rig_camera_from_config_grabs_frames_that_map_the_plane(scene):
     from perception.worker import OnboardPipeline
-    from runtime.onboard import pipeline_kwargs
+    from runtime.assembly import pipeline_kwargs
 
     cfg, _ = scene
     rig = app.build_hw_rig(cfg)       # the driver is built, not opened: no hub needed

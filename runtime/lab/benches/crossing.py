@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
                                  "list of onboard, no-fill, oracle")
     cfg = config.load(args.config)
     if "onboard" in modes:
-        from runtime.onboard import library_file
+        from runtime.assembly import library_file
         library_file(cfg, progress=lambda m: print(m, flush=True))   # once, before the pool
     # compile every numba kernel into the cache once here: parallel runs that each compile them
     # on a fresh install raced for the cores, and an onboard run's worker missed its start timeout

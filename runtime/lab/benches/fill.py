@@ -98,7 +98,7 @@ def _run_log(args: argparse.Namespace) -> int:
     import importlib.util
 
     import perception.fill_terrain as ft
-    from runtime.onboard import library_file
+    from runtime.assembly import library_file
 
     calls, cfg = _logged_calls(args.log)
     if not calls:

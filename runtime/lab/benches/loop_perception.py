@@ -50,7 +50,7 @@ def _rows(text: str) -> list[tuple[str, str, int | None]]:
 
 def run(args: argparse.Namespace) -> int:
     from runtime.commands.run import run_crossing
-    from runtime.onboard import library_file
+    from runtime.assembly import library_file
 
     rows = _rows(args.runs)
     if args.trace_misses:
