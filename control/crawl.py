@@ -38,20 +38,34 @@ GRAVITY = 9.81
 
 @dataclass(frozen=True)
 class CrawlParams:
-    body_height_m: float = 0.14
-    stand_s: float = 2.0
+    # Set from the configuration ([gait], [planner], [control]; runtime.assembly.CRAWL_PARAMS):
+    # their defaults are declared there only.
+    body_height_m: float
+    stand_s: float
+    swing_s: float
+    shift_s: float                 # shortest COG shift
+    load_s: float                  # load ramp on after touch-down / off before lift-off
+    body_speed_m_s: float          # shifts are at most this fast on average
+    climb_speed_m_s: float         # ... and this fast in height
+    body_accel_m_s2: float         # ... and accelerate at most this much (friction at the feet)
+    step_clearance_m: float
+    wait_max_s: float
+    lift_margin_frac: float        # lift-off needs this fraction of the margin, measured
+    reach_depth_m: float
+    max_roll_rad: float
+    goal_x_m: float
+    margin_m: float
+    stride_m: float
+    # over rough ground (height span under and ahead of the robot above rough_height_m) the
+    # crawl takes shorter, slower steps: the legs work nearer their torque limits there
+    rough_height_m: float
+    rough_stride_m: float
+    rough_swing_s: float
+    rough_body_accel_m_s2: float
+    rough_shift_s: float
+    # The crawl's own constants (no configuration key).
     settle_s: float = 0.5
-    swing_s: float = 0.5
-    shift_s: float = 0.4           # shortest COG shift
-    load_s: float = 0.1            # load ramp on after touch-down / off before lift-off
-    body_speed_m_s: float = 0.12   # shifts are at most this fast on average
-    climb_speed_m_s: float = 0.05  # ... and this fast in height
-    body_accel_m_s2: float = 0.8   # ... and accelerate at most this much (friction at the feet)
-    step_clearance_m: float = 0.03
     swing_body_advance: float = 1.0  # how far the body moves during a swing (fraction of possible)
-    wait_max_s: float = 1.0
-    lift_margin_frac: float = 0.75   # lift-off needs this fraction of the margin, measured
-    reach_depth_m: float = 0.04
     reach_speed_m_s: float = 0.08
     # lift-off also waits until the three stance feet have felt ground this long without a break
     stance_contact_s: float = 0.04
@@ -73,18 +87,7 @@ class CrawlParams:
     progress_m: float = 0.01
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
     max_pitch_rad: float = 0.35
-    max_roll_rad: float = math.radians(14.0)
-    goal_x_m: float = 1.6
-    margin_m: float = 0.02
     margin_buffer_m: float = 0.008   # planned COG margin beyond margin_m, for tracking error
-    stride_m: float = 0.12
-    # over rough ground (height span under and ahead of the robot above rough_height_m) the
-    # crawl takes shorter, slower steps: the legs work nearer their torque limits there
-    rough_height_m: float = 0.025
-    rough_stride_m: float = 0.08
-    rough_swing_s: float = 0.4
-    rough_body_accel_m_s2: float = 0.6
-    rough_shift_s: float = 0.15
 
 
 class Crawl:

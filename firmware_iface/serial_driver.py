@@ -83,7 +83,7 @@ class SerialDriver(RobotDriver):
             "latched": "hub on {name} latched {faults} ({why}): disarmed until arm()",
             "armed": "hub on {name} armed"}
 
-    def __init__(self, port: str, baud: int = 1_000_000, read_timeout_s: float = 0.05,
+    def __init__(self, port: str, baud: int = 2_000_000, read_timeout_s: float = 0.05,
                  limits: JointLimits | None = None, reconnect_s: float = 0.2,
                  hello_timeout_s: float = 0.5, write_timeout_s: float = 0.02,
                  imu_stale_s: float = 0.03, foot_stale_s: float = 0.03):

@@ -7,13 +7,145 @@ from __future__ import annotations
 import logging
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from runtime import config
 
 log = logging.getLogger(__name__)
+
+
+# -- adapters: configuration to each component's parameters ---------------------------------------
+# One table per component: its parameter <- a configuration key ("section.key") or a function
+# of the configuration. A parameter the table sets takes its default from the configuration,
+# which declares it once (runtime/config.py); tests/runtime/test_adapters.py checks that a
+# component's own default, where it keeps one for standalone use, is the configuration's.
+Source = str | Callable[[config.Config], Any]
+
+
+def value(cfg: config.Config, source: Source):
+    """A table entry's value in cfg."""
+    if callable(source):
+        return source(cfg)
+    section, key = source.split(".")
+    return getattr(getattr(cfg, section), key)
+
+
+def _radians(key: str) -> Callable[[config.Config], float]:
+    return lambda cfg: math.radians(value(cfg, key))
+
+
+def adapt(cls, table: dict[str, Source], cfg: config.Config, **extra):
+    """cls built from cfg through its table (and `extra`, parameters that are not configuration)."""
+    return cls(**{name: value(cfg, src) for name, src in table.items()}, **extra)
+
+
+CRAWL_PARAMS: dict[str, Source] = {
+    "body_height_m": "gait.body_height_m", "stand_s": "control.stand_s", "swing_s": "gait.swing_s",
+    "shift_s": "gait.shift_s", "load_s": "gait.load_s", "body_speed_m_s": "gait.body_speed_m_s",
+    "climb_speed_m_s": "gait.climb_speed_m_s", "body_accel_m_s2": "gait.body_accel_m_s2",
+    "step_clearance_m": "gait.step_height_m", "wait_max_s": "gait.lift_wait_s",
+    "lift_margin_frac": "gait.lift_margin_frac", "reach_depth_m": "gait.reach_depth_m",
+    "max_roll_rad": _radians("gait.max_roll_deg"), "goal_x_m": "planner.goal_x_m",
+    "margin_m": "planner.stability_margin_m", "stride_m": "gait.stride_m",
+    "rough_height_m": "gait.rough_height_m", "rough_stride_m": "gait.rough_stride_m",
+    "rough_swing_s": "gait.rough_swing_s", "rough_body_accel_m_s2": "gait.rough_body_accel_m_s2",
+    "rough_shift_s": "gait.rough_shift_s",
+}
+PLANNER_PARAMS: dict[str, Source] = {
+    "stride_m": "gait.stride_m", "horizon_steps": "planner.horizon_steps",
+    "search_radius_m": "planner.search_radius_m", "candidate_step_m": "planner.candidate_step_m",
+    "margin_m": "planner.stability_margin_m", "kinematic_weight": "planner.kinematic_weight",
+    "beam_width": "planner.beam_width", "body_height_m": "gait.body_height_m",
+    "goal_x_m": "planner.goal_x_m", "max_roll_rad": _radians("gait.max_roll_deg"),
+}
+FOOTHOLD_WEIGHTS: dict[str, Source] = {
+    "max_slope": "planner.max_slope", "max_drop_m": "planner.max_drop_m",
+    # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
+    # features too, not only out of the perception cost map
+    "ignore_missing": lambda cfg: cfg.perception.mode == "no-fill",
+}
+CLOUD_PARAMS: dict[str, Source] = {
+    "coarse_stride_px": "perception.coarse_stride_px", "fine_stride_px": "perception.fine_stride_px",
+    "min_range_m": "camera.min_range_m",
+    "max_range_m": lambda cfg: min(cfg.camera.max_range_m, cfg.perception.map_max_range_m),
+    "disparity_sigma_px": "perception.disparity_sigma_px",
+}
+STEREO_PARAMS: dict[str, Source] = {
+    "num_disparities": "perception.stereo_num_disparities",
+    "min_disparity": "perception.stereo_min_disparity", "block_size": "perception.stereo_block_size",
+    "lr_max_diff_px": "perception.stereo_lr_max_diff_px",
+    "uniqueness_pct": "perception.stereo_uniqueness_pct",
+    "texture_min_std": "perception.stereo_texture_min_std", "min_range_m": "camera.min_range_m",
+    "max_range_m": "camera.max_range_m", "mode": "perception.stereo_mode",
+    "edge_max_jump_px": "perception.stereo_edge_max_jump_px",
+    "pad_left": "perception.stereo_pad_left", "near_pass": "perception.stereo_near_pass",
+}
+ICP_PARAMS: dict[str, Source] = {     # the frame-to-map ICP (MapperParams.icp)
+    "max_dist_m": "perception.icp_max_dist_m", "max_tangent_m": "perception.icp_max_tangent_m",
+    "kernel_m": "perception.icp_kernel_m", "max_iterations": "perception.icp_max_iterations",
+    "weak_ratio": "perception.icp_weak_ratio", "prior_sigma_m": "perception.icp_prior_sigma_m",
+    "prior_sigma_rad": _radians("perception.icp_prior_sigma_deg"),
+    "residual_sigma_m": "perception.icp_residual_sigma_m",
+    "prior_tilt_sigma_rad": _radians("perception.icp_prior_tilt_sigma_deg"),
+}
+FUSION_PARAMS: dict[str, Source] = {
+    "gate_sigma": "perception.fusion_gate_sigma", "gate_floor_m": "perception.fusion_gate_floor_m",
+    "bound_stride": "perception.bound_stride",
+}
+MAPPER_PARAMS: dict[str, Source] = {
+    "fusion": lambda cfg: fusion_params(cfg), "icp": lambda cfg: icp_params(cfg),
+    "jump_m": "perception.jump_gate_m", "jump_deg": "perception.jump_gate_deg",
+    "target_max_slope": "perception.icp_target_max_slope",
+    "target_normal_radius": "perception.icp_target_normal_radius",
+    "f2f_frames": "perception.icp_f2f_frames",
+    "f2f_max_residual_m": "perception.icp_f2f_max_residual_m",
+    "vo_prior_sigma_m": "perception.icp_vo_prior_sigma_m",
+    "vo_prior_sigma_rad": _radians("perception.icp_vo_prior_sigma_deg"),
+}
+
+
+def crawl_params(cfg: config.Config):
+    from control.crawl import CrawlParams
+    return adapt(CrawlParams, CRAWL_PARAMS, cfg)
+
+
+def planner_params(cfg: config.Config):
+    from control.planner import PlannerParams
+    return adapt(PlannerParams, PLANNER_PARAMS, cfg)
+
+
+def foothold_weights(cfg: config.Config):
+    from control.footholds import FootholdWeights
+    return adapt(FootholdWeights, FOOTHOLD_WEIGHTS, cfg)
+
+
+def cloud_params(cfg: config.Config):
+    from perception.clouds import CloudParams
+    return adapt(CloudParams, CLOUD_PARAMS, cfg)
+
+
+def stereo_params(cfg: config.Config):
+    from perception.stereo import StereoParams
+    return adapt(StereoParams, STEREO_PARAMS, cfg)
+
+
+def icp_params(cfg: config.Config):
+    from perception.icp import IcpParams
+    return adapt(IcpParams, ICP_PARAMS, cfg)
+
+
+def fusion_params(cfg: config.Config):
+    from perception.heightmap import FusionParams
+    return adapt(FusionParams, FUSION_PARAMS, cfg)
+
+
+def mapper_params(cfg: config.Config, icp_enabled: bool = True):
+    from perception.heightmap import MapperParams
+    return adapt(MapperParams, MAPPER_PARAMS, cfg, icp_enabled=icp_enabled)
 
 
 # -- the crawl ------------------------------------------------------------------------------------
@@ -25,39 +157,16 @@ def build_crawl(cfg: config.Config, map_source, threaded_planner: bool | None = 
     """
     if threaded_planner is None:
         threaded_planner = cfg.loop.clock == "wall"
-    from control.crawl import Crawl, CrawlParams
-    from control.footholds import FootholdWeights
-    from control.planner import PlannerParams
+    from control.crawl import Crawl
     from firmware_iface.messages import JointLimits
     from firmware_iface.robot import BODY
 
-    pl, g, c = cfg.planner, cfg.gait, cfg.control
-    params = CrawlParams(body_height_m=g.body_height_m, stand_s=c.stand_s, swing_s=g.swing_s,
-                         shift_s=g.shift_s, load_s=g.load_s, body_speed_m_s=g.body_speed_m_s,
-                         climb_speed_m_s=g.climb_speed_m_s, body_accel_m_s2=g.body_accel_m_s2,
-                         step_clearance_m=g.step_height_m,
-                         wait_max_s=g.lift_wait_s, lift_margin_frac=g.lift_margin_frac,
-                         reach_depth_m=g.reach_depth_m, goal_x_m=pl.goal_x_m,
-                         margin_m=pl.stability_margin_m, stride_m=g.stride_m,
-                         rough_height_m=g.rough_height_m, rough_stride_m=g.rough_stride_m,
-                         rough_swing_s=g.rough_swing_s,
-                         rough_body_accel_m_s2=g.rough_body_accel_m_s2,
-                         rough_shift_s=g.rough_shift_s,
-                         max_roll_rad=math.radians(g.max_roll_deg))
-    pparams = PlannerParams(stride_m=g.stride_m, horizon_steps=pl.horizon_steps,
-                            search_radius_m=pl.search_radius_m,
-                            candidate_step_m=pl.candidate_step_m, margin_m=pl.stability_margin_m,
-                            kinematic_weight=pl.kinematic_weight, beam_width=pl.beam_width,
-                            body_height_m=g.body_height_m, goal_x_m=pl.goal_x_m,
-                            max_roll_rad=math.radians(g.max_roll_deg))
-    # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
-    # features too, not only out of the perception cost map
-    weights = FootholdWeights(max_slope=pl.max_slope, max_drop_m=pl.max_drop_m,
-                              ignore_missing=cfg.perception.mode == "no-fill")
+    c = cfg.control
     lim = JointLimits.littledog()
-    return Crawl(params, pparams, g.leg_order, map_source, BODY.total_mass_kg, c.kp, c.kd,
-                 lim.q_min, lim.q_max, lim.tau_max, threaded_planner=threaded_planner,
-                 weights=weights, hip_motor_max=lim.hip_motor_tau_max)
+    return Crawl(crawl_params(cfg), planner_params(cfg), cfg.gait.leg_order, map_source,
+                 BODY.total_mass_kg, c.kp, c.kd, lim.q_min, lim.q_max, lim.tau_max,
+                 threaded_planner=threaded_planner, weights=foothold_weights(cfg),
+                 hip_motor_max=lim.hip_motor_tau_max)
 
 
 def oracle_map_source(terrain):
@@ -122,48 +231,6 @@ def generated_library(cfg: config.Config, progress=None) -> Path:
     np.savez_compressed(tmp, **maps)
     tmp.replace(path)
     return path
-
-
-# -- perception (shared with `rockstep map` and `rockstep bench perception`) ----------------------
-def cloud_params(cfg: config.Config):
-    from perception.clouds import CloudParams
-    c, p = cfg.camera, cfg.perception
-    return CloudParams(coarse_stride_px=p.coarse_stride_px, fine_stride_px=p.fine_stride_px,
-                       min_range_m=c.min_range_m, max_range_m=min(c.max_range_m, p.map_max_range_m),
-                       disparity_sigma_px=p.disparity_sigma_px)
-
-
-def stereo_params(cfg: config.Config):
-    from perception.stereo import StereoParams
-    c, p = cfg.camera, cfg.perception
-    return StereoParams(num_disparities=p.stereo_num_disparities,
-                        min_disparity=p.stereo_min_disparity, block_size=p.stereo_block_size,
-                        lr_max_diff_px=p.stereo_lr_max_diff_px,
-                        uniqueness_pct=p.stereo_uniqueness_pct,
-                        texture_min_std=p.stereo_texture_min_std, min_range_m=c.min_range_m,
-                        max_range_m=c.max_range_m, mode=p.stereo_mode,
-                        edge_max_jump_px=p.stereo_edge_max_jump_px, pad_left=p.stereo_pad_left,
-                        near_pass=p.stereo_near_pass)
-
-
-def mapper_params(cfg: config.Config, icp_enabled: bool = True):
-    from perception.heightmap import FusionParams, MapperParams
-    from perception.icp import IcpParams
-    p = cfg.perception
-    icp = IcpParams(max_dist_m=p.icp_max_dist_m, max_tangent_m=p.icp_max_tangent_m,
-                    kernel_m=p.icp_kernel_m, max_iterations=p.icp_max_iterations,
-                    weak_ratio=p.icp_weak_ratio, prior_sigma_m=p.icp_prior_sigma_m,
-                    prior_sigma_rad=math.radians(p.icp_prior_sigma_deg),
-                    residual_sigma_m=p.icp_residual_sigma_m,
-                    prior_tilt_sigma_rad=math.radians(p.icp_prior_tilt_sigma_deg))
-    fusion = FusionParams(gate_sigma=p.fusion_gate_sigma, gate_floor_m=p.fusion_gate_floor_m,
-                          bound_stride=p.bound_stride)
-    return MapperParams(fusion=fusion, icp=icp, icp_enabled=icp_enabled, jump_m=p.jump_gate_m,
-                        jump_deg=p.jump_gate_deg, target_max_slope=p.icp_target_max_slope,
-                        target_normal_radius=p.icp_target_normal_radius,
-                        f2f_frames=p.icp_f2f_frames, f2f_max_residual_m=p.icp_f2f_max_residual_m,
-                        vo_prior_sigma_m=p.icp_vo_prior_sigma_m,
-                        vo_prior_sigma_rad=math.radians(p.icp_vo_prior_sigma_deg))
 
 
 def pipeline_kwargs(cfg: config.Config, library: Path | None) -> dict:

@@ -410,7 +410,7 @@ class PtyLink:
 class SerialFirmware:
     """The motor hub's end of the serial protocol."""
 
-    def __init__(self, core: FirmwareCore, link: PtyLink, telemetry_hz: float = 1000.0,
+    def __init__(self, core: FirmwareCore, link: PtyLink, telemetry_hz: float,
                  faults: FaultInjection | None = None, info: str = "rockstep firmware emulator"):
         self.core = core
         self.link = link
