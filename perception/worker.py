@@ -157,6 +157,7 @@ class OnboardPipeline:
             from perception.visual_odometry import VisualOdometry
             self.vo = VisualOdometry()
         self._T_last: np.ndarray | None = None
+        self.last_frame_stats = None      # the mapper's FrameStats of the last frame (evaluation)
 
     def warmup(self) -> None:
         from perception import heightmap
@@ -310,6 +311,7 @@ class OnboardPipeline:
         visual = T_visual is not None
         T_guess = T_visual if visual else job.pose_guess
         T, st = self.mapper.integrate(clouds, T_guess, visual=visual)
+        self.last_frame_stats = st
         self._T_last = np.array(T if st.accepted else T_guess, float)
         odom = self._learn(job, T, st, measured=visual)
         prior_cells = None

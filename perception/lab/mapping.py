@@ -1,7 +1,9 @@
-"""Offline mapping runs: carry a camera along a crawl trajectory, dead-reckon with drift, fuse.
+"""Offline mapping runs: carry a camera along a crawl trajectory, dead-reckon with drift, and map
+with the robot's own frame-to-map pipeline (run_crawl), or align each frame from its true pose
+(run_one_step, the ICP's own error).
 
 Pure computation for evaluation and replay. The frame source is a callable (a simulated camera
-at the true pose, or a log); the mapper sees only the clouds and the drifting guess.
+at the true pose, or a log); the pipeline sees only the frames and the drifting guess.
 """
 from __future__ import annotations
 
@@ -13,9 +15,7 @@ import numpy as np
 
 from perception.clouds import FrameClouds
 from perception.heightmap import FrameStats, HeightMap, TerrainMapper
-from perception.odometry_calibration import OdometryCalibrator
 from perception.poses import pose, rpy_matrix, tilt_of, with_tilt, yaw_of  # noqa: F401
-from perception.visual_odometry import VisualOdometry
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,7 @@ class MappingRun:
     dead_reckoning: np.ndarray       # the same noisy increments without correction
     stats: list[FrameStats] = field(default_factory=list)
     learned: list[tuple[float, float]] = field(default_factory=list)  # (scale, yaw rate) per frame
+    pipeline: list[dict] = field(default_factory=list)   # run_crawl: the pipeline's stats per frame
 
     def position_errors(self) -> tuple[np.ndarray, np.ndarray]:
         """(with ICP, dead reckoning alone) position error of every frame, m."""
@@ -148,60 +149,53 @@ class MappingRun:
                 np.linalg.norm(self.dead_reckoning[:, :3, 3] - self.true[:, :3, 3], axis=1))
 
 
-def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[int, np.ndarray], FrameClouds],
-              mapper: TerrainMapper, odometry: DriftingOdometry,
-              progress: Callable[[int, int, FrameStats], None] | None = None,
-              calibrator: OdometryCalibrator | None = None,
-              visual_odometry: VisualOdometry | None = None) -> MappingRun:
-    """Map along the trajectory. The first pose is known (it defines the map frame).
+def run_crawl(true_poses: np.ndarray, t_s: np.ndarray, frame_source: Callable[[int, np.ndarray], object],
+              pipeline, odometry: DriftingOdometry,
+              progress: Callable[[int, int, FrameStats], None] | None = None) -> MappingRun:
+    """Map along the trajectory with the robot's own frame-to-map pipeline
+    (perception.worker.OnboardPipeline.process), playing the controller's part around it. The
+    first pose is known (it defines the map frame).
 
-    The mapper sees the clouds, the odometry increments and the IMU tilt, never the true pose.
-    With a calibrator, the increments are corrected by the stride scale and heading-rate bias it
-    learns from the accepted ICP corrections (dead reckoning alone stays uncorrected). With
-    visual odometry, a frame with a left image starts ICP from the last estimate moved by the
-    images' motion instead of the odometry's (roll and pitch still from the IMU); the
-    calibrator keeps learning the odometry against the result.
+    frame_source(k, T_true) gives frame k as a StereoFrame (a depth image, or a rectified pair,
+    and the left image where visual odometry uses it). The controller's part is dead reckoning:
+    each frame's guess is the last estimate moved by the odometry increment, corrected by the
+    stride scale and heading-rate bias the pipeline learns (as the robot's estimator takes them
+    from each result), with the IMU's roll and pitch. The pipeline sees the frames, the guesses
+    and their times, never the true pose; dead reckoning alone is kept beside it uncorrected.
     """
+    from types import SimpleNamespace
+
     K = len(true_poses)
     est = np.empty_like(true_poses)
     dr = np.empty_like(true_poses)
     run = MappingRun(t_s, true_poses, est, dr)
+    cal = pipeline.calibrator
     T_est = true_poses[0].copy()
-    D_vo = None
     T_dr = true_poses[0].copy()
     tilt_offset = odometry.start_tilt_offset(true_poses[0])
     for k in range(K):
-        clouds = frame_source(k, true_poses[k])
+        frame = frame_source(k, true_poses[k])
+        T_guess = T_est
         if k > 0:
             dt = float(t_s[k] - t_s[k - 1])
             D = odometry.increment(true_poses[k - 1], true_poses[k], dt)
             odometry.advance()
             tilt = odometry.tilt(true_poses[k])
+            T_dr = T_dr @ D
+            T_guess = T_est @ (cal.apply(D, dt) if cal is not None else D)
             if tilt is not None:
                 tilt = (tilt[0] - tilt_offset[0], tilt[1] - tilt_offset[1])
-            T_dr = T_dr @ D
-            D_used = calibrator.apply(D, dt) if calibrator is not None else D
-            T_prev = T_est
-            T_odo = T_est @ D_used
-            D_vo = None
-            if visual_odometry is not None:
-                D_vo = visual_odometry.increment(clouds.left_grey, clouds.depth_m, clouds.K,
-                                                 clouds.T_body_cam, D_used)
-            T_est = T_est @ D_vo if D_vo is not None else T_odo
-            if tilt is not None:
                 T_dr = with_tilt(T_dr, tilt)
-                T_est = with_tilt(T_est, tilt)
-                T_odo = with_tilt(T_odo, tilt)
-        elif visual_odometry is not None:
-            visual_odometry.increment(clouds.left_grey, clouds.depth_m, clouds.K,
-                                      clouds.T_body_cam, np.eye(4))
-        T_guess = T_est
-        T_est, st = mapper.integrate(clouds, T_guess, visual=k > 0 and D_vo is not None)
-        if calibrator is not None:
-            if k > 0 and st.accepted and st.icp is not None:
-                calibrator.update(T_prev, D_used, T_odo, T_est, st.icp, dt,
-                                  measured=D_vo is not None)
-            run.learned.append((calibrator.scale, calibrator.yaw_rate_rad_s))
+                T_guess = with_tilt(T_guess, tilt)
+        job = SimpleNamespace(seq=k, t_capture_s=float(t_s[k]), pose_guess=T_guess,
+                              K=frame.intrinsics.K, T_body_cam=frame.T_body_cam,
+                              baseline_m=frame.baseline_m, prior=None)
+        out = pipeline.process(job, depth=frame.depth_m, left=frame.left, right=frame.right)
+        T_est = np.array(out.pose, float)
+        st = pipeline.last_frame_stats
+        run.pipeline.append(out.stats)
+        if cal is not None:
+            run.learned.append((cal.scale, cal.yaw_rate_rad_s))
         est[k], dr[k] = T_est, T_dr
         run.stats.append(st)
         if progress is not None:
@@ -252,18 +246,25 @@ def one_step_errors(run: MappingRun, first: int = 10) -> dict:
 
 
 def map_errors(hmap: HeightMap, true_heights: np.ndarray, region: np.ndarray | None = None) -> dict:
-    """Height RMSE on known (visible) cells against truth, and coverage of `region` (a mask)."""
+    """Height errors against truth on the confirmed cells (seen in min_count frames) and on the
+    firm cells (confirmed from a second viewpoint: the measured cells the planner stands on),
+    and the coverage of `region` (a mask) by each."""
     if true_heights.shape != hmap.shape:
         raise ValueError(f"truth {true_heights.shape} and map {hmap.shape} differ in shape")
-    H = hmap.estimate()
-    known = np.isfinite(H)
-    err = (H - true_heights)[known]
     region = np.ones(hmap.shape, bool) if region is None else region
-    if not err.size:
-        return dict(rmse_m=float("nan"), median_abs_m=float("nan"), p95_abs_m=float("nan"),
-                    known_cells=0, coverage=0.0)
-    return dict(rmse_m=float(np.sqrt(np.mean(err ** 2))),
-                median_abs_m=float(np.median(np.abs(err))),
-                p95_abs_m=float(np.percentile(np.abs(err), 95)),
-                known_cells=int(known.sum()),
-                coverage=float(known[region].mean()) if region.any() else 0.0)
+
+    def scores(H: np.ndarray) -> dict:
+        known = np.isfinite(H)
+        err = (H - true_heights)[known]
+        if not err.size:
+            return dict(rmse_m=float("nan"), median_abs_m=float("nan"), p95_abs_m=float("nan"),
+                        known_cells=0, coverage=0.0)
+        return dict(rmse_m=float(np.sqrt(np.mean(err ** 2))),
+                    median_abs_m=float(np.median(np.abs(err))),
+                    p95_abs_m=float(np.percentile(np.abs(err), 95)),
+                    known_cells=int(known.sum()),
+                    coverage=float(known[region].mean()) if region.any() else 0.0)
+
+    out = scores(hmap.estimate())
+    out["firm"] = scores(hmap.firm_heights())
+    return out

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime import config
-from runtime.assembly import cloud_params, mapper_params, stereo_params
+from runtime.assembly import cloud_params, mapper_params, pipeline_kwargs, stereo_params
 
 log = logging.getLogger(__name__)
 
@@ -144,9 +144,9 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.lab.mapping import (CrawlParams, DriftingOdometry, DriftParams, crawl_poses,
                                     map_errors, one_step_errors, run_crawl, run_one_step)
-    from perception.odometry_calibration import OdometryCalibrator
-    from perception.visual_odometry import VisualOdometry
+    from perception.worker import OnboardPipeline
     from runtime.app import camera_intrinsics
+    from runtime.perception_proc import MapSpec
     from sim_backend.camera import SimStereoCamera, mount_transform
     from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, build_course
     from sim_backend.world import SimWorld
@@ -173,14 +173,25 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         crawl = CrawlParams(length_m=length_m, body_height_m=cfg.gait.body_height_m)
         t_s, true = crawl_poses(terrain.height_at, crawl)
         process = FrameProcessor(cfg)
-        hmap = HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m,
-                         min_count=cfg.perception.map_min_count)
-        mapper = TerrainMapper(hmap, mapper_params(cfg, icp_enabled=icp))
+        learning = learn and icp and not one_step
+        if one_step:
+            hmap = HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m,
+                             min_count=cfg.perception.map_min_count)
+            mapper = TerrainMapper(hmap, mapper_params(cfg, icp_enabled=icp))
+        else:
+            # the robot's own frame-to-map pipeline, over the whole board; without Fill-Terrain,
+            # which changes none of the measured cells scored here
+            pipe = OnboardPipeline(MapSpec(terrain.shape, terrain.cell_m, tuple(terrain.origin_xy)),
+                                   **{**pipeline_kwargs(cfg, None), "fill": False,
+                                      "mapper_params": mapper_params(cfg, icp_enabled=icp),
+                                      "learn_odometry": learning, "visual_odometry": use_vo})
+            mapper, hmap = pipe.mapper, pipe.map
         frame_s, clouds_s = [], []
 
         cache_hits = [0]
 
         def source(k, T_true):
+            """Frame k with its depth image (the stereo step, cached with --depth-cache)."""
             a = time.perf_counter()
             cached = depth_cache_path(cfg, terrain.name, camera, T_true) if depth_cache else None
             # the left image is cached beside the depth (needed only for visual odometry)
@@ -189,14 +200,12 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                 frame = StereoFrame(t_s=float(t_s[k]), intrinsics=camera.intrinsics,
                                     T_body_cam=camera.T_body_cam.copy(),
                                     baseline_m=camera.baseline_m, seq=k,
-                                    left=np.load(cached_left) if use_vo else None)
-                b = time.perf_counter()
-                clouds = process.clouds(frame, np.load(cached))
+                                    left=np.load(cached_left) if use_vo else None,
+                                    depth_m=np.load(cached))
                 cache_hits[0] += 1
             else:
                 frame = camera.frame_at(T_true, float(t_s[k]))
                 frame.seq = k
-                b = time.perf_counter()
                 depth = process.depth(frame)
                 if cached is not None:
                     cached.parent.mkdir(parents=True, exist_ok=True)
@@ -205,10 +214,16 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                             tmp = path.with_suffix(".tmp.npy")
                             np.save(tmp, image)
                             tmp.replace(path)
+                frame.depth_m, frame.right = depth, None
                 if not use_vo:
                     frame.left = None
-                clouds = process.clouds(frame, depth)
-            frame_s.append(b - a)
+            frame_s.append(time.perf_counter() - a)
+            return frame
+
+        def clouds_source(k, T_true):
+            frame = source(k, T_true)
+            b = time.perf_counter()
+            clouds = process.clouds(frame, frame.depth_m)
             clouds_s.append(time.perf_counter() - b)
             return clouds
 
@@ -220,12 +235,12 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         wall0 = time.perf_counter()
         drift = DriftParams.none() if true_poses or one_step else DriftParams(imu_tilt=imu_tilt)
         odometry = DriftingOdometry(drift_seed, drift)
-        calibrator = OdometryCalibrator() if learn and icp and not one_step else None
-        vo = VisualOdometry() if use_vo else None
         if one_step:
-            run = run_one_step(true, t_s, source, mapper, report)
+            run = run_one_step(true, t_s, clouds_source, mapper, report)
+            calibrator = vo = None
         else:
-            run = run_crawl(true, t_s, source, mapper, odometry, report, calibrator, vo)
+            run = run_crawl(true, t_s, source, pipe, odometry, report)
+            calibrator, vo = pipe.calibrator, pipe.vo
         wall = time.perf_counter() - wall0
     finally:
         world.close()
@@ -256,7 +271,10 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
                      "frames_used": [calibrator.used_along, calibrator.used_yaw] if calibrator else None},
         "frames": len(run.stats), "crawl_m": float(x1 - x0),
         "rejected_frames": mapper.rejected, "unaligned_frames": mapper.unaligned,
-        "map": {"rmse_visible_m": errs["rmse_m"], "median_abs_m": errs["median_abs_m"],
+        "map": {"rmse_visible_m": errs["rmse_m"], "rmse_firm_m": errs["firm"]["rmse_m"],
+                "firm_cells": errs["firm"]["known_cells"],
+                "corridor_coverage_firm": errs["firm"]["coverage"],
+                "median_abs_m": errs["median_abs_m"],
                 "p95_abs_m": errs["p95_abs_m"], "known_cells": errs["known_cells"],
                 "corridor_coverage": errs["coverage"], "board_coverage": errs_board["coverage"],
                 "occluded_cells_bounded": int(bound.sum()),
@@ -268,7 +286,9 @@ def map_sim(cfg: config.Config, drift_seed: int = 0, length_m: float = 1.5, icp:
         "icp": {"iterations_median": float(np.median([r.iterations for r in icp_stats])) if icp_stats else 0,
                 "rmse_median_m": float(np.median([r.rmse for r in icp_stats])) if icp_stats else float("nan"),
                 "degeneracy_min": float(min((r.degeneracy for r in icp_stats), default=float("nan")))},
-        "timing_median_s": {"render": float(np.median(frame_s)), "stereo_and_clouds": float(np.median(clouds_s)),
+        "timing_median_s": {"render_and_stereo": float(np.median(frame_s)),
+                            "clouds": float(np.median(clouds_s if one_step else
+                                                      [f["clouds_s"] for f in run.pipeline])),
                             "icp": med("icp_s"), "index": med("index_s"), "fuse": med("fuse_s"),
                             "bound": med("bound_s"), "integrate": med("total_s"),
                             "frame_to_frame": med("f2f_s"),
@@ -372,7 +392,8 @@ def print_summary(s: dict) -> None:
     print(f"map     {s['terrain']}, {s['stereo']} stereo, {how}, "
           f"{s['frames']} frames over {s['crawl_m']:.2f} m, {s['rejected_frames']} rejected")
     print(f"        height RMSE on visible cells {m['rmse_visible_m'] * 1000:.2f} mm "
-          f"(median |e| {m['median_abs_m'] * 1000:.2f}, p95 {m['p95_abs_m'] * 1000:.2f} mm); "
+          f"(median |e| {m['median_abs_m'] * 1000:.2f}, p95 {m['p95_abs_m'] * 1000:.2f} mm), "
+          f"{m['rmse_firm_m'] * 1000:.2f} mm on the {m['firm_cells']} firm cells; "
           f"coverage corridor {m['corridor_coverage'] * 100:.0f} %, board {m['board_coverage'] * 100:.0f} %")
     print(f"pose    final error {p['final_error_icp_m'] * 1000:.1f} mm with ICP, "
           f"{p['final_error_dead_reckoning_m'] * 1000:.1f} mm dead reckoning alone "
@@ -394,6 +415,6 @@ def print_summary(s: dict) -> None:
         refused = ", ".join(f"{n} {why}" for why, n in v["refused"].items()) or "none"
         print(f"vo      {v['used']} of {s['frames'] - 1} frames started from the images' motion "
               f"(refused: {refused}); {v['median_s'] * 1000:.1f} ms median")
-    print(f"time    median per frame: render {tm['render'] * 1000:.0f} ms, stereo+clouds "
-          f"{tm['stereo_and_clouds'] * 1000:.1f} ms, ICP {tm['icp'] * 1000:.1f} ms, fuse "
+    print(f"time    median per frame: render and stereo {tm['render_and_stereo'] * 1000:.0f} ms, "
+          f"clouds {tm['clouds'] * 1000:.1f} ms, ICP {tm['icp'] * 1000:.1f} ms, fuse "
           f"{tm['fuse'] * 1000:.1f} ms, bound {tm['bound'] * 1000:.1f} ms; warm-up {tm['warmup']:.2f} s")

@@ -1,15 +1,17 @@
 """Frame-to-frame visual odometry on a synthetic textured floor (exact depth, rendered by remap)."""
 import math
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
 
-from firmware_iface.camera import CameraIntrinsics
+from firmware_iface.camera import CameraIntrinsics, StereoFrame
 from perception import visual_odometry as vo
-from perception.clouds import CloudParams, clouds_from_depth
-from perception.heightmap import HeightMap, MapperParams, TerrainMapper
+from perception.clouds import CloudParams
+from perception.heightmap import MapperParams
 from perception.lab.mapping import DriftingOdometry, DriftParams, pose, run_crawl, yaw_of
+from perception.worker import OnboardPipeline
 
 INTR = CameraIntrinsics.from_fov(320, 240, math.radians(62))
 # the robot's mount: 13 cm ahead, 3 cm up, pitched 40 deg down (x right, y down, z forward)
@@ -123,17 +125,17 @@ def test_a_crawl_over_a_flat_floor_keeps_its_position_with_the_images():
 
     def source(k, T_true):
         grey, depth = render(T_true)
-        c = clouds_from_depth(depth, INTR, 0.06, T_BODY_CAM, params, t_s[k], k)
-        c.left_grey, c.depth_m, c.K = grey, depth, INTR.K
-        return c
+        return StereoFrame(float(t_s[k]), INTR, T_BODY_CAM, 0.06, left=grey, depth_m=depth, seq=k)
 
     finals = {}
     for use_vo in (False, True):
-        hmap = HeightMap((240, 120), (-0.2, -0.3), 0.005)
-        mapper = TerrainMapper(hmap, MapperParams())
+        # the robot's frame-to-map pipeline, as the offline crawl runs it
+        spec = SimpleNamespace(shape=(240, 120), cell_m=0.005, origin_xy=(-0.2, -0.3))
+        pipe = OnboardPipeline(spec, fill=False, mapper_params=MapperParams(), cloud_params=params,
+                               visual_odometry=use_vo)
         odo = DriftingOdometry(4, DriftParams())
-        t = vo.VisualOdometry() if use_vo else None
-        run = run_crawl(true, t_s, source, mapper, odo, visual_odometry=t)
+        run = run_crawl(true, t_s, source, pipe, odo)
+        t = pipe.vo
         e = np.linalg.norm(run.estimate[-1, :3, 3] - true[-1, :3, 3])
         yaw = abs(math.degrees(yaw_of(np.linalg.inv(true[-1]) @ run.estimate[-1])))
         finals[use_vo] = (e, yaw, t.used if t else 0)
