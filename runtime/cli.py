@@ -16,16 +16,21 @@ from runtime.telemetry import LogError
 EXIT_CONFIG = 2
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The command line; given argv, only the command it names is loaded (so `rockstep serve`
+    imports neither the other commands nor the lab), every command otherwise."""
     parser = argparse.ArgumentParser(
         prog="rockstep",
         description="Onboard controller of a LittleDog-class quadruped walking over rock terrain.")
     parser.add_argument("--version", action="version", version=f"rockstep {_version()}")
     _add_global_options(parser, default="INFO")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"{commands.__name__}.{info.name}")
-        module.register(sub)
+    names = sorted(info.name for info in pkgutil.iter_modules(commands.__path__))
+    # a module registers its command under its name, with dashes (firmware_sim: firmware-sim)
+    named = next((a.replace("-", "_") for a in argv or () if a.replace("-", "_") in names and
+                  not a.startswith("-")), None)
+    for name in [named] if named else names:
+        importlib.import_module(f"{commands.__name__}.{name}").register(sub)
     for p in _subcommand_parsers(parser):
         # Global options are accepted after the subcommand too; SUPPRESS keeps a subcommand
         # that was not given one from resetting what came before it.
@@ -61,7 +66,7 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -3,8 +3,10 @@ the product apart from the command line and the lab, and the service's import cl
 pybullet.
 
 An edge is every `import` statement of a module, at module level or inside a function (a lazy
-import still ties the two modules together); the service's closure follows module-level imports
-only, since those are what `import runtime.commands.serve` loads."""
+import still ties the two modules together). The service's closure is read twice: what `import
+runtime.commands.serve` loads (module-level imports), and everything the service's code can
+reach (function-level imports too), but for the functions that build the simulated rig, which
+run only with [driver] kind = "sim" (SIMULATION_ONLY)."""
 from __future__ import annotations
 
 import ast
@@ -17,6 +19,10 @@ COMMAND_LINE = ("runtime.cli", "runtime.commands")
 # The lab: benches, evaluation harnesses, figures; used by the command line only.
 LAB = ("runtime.lab", "perception.lab")
 SERVICE = "runtime.commands.serve"
+# Functions that run only on the simulated robot ([driver] kind = "sim", the simulator's
+# Fill-Terrain library): their imports are the service's one way to the simulator.
+SIMULATION_ONLY = ("runtime.app.build_sim_rig", "runtime.app.build_emulator",
+                   "runtime.assembly.generated_library")
 
 
 def _module_name(path: Path) -> str:
@@ -48,12 +54,34 @@ def _resolve(name: str) -> str | None:
     return None
 
 
-def _imports(module: str, module_level_only: bool) -> dict[str, set[str]]:
-    """Project modules `module` imports, external top-level names under the key '' too."""
+def _nodes_outside(tree: ast.Module, module: str, skip: tuple[str, ...]) -> list[ast.AST]:
+    """Every node of the module but those inside the functions (module.qualname) in `skip`."""
+    out: list[ast.AST] = []
+
+    def visit(node: ast.AST, qual: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                name = f"{qual}.{child.name}"
+                if name in skip:
+                    continue
+                out.append(child)
+                visit(child, name)
+            else:
+                out.append(child)
+                visit(child, qual)
+
+    visit(tree, module)
+    return out
+
+
+def _imports(module: str, module_level_only: bool,
+             skip: tuple[str, ...] = ()) -> dict[str, set[str]]:
+    """Project modules `module` imports (under "project"), and the external top-level names
+    (under "external"); `skip`: functions (module.qualname) whose imports are left out."""
     path = MODULES[module]
     tree = ast.parse(path.read_text(), str(path))
     is_pkg = path.name == "__init__.py"
-    nodes = list(ast.walk(tree))
+    nodes = _nodes_outside(tree, module, skip)
     if module_level_only:       # module level includes imports under if/try at module level
         nodes = [n for top in tree.body
                  for n in (ast.walk(top) if not isinstance(top, (ast.FunctionDef,
@@ -173,11 +201,13 @@ def test_the_lab_is_imported_by_the_command_line_only():
     assert bad == []
 
 
-def _closure(start: str) -> set[str]:
+def _closure(start: str, module_level_only: bool = True) -> set[str]:
+    """The modules importing `start` loads (module_level_only), or that its code can reach
+    (every import but those inside SIMULATION_ONLY)."""
     seen, todo = {start}, [start]
     while todo:
         m = todo.pop()
-        for d in _imports(m, module_level_only=True)["project"]:
+        for d in _imports(m, module_level_only, SIMULATION_ONLY)["project"]:
             # a module's package __init__ runs first when it is imported
             parts = d.split(".")
             for i in range(1, len(parts) + 1):
@@ -207,3 +237,33 @@ def test_what_the_rockstep_command_loads_before_a_command_runs_holds_no_pybullet
     pulling = sorted(m for m in loaded if "pybullet" in _imports(m, True)["external"]
                      or m.startswith("sim_backend"))
     assert pulling == [], f"`rockstep` loads pybullet or the simulator through {pulling}"
+
+
+def test_everything_the_services_code_can_reach_holds_no_pybullet_lab_or_command_line():
+    """Function-level imports too: a lazy import in a module the service runs is loaded the
+    first time that code runs. Only the simulated rig's builders may reach the simulator."""
+    closure = _closure(SERVICE, module_level_only=False)
+    assert "runtime.assembly" in closure and "runtime.onboard" in closure
+    assert "perception.worker" in closure and "control.crawl" in closure
+    pulling = sorted(m for m in closure
+                     if "pybullet" in _imports(m, False, SIMULATION_ONLY)["external"])
+    assert pulling == [], f"{SERVICE} can load pybullet through {pulling}"
+    sim = sorted(m for m in closure if _within(m, ("sim_backend",)))
+    assert sim == [], f"{SERVICE} can load the simulator modules {sim}"
+    lab = sorted(m for m in closure if _within(m, LAB))
+    assert lab == [], f"{SERVICE} can load the lab modules {lab}"
+    cli = sorted(m for m in closure if _within(m, COMMAND_LINE) and m not in (SERVICE, "runtime.commands"))
+    assert cli == [], f"{SERVICE} can load other commands {cli}"
+
+
+def test_the_simulation_only_functions_exist_and_reach_the_simulator():
+    """SIMULATION_ONLY names real functions, each importing the simulator (else it is stale)."""
+    for qual in SIMULATION_ONLY:
+        module, _, name = qual.rpartition(".")
+        tree = ast.parse(MODULES[module].read_text())
+        fn = next((n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == name), None)
+        assert fn is not None, f"{qual}: no such function"
+        names = {a.name if isinstance(n, ast.Import) else n.module or ""
+                 for n in ast.walk(fn) if isinstance(n, (ast.Import, ast.ImportFrom))
+                 for a in n.names}
+        assert any(x.startswith("sim_backend") for x in names), f"{qual} imports no simulator"
