@@ -119,11 +119,12 @@ def test_no_ground_truth_reaches_the_controller_and_the_render_process_changes_n
             objs = reachable(crawl)
             found["n"] = len(objs)
             found["truth"] = [type(o).__name__ for o in objs if isinstance(o, truth_types)]
-            found["map"] = type(crawl.map_source).__name__
+            # the crawl reads the onboard map through the stack's gate (a stop closes it)
+            found["map"] = (type(crawl.map_source).__name__, type(crawl.map_source.inner).__name__)
             found["capture"] = type(onboard.capture).__name__
 
     s_async = run_crossing(onboard_cfg(perception__capture="async"), duration_s=8.5, hook=hook)
-    assert found["n"] > 100 and found["map"] == "OnboardMapSource"
+    assert found["n"] > 100 and found["map"] == ("GatedMapSource", "OnboardMapSource")
     assert found["capture"] == "SimCameraProcess"
     assert found["truth"] == []
     s_inline = run_crossing(onboard_cfg(perception__capture="inline"), duration_s=8.5)
