@@ -36,8 +36,10 @@ def crossing(tmp_path_factory):
     from runtime.commands.run import run_crossing
     tmp = tmp_path_factory.mktemp("viz")
     port = free_port()
+    # the ideal camera: /camera/points is the logged depth image back-projected, and a rendered
+    # pair's frames carry no depth (the worker's own cloud is not logged yet)
     cfg = config.override(config.load(None), perception__mode="onboard", service__viz=True,
-                          service__viz_port=port)
+                          service__viz_port=port, camera__stereo="ideal")
     client = FoxgloveClient("127.0.0.1", port).start()
     try:
         summary = run_crossing(cfg, duration_s=4.0, log_path=tmp / "telemetry.msgpack")
