@@ -154,7 +154,9 @@ def test_a_killed_worker_s_task_is_retried_and_the_table_completes(backend, requ
                                                                    local_rows, tmp_path):
     if backend == "ray":
         request.getfixturevalue("ray_instance")
-    tasks = crossing.make_tasks(_tiny_cfg(), ["oracle"], ["ideal"], [0.0], [0, 1], "paper", [])
+    cfg = _tiny_cfg()
+    # the config's camera, as the bench that made local_rows took it (oracle runs ignore it)
+    tasks = crossing.make_tasks(cfg, ["oracle"], [cfg.camera.stereo], [0.0], [0, 1], "paper", [])
     victim = tasks[1].run_id
     killer = _Killer(pid_dir, victim)
     killer.start()
