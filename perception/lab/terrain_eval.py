@@ -1,4 +1,5 @@
-"""Evaluation helpers for terrain modelling (Table I, Fig. 7): metrics, paired t-test, images.
+"""Evaluation helpers for terrain modelling (Table I, Fig. 7): metrics, paired t-test, the ideal
+range sensor; the figure is drawn by runtime.lab.figures.fill_panels.
 
 Pure functions on arrays; the `rockstep eval-terrain` command does the walking, I/O and reporting.
 """
@@ -76,30 +77,6 @@ def paired_t_test(a, b) -> tuple[float, float]:
     dof = n - 1
     p = _betainc(dof / 2.0, 0.5, dof / (dof + t * t))
     return float(t), float(p)
-
-
-def colourise(H: np.ndarray, lo: float, hi: float, *, scale: int = 3,
-              outline: np.ndarray | None = None, label: str = "") -> np.ndarray:
-    """A BGR image of H[ix, iy] (x to the right, y up), viridis, NaN grey, +inf white, with the
-    boundary of `outline` (a bool mask) drawn in blue and an optional label."""
-    Hd = np.asarray(H, float)
-    finite = np.isfinite(Hd)
-    v = np.zeros(Hd.shape, np.uint8)
-    if hi > lo:
-        v[finite] = np.clip((Hd[finite] - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
-    img = cv2.applyColorMap(v.T[::-1].copy(), cv2.COLORMAP_VIRIDIS)
-    img[np.isnan(Hd).T[::-1]] = (128, 128, 128)
-    img[np.isposinf(Hd).T[::-1]] = (255, 255, 255)
-    img = cv2.resize(img, (Hd.shape[0] * scale, Hd.shape[1] * scale), interpolation=cv2.INTER_NEAREST)
-    if outline is not None and outline.any():
-        m = cv2.resize(outline.T[::-1].astype(np.uint8), (img.shape[1], img.shape[0]),
-                       interpolation=cv2.INTER_NEAREST)
-        contours, _ = cv2.findContours(m, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(img, contours, -1, (255, 60, 0), 1)
-    if label:
-        cv2.rectangle(img, (0, 0), (img.shape[1], 18), (255, 255, 255), -1)
-        cv2.putText(img, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    return img
 
 
 # -- the ideal range sensor ------------------------------------------------------------------------

@@ -112,9 +112,20 @@ def _observation(seed, height_m, cell_m, cfg):
     return obs, False
 
 
-def _figure(fills, height_m, seed) -> bytes:
-    import cv2
-    from perception.lab.terrain_eval import colourise
+def board_origin(cell_m: float) -> tuple[float, float]:
+    """World (x, y) of the centre of the board's first cell, the [0, 0] of an observation's
+    arrays (the board's cells of the course, as _observation cuts them)."""
+    from sim_backend.terrain import BOARD_SIZE_M, BOARD_X0_M, flat_course
+    xs, ys = flat_course(cell_m).cell_centres()
+    return (float(xs[np.searchsorted(xs, BOARD_X0_M - 1e-9)]),
+            float(ys[np.searchsorted(ys, -BOARD_SIZE_M / 2 - 1e-9)]))
+
+
+def _figure(fills, height_m, seed, cell_m, origin_xy) -> bytes:
+    """Fig. 7 (matplotlib): the true height, the upper bound, Fill-Terrain and texture synthesis
+    without constraints on one height scale, occluded cells outlined; origin_xy is the world
+    position of the centre of the arrays' [0, 0] cell."""
+    from runtime.lab.figures import fill_panels
 
     outside = _outside(fills)
     occ = np.isnan(fills["observed"]) & ~outside
@@ -125,21 +136,14 @@ def _figure(fills, height_m, seed) -> bytes:
     def view(H):
         return np.where(outside, np.nan, H)
 
-    panels = [
-        colourise(fills["truth"], 0.0, height_m, outline=occ, label=f"seed {seed}: true height"),
-        colourise(view(bound), 0.0, height_m, outline=occ,
-                  label="upper bound (white: none; seen cells: height)"),
-        colourise(view(fills["fill_terrain"]), 0.0, height_m, outline=occ, label="Fill-Terrain"),
-        colourise(view(fills["unconstrained"]), 0.0, height_m, outline=occ,
-                  label="texture synthesis without constraints"),
-    ]
-    h = max(p.shape[0] for p in panels)
-    w = max(p.shape[1] for p in panels)
-    panels = [cv2.copyMakeBorder(p, 0, h - p.shape[0] + 4, 0, w - p.shape[1] + 4,
-                                 cv2.BORDER_CONSTANT, value=(255, 255, 255)) for p in panels]
-    img = np.vstack([np.hstack(panels[:2]), np.hstack(panels[2:])])
-    ok, png = cv2.imencode(".png", img)
-    return png.tobytes()
+    panels = [(fills["truth"], "true height"),
+              (view(bound), "upper bound (white: none; seen cells: their height)"),
+              (view(fills["fill_terrain"]), "Fill-Terrain"),
+              (view(fills["unconstrained"]), "texture synthesis without constraints")]
+    return fill_panels(panels, cell_m, origin_xy, 0.0, height_m, outline=occ,
+                       outline_label="occluded cells",
+                       title=f"Fig. 7, evaluation terrain seed {seed} ({height_m * 100:.0f} cm "
+                             f"rocks); grey: never in view")
 
 
 TASK_FN = f"{__name__}:terrain_task"
@@ -170,9 +174,12 @@ def terrain_task(inputs: dict, shared: dict) -> dict:
                                     library, cell_m, fill_kwargs=dict(kw, order=other),
                                     methods=("fill_terrain",))
         res[f"fill_terrain_{other}"] = r2["fill_terrain"]
-    box = te.crop_box(obs["seen"] | obs["viewed"], 8)
+    # the crop evaluate_terrain made (its margin: the widest cost radius)
+    box = te.crop_box(obs["seen"] | obs["viewed"], max(1, int(round(max(te.RADII_M) / cell_m))))
     fills["outside"] = ~(obs["seen"] | obs["viewed"])[box]
-    png = _figure(fills, height_m, seed)
+    x0, y0 = board_origin(cell_m)
+    png = _figure(fills, height_m, seed, cell_m, (x0 + box[0].start * cell_m,
+                                                  y0 + box[1].start * cell_m))
     return {"seed": seed, "occluded_cells": int(fills["occluded"].sum()), **res,
             "_timing": {"observe_s": t_obs, "observe_cached": cached, "methods_s": t_eval},
             "_files": {f"fig7_seed{seed}.png": png}}

@@ -14,7 +14,6 @@ import json
 import logging
 import math
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -289,79 +288,24 @@ def _yaw_err(T_est, T_true) -> float:
 
 
 def write_artefacts(out: Path, summary: dict, art: dict) -> None:
-    import cv2
+    """summary.json, map.npz, and the figures (matplotlib): map.png (the truth above the fused
+    map) and paths.png (the paths over the map above their position errors)."""
+    from runtime.lab import figures
     hmap, terrain, run = art["map"], art["terrain"], art["run"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "map.npz", **hmap.to_npz_dict(), true_heights=terrain.heights,
                         true_poses=run.true, estimated_poses=run.estimate,
                         dead_reckoning_poses=run.dead_reckoning)
-    zr = (float(terrain.heights.min()), float(terrain.heights.max()))
-    scale = 2
-    img = hmap.to_image(zr)
-    truth = replace_heights(hmap, terrain.heights).to_image(zr)
-    big = cv2.resize(np.vstack([truth, img]), None, fx=scale, fy=scale,
-                     interpolation=cv2.INTER_NEAREST)
-    cv2.imwrite(str(out / "map.png"), big)
-    # paths drawn over the estimated map (unknown cells dark, so that no path vanishes in them):
-    # true (green), ICP (blue), dead reckoning (red); below, each one's position error along x
-    canvas = img.copy()
-    canvas[np.all(img == (40, 40, 200), axis=2)] = (60, 50, 50)
-    canvas = cv2.resize(canvas, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    ny = hmap.shape[1]
-
-    def px(T):
-        i, j = hmap.cell_index(T[:3, 3][None, :2])
-        return int(i[0] * scale), int((ny - 1 - j[0]) * scale)
-
-    for poses, colour in ((run.true, (0, 200, 0)), (run.estimate, (255, 80, 0)),
-                          (run.dead_reckoning, (0, 0, 255))):
-        pts = np.array([px(T) for T in poses], np.int32)
-        cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, colour, 1, cv2.LINE_AA)
+    heights = hmap.estimate()
+    figures.map_over_truth(out / "map.png", terrain.heights, heights, hmap.cell_m, hmap.origin_xy)
     icp_name = "ICP + visual odometry" if summary.get("visual_odometry") else "ICP"
-    cv2.putText(canvas, "true", (8, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 200, 0), 1)
-    cv2.putText(canvas, icp_name, (8, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 80, 0), 1)
-    cv2.putText(canvas, "dead reckoning", (8, 48), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 255), 1)
-    cv2.imwrite(str(out / "paths.png"), np.vstack([canvas, error_panel(run, canvas.shape[1], icp_name)]))
-
-
-def error_panel(run, width_px: int, icp_name: str, height_px: int = 180) -> np.ndarray:
-    """(height, width, 3) BGR plot of the position error of each frame against its true x: with
-    ICP (blue) and dead reckoning alone (red), on a square-root scale so that millimetres stay
-    visible beside centimetres; 1 cm marked."""
-    import cv2
+    if not summary.get("icp"):
+        icp_name = "true poses" if summary.get("true_poses") else "no ICP"
     e_icp, e_dr = (e * 1000 for e in run.position_errors())
-    x = run.true[:, 0, 3]
-    panel = np.full((height_px, width_px, 3), 255, np.uint8)
-    left, right, top, bottom = 46, 10, 22, 24
-    top_mm = max(float(np.max(e_dr)), 10.0)
-
-    def py(mm):
-        return int(round(height_px - bottom - np.sqrt(max(mm, 0.0) / top_mm) * (height_px - top - bottom)))
-
-    def px(xv):
-        span = max(float(x[-1] - x[0]), 1e-6)
-        return int(round(left + (xv - x[0]) / span * (width_px - left - right)))
-
-    for mm in (1.0, 10.0, top_mm):
-        y = py(mm)
-        cv2.line(panel, (left, y), (width_px - right, y), (200, 200, 200) if mm != 10.0 else (120, 120, 120), 1)
-        cv2.putText(panel, f"{mm:.0f} mm", (2, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    for e, colour in ((e_dr, (0, 0, 255)), (e_icp, (255, 80, 0))):
-        pts = np.array([(px(a), py(b)) for a, b in zip(x, e)], np.int32)
-        cv2.polylines(panel, [pts.reshape(-1, 1, 2)], False, colour, 1, cv2.LINE_AA)
-    cv2.putText(panel, f"position error along the crawl: {icp_name} (blue) ends at {e_icp[-1]:.1f} mm, "
-                f"dead reckoning (red) at {e_dr[-1]:.1f} mm", (left, 14), cv2.FONT_HERSHEY_SIMPLEX,
-                0.4, (0, 0, 0), 1)
-    cv2.putText(panel, f"x from {x[0]:.2f} to {x[-1]:.2f} m", (left, height_px - 6),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    return panel
-
-
-def replace_heights(hmap, heights):
-    from perception.heightmap import HeightMap
-    m = HeightMap(hmap.shape, hmap.origin_xy, hmap.cell_m, min_count=0)
-    m.heights = heights
-    return m
+    paths = {"true": run.true[:, :2, 3], icp_name: run.estimate[:, :2, 3],
+             "dead reckoning": run.dead_reckoning[:, :2, 3]}
+    figures.paths_and_errors(out / "paths.png", heights, hmap.cell_m, hmap.origin_xy, paths,
+                             {icp_name: e_icp, "dead reckoning": e_dr}, run.true[:, 0, 3])
 
 
 def print_summary(s: dict) -> None:

@@ -37,19 +37,42 @@ def _extent(shape, cell_m, origin_xy):
 
 
 def _map(ax, fig, grid: np.ndarray, cell_m: float, origin_xy, vmin: float, vmax: float,
-         unit_label: str, scale: float = 1.0, cmap: str = "viridis", title: str = ""):
-    """One map in world coordinates with its colour bar (values × scale, in unit_label)."""
+         unit_label: str, scale: float = 1.0, cmap: str = "viridis", title: str = "",
+         unknown: str = UNKNOWN, colorbar: bool = True, under: str | None = None,
+         over: str | None = None):
+    """One map in world coordinates with its colour bar (values × scale, in unit_label). Values
+    outside vmin .. vmax are not folded into the end colours unannounced: the colour bar grows a
+    triangle at that end (extend), in the colour `under`/`over` paints them with (default: the
+    cmap's own end colour); +inf cells are white."""
     plt = _plt()
-    cm = plt.get_cmap(cmap).with_extremes(bad=UNKNOWN)
-    im = ax.imshow(np.ma.masked_invalid(grid.T * scale), origin="lower", cmap=cm,
-                   vmin=vmin * scale, vmax=vmax * scale, extent=_extent(grid.shape, cell_m, origin_xy),
+    cm = plt.get_cmap(cmap).with_extremes(bad=unknown, under=under, over=over)
+    g = np.asarray(grid, float)
+    im = ax.imshow(np.ma.masked_invalid(g.T * scale), origin="lower", cmap=cm,
+                   vmin=vmin * scale, vmax=vmax * scale, extent=_extent(g.shape, cell_m, origin_xy),
                    interpolation="nearest", aspect="equal")
+    inf = np.isposinf(g)
+    if inf.any():
+        from matplotlib.colors import ListedColormap
+        ax.imshow(np.ma.masked_where(~inf.T, np.ones(g.T.shape)), origin="lower",
+                  cmap=ListedColormap(["white"]), extent=_extent(g.shape, cell_m, origin_xy),
+                  interpolation="nearest", aspect="equal")
     ax.set_xlabel("x [m]  (+x: walking direction →)")
     ax.set_ylabel("y [m]")
     if title:
         ax.set_title(title, fontsize=10)
-    fig.colorbar(im, ax=ax, label=unit_label, fraction=0.046, pad=0.02)
+    if colorbar:
+        fig.colorbar(im, ax=ax, label=unit_label, fraction=0.046, pad=0.02,
+                     extend=_extend([g], vmin, vmax))
     return im
+
+
+def _extend(grids, vmin: float, vmax: float) -> str:
+    """The colour bar's extend for values beyond vmin .. vmax in any of grids (inf aside)."""
+    f = [a[np.isfinite(a)] for a in (np.asarray(g, float) for g in grids)]
+    f = np.concatenate(f) if f else np.zeros(0)
+    lo, hi = bool(f.size and f.min() < vmin), bool(f.size and f.max() > vmax)
+    return {(False, False): "neither", (True, False): "min", (False, True): "max",
+            (True, True): "both"}[(lo, hi)]
 
 
 def _range(a: np.ndarray, fallback=(0.0, 1.0)) -> tuple[float, float]:
@@ -64,6 +87,14 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(str(path), dpi=DPI)
     _plt().close(fig)
     return path
+
+
+def _png_bytes(fig) -> bytes:
+    import io
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    _plt().close(fig)
+    return buf.getvalue()
 
 
 def map_vs_truth(path: Path, heights: np.ndarray, measured: np.ndarray, terrain, cell_m: float,
@@ -207,3 +238,94 @@ def footholds_on_cost(path: Path, cost: np.ndarray, feet_xy: np.ndarray, cell_m:
     if len(pts):
         ax.plot(pts[:, 0], pts[:, 1], "o", color="#e0281e", ms=2.5)
     return _save(fig, path)
+
+
+def map_over_truth(path: Path, truth: np.ndarray, heights: np.ndarray, cell_m: float,
+                   origin_xy) -> Path:
+    """`rockstep map`'s map.png: the true heights above, the fused map below (grey: unknown), on
+    one height scale spanning both (mm)."""
+    plt = _plt()
+    lo, hi = _range(np.r_[np.ravel(truth), np.ravel(heights)])
+    aspect = truth.shape[1] / truth.shape[0]
+    fig, axes = plt.subplots(2, 1, figsize=(8.5, 2 * (1.1 + 7 * aspect)), constrained_layout=True)
+    _map(axes[0], fig, truth, cell_m, origin_xy, lo, hi, "height [mm]", 1e3, title="true height")
+    known = np.isfinite(heights)
+    _map(axes[1], fig, heights, cell_m, origin_xy, lo, hi, "height [mm]", 1e3,
+         title=f"fused map: {int(known.sum())} known cells ({known.mean() * 100:.0f} % of the "
+               f"grid); grey: unknown")
+    return _save(fig, path)
+
+
+def paths_and_errors(path: Path, heights: np.ndarray, cell_m: float, origin_xy,
+                     paths: dict, errors_mm: dict, x_m: np.ndarray) -> Path:
+    """`rockstep map`'s paths.png (the paper's Fig. 10): the paths {label: (n, 2) xy} over the
+    fused map (grey levels, mm; unknown in tan), and below each estimate's position error
+    {label: (n,) mm} against the true x of its frame, on a square-root scale so that millimetres
+    stay readable beside centimetres."""
+    plt = _plt()
+    lo, hi = _range(heights)
+    aspect = heights.shape[1] / heights.shape[0]
+    fig, (ax, ex) = plt.subplots(2, 1, figsize=(8.5, 1.1 + 7 * aspect + 3.0),
+                                 height_ratios=(7 * aspect + 0.6, 2.4), constrained_layout=True)
+    _map(ax, fig, heights, cell_m, origin_xy, lo, hi, "map height [mm]", 1e3, cmap="gray",
+         unknown="#e3cf9f", title="paths over the fused map (tan: unknown)")
+    import matplotlib.patheffects as pe
+    colours = ["#16b016", "#1f5fff", "#e0281e", "#a040c0"]
+    # the first path (the truth) widest and underneath, so that an estimate on it stays visible
+    for k, ((name, xy), colour) in enumerate(zip(paths.items(), colours)):
+        xy = np.asarray(xy).reshape(-1, 2)
+        lw = 3.4 if k == 0 else 1.3
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=colour, lw=lw, label=name, zorder=3 + k,
+                path_effects=[pe.Stroke(linewidth=lw + 1.4, foreground="white"), pe.Normal()])
+    first = np.asarray(next(iter(paths.values()))).reshape(-1, 2) if paths else np.zeros((0, 2))
+    if len(first):
+        ax.plot(*first[0], "o", color="white", mec="black", ms=5, label="start", zorder=9)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=4, fontsize=9, frameon=False)
+    x = np.asarray(x_m, float)
+    top = 10.0
+    for (name, e), colour in zip(errors_mm.items(), colours[1:]):
+        e = np.asarray(e, float)
+        top = max(top, float(np.nanmax(e)) if e.size else 0.0)
+        ex.plot(x, e, "-", color=colour, lw=1.3, label=f"{name}: ends at {e[-1]:.1f} mm")
+    ex.set_yscale("function", functions=(lambda v: np.sqrt(np.clip(v, 0, None)), np.square))
+    ex.set_ylim(0, top * 1.08)
+    ticks = [t for t in (1, 2, 5, 10, 20, 30, 40, 50, 100, 150, 200, 300, 500) if t <= top * 1.08]
+    ex.set_yticks([0] + ticks)
+    ex.axhline(10.0, color="0.5", lw=0.8, ls=":")
+    ex.grid(True, axis="y", color="0.88", lw=0.6)
+    if x.size:
+        ex.set_xlim(x[0], x[-1] if x[-1] > x[0] else x[0] + 1e-3)
+    ex.set_xlabel("true x of the frame [m]")
+    ex.set_ylabel("position error [mm]\n(square-root scale)")
+    ex.set_title("position error along the crawl", fontsize=10)
+    ex.legend(fontsize=8, loc="upper left")
+    return _save(fig, path)
+
+
+def fill_panels(panels: list, cell_m: float, origin_xy, vmin: float, vmax: float,
+                outline: np.ndarray | None = None, title: str = "", outline_label: str = "") -> bytes:
+    """PNG bytes of up to four height maps [(grid, title)] in a 2×2 grid on one height scale
+    vmin .. vmax (m, shown in mm; grey: NaN, white: +inf; below vmin pink, above vmax orange, as
+    the colour bar's end triangles show), the boundary of `outline` (a bool mask) drawn in red on
+    each (eval-terrain's Fig. 7)."""
+    plt = _plt()
+    aspect = panels[0][0].shape[1] / panels[0][0].shape[0]
+    rows = (len(panels) + 1) // 2
+    fig, axes = plt.subplots(rows, 2, figsize=(10.5, 0.5 + rows * (0.8 + 3.9 * aspect)),
+                             constrained_layout=True, squeeze=False)
+    ext = _extent(panels[0][0].shape, cell_m, origin_xy)
+    im = None
+    for ax, (grid, name) in zip(axes.flat, panels):
+        im = _map(ax, fig, grid, cell_m, origin_xy, vmin, vmax, "", 1e3, title=name, colorbar=False,
+                  under="#ff70d0", over="#ff8c00")
+        if outline is not None and outline.any():
+            ax.contour(outline.T.astype(float), levels=[0.5], colors="#ff2020", linewidths=0.7,
+                       origin="lower", extent=ext)
+    for ax in axes.flat[len(panels):]:
+        ax.set_axis_off()
+    label = "height [mm]" + (f"  (red outline: {outline_label})" if outline_label else "")
+    fig.colorbar(im, ax=axes, label=label, fraction=0.03, pad=0.01,
+                 extend=_extend([g for g, _ in panels], vmin, vmax))
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _png_bytes(fig)

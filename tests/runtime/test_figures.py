@@ -51,6 +51,29 @@ def test_map_figures_are_written_with_sane_sizes(tmp_path, board):
         assert 10_000 < f.stat().st_size < 1_000_000, f.name
 
 
+def test_fill_panels_mark_values_beyond_the_scale(tmp_path):
+    """eval-terrain's Fig. 7: four maps on one scale, +inf (no bound) white, NaN grey, values
+    below the scale's 0 mm marked by the colour bar's triangle rather than folded into its end."""
+    rng = np.random.default_rng(1)
+    truth = np.clip(rng.normal(0.05, 0.03, (200, 170)), 0, 0.12)
+    bound = np.minimum(truth + 0.01, 0.12)
+    bound[:40, :30] = np.inf
+    bound[150:, 140:] = np.nan
+    fill = truth.copy()
+    fill[100:110, 20:30] = -0.01
+    occ = np.zeros(truth.shape, bool)
+    occ[60:90, 50:80] = True
+    assert figures._extend([truth, bound], 0.0, 0.12) == "neither"
+    assert figures._extend([truth, fill], 0.0, 0.12) == "min"
+    png = figures.fill_panels([(truth, "true"), (bound, "bound"), (fill, "fill"), (truth, "x")],
+                              0.005, (0.25, -0.42), 0.0, 0.12, outline=occ, title="seed 0",
+                              outline_label="occluded")
+    f = tmp_path / "fig7.png"
+    f.write_bytes(png)
+    w, h = png_size(f)
+    assert 800 <= w <= 1600 and 600 <= h <= 1400 and 50_000 < len(png) < 2_000_000
+
+
 def test_the_histogram_tail_is_counted_apart(tmp_path):
     rng = np.random.default_rng(2)
     v = np.r_[rng.exponential(200e-6, 9990), np.full(10, 0.05)]      # ten 50 ms outliers

@@ -13,11 +13,15 @@ def test_depth_cache_reproduces_the_run_and_one_step_reports(tmp_path, monkeypat
                           camera__stereo="ideal")
     kw = dict(drift_seed=1, length_m=0.1, progress=False, depth_cache=True)
     first, art = map_sim(cfg, **kw)
-    # the pictures: the map over the truth, and the paths over the map above their error plot
+    # the figures (matplotlib): the truth above the map, and the paths over the map above their
+    # error plot, each a PNG of a readable size
     (tmp_path / "out").mkdir()
     write_artefacts(tmp_path / "out", first, art)
-    m, p = cv2.imread(str(tmp_path / "out" / "map.png")), cv2.imread(str(tmp_path / "out" / "paths.png"))
-    assert p.shape[0] == m.shape[0] // 2 + 180 and p.shape[1] == m.shape[1]
+    for name in ("map.png", "paths.png"):
+        img = cv2.imread(str(tmp_path / "out" / name))
+        assert img is not None and 600 <= img.shape[1] <= 1600 and 400 <= img.shape[0] <= 1600, name
+        assert 20_000 < (tmp_path / "out" / name).stat().st_size < 1_000_000, name
+        assert img.std() > 20, name                          # a picture, not a blank page
     files = list((tmp_path / "map-depth").glob("*.npy"))
     left = [f for f in files if f.stem.endswith("-left")]
     # each frame's depth and, for visual odometry, its left image
