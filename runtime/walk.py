@@ -61,6 +61,7 @@ class WalkThenSit:
         self.steps_at_stop: int | None = None
         self.steps_at_sit: int | None = None
         self.contacts_at_sit: list | None = None
+        self._held_since: float | None = None
         self.settle_s: float | None = None  # stop request → sit-down begins (crawl time)
         self._t_request: float | None = None
 
@@ -82,9 +83,20 @@ class WalkThenSit:
     def sitting(self) -> bool:
         return self._sitting
 
-    def _settled(self) -> bool:
+    # a foot that has just touched down may not read contact yet while the body, moving on along
+    # its COM path, is already held: wait for all four, but no longer than this
+    CONTACT_WAIT_S = 0.5
+
+    def _settled(self, state, t_s: float) -> bool:
         c = self.crawl
-        return c.est is None or c.phase == "stop" or (c.phase == "load" and c.stable)
+        if c.est is None or c.phase == "stop":
+            return True
+        if not (c.phase == "load" and c.stable):
+            self._held_since = None
+            return False
+        if self._held_since is None:
+            self._held_since = t_s
+        return bool(np.all(state.foot_contact)) or t_s - self._held_since >= self.CONTACT_WAIT_S
 
     def step(self, state, t_s: float):
         if self._sitting:
@@ -98,7 +110,7 @@ class WalkThenSit:
                 self.stop_phase, self.steps_at_stop = self.crawl.phase, self.crawl.seq.steps
                 log.info("stop requested while %s: finishing the step, settling on four feet",
                          self.crawl.phase)
-            if self._settled() and self._last_q is not None:
+            if self._settled(state, t_s) and self._last_q is not None:
                 self._begin_sit(state, t_s)
                 return self.step(state, t_s)
         cmd = self.crawl.step(state, t_s)
