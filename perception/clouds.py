@@ -21,7 +21,7 @@ class CloudParams:
     coarse_stride_px: int = 5        # 320x240 -> 64x48 = 3072 points before invalid pixels
     fine_stride_px: int = 1
     min_range_m: float = 0.08
-    max_range_m: float = 1.2
+    max_range_m: float = 0.8
     disparity_sigma_px: float = 0.25  # stereo matching noise, sets the depth variance model
     # a third cloud, every n-th pixel with its normal from the depth image (0: none): the next
     # frame is aligned to it before the map (frame to frame: no 5 mm cells between them)

@@ -35,13 +35,10 @@ def _components():
     ]
 
 
-# Standalone defaults in other packages that differ from the configuration the robot runs with;
-# the configuration's value is the one in use (the tables set them). Each is a second value of
-# one parameter, to be settled in the component's own package.
-KNOWN_DIFFERENT = {
-    ("planner", "stride_m"): (0.08, 0.12),        # control/planner.py; [gait] stride_m
-    ("clouds", "max_range_m"): (1.2, 0.8),        # perception/clouds.py; [perception] map_max_range_m
-}
+# Standalone defaults in other packages that differ from the configuration the robot runs with
+# ((component, parameter): (own default, configuration's)); none is left, and a new one is a
+# second value of one parameter, to be settled in the component's own package.
+KNOWN_DIFFERENT: dict = {}
 
 COMPONENTS = _components()
 
