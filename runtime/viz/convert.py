@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from control.estimator import quat_to_matrix
 from firmware_iface.messages import JOINT_NAMES, LEG_NAMES
 
 BLEND_S = 0.2              # control.estimator.StateEstimator.correct's default blend time
@@ -67,12 +68,6 @@ def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     return x, y, z, w
 
 
-def quat_to_matrix(q_xyzw) -> np.ndarray:
-    x, y, z, w = (float(v) for v in q_xyzw)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _rot_z(yaw: float) -> np.ndarray:
