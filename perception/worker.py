@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 log = logging.getLogger(__name__)
+CLOUD_POINTS = 5000     # the most points of a frame's logged cloud (every k-th coarse point)
 
 
 @dataclass
@@ -19,6 +20,8 @@ class PipelineOutput:
     accepted: bool
     maps: dict
     stats: dict = field(default_factory=dict)
+    # telemetry records of this frame, [(kind, fields)], made here so the loop only forwards them
+    records: list = field(default_factory=list)
 
 
 def stage_durations(stats: dict) -> dict:
@@ -272,6 +275,7 @@ class OnboardPipeline:
         box = (slice(win[0].start + ii.min(), win[0].start + ii.max() + 1),
                slice(win[1].start + jj.min(), win[1].start + jj.max() + 1))
         box = _grown(box, r, self.spec.shape)          # cells whose features see a moved cell
+        self.changed_box = box                         # every height and cost this frame changed
         ext = _grown(box, r, self.spec.shape)          # ... and the cells their features see
         if not np.isfinite(self.heights[ext]).any():
             self.cost[box] = np.nan
@@ -335,6 +339,7 @@ class OnboardPipeline:
             win = slice(max(i0 - m, 0), min(i1 + m, nx)), slice(max(j0 - m, 0), min(j1 + m, ny))
         filled_cells = 0
         cost_cells = 0
+        self.changed_box = None
         if win is not None:
             t1 = time.perf_counter()
             filled, filled_cells = self._fill_window(win, job.seq)
@@ -353,4 +358,20 @@ class OnboardPipeline:
         return PipelineOutput(T, bool(st.accepted),
                               {"heights": self.heights, "bound": self.map.bound, "cost": self.cost,
                                "measured": self.map.firm_heights()},
-                              stats)
+                              stats, self._records(clouds, T if st.accepted else T_guess))
+
+    def _records(self, clouds, T: np.ndarray) -> list:
+        """The telemetry of a frame (docs/telemetry.md `cloud`, `map_update`): its coarse cloud
+        (camera frame, float32, at most CLOUD_POINTS) at the world ← camera pose it was fused at,
+        and the heights and costs of the cells it changed."""
+        step = max(1, -(-clouds.coarse.shape[0] // CLOUD_POINTS))
+        out = [("cloud", {"points": clouds.coarse[::step].astype(np.float32),
+                          "T_world_cam": T @ clouds.T_body_cam})]
+        box = self.changed_box
+        if box is not None:
+            out.append(("map_update", {
+                "ij": [box[0].start, box[1].start], "shape": list(self.spec.shape),
+                "cell_m": self.spec.cell_m, "origin_xy": list(self.spec.origin_xy),
+                "heights": self.heights[box].astype(np.float32),
+                "cost": self.cost[box].astype(np.float32)}))
+        return out

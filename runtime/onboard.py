@@ -316,6 +316,8 @@ class OnboardPerception:
             extra = {} if not getattr(self.telemetry, "wants_maps", False) else {
                 "maps": {k: np.array(res.maps[k], np.float32) for k in ("heights", "cost")},
                 "cell_m": self.maps.spec.cell_m, "origin_xy": list(self.maps.spec.origin_xy)}
+            for kind, fields in res.records:      # the worker's cloud and map cells (small)
+                self.telemetry.put(kind, t_s, seq=res.seq, t_capture_s=t_cap, **fields)
             self.telemetry.put("result", t_s, seq=res.seq, t_capture_s=t_cap, pose=res.pose,
                                accepted=res.accepted, stats=res.stats, **extra)
 

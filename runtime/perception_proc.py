@@ -100,6 +100,7 @@ class Result:
     maps: dict = field(default_factory=dict)    # read-only views into shared memory: heights, bound, cost
     stats: dict = field(default_factory=dict)   # stage timings (s) and counters
     t_done_wall_s: float = 0.0
+    records: list = field(default_factory=list)  # telemetry records the worker made of the frame
 
 
 def _load_factory(path: str):
@@ -158,7 +159,7 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
         if compiled:
             stats["jit_compiled"] = " ".join(compiled)
         outbox.put((job.seq, job.t_capture_s, out.pose, out.accepted, job.out_slot, stats,
-                    time.monotonic()))
+                    time.monotonic(), getattr(out, "records", [])))
         heartbeat.value = time.monotonic()
     for s in [fshm, *rshm]:
         s.close()
@@ -325,7 +326,7 @@ class PerceptionWorker:
         return self._seq
 
     def _take(self, item) -> Result:
-        seq, t_cap, pose, accepted, slot, stats, t_done = item
+        seq, t_cap, pose, accepted, slot, stats, t_done, records = item
         self.in_flight = None
         self._backoff = 1
         self.results += 1
@@ -334,7 +335,7 @@ class PerceptionWorker:
             a.flags.writeable = False
         self._leases[slot] = [weakref.ref(a) for a in maps.values()]
         self._last_slot = slot
-        self.latest = Result(seq, t_cap, pose, accepted, maps, stats, t_done)
+        self.latest = Result(seq, t_cap, pose, accepted, maps, stats, t_done, records)
         return self.latest
 
     def poll(self) -> Result | None:

@@ -103,6 +103,10 @@ class Converter:
     header: dict | None = None
     blend_s: float = BLEND_S
     cloud_stride: int = 4
+    # map_update records rebuilt into whole maps, published at most every map_period_s (the live
+    # view sets False: its result records carry the whole maps)
+    window_maps: bool = True
+    map_period_s: float = 0.5
     notes: set = field(default_factory=set)     # what the log lacked and what stood in for it
 
     def __post_init__(self):
@@ -115,6 +119,11 @@ class Converter:
         self._blending: list[_Correction] = []
         self._pos: np.ndarray | None = None
         self._body_cam: np.ndarray | None = None
+        self._depth: dict = {}                  # frame seq → (depth, K, T_body_cam) of old logs
+        self._clouds: set = set()               # seqs whose worker cloud was logged
+        self._maps: dict | None = None          # the map rebuilt from map_update records
+        self._map_due: float | None = None      # run time at which the rebuilt map is next sent
+        self._map_sent_s = -math.inf
         import foxglove.messages as fm
         self._m = fm
 
@@ -163,7 +172,17 @@ class Converter:
             return []
         t_s = rec.get("t_s")
         ns = self.time_ns(t_s)
-        return [(topic, msg, ns) for topic, msg in fn(rec, self._t_last, ns)]
+        out = []
+        if self._map_due is not None and self._t_last >= self._map_due:
+            out += self._map_grids(ns)
+        return [(topic, msg, ns) for topic, msg in out + fn(rec, self._t_last, ns)]
+
+    def finish(self) -> list:
+        """What is still held back at the end of a log (the rebuilt map not yet sent)."""
+        if self._map_due is None:
+            return []
+        ns = self.time_ns(self._t_last)
+        return [(topic, msg, ns) for topic, msg in self._map_grids(ns)]
 
     def _on_tick(self, rec: dict, t_s: float, ns: int):
         m = self._m
@@ -257,28 +276,54 @@ class Converter:
             out.append(("/tf", self._m.FrameTransforms(
                 transforms=[self._transform(ns, "body", "camera", self._body_cam)])))
         depth, K = rec.get("depth"), rec.get("K")
-        if depth is not None and K is not None:
-            out.append(("/camera/points", self._cloud(np.asarray(depth), np.asarray(K), ns)))
-            self.notes.add(f"/camera/points: the logged depth images back-projected (every "
-                           f"{self.cloud_stride}th pixel), not the worker's coarse cloud")
+        if depth is not None and K is not None and self._body_cam is not None:
+            # a log without the worker's clouds (older ones): the result's pose places this
+            # depth image's points instead; only the newest frames are kept for that
+            self._depth[rec.get("seq")] = (depth, np.asarray(K, float), self._body_cam)
+            for seq in list(self._depth)[:-2]:
+                del self._depth[seq]
         return out
 
-    def _cloud(self, depth: np.ndarray, K: np.ndarray, ns: int):
+    def _on_cloud(self, rec: dict, t_s: float, ns: int):
+        """The worker's coarse cloud (camera frame) at the world ← camera pose it was fused at:
+        a PointCloud in `world` (placed as ICP aligned it, where the map is built from it)."""
+        pts = np.asarray(rec["points"], "<f4").reshape(-1, 3)
+        self._clouds.add(rec.get("seq"))
+        self._depth.pop(rec.get("seq"), None)
+        t_cap = rec.get("t_capture_s")
+        stamp_ns = self.time_ns_of(t_cap) if isinstance(t_cap, (int, float)) else ns
+        return [("/camera/points", self.cloud(pts, np.asarray(rec["T_world_cam"], float), stamp_ns))]
+
+    def time_ns_of(self, t_s: float) -> int:
+        """The log time of a run time (without moving the converter's clock)."""
+        t0 = self._t_first if self._t_first is not None else float(t_s)
+        return self._base_ns + int(round((float(t_s) - t0) * 1e9))
+
+    def cloud(self, pts: np.ndarray, T_world_cam: np.ndarray, ns: int):
+        """(N, 3) camera-frame points as a PointCloud in `world`, its pose T_world_cam."""
         m = self._m
-        s = self.cloud_stride
-        v, u = np.mgrid[0:depth.shape[0]:s, 0:depth.shape[1]:s]
-        z = depth[::s, ::s].astype(np.float64)
-        ok = np.isfinite(z) & (z > 0)
-        z, u, v = z[ok], u[ok], v[ok]
-        pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+        x, y, z, w = quaternion(T_world_cam[:3, :3])
+        t = T_world_cam[:3, 3]
         f32 = m.PackedElementFieldNumericType.Float32
-        return m.PointCloud(timestamp=self._stamp(ns), frame_id="camera",
-                            pose=m.Pose(position=m.Vector3(x=0.0, y=0.0, z=0.0),
-                                        orientation=m.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+        return m.PointCloud(timestamp=self._stamp(ns), frame_id="world",
+                            pose=m.Pose(position=m.Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+                                        orientation=m.Quaternion(x=x, y=y, z=z, w=w)),
                             point_stride=12,
                             fields=[m.PackedElementField(name=n, offset=4 * i, type=f32)
                                     for i, n in enumerate("xyz")],
-                            data=pts.astype("<f4").tobytes())
+                            data=np.ascontiguousarray(pts, "<f4").tobytes())
+
+    def _depth_cloud(self, seq, T_world_body: np.ndarray, ns: int):
+        depth, K, T_body_cam = self._depth.pop(seq)
+        s = self.cloud_stride
+        v, u = np.mgrid[0:depth.shape[0]:s, 0:depth.shape[1]:s]
+        z = np.asarray(depth)[::s, ::s].astype(np.float64)
+        ok = np.isfinite(z) & (z > 0)
+        z, u, v = z[ok], u[ok], v[ok]
+        pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+        self.notes.add(f"/camera/points: the log holds no cloud records; the frames' depth images "
+                       f"back-projected (every {self.cloud_stride}th pixel) stand in")
+        return self.cloud(pts, T_world_body @ T_body_cam, ns)
 
     def _on_result(self, rec: dict, t_s: float, ns: int):
         stats = rec.get("stats") or {}
@@ -301,13 +346,53 @@ class Converter:
             elif isinstance(v, str):
                 msg[k] = v
         out = [("/perception", msg)]
+        seq = rec.get("seq")
+        if seq in self._depth and seq not in self._clouds and pose is not None:
+            T = pose if rec.get("accepted") or guess is None else guess
+            out.append(("/camera/points", self._depth_cloud(seq, np.asarray(T, float), ns)))
         maps = rec.get("maps")
         if maps and rec.get("cell_m") and rec.get("origin_xy") is not None:
             out += self._grids(maps, rec["cell_m"], rec["origin_xy"], ns, "/map")
         return out
 
     def _on_map(self, rec: dict, t_s: float, ns: int):
+        self._map_due = None                    # the final map supersedes the rebuilt one
         return self._grids(rec, rec["cell_m"], rec["origin_xy"], ns, "/map")
+
+    def _on_map_update(self, rec: dict, t_s: float, ns: int):
+        """The cells a frame changed, written into the rebuilt maps; sent at once if the last
+        send is map_period_s old, else at the first record past that."""
+        if not self.window_maps:
+            return []
+        shape = tuple(int(n) for n in rec["shape"])
+        mp = self._maps
+        if mp is None or mp["shape"] != shape:
+            mp = self._maps = {"shape": shape, "cell_m": float(rec["cell_m"]),
+                               "origin_xy": [float(v) for v in rec["origin_xy"]],
+                               "heights": np.full(shape, np.nan, np.float32),
+                               "cost": np.full(shape, np.nan, np.float32), "box": None}
+        i0, j0 = (int(v) for v in rec["ij"])
+        h = np.asarray(rec["heights"])
+        i1, j1 = i0 + h.shape[0], j0 + h.shape[1]
+        mp["heights"][i0:i1, j0:j1] = h
+        mp["cost"][i0:i1, j0:j1] = np.asarray(rec["cost"])
+        b = mp["box"]
+        mp["box"] = (i0, i1, j0, j1) if b is None else (min(b[0], i0), max(b[1], i1),
+                                                        min(b[2], j0), max(b[3], j1))
+        self._map_due = max(t_s, self._map_sent_s + self.map_period_s)
+        return self._map_grids(ns) if t_s >= self._map_due else []
+
+    def _map_grids(self, ns: int) -> list:
+        """The rebuilt maps over the cells any update touched (a Grid placed where they are)."""
+        mp = self._maps
+        self._map_due = None
+        self._map_sent_s = self._t_last
+        i0, i1, j0, j1 = mp["box"]
+        c = mp["cell_m"]
+        origin = (mp["origin_xy"][0] + c * i0, mp["origin_xy"][1] + c * j0)
+        return [(f"/map/{name}", self.grid(mp[name][i0:i1, j0:j1], c, origin, ns,
+                                           "height_m" if name == "heights" else name))
+                for name in ("heights", "cost")]
 
     def _on_truth(self, rec: dict, t_s: float, ns: int):
         return self._grids(rec, rec["cell_m"], rec["origin_xy"], ns, "/truth", ("heights",))

@@ -30,6 +30,8 @@ def export_mcap(log_path: str | Path, out_path: str | Path, progress=None,
             if progress is not None and time.monotonic() - last >= progress_every_s:
                 last = time.monotonic()
                 progress(f"export: {i + 1}/{len(run.records)} records")
+        for topic, msg, ns in conv.finish():
+            pub.log(topic, msg, ns)
     finally:
         pub.close()
         writer.close()

@@ -55,7 +55,8 @@ class LiveView:
                               f"{self.host}:{self.requested_port}: {e}") from None
         self._pub = Publisher(ctx)
         self._pub.declare()
-        self._conv = Converter({"kind": "header", "t_s": time.time()})
+        # the result records sent here carry the whole maps (wants_maps): no rebuilding
+        self._conv = Converter({"kind": "header", "t_s": time.time()}, window_maps=False)
         self._thread = threading.Thread(target=self._run, name="foxglove-live", daemon=True)
         self._thread.start()
         log.info("live view: ws://%s:%d (Foxglove: Open connection)", self.host, self.port)

@@ -36,10 +36,10 @@ def crossing(tmp_path_factory):
     from runtime.commands.run import run_crossing
     tmp = tmp_path_factory.mktemp("viz")
     port = free_port()
-    # the ideal camera: /camera/points is the logged depth image back-projected, and a rendered
-    # pair's frames carry no depth (the worker's own cloud is not logged yet)
+    # the default camera (a rendered stereo pair, matched by the worker): its frames carry no
+    # depth, /camera/points is the worker's own coarse cloud
     cfg = config.override(config.load(None), perception__mode="onboard", service__viz=True,
-                          service__viz_port=port, camera__stereo="ideal")
+                          service__viz_port=port)
     client = FoxgloveClient("127.0.0.1", port).start()
     try:
         summary = run_crossing(cfg, duration_s=4.0, log_path=tmp / "telemetry.msgpack")
@@ -63,14 +63,13 @@ def test_the_live_view_serves_transforms_and_grids_of_a_running_crossing(crossin
     assert grid.column_count == 481 and grid.cell_size.x == pytest.approx(0.005)
     h = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
     assert h.shape == (201, 481) and 1000 < np.isfinite(h).sum() < h.size
+    pc = c.decode("/camera/points")
+    assert pc.frame_id == "world" and 1000 < len(pc.data) // pc.point_stride <= 5000
 
 
-def test_export_writes_every_channel_with_its_schema_and_counts(crossing, tmp_path):
-    out = tmp_path / "run.mcap"
-    assert main(["export", str(crossing["log"]), "--mcap", str(out)]) == 0
-    recs = read_run(crossing["log"]).records
-    kinds = {k: [r for r in recs if r["kind"] == k] for k in ("tick", "frame", "result")}
-    with open(out, "rb") as f:
+def read_mcap(path):
+    """{topic: (schema name, count)} from the summary, and {topic: [(schema, message)]}."""
+    with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         got = {ch.topic: (summary.schemas[ch.schema_id].name,
@@ -79,33 +78,132 @@ def test_export_writes_every_channel_with_its_schema_and_counts(crossing, tmp_pa
         msgs = {}
         for schema, ch, m in reader.iter_messages():
             msgs.setdefault(ch.topic, []).append((schema, m))
+    return got, msgs
+
+
+@pytest.fixture(scope="module")
+def exported(crossing, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mcap") / "run.mcap"
+    assert main(["export", str(crossing["log"]), "--mcap", str(out)]) == 0
+    recs = read_run(crossing["log"]).records
+    kinds = {}
+    for r in recs:
+        kinds.setdefault(r["kind"], []).append(r)
+    return {"kinds": kinds, **dict(zip(("got", "msgs"), read_mcap(out)))}
+
+
+def test_export_writes_every_channel_with_its_schema_and_counts(exported):
+    kinds, got, msgs = exported["kinds"], exported["got"], exported["msgs"]
     assert set(got) == set(TOPICS)
     for topic, (schema, _) in got.items():
         assert schema == TOPICS[topic].split(" ")[0], topic
     n_tick, n_frame = len(kinds["tick"]), len(kinds["frame"])
-    assert n_tick == 200 and n_frame >= 2 and len(kinds["result"]) >= 1
+    results = kinds["result"]
+    assert n_tick == 200 and n_frame >= 2 and len(results) >= 2
     assert got["/loop"][1] == got["/safety"][1] == got["/joint_states"][1] == n_tick
     assert got["/tf"][1] == n_tick + n_frame
-    assert got["/camera/points"][1] == n_frame
-    assert got["/perception"][1] == len(kinds["result"])
-    assert got["/map/heights"][1] == got["/map/cost"][1] == got["/truth/heights"][1] == 1
+    assert got["/perception"][1] == len(results)
+    # one cloud per worker result; every frame of this stretch is accepted
+    assert all(r["accepted"] for r in results)
+    assert got["/camera/points"][1] == len(kinds["cloud"]) == len(results)
+    assert got["/truth/heights"][1] == 1
     # decoded values are the logged ones
     js = proto(*msgs["/joint_states"][0])
     assert [j.name for j in js.joints][:3] == ["FL_hip_roll", "FL_hip_pitch", "FL_knee"]
     assert [j.position for j in js.joints] == pytest.approx(list(kinds["tick"][0]["q"]))
-    final = next(r for r in recs if r["kind"] == "map")
-    g = proto(*msgs["/map/heights"][0])
-    h = np.frombuffer(g.data, "<f4").reshape(-1, g.column_count).T
-    np.testing.assert_array_equal(np.isnan(h), np.isnan(final["heights"]))
-    np.testing.assert_allclose(h[np.isfinite(h)], final["heights"][np.isfinite(final["heights"])],
-                               atol=1e-6)
-    assert g.pose.position.x == pytest.approx(final["origin_xy"][0] - 0.0025)
     children = [{t.child_frame_id for t in proto(*m).transforms} for m in msgs["/tf"][-20:]]
     assert {"odom", "body", "camera", "body_true"} in children
     loop = json.loads(msgs["/loop"][5][1].data)
     assert loop["lateness_s"] == pytest.approx(kinds["tick"][5]["lateness_s"])
-    pc = proto(*msgs["/camera/points"][0])
-    assert pc.frame_id == "camera" and len(pc.data) // pc.point_stride > 1000
+
+
+def grid_array(g):
+    """A Grid's float32 field as an (nx, ny) map [ix, iy], and its (ix, iy) corner cell."""
+    return np.frombuffer(g.data, "<f4").reshape(-1, g.column_count).T
+
+
+def test_the_worker_cloud_is_exported_where_icp_placed_it(exported):
+    """/camera/points: the worker's coarse cloud (float32, camera frame in the log) as a
+    PointCloud in `world` at the pose it was fused at; its points lie on the true terrain."""
+    kinds, msgs = exported["kinds"], exported["msgs"]
+    truth = kinds["truth"][-1]
+    H, c, o = truth["heights"], truth["cell_m"], np.asarray(truth["origin_xy"])
+    for rec, (schema, m) in zip(kinds["cloud"], msgs["/camera/points"]):
+        pc = proto(schema, m)
+        assert pc.frame_id == "world" and pc.point_stride == 12
+        pts = np.frombuffer(pc.data, "<f4").reshape(-1, 3)
+        np.testing.assert_array_equal(pts, rec["points"])
+        assert rec["points"].dtype == np.float32 and 1000 < len(pts) <= 5000
+        T = rec["T_world_cam"]
+        q = pc.pose.orientation
+        assert (pc.pose.position.x, pc.pose.position.y, pc.pose.position.z) == pytest.approx(T[:3, 3])
+        np.testing.assert_allclose(quat_to_matrix((q.x, q.y, q.z, q.w)), T[:3, :3], atol=1e-9)
+        world = pts.astype(float) @ T[:3, :3].T + T[:3, 3]
+        ij = np.round((world[:, :2] - o) / c).astype(int)
+        z = H[ij[:, 0], ij[:, 1]]
+        dz = np.abs(world[:, 2] - z)[np.isfinite(z)]
+        # stereo points on rock faces stand off a cell's height; most lie on it within mm
+        assert dz.size == len(pts) and np.median(dz) < 0.002, np.median(dz)
+
+
+def test_maps_over_time_are_rebuilt_from_the_changed_cells(exported):
+    """/map/heights and /map/cost: one Grid per map update (updates here are over 0.5 s apart),
+    rebuilt from the cells each frame changed; the last equals the final map; then the final."""
+    kinds, msgs = exported["kinds"], exported["msgs"]
+    ups, final = kinds["map_update"], kinds["map"][-1]
+    assert len(ups) >= 2 and np.all(np.diff([u["t_s"] for u in ups]) >= 0.5)
+    for name in ("heights", "cost"):
+        grids = [proto(*m) for m in msgs[f"/map/{name}"]]
+        assert len(grids) == len(ups) + 1
+        c = final["cell_m"]
+        rebuilt = np.full(final[name].shape, np.nan, np.float32)
+        g = grids[-2]
+        a = grid_array(g)
+        i0, j0 = np.round((np.array([g.pose.position.x, g.pose.position.y]) + c / 2
+                           - final["origin_xy"]) / c).astype(int)
+        rebuilt[i0:i0 + a.shape[0], j0:j0 + a.shape[1]] = a
+        want = final[name]
+        np.testing.assert_array_equal(np.isnan(rebuilt), np.isnan(want))
+        ok = np.isfinite(want)
+        np.testing.assert_allclose(rebuilt[ok], want[ok], rtol=1e-6, atol=1e-7)
+        # the final map record, whole
+        a = grid_array(grids[-1])
+        assert a.shape == want.shape
+        assert grids[-1].pose.position.x == pytest.approx(final["origin_xy"][0] - c / 2)
+        # the log carries each window once, float32
+        for u in ups:
+            assert u[name].dtype == np.float32 and u[name].size < want.size / 4
+
+
+def test_the_support_polygon_is_the_stance_feet_in_order(exported):
+    """/footholds: a sphere per foot (stance green, swing orange), the stance feet's support
+    polygon as a line loop round the body (FL, FR, HR, HL), the swinging leg's foothold."""
+    kinds, msgs = exported["kinds"], exported["msgs"]
+    ticks = [r for r in kinds["tick"] if r.get("feet") is not None]
+    scenes = [proto(*m) for m in msgs["/footholds"]]
+    assert len(scenes) == len(ticks) > 50
+    three = 0
+    for rec, sc in zip(ticks, scenes):
+        (ent,) = sc.entities
+        feet, stance = np.asarray(rec["feet"]), np.asarray(rec["stance"], bool)
+        assert ent.frame_id == "world" and len(ent.spheres) == 4 + (rec.get("foothold") is not None)
+        for f, s, sp in zip(feet, stance, ent.spheres):
+            assert (sp.pose.position.x, sp.pose.position.y, sp.pose.position.z) == pytest.approx(f)
+            assert (sp.color.g > 0.7) == bool(s)
+        ring = [i for i in (0, 1, 3, 2) if stance[i]]
+        (line,) = ent.lines
+        assert line.type == 1                  # LINE_LOOP
+        pts = np.array([(p.x, p.y, p.z) for p in line.points])
+        np.testing.assert_allclose(pts, feet[ring], atol=1e-12)
+        # round the body: the polygon's signed area has one sign whatever leg is lifted
+        x, y = pts[:, 0], pts[:, 1]
+        area = 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)
+        assert area < -0.005, area             # clockwise seen from above, over 50 cm²
+        three += len(ring) == 3
+        if rec.get("foothold") is not None:
+            sp = ent.spheres[-1].pose.position
+            assert (sp.x, sp.y, sp.z) == pytest.approx(rec["foothold"])
+    assert three > 10                          # the crawl swung legs in these 4 s
 
 
 def test_odom_is_the_estimate_without_the_icp_corrections():
@@ -200,3 +298,54 @@ def test_the_service_sink_feeds_the_log_and_the_live_view(tmp_path):
     sink.close()
     assert live.published == 40 and live.dropped == 0 and live.errors == 0
     assert len(read_run(tmp_path / "telemetry.msgpack").records) == 20
+
+
+def test_map_updates_faster_than_2_hz_are_sent_merged_at_most_every_half_second():
+    conv = Converter({"kind": "header", "t_s": 0.0})
+    spec = {"shape": [40, 30], "cell_m": 0.005, "origin_xy": [0.1, -0.05]}
+    sent = []
+
+    def feed(rec):
+        sent.extend((rec["t_s"], topic, msg) for topic, msg, _ in conv.convert(rec)
+                    if topic.startswith("/map/"))
+    for t, (i, j), v in ((1.0, (5, 5), 0.01), (1.2, (20, 10), 0.02), (1.3, (22, 12), 0.03)):
+        feed({"kind": "map_update", "t_s": t, "seq": 1, "ij": [i, j], **spec,
+              "heights": np.full((4, 3), v, np.float32), "cost": np.full((4, 3), 10 * v, np.float32)})
+    feed({"kind": "tick", "t_s": 1.4})
+    assert [t for t, topic, _ in sent if topic == "/map/heights"] == [1.0]
+    feed({"kind": "tick", "t_s": 1.5})              # 0.5 s after the last send: the merged map
+    assert [t for t, topic, _ in sent if topic == "/map/heights"] == [1.0, 1.5]
+    assert conv.finish() == []
+    g = proto(sent[-2][2].get_schema(), sent[-2][2].encode())
+    a = grid_array(g)
+    assert a.shape == (26 - 5, 15 - 5)            # the cells any update touched
+    assert g.pose.position.x == pytest.approx(0.1 + 0.005 * 5 - 0.0025)
+    assert a[0, 0] == pytest.approx(0.01) and a[22 - 5, 12 - 5] == pytest.approx(0.03)
+    assert a[20 - 5, 10 - 5] == pytest.approx(0.02) and np.isnan(a[10, 0])
+    # a last update held back is sent at the end of the log
+    feed({"kind": "map_update", "t_s": 1.7, "seq": 2, "ij": [0, 0], **spec,
+          "heights": np.zeros((2, 2), np.float32), "cost": np.zeros((2, 2), np.float32)})
+    assert len(sent) == 4 and [topic for topic, _, _ in conv.finish()] == ["/map/heights", "/map/cost"]
+
+
+def test_an_old_log_without_clouds_places_the_depth_image_at_the_result_pose():
+    """Logs from before the cloud record: a frame's depth image back-projected, at the pose the
+    result gives (the ICP-corrected one when accepted)."""
+    conv = Converter({"kind": "header", "t_s": 0.0})
+    K = np.array([[100.0, 0, 20], [0, 100.0, 15], [0, 0, 1]])
+    depth = np.full((30, 40), 0.5, np.float32)
+    T_bc = np.eye(4)
+    T_bc[:3, 3] = (0.1, 0.0, 0.05)
+    pose = np.eye(4)
+    pose[:3, 3] = (0.3, 0.02, 0.15)
+    conv.convert({"kind": "frame", "t_s": 1.0, "seq": 3, "depth": depth, "K": K, "T_body_cam": T_bc,
+                  "pose_guess": np.eye(4)})
+    out = conv.convert({"kind": "result", "t_s": 1.5, "seq": 3, "accepted": True, "pose": pose,
+                        "stats": {}})
+    (pc,) = [msg for topic, msg, _ in out if topic == "/camera/points"]
+    pc = proto(pc.get_schema(), pc.encode())
+    assert pc.frame_id == "world"
+    assert (pc.pose.position.x, pc.pose.position.y, pc.pose.position.z) == pytest.approx((0.4, 0.02, 0.2))
+    pts = np.frombuffer(pc.data, "<f4").reshape(-1, 3)
+    assert len(pts) == (30 // 4 + 1) * (40 // 4) and np.all(pts[:, 2] == np.float32(0.5))
+    assert any("no cloud records" in n for n in conv.notes)
