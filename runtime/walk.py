@@ -159,6 +159,22 @@ class Walk:
     def on_tick(self, t_s: float) -> None:
         self.stack.on_tick(t_s, perceive=not self.controller.sitting)
 
+    def show(self, sink) -> None:
+        """Send the perception's records (frame, cloud, map_update, result) to `sink`: the live
+        view, whose result records then carry the maps."""
+        if self.onboard is not None:
+            self.onboard.telemetry = sink
+
+    def pose_fields(self) -> dict:
+        """The estimate for a tick record, as a crossing logs it (docs/telemetry.md); copies."""
+        crawl, est = self.crawl, self.crawl.est
+        if est is None:
+            return {}
+        swinging = crawl.swing is not None and crawl.phase in ("swing", "reach")
+        return {"est_pos": est.pos.copy(), "est_R": est.R.copy(), "feet": est.feet_world.copy(),
+                "stance": crawl.seq.stance_mask().copy(),
+                "foothold": crawl.swing.target.copy() if swinging else None}
+
     def report(self) -> dict:
         out = self.controller.report()
         self.jit.check()

@@ -209,6 +209,8 @@ class Service:
         if svc.viz:       # the telemetry records, live: its own thread, off the control thread
             from runtime.viz.live import LiveSink, LiveView
             self.telemetry = LiveSink(self.telemetry, LiveView(svc.viz_host, svc.viz_port).start())
+            if self.walk is not None:
+                self.walk.show(self.telemetry.live)      # frames, clouds and maps: the view only
         self._decimation = max(1, int(round(cfg.loop.rate_hz / svc.telemetry_hz))) \
             if svc.telemetry_hz > 0 else 0
 
@@ -329,6 +331,8 @@ class Service:
             if state is not None:
                 rec.update(t_s=state.t_s, q=state.q, qd=state.qd, tau=state.tau,
                            faults=int(state.faults))
+            if self.walk is not None:
+                rec.update(self.walk.pose_fields())
             self.telemetry.put(rec)
 
     def _go_limp(self, rig: app.Rig, loop: ControlLoop) -> None:

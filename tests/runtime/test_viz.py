@@ -100,13 +100,19 @@ def test_export_writes_every_channel_with_its_schema_and_counts(exported):
     n_tick, n_frame = len(kinds["tick"]), len(kinds["frame"])
     results = kinds["result"]
     assert n_tick == 200 and n_frame >= 2 and len(results) >= 2
-    assert got["/loop"][1] == got["/safety"][1] == got["/joint_states"][1] == n_tick
-    assert got["/tf"][1] == n_tick + n_frame
-    assert got["/perception"][1] == len(results)
-    # one cloud per worker result; every frame of this stretch is accepted
-    assert all(r["accepted"] for r in results)
-    assert got["/camera/points"][1] == len(kinds["cloud"]) == len(results)
-    assert got["/truth/heights"][1] == 1
+    # every channel's count, from the records it is made of; one cloud per worker result (every
+    # frame of this stretch is accepted), a map per update (here over 0.5 s apart) and the final
+    assert all(r["accepted"] for r in results) and len(kinds["cloud"]) == len(results)
+    n_maps = len(kinds["map_update"]) + 1
+    want = {"/loop": n_tick, "/safety": n_tick, "/joint_states": n_tick, "/tf": n_tick + n_frame,
+            "/perception": len(results), "/camera/points": len(results),
+            "/footholds": sum(r.get("feet") is not None for r in kinds["tick"]),
+            "/map/heights": n_maps, "/map/cost": n_maps, "/truth/heights": 1}
+    assert {t: n for t, (_, n) in got.items()} == want
+    assert {t: len(m) for t, m in msgs.items()} == want
+    for topic, pairs in msgs.items():
+        schema = pairs[0][0]
+        assert schema.encoding == ("jsonschema" if "JSON" in TOPICS[topic] else "protobuf"), topic
     # decoded values are the logged ones
     js = proto(*msgs["/joint_states"][0])
     assert [j.name for j in js.joints][:3] == ["FL_hip_roll", "FL_hip_pitch", "FL_knee"]
@@ -349,3 +355,59 @@ def test_an_old_log_without_clouds_places_the_depth_image_at_the_result_pose():
     pts = np.frombuffer(pc.data, "<f4").reshape(-1, 3)
     assert len(pts) == (30 // 4 + 1) * (40 // 4) and np.all(pts[:, 2] == np.float32(0.5))
     assert any("no cloud records" in n for n in conv.notes)
+
+
+def test_serve_with_viz_streams_transforms_footholds_and_maps(tmp_path):
+    """`rockstep serve` walking on the simulated robot with [service] viz: a WebSocket client
+    receives the transforms, the feet and support polygon, the worker's clouds and the map grids
+    while it walks; the service log, exported, has the estimate's transforms."""
+    import signal
+    import time
+    from pathlib import Path
+
+    from tests.runtime.test_serve import WALK, NotifySocket, start
+    port = free_port()
+    state = tmp_path / "state"
+    cfg = tmp_path / "walk.toml"
+    cfg.write_text(WALK.format(state=state).replace(
+        "[service]\n", f"[service]\nviz = true\nviz_port = {port}\n", 1))
+    notify = NotifySocket(tmp_path / "notify")
+    err = open(tmp_path / "stderr.txt", "w+")
+    p = start(cfg, {"NOTIFY_SOCKET": notify.path}, err)
+    client = None
+    try:
+        notify.collect(120.0, until=lambda m: "READY=1" in m.split("\n"))
+        assert notify.times("READY=1"), Path(err.name).read_text()[-3000:]
+        client = FoxgloveClient("127.0.0.1", port).start()
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not (
+                client.messages.get("/map/heights") and client.messages.get("/camera/points")
+                and len(client.messages.get("/footholds", [])) > 20):
+            time.sleep(0.2)
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=20)
+    finally:
+        if client is not None:
+            client.stop()
+        if p.poll() is None:
+            p.kill()
+        notify.close()
+    assert rc == 0, Path(err.name).read_text()[-3000:]
+    assert "live view: ws://127.0.0.1:%d" % port in Path(err.name).read_text()
+    tf = [client.decode("/tf", i) for i in range(len(client.messages["/tf"]))]
+    frames = {t.child_frame_id: t for m in tf for t in m.transforms}
+    assert {"odom", "body", "camera"} <= set(frames) and "body_true" not in frames
+    assert frames["body"].translation.z > 0.05                   # standing, over the ground
+    grid = client.decode("/map/heights")
+    h = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
+    assert grid.frame_id == "world" and np.isfinite(h).sum() > 1000
+    assert client.decode("/camera/points").frame_id == "world"
+    scene = client.decode("/footholds")
+    (ent,) = scene.entities
+    assert len(ent.spheres) >= 4 and ent.lines[0].type == 1 and len(ent.lines[0].points) >= 3
+    safety = client.decode("/safety")
+    assert safety["mode"] in ("run", "hold")
+    # the service log carries the estimate too: its export has the transforms
+    res = export_mcap(state / "telemetry.msgpack", tmp_path / "serve.mcap")
+    assert res["messages"]["/tf"] > 10 and res["messages"]["/footholds"] > 10
+    assert res["messages"]["/tf"] <= res["messages"]["/joint_states"]
