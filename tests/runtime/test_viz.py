@@ -394,6 +394,8 @@ def test_serve_with_viz_streams_transforms_footholds_and_maps(tmp_path):
         notify.close()
     assert rc == 0, Path(err.name).read_text()[-3000:]
     assert "live view: ws://127.0.0.1:%d" % port in Path(err.name).read_text()
+    got = {t: len(m) for t, m in client.messages.items()}
+    assert {"/tf", "/footholds", "/camera/points", "/map/heights", "/safety"} <= set(got), got
     tf = [client.decode("/tf", i) for i in range(len(client.messages["/tf"]))]
     frames = {t.child_frame_id: t for m in tf for t in m.transforms}
     assert {"odom", "body", "camera"} <= set(frames) and "body_true" not in frames
