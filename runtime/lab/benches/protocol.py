@@ -190,6 +190,7 @@ def _stats(rtts: list[float]) -> str:
 def bench_pty(n: int) -> None:
     import serial
 
+    from firmware_iface.errors import DriverTimeout
     from firmware_iface.serial_driver import SerialDriver
 
     # Baseline: the same pty path with a process that echoes raw bytes.
@@ -220,20 +221,31 @@ def bench_pty(n: int) -> None:
     try:
         path = emu.stdout.readline().split()[1]
         d = SerialDriver(path, read_timeout_s=0.1, hello_timeout_s=5.0).open()
-        pings = [d.ping(i) for i in range(n)]
+        def ping(i):
+            try:
+                return d.ping(i)
+            except DriverTimeout:              # the emulator starved of CPU: a lost Pong
+                return None
+        pings = [ping(i) for i in range(n)]
         lost = sum(p is None for p in pings)
         d.arm()
         s = d.read()
         cmd = JointCommand(q=np.clip(s.q, d.limits.q_min, d.limits.q_max),
                            kp=np.full(12, 2.0), kd=np.full(12, 0.1))
         cmd_rtt = []
+        blocked = 0
         for _ in range(n):
             time.sleep(0.0015)                 # like a 500 Hz loop: leave the idle stream out
             d._pump(0.0)
             d._fresh = False
             t0 = time.perf_counter()
-            d.write(cmd)
-            d.read()
+            try:
+                d.write(cmd)
+                d.read()
+            except DriverTimeout:
+                # an emulator starved of CPU stops draining the pty: count it, as a loop would
+                blocked += 1
+                continue
             cmd_rtt.append(time.perf_counter() - t0)
         d.close()
     finally:
@@ -243,7 +255,8 @@ def bench_pty(n: int) -> None:
     print(f"  raw byte echo            {_stats(raw)}")
     print(f"  Ping -> Pong             {_stats([p for p in pings if p is not None])}"
           f"  ({lost} lost)")
-    print(f"  JointCommand -> State    {_stats(cmd_rtt)}")
+    print(f"  JointCommand -> State    {_stats(cmd_rtt)}"
+          + (f"  ({blocked} timed out: the emulator fell behind)" if blocked else ""))
     print(f"  median Ping/raw ratio {np.median([p for p in pings if p]) / np.median(raw):.1f}x, "
           f"Ping vs 1 ms target {np.median([p for p in pings if p]) / 1e-3:.2f}x")
 
