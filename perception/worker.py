@@ -108,13 +108,16 @@ class OnboardPipeline:
                  window: int = 9, samples: int = 100, seed: int = 0, order: str = "priority",
                  margin_m: float = 0.06, mapper_params=None, cloud_params=None,
                  stereo_params=None, initial_map: dict | None = None, learn_odometry: bool = False,
-                 visual_odometry: bool = False):
+                 visual_odometry: bool = False, fill_reach_m: float = 0.0):
         from perception.clouds import CloudParams
         from perception.heightmap import HeightMap, MapperParams, TerrainMapper
 
         self.spec = map_spec
         self.fill = fill
         self.fill_kwargs = dict(window=window, samples=samples, order=order)
+        if not fill_reach_m >= 0:
+            raise ValueError(f"fill_reach_m must be >= 0 (0: no limit), got {fill_reach_m}")
+        self.fill_reach_m = float(fill_reach_m)
         self.seed = seed
         self.margin_cells = int(round(margin_m / map_spec.cell_m))
         self.cloud_params = cloud_params or CloudParams()
@@ -231,12 +234,22 @@ class OnboardPipeline:
         self._t_prev_s = float(job.t_capture_s)
         return {"odom_scale": cal.scale, "odom_yaw_rate_rad_per_s": cal.yaw_rate_rad_s}
 
-    def _fill_window(self, win, seq: int) -> tuple[np.ndarray, int]:
+    def _within_reach(self, win, body_xy) -> np.ndarray:
+        """The window's cells within fill_reach_m of the body (horizontally)."""
+        s = self.spec
+        dx = s.origin_xy[0] + s.cell_m * np.arange(win[0].start, win[0].stop) - body_xy[0]
+        dy = s.origin_xy[1] + s.cell_m * np.arange(win[1].start, win[1].stop) - body_xy[1]
+        return dx[:, None] ** 2 + dy[None, :] ** 2 <= self.fill_reach_m ** 2
+
+    def _fill_window(self, win, seq: int, body_xy=None) -> tuple[np.ndarray, int]:
         """The window's heights: measured cells, and the occluded cells filled (Fill-Terrain).
 
         Occluded cells are unknown cells a line of sight passed over; unknown cells no ray crossed
         are simply out of view and stay unknown rather than being invented. Every occluded cell
-        of the window is filled afresh from the current measurements. (Keeping earlier fills
+        of the window within fill_reach_m of the body (0: all) is filled afresh from the current
+        measurements: the planner reads the map only a few steps ahead, and a cell further out
+        is filled again, from more measurements, by the frames that see it once it is in reach
+        (the others stay unknown meanwhile). (Keeping earlier fills
         whose 9 x 9 patch inputs had not changed halves the work but makes the filled cells
         worse: an earlier fill was conditioned on neighbours filled with less context;
         docs/terrain.md.)"""
@@ -248,6 +261,8 @@ class OnboardPipeline:
         known = np.isfinite(H)
         B = self.map.bound[win]
         occluded = ~known & np.isfinite(B)
+        if self.fill_reach_m > 0 and body_xy is not None:
+            occluded &= self._within_reach(win, body_xy)
         if not (known.any() and occluded.any()):
             return filled, 0
         from perception.fill_terrain import fill_terrain
@@ -337,7 +352,7 @@ class OnboardPipeline:
         cost_cells = 0
         if win is not None:
             t1 = time.perf_counter()
-            filled, filled_cells = self._fill_window(win, job.seq)
+            filled, filled_cells = self._fill_window(win, job.seq, T[:2, 3])
             tm["fill_s"] = time.perf_counter() - t1
             t1 = time.perf_counter()
             cost_cells = self._update_cost(win, filled)

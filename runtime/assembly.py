@@ -240,7 +240,7 @@ def pipeline_kwargs(cfg: config.Config, library: Path | None) -> dict:
                 window=f.window, samples=f.samples, seed=f.seed, order=f.order,
                 mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
                 stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry,
-                visual_odometry=cfg.perception.visual_odometry)
+                visual_odometry=cfg.perception.visual_odometry, fill_reach_m=f.reach_m)
 
 
 # -- the robot's stack ----------------------------------------------------------------------------

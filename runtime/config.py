@@ -261,6 +261,9 @@ class FillConfig:
     order: str = param("priority", choices=("priority", "scan"),
                        doc="fill order: most known neighbours first (Efros-Leung) or the printed "
                            "x-then-y scan")
+    reach_m: float = param(0.5, unit="m", lo=0.0, hi=10.0,
+                           doc="onboard: fill only occluded cells within this distance of the body "
+                               "(the planner's reach; 0: the whole window of each frame)")
     library_terrains: int = param(10, lo=1, hi=100, doc="terrains in the Fill-Terrain library")
     library_seed: int = param(1000, lo=0, doc="first seed of the library terrains (seeds "
                                                "library_seed .. library_seed + library_terrains - 1)")

@@ -107,6 +107,26 @@ def test_the_window_fills_its_shadows_and_leaves_what_no_sight_line_crossed(fill
     assert np.isnan(np.delete(first, np.r_[5:100], axis=0)).all()          # nothing outside
 
 
+def test_only_the_shadows_within_reach_of_the_body_are_filled(filled_pipeline):
+    """With a reach, the shadows further from the body stay unknown; the window's other cells
+    are as without one."""
+    pipe = filled_pipeline
+    pipe.fill_reach_m = 0.2
+    win = (slice(5, 100), slice(15, 95))
+    body_xy = np.array([0.15, 0.2])                    # cell (30, 40): the first shadow's corner
+    H0 = pipe.map.heights.copy()
+    filled, n = pipe._fill_window(win, 1, body_xy)
+    i, j = np.meshgrid(np.arange(5, 100), np.arange(15, 95), indexing="ij")
+    near = np.hypot(i * 0.005 - body_xy[0], j * 0.005 - body_xy[1]) <= 0.2
+    occluded = ~np.isfinite(H0[win]) & np.isfinite(pipe.map.bound[win])
+    assert n == (occluded & near).sum() and 0 < n < occluded.sum()
+    assert np.isfinite(filled[occluded & near]).all()
+    assert np.isnan(filled[occluded & ~near]).all()
+    assert np.array_equal(filled[~occluded], H0[win][~occluded], equal_nan=True)
+    with pytest.raises(ValueError, match="fill_reach_m"):
+        OnboardPipeline(pipe.spec, fill=False, fill_reach_m=-1.0)
+
+
 def test_the_cost_of_a_window_is_the_whole_maps(filled_pipeline):
     """Cells near a window's edge get whole feature squares (the map's own cost_map, up to
     rounding), also outside the window, and in the no-fill ablation."""

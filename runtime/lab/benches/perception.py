@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import subprocess
 import sys
 import time
@@ -20,6 +21,12 @@ def register(sub) -> None:
     p.add_argument("--trials", type=int, default=30, help="ICP trials (default 30)")
     p.add_argument("--frames", type=int, default=12, help="simulated frames for the whole-frame run")
     p.add_argument("--config", help="TOML configuration file")
+    p.add_argument("--log", metavar="LOG",
+                   help="instead: the worker's pipeline on a crossing's logged frames, once per "
+                        "--variant, the variants interleaved frame by frame")
+    p.add_argument("--variant", action="append", default=[], metavar="SECTION.KEY=V[,...]",
+                   help="with --log: a configuration variant (the log's configuration with these "
+                        "keys changed; repeat the flag for more; none: the log's own)")
     p.set_defaults(func=run)
 
 
@@ -168,13 +175,106 @@ def bench_icp(trials: int) -> list[tuple]:
     return rows
 
 
+def _variant(cfg, text: str):
+    from runtime import config
+    over = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        key, eq, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not (eq and dot and section in config.SECTIONS):
+            raise config.ConfigError(f"--variant: {item!r}: expected SECTION.KEY=VALUE")
+        import tomllib
+        try:
+            over[f"{section}__{name}"] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            over[f"{section}__{name}"] = value
+    return config.override(cfg, **over)
+
+
+def worker_on_log(path: str, variants: list[str]) -> None:
+    """The onboard pipeline on a log's frames, each variant its own pipeline, the variants taking
+    each frame in turn (so the machine's load falls on all alike): CPU time per frame (this
+    thread) and the stage times (wall), p50 / p95."""
+    from types import SimpleNamespace
+
+    from perception.worker import OnboardPipeline, stage_durations
+    from runtime import config
+    from runtime.assembly import library_file, pipeline_kwargs
+    from runtime.commands.replay import load_session
+    from runtime.onboard import map_spec_for_course
+
+    session = load_session(path)
+    frames = sorted(session.get("frame", []), key=lambda r: r["seq"])
+    if session.get("source") != "crossing" or not frames:
+        raise config.ConfigError(f"--log: {path}: not a crossing log with camera frames")
+    base = config.from_dict(session["config"][0]["config"])
+    names = variants or [""]
+    pipes = []
+    for v in names:
+        cfg = _variant(base, v)
+        pipe = OnboardPipeline(map_spec_for_course(cfg), **pipeline_kwargs(cfg, library_file(cfg)))
+        pipe.warmup()
+        pipes.append(pipe)
+    truth = None
+    if base.camera.kind == "sim":
+        from sim_backend.terrain import build_course
+        sc = base.sim
+        terrain = build_course(sc.terrain, sc.terrain_seed, sc.terrain_height_m, base.perception.cell_m)
+        spec = pipes[0].spec
+        X, Y = np.meshgrid(spec.origin_xy[0] + spec.cell_m * np.arange(spec.shape[0]),
+                           spec.origin_xy[1] + spec.cell_m * np.arange(spec.shape[1]), indexing="ij")
+        truth = terrain.height_at(X, Y)
+    near_m = 0.4
+    err2 = [[] for _ in names]           # filled (not measured) cells within near_m of the body
+    cpu = [[] for _ in names]
+    filled = [0 for _ in names]
+    stages = [{} for _ in names]
+    for n, f in enumerate(frames):
+        job = SimpleNamespace(seq=f["seq"], t_capture_s=f["t_s"], pose_guess=f["pose_guess"],
+                              K=f["K"], T_body_cam=f["T_body_cam"], baseline_m=f["baseline_m"],
+                              prior=f.get("prior"))
+        for i, pipe in enumerate(pipes):
+            t = time.thread_time()
+            out = pipe.process(job, depth=f["depth"], left=f["left"], right=f["right"])
+            cpu[i].append(time.thread_time() - t)
+            filled[i] += int(out.stats.get("filled_cells", 0))
+            if truth is not None:
+                H = out.maps["heights"]
+                m = np.isfinite(H) & ~np.isfinite(out.maps["measured"])
+                m &= np.hypot(X - out.pose[0, 3], Y - out.pose[1, 3]) <= near_m
+                err2[i].append((H[m] - truth[m]) ** 2)
+            for k, v in stage_durations(out.stats).items():
+                stages[i].setdefault(k, []).append(v)
+        if (n + 1) % 10 == 0:
+            print(f"  {n + 1}/{len(frames)} frames", flush=True)
+    print(f"{len(frames)} frames of {path}, {len(names)} variants interleaved, load "
+          f"{os.getloadavg()[0]:.2f}")
+    ref = np.median(cpu[0])
+    for i, v in enumerate(names):
+        print(f"[{v or 'the log'}] CPU a frame p50 {np.median(cpu[i]) * 1e3:.1f} ms, p95 "
+              f"{np.percentile(cpu[i], 95) * 1e3:.1f} ms (p50 / first variant's "
+              f"{np.median(cpu[i]) / ref:.2f}); filled cells "
+              f"{filled[i]}" + (f"; filled cells within {near_m} m of the body against the true "
+                                 f"terrain, over every frame's map: RMSE "
+                                 f"{np.sqrt(np.mean(np.concatenate(err2[i]))) * 1e3:.2f} mm"
+                                 if truth is not None else ""))
+        print("    wall p50/p95 ms: " + "  ".join(
+            f"{k[:-2]} {np.median(x) * 1e3:.1f}/{np.percentile(x, 95) * 1e3:.1f}"
+            for k, x in stages[i].items()))
+
+
 def run(args: argparse.Namespace) -> int:
     import cv2
 
     from perception import heightmap
     from runtime import config
-    cfg = config.load(args.config)
     cv2.setNumThreads(1)
+    if args.variant and not args.log:
+        raise config.ConfigError("--variant: needs --log")
+    if args.log:
+        worker_on_log(args.log, args.variant)
+        return 0
+    cfg = config.load(args.config)
     heightmap.warmup()
 
     print(f"ICP: 3000-point source vs 19881-point target, 2 cm / 3 deg initial error, "
