@@ -141,7 +141,8 @@ EV_NONE, EV_STARTED, EV_AGREED, EV_GATED = 0, 1, 2, 3
 def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w, acc_wz, acc_wx,
           acc_wy, acc_n, touched, event, gate_sigma, gate_floor, gate_min_count, min_var,
           cap_ratio, override_ratio):
-    """Fold one frame into the map. Returns (fused cells, gated cells); event[i, j] says what
+    """Fold one frame into the map. Returns (fused cells, gated cells, n): the frame touched the
+    cells touched[:n], and event[i, j] says what
     the frame did to each cell it touched (EV_STARTED: a first estimate, new or replacing an
     outvoted or less precise one; EV_AGREED: fused; EV_GATED: gated, kept).
 
@@ -234,7 +235,7 @@ def _fuse(points, var, ox, oy, cell, H, W, MX, MY, count, conflict, vbest, acc_w
         count[i, j] += 1
         event[i, j] = EV_AGREED
         fused += 1
-    return fused, gated
+    return fused, gated, nt
 
 
 @nb.njit(cache=True)
@@ -401,6 +402,7 @@ class HeightMap:
         self._acc_n = np.zeros((nx, ny), np.int32)
         self._touched = np.zeros((nx * ny, 2), np.int64)
         self._event = np.zeros((nx, ny), np.int8)
+        self._n_touched = 0                 # the last frame's cells: touched[:n] (events to clear)
         # where each cell was first seen from, whether a second viewpoint confirmed it, where a
         # frame's sight line first proved it too high, and this frame's lowest shortened sight
         # line over each cell (for carving)
@@ -469,25 +471,30 @@ class HeightMap:
         pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
         var = np.ascontiguousarray(np.broadcast_to(np.asarray(var_m2, np.float64), (pts.shape[0],)))
         ev = self._event
-        ev.fill(EV_NONE)
-        f, g = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
-                     self.weight, self.offset_x, self.offset_y, self.count, self.conflict,
-                     self.best_var, self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy, self._acc_n,
-                     self._touched, ev,
-                     p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2,
-                     p.var_cap_ratio, p.override_var_ratio)
+        tt = self._touched
+        # only the last frame's cells hold an event: clear those, not the whole map
+        ev[tt[:self._n_touched, 0], tt[:self._n_touched, 1]] = EV_NONE
+        f, g, n = _fuse(pts, var, self.origin_xy[0], self.origin_xy[1], self.cell_m, self.heights,
+                        self.weight, self.offset_x, self.offset_y, self.count, self.conflict,
+                        self.best_var, self._acc_w, self._acc_wz, self._acc_wx, self._acc_wy,
+                        self._acc_n, tt, ev,
+                        p.gate_sigma, p.gate_floor_m, p.gate_min_count, p.min_var_m2,
+                        p.var_cap_ratio, p.override_var_ratio)
+        self._n_touched = int(n)
         # first observations (new, or replacing an outvoted or less precise estimate: the
         # viewpoint that vouches for a cell is that of its current estimate) and agreeing frames
-        started = ev == EV_STARTED
-        agreed = ev == EV_AGREED
+        ti, tj = tt[:n, 0], tt[:n, 1]
+        e = ev[ti, tj]
+        started = (ti[e == EV_STARTED], tj[e == EV_STARTED])
+        ii, jj = ti[e == EV_AGREED], tj[e == EV_AGREED]
         if cam_pos_world is None:
-            self.firm |= started | agreed
+            self.firm[started] = True
+            self.firm[ii, jj] = True
         else:
             c = np.asarray(cam_pos_world, np.float64).reshape(3)
             self.firm[started] = False
             self.first_cam[started] = c
             self.carve_cam[started] = np.nan
-            ii, jj = np.nonzero(agreed)
             other = self._views_apart(ii, jj, self.first_cam[ii, jj], c, p.confirm_angle_deg)
             self.firm[ii[other], jj[other]] = True
         return int(f), int(g)
@@ -512,10 +519,34 @@ class HeightMap:
         if p is None or p.carve_tol_m <= 0:
             update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
             return 0
-        self.free.fill(np.inf)
+        # free is +inf outside this walk's box (every walk sets its own box back to +inf)
         update_bound_and_free(self.bound, self.free, p.carve_shorten_m, self.origin_xy,
                               self.cell_m, cam_pos_world, points_world)
-        return self._carve_proven(cam_pos_world, p)
+        box = self._ray_box(cam_pos_world, points_world)
+        if box is None:
+            return 0
+        n = self._carve_proven(cam_pos_world, p, box)
+        self.free[box] = np.inf
+        return n
+
+    def _ray_box(self, cam_pos_world, points_world) -> tuple[slice, slice] | None:
+        """The cells sight lines from the camera to the points can pass over (None: none), a
+        cell of margin around the cells of their ends: a segment stays within the box of its
+        ends."""
+        pts = np.asarray(points_world, np.float64).reshape(-1, 3)
+        c = np.asarray(cam_pos_world, np.float64).reshape(3)
+        ok = np.isfinite(pts).all(axis=1)
+        if not ok.any():
+            return None
+        xy = np.vstack([pts[ok, :2], c[None, :2]])
+        lo = np.floor((xy.min(axis=0) - self.origin_xy) / self.cell_m + 0.5).astype(np.int64) - 1
+        hi = np.floor((xy.max(axis=0) - self.origin_xy) / self.cell_m + 0.5).astype(np.int64) + 2
+        nx, ny = self.shape
+        i0, j0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+        i1, j1 = min(int(hi[0]), nx), min(int(hi[1]), ny)
+        if i0 >= i1 or j0 >= j1:
+            return None
+        return slice(i0, i1), slice(j0, j1)
 
     def carve(self, cam_pos_world: np.ndarray, points_world: np.ndarray,
               p: FusionParams = FusionParams()) -> int:
@@ -525,15 +556,22 @@ class HeightMap:
         Returns the number of cells cleared. (update_bound does this with the bound's rays.)"""
         if p.carve_tol_m <= 0:
             return 0
-        self.free.fill(np.inf)
         update_bound_and_free(np.full(self.shape, np.inf), self.free, p.carve_shorten_m,
                               self.origin_xy, self.cell_m, cam_pos_world, points_world)
-        return self._carve_proven(cam_pos_world, p)
+        n = self._carve_proven(cam_pos_world, p)
+        self.free.fill(np.inf)
+        return n
 
-    def _carve_proven(self, cam_pos_world: np.ndarray, p: FusionParams) -> int:
+    def _carve_proven(self, cam_pos_world: np.ndarray, p: FusionParams, box=None) -> int:
+        """Clear the cells this frame's free space (self.free, +inf outside `box`) proves too
+        high from a second viewpoint."""
         c = np.asarray(cam_pos_world, np.float64).reshape(3)
+        box = box or (slice(0, self.shape[0]), slice(0, self.shape[1]))
         with np.errstate(invalid="ignore"):
-            ii, jj = np.nonzero((self.count > 0) & (self.heights > self.free + p.carve_tol_m))
+            ii, jj = np.nonzero((self.count[box] > 0)
+                                & (self.heights[box] > self.free[box] + p.carve_tol_m))
+        ii = ii + box[0].start
+        jj = jj + box[1].start
         first = np.isnan(self.carve_cam[ii, jj, 0])
         self.carve_cam[ii[first], jj[first]] = c
         apart = self._views_apart(ii, jj, self.carve_cam[ii, jj], c, p.confirm_angle_deg)
