@@ -198,7 +198,9 @@ class StereoParams:
     texture_min_std: float = 0.0
     min_range_m: float = 0.08
     max_range_m: float = 1.2
-    mode: str = "hh"                 # sgbm (5 paths), 3way (faster), hh (8 paths)
+    # sgbm (5 paths), 3way (faster), hh (8 paths, two passes), hh4 (4 paths, one pass: 0.8x the
+    # matcher's time; every match it keeps is checked against the half pass, which stays hh)
+    mode: str = "hh4"
     edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
     edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)
     # at a jump drop only the pixels on its near side (disparity above the window's mid-range):
@@ -218,7 +220,7 @@ class StereoParams:
     near_pass: bool = True
     near_num_disparities: int = 96
     near_block_size: int = 3
-    near_mode: str = ""              # the half pass's SGBM variant ("": mode)
+    near_mode: str = "hh"            # the half pass's SGBM variant ("": mode)
     near_tol_px: float = 2.0
     # a full-resolution match the half pass has no value for is kept where the half pass's
     # values within near_window_px all lie inside the full search (no near surface around it)
@@ -233,7 +235,7 @@ class StereoParams:
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-          "hh": cv2.STEREO_SGBM_MODE_HH}
+          "hh": cv2.STEREO_SGBM_MODE_HH, "hh4": cv2.STEREO_SGBM_MODE_HH4}
 
 
 class StereoMatcher:

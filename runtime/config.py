@@ -140,8 +140,9 @@ class PerceptionConfig:
     cell_m: float = param(0.005, unit="m", lo=0.001, hi=0.05, doc="height-map cell size")
     latency_budget_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
                                     doc="lockstep: a frame's result is applied this long after capture")
-    stereo_mode: str = param("hh", choices=("sgbm", "3way", "hh"),
-                             doc="OpenCV SGBM variant (5 paths, 3-way, 8 paths)")
+    stereo_mode: str = param("hh4", choices=("sgbm", "3way", "hh", "hh4"),
+                             doc="OpenCV SGBM variant of the full-resolution pass (5 paths, "
+                                 "3-way, 8 paths, 4 paths); the near pass is always hh")
     stereo_num_disparities: int = param(96, unit="px", lo=16, hi=256,
                                         doc="disparity search width (multiple of 16); ground nearer "
                                             "than f B / (min + num) is mismatched, so cover it")

@@ -25,8 +25,9 @@ def register(sub) -> None:
                    help="instead: the worker's pipeline on a crossing's logged frames, once per "
                         "--variant, the variants interleaved frame by frame")
     p.add_argument("--variant", action="append", default=[], metavar="SECTION.KEY=V[,...]",
-                   help="with --log: a configuration variant (the log's configuration with these "
-                        "keys changed; repeat the flag for more; none: the log's own)")
+                   help="a configuration variant of the whole frame (or, with --log, of the "
+                        "log's configuration): these keys changed; repeat the flag for more, "
+                        "the variants run interleaved frame by frame (an empty one: unchanged)")
     p.set_defaults(func=run)
 
 
@@ -269,8 +270,6 @@ def run(args: argparse.Namespace) -> int:
     from perception import heightmap
     from runtime import config
     cv2.setNumThreads(1)
-    if args.variant and not args.log:
-        raise config.ConfigError("--variant: needs --log")
     if args.log:
         worker_on_log(args.log, args.variant)
         return 0
@@ -288,14 +287,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"ratio numpy/scipy : numba = {np.median(rows[1][1]) / np.median(rows[0][1]):.1f}x")
 
     print()
-    whole_frame(cfg, args.frames)
+    whole_frame(cfg, args.frames, args.variant)
     print()
     startup()
     return 0
 
 
-def whole_frame(cfg, n_frames: int) -> None:
-    """SGBM, clouds, ICP, fusion and bound on rendered frames of the simulated crawl."""
+def whole_frame(cfg, n_frames: int, variants: list[str] | None = None) -> None:
+    """SGBM, clouds, ICP, fusion and bound on rendered frames of the simulated crawl; with
+    variants, each its own pipeline, the variants taking each frame in turn."""
     from perception.clouds import clouds_from_depth
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.icp import transform_points
@@ -325,18 +325,22 @@ def whole_frame(cfg, n_frames: int) -> None:
 
     from perception.stereo import StereoMatcher
     from runtime.assembly import stereo_params
-    proc = FrameProcessor(cfg)
+    names = variants or [""]
+    cfgs = [_variant(cfg, v) for v in names]
     w, h = cfg.camera.width, cfg.camera.height
     for nd in sorted({64, cfg.perception.stereo_num_disparities}):
-        m = StereoMatcher(replace(stereo_params(cfg), num_disparities=nd))
-        sgbm = []
+        ms = [StereoMatcher(replace(stereo_params(cv), num_disparities=nd)) for cv in cfgs]
+        sgbm = [[] for _ in cfgs]
         for f in frames:
-            a = time.perf_counter()
-            m.disparity(f.left, f.right)
-            sgbm.append(time.perf_counter() - a)
-        print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {nd} disparities, with masks"
-              f"{' and the half-resolution near pass' if m.near is not None else ''}: "
-              f"median {_ms(sgbm)} ms")
+            for i, m in enumerate(ms):
+                a = time.perf_counter()
+                m.disparity(f.left, f.right)
+                sgbm[i].append(time.perf_counter() - a)
+        for i, (v, m) in enumerate(zip(names, ms)):
+            print(f"SGBM ({m.p.mode}) {w}x{h}, {nd} disparities, with masks"
+                  f"{' and the half-resolution near pass' if m.near is not None else ''}"
+                  f"{f' [{v}]' if v else ''}: median {_ms(sgbm[i])} ms"
+                  + (f" ({np.median(sgbm[i]) / np.median(sgbm[0]):.2f} of the first)" if i else ""))
 
     # fusion of a full ideal frame (every pixel valid where the floor is in range)
     cp = cloud_params(cfg)
@@ -356,40 +360,47 @@ def whole_frame(cfg, n_frames: int) -> None:
           f"bound ({len(cl.fine) // cfg.perception.bound_stride} rays): median {_ms(bound_t)} ms")
 
     from perception.visual_odometry import VisualOdometry
-    mapper = TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m), mapper_params(cfg))
-    vo = VisualOdometry() if cfg.perception.visual_odometry else None
-    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse",
-                                         "bound+carving")}
-    cpu = []
+    runs = []
+    for cv in cfgs:
+        runs.append(dict(proc=FrameProcessor(cv), vo=VisualOdometry() if cv.perception.visual_odometry else None,
+                         mapper=TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m),
+                                              mapper_params(cv)),
+                         totals=[], cpu=[], parts={k: [] for k in ("stereo+clouds", "vo", "f2f", "target",
+                                                                    "index", "icp", "fuse", "bound+carving")}))
     for k, (f, T) in enumerate(zip(frames, poses)):
-        a = time.perf_counter()
-        a_cpu = time.process_time()
-        clouds = proc(f)
-        b = time.perf_counter()
-        D = None
-        if vo is not None:
-            D_guess = np.linalg.inv(poses[k - 1]) @ T if k else np.eye(4)
-            D = vo.increment(clouds.left_grey, clouds.depth_m, clouds.K, clouds.T_body_cam, D_guess)
-        c = time.perf_counter()
-        _, st = mapper.integrate(clouds, poses[k - 1] @ D if D is not None else T,
-                                 visual=D is not None)
-        e = time.perf_counter()
-        e_cpu = time.process_time()
-        if k == 0:
-            continue                        # the first frame has no map to align to
-        totals.append(e - a)
-        cpu.append(e_cpu - a_cpu)
-        parts["stereo+clouds"].append(b - a)
-        parts["vo"].append(c - b)
-        for key in ("target", "index", "icp", "fuse"):
-            parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
-        parts["bound+carving"].append(st.timings_s.get("bound_s", 0.0))
-    desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
-    print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound "
-          f"and carving), "
-          f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms); the process's CPU time "
-          f"per frame (one thread: what a loaded machine's wall clock inflates least) median "
-          f"{_ms(cpu)} ms")
+        for r in runs:
+            proc, vo, mapper, parts = r["proc"], r["vo"], r["mapper"], r["parts"]
+            a = time.perf_counter()
+            a_cpu = time.process_time()
+            clouds = proc(f)
+            b = time.perf_counter()
+            D = None
+            if vo is not None:
+                D_guess = np.linalg.inv(poses[k - 1]) @ T if k else np.eye(4)
+                D = vo.increment(clouds.left_grey, clouds.depth_m, clouds.K, clouds.T_body_cam, D_guess)
+            c = time.perf_counter()
+            _, st = mapper.integrate(clouds, poses[k - 1] @ D if D is not None else T,
+                                     visual=D is not None)
+            e = time.perf_counter()
+            e_cpu = time.process_time()
+            if k == 0:
+                continue                        # the first frame has no map to align to
+            r["totals"].append(e - a)
+            r["cpu"].append(e_cpu - a_cpu)
+            parts["stereo+clouds"].append(b - a)
+            parts["vo"].append(c - b)
+            for key in ("f2f", "target", "index", "icp", "fuse"):
+                parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
+            parts["bound+carving"].append(st.timings_s.get("bound_s", 0.0))
+    for i, (v, r) in enumerate(zip(names, runs)):
+        desc = ", ".join(f"{k} {np.median(x) * 1000:.1f}" for k, x in r["parts"].items())
+        ratio = (f"; median / the first variant's {np.median(r['totals']) / np.median(runs[0]['totals']):.2f}, "
+                 f"CPU {np.median(r['cpu']) / np.median(runs[0]['cpu']):.2f}" if i else "")
+        print(f"whole frame{f' [{v}]' if v else ''} (rendered pair -> SGBM -> clouds -> visual odometry -> "
+              f"ICP -> fusion -> bound and carving), "
+              f"{len(r['totals'])} frames: median {_ms(r['totals'])} ms ({desc} ms); the process's CPU time "
+              f"per frame (one thread: what a loaded machine's wall clock inflates least) median "
+              f"{_ms(r['cpu'])} ms{ratio}; load {os.getloadavg()[0]:.2f}")
 
 
 def startup() -> None:
