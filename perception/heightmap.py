@@ -800,8 +800,9 @@ class TerrainMapper:
 
 def warmup() -> None:
     """Compile every numba kernel of the perception front end on tiny inputs (cached on disk)."""
-    from perception import los_bound
+    from perception import los_bound, stereo
     nn_index.warmup()
+    stereo.warmup()
     icp_mod.warmup()
     clouds_mod.warmup()
     los_bound.warmup()

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
+import numba as nb
 import numpy as np
 
 from firmware_iface.camera import CameraIntrinsics
@@ -291,36 +292,12 @@ class StereoMatcher:
         dh = 2.0 * cv2.resize(dh, (w, h), interpolation=cv2.INTER_NEAREST)
         top = self.p.min_disparity + self.p.num_disparities - 8
         ok = np.isfinite(dh)
-        tol = self.p.near_tol_px
-        with np.errstate(invalid="ignore"):
-            k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
-            hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
-            lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
-            unchecked = ~ok & (hi >= 0) & (hi < top)
-            if self.p.near_range_check:
-                unchecked &= (disp >= lo - tol) & (disp <= hi + tol)
-            # contradicted, or unchecked beside a near surface: a near pixel mismatched inside
-            # the full search looks like any other, so it is dropped
-            disp[~((np.abs(disp - dh) <= tol) | unchecked)] = np.nan
-            near = ok & (dh >= top)
-            if self.p.near_shadow:
-                disp[self._shadowed(disp, np.where(near, dh, np.nan), tol)] = np.nan
-            near &= np.isnan(disp)
-        disp[near] = dh[near]
+        k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
+        hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
+        lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
+        _merge_near(disp, dh, hi, lo, np.float32(top), np.float32(self.p.near_tol_px),
+                    self.p.near_range_check, self.p.near_shadow)
         return disp
-
-    @staticmethod
-    def _shadowed(disp: np.ndarray, near: np.ndarray, tol: float) -> np.ndarray:
-        """Pixels whose match (column u - d of the right image) a near surface to their right
-        covers: hidden from the right camera. The full pass cannot see that surface (it lies
-        beyond its search), so its left-right check cannot find the occlusion either."""
-        u = np.arange(disp.shape[1], dtype=np.float32)
-        r_near = np.where(np.isfinite(near), u - near, np.inf)
-        # the leftmost right-image column a near surface covers, over the columns to the right
-        cover = np.minimum.accumulate(r_near[:, ::-1], axis=1)[:, ::-1]
-        cover = np.concatenate([cover[:, 1:], np.full((disp.shape[0], 1), np.inf, np.float32)], 1)
-        with np.errstate(invalid="ignore"):
-            return (u - disp) >= cover - tol
 
     def _single(self, l8: np.ndarray, r8: np.ndarray) -> np.ndarray:
         pad = self.p.min_disparity + self.p.num_disparities if self.p.pad_left else 0
@@ -368,6 +345,55 @@ class StereoMatcher:
             z = (fx * baseline_m) / d
         z[~((z >= self.p.min_range_m) & (z <= self.p.max_range_m))] = np.nan
         return z.astype(np.float32)
+
+
+@nb.njit(cache=True)
+def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
+    """The near pass's verdict on the full pass's disparities, in place (all float32, dh the
+    half pass upsampled, hi / lo its largest / smallest value within the window):
+
+    - a match is kept where the half pass agrees within tol, or where the half pass has no
+      value but its window's values lie inside the full search (below top) and, with
+      range_check, bracket the match within tol;
+    - with shadow, a match is dropped where a near surface (half-pass value at or above top)
+      to its right covers its right-image column (u - d >= the leftmost column u' - d' any
+      near pixel u' > u covers, less tol): hidden from the right camera;
+    - a pixel left without a match takes a near half-pass value.
+    The tests hold the plain-numpy expressions it must reproduce bit for bit."""
+    h, w = disp.shape
+    for v in range(h):
+        for u in range(w):
+            d = disp[v, u]
+            e = dh[v, u]
+            if e == e:                                   # the half pass has a value
+                keep = abs(d - e) <= tol
+            else:
+                keep = hi[v, u] >= 0 and hi[v, u] < top
+                if keep and range_check:
+                    keep = d >= lo[v, u] - tol and d <= hi[v, u] + tol
+            if not keep:
+                disp[v, u] = np.nan
+        if shadow:
+            cover = np.float32(np.inf)                   # over the columns right of u
+            for u in range(w - 1, -1, -1):
+                d = disp[v, u]
+                if np.float32(u) - d >= cover - tol:
+                    disp[v, u] = np.nan
+                e = dh[v, u]
+                if e == e and e >= top:
+                    c = np.float32(u) - e
+                    if c < cover:
+                        cover = c
+        for u in range(w):
+            e = dh[v, u]
+            if e == e and e >= top and disp[v, u] != disp[v, u]:
+                disp[v, u] = e
+
+
+def warmup() -> None:
+    """Compile (or load from the numba cache) the near-pass kernel."""
+    z = np.zeros((2, 3), np.float32)
+    _merge_near(z.copy(), z, z, z, np.float32(1.0), np.float32(1.0), True, True)
 
 
 def as_grey(img: np.ndarray) -> np.ndarray:

@@ -387,3 +387,46 @@ def test_sim_camera_through_a_calibration_is_rectified_like_a_real_one(tmp_path)
         assert np.median(np.abs(zu[oku] - zi[oku])) > 0.005       # 11 mm against 0.7 mm
     finally:
         world.close()
+
+
+def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True):
+    """The near pass's verdict in plain numpy: the reference the kernel reproduces bit for bit."""
+    disp = disp.copy()
+    ok = np.isfinite(dh)
+    with np.errstate(invalid="ignore"):
+        unchecked = ~ok & (hi >= 0) & (hi < top)
+        if range_check:
+            unchecked &= (disp >= lo - tol) & (disp <= hi + tol)
+        disp[~((np.abs(disp - dh) <= tol) | unchecked)] = np.nan
+        near = ok & (dh >= top)
+        if shadow:
+            u = np.arange(disp.shape[1], dtype=np.float32)
+            r_near = np.where(near, u - dh, np.inf).astype(np.float32)
+            cover = np.minimum.accumulate(r_near[:, ::-1], axis=1)[:, ::-1]
+            cover = np.concatenate([cover[:, 1:], np.full((disp.shape[0], 1), np.inf, np.float32)], 1)
+            disp[(u - disp) >= cover - tol] = np.nan
+        near &= np.isnan(disp)
+    disp[near] = dh[near]
+    return disp
+
+
+@pytest.mark.parametrize("range_check, shadow", [(True, True), (False, True), (True, False)])
+def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow):
+    from perception.stereo import _merge_near
+    rng = np.random.default_rng(3)
+    h, w = 60, 90
+    disp = rng.uniform(10, 120, (h, w)).astype(np.float32)
+    disp[rng.random((h, w)) < 0.2] = np.nan
+    dh = (disp + rng.normal(0, 2, (h, w))).astype(np.float32)
+    dh[:, 40:55] = rng.uniform(100, 200, (h, 15))            # a near rock, beyond the search
+    dh[rng.random((h, w)) < 0.3] = np.nan
+    k = np.ones((7, 7), np.uint8)
+    ok = np.isfinite(dh)
+    hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
+    lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
+    ref = _merge_near_numpy(disp, dh, hi, lo, 104, 2.0, range_check, shadow)
+    got = disp.copy()
+    _merge_near(got, dh, hi, lo, np.float32(104), np.float32(2.0), range_check, shadow)
+    assert np.array_equal(got, ref, equal_nan=True)
+    # every rule had cells to act on
+    assert 0 < np.isnan(got[np.isfinite(disp)]).sum() and (got[~np.isfinite(disp)] > 100).sum() > 20

@@ -192,6 +192,11 @@ def _variant(cfg, text: str):
     return config.override(cfg, **over)
 
 
+def _rmse(H: np.ndarray, truth: np.ndarray) -> float:
+    m = np.isfinite(H)
+    return float(np.sqrt(np.mean((H[m] - truth[m]) ** 2))) if m.any() else float("nan")
+
+
 def worker_on_log(path: str, variants: list[str]) -> None:
     """The onboard pipeline on a log's frames, each variant its own pipeline, the variants taking
     each frame in turn (so the machine's load falls on all alike): CPU time per frame (this
@@ -227,6 +232,7 @@ def worker_on_log(path: str, variants: list[str]) -> None:
         truth = terrain.height_at(X, Y)
     near_m = 0.4
     err2 = [[] for _ in names]           # filled (not measured) cells within near_m of the body
+    ahead = [[0, 0] for _ in names]      # measured cells within 0.6 m ahead: all, over 2 cm off
     cpu = [[] for _ in names]
     filled = [0 for _ in names]
     stages = [{} for _ in names]
@@ -244,6 +250,11 @@ def worker_on_log(path: str, variants: list[str]) -> None:
                 m = np.isfinite(H) & ~np.isfinite(out.maps["measured"])
                 m &= np.hypot(X - out.pose[0, 3], Y - out.pose[1, 3]) <= near_m
                 err2[i].append((H[m] - truth[m]) ** 2)
+                M = out.maps["measured"]
+                dx, dy = X - out.pose[0, 3], Y - out.pose[1, 3]
+                a = np.isfinite(M) & (dx >= 0) & (dx <= 0.6) & (np.abs(dy) <= 0.2)
+                ahead[i][0] += int(a.sum())
+                ahead[i][1] += int((np.abs(M[a] - truth[a]) > 0.02).sum())
             for k, v in stage_durations(out.stats).items():
                 stages[i].setdefault(k, []).append(v)
         if (n + 1) % 10 == 0:
@@ -257,7 +268,10 @@ def worker_on_log(path: str, variants: list[str]) -> None:
               f"{np.median(cpu[i]) / ref:.2f}); filled cells "
               f"{filled[i]}" + (f"; filled cells within {near_m} m of the body against the true "
                                  f"terrain, over every frame's map: RMSE "
-                                 f"{np.sqrt(np.mean(np.concatenate(err2[i]))) * 1e3:.2f} mm"
+                                 f"{np.sqrt(np.mean(np.concatenate(err2[i]))) * 1e3:.2f} mm; "
+                                 f"measured cells within 0.6 m ahead over 2 cm off "
+                                 f"{ahead[i][1]} of {ahead[i][0]}; final map's measured cells: "
+                                 f"RMSE {_rmse(pipes[i].map.firm_heights(), truth) * 1e3:.2f} mm"
                                  if truth is not None else ""))
         print("    wall p50/p95 ms: " + "  ".join(
             f"{k[:-2]} {np.median(x) * 1e3:.1f}/{np.percentile(x, 95) * 1e3:.1f}"
