@@ -38,7 +38,9 @@ class FusionParams:
     # arrived first is not averaged with the frame that contradicts it
     gate_min_count: int = 1
     min_var_m2: float = 1e-8         # variance floor of one frame's cell measurement
-    bound_stride: int = 2            # every n-th fine point casts a line-of-sight ray
+    # every n-th fine point casts a line-of-sight ray (and carves): neighbouring pixels' rays
+    # cross nearly the same cells, so more rays mostly repeat the walk
+    bound_stride: int = 4
     # Never trust one view: a cell is firm (HeightMap.firm, what the planner may stand on) once
     # a frame agrees with it whose sight line to the cell differs by at least confirm_angle_deg
     # from that of the cell's first observation. A mismatch repeats from the same viewpoint:

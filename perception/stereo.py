@@ -199,8 +199,8 @@ class StereoParams:
     texture_min_std: float = 0.0
     min_range_m: float = 0.08
     max_range_m: float = 1.2
-    # sgbm (5 paths), 3way (faster), hh (8 paths, two passes), hh4 (4 paths, one pass: 0.8x the
-    # matcher's time; every match it keeps is checked against the half pass, which stays hh)
+    # sgbm (5 paths), 3way (faster), hh (8 paths, two passes), hh4 (4 paths, one pass, cheaper:
+    # every match it keeps is checked against the half pass, whose own matches need all 8)
     mode: str = "hh4"
     edge_max_jump_px: float = 2.0    # drop pixels within edge_window_px of a larger disparity
     edge_window_px: int = 5          # jump, and the rim of every invalid region (0: keep them)

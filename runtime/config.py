@@ -182,8 +182,9 @@ class PerceptionConfig:
                                      doc="a cell measurement this many sigmas off the map is an outlier")
     fusion_gate_floor_m: float = param(0.01, unit="m", lo=0.0, hi=1.0,
                                        doc="... and only if it is also this far off")
-    bound_stride: int = param(2, lo=1, hi=64,
-                              doc="every n-th fine point casts a line-of-sight ray for the upper bound")
+    bound_stride: int = param(4, lo=1, hi=64,
+                              doc="every n-th fine point casts a line-of-sight ray for the upper bound "
+                                  "(and carves)")
     icp_target_max_slope: float = param(1.5, lo=0.05, hi=100.0,
                                         doc="map cells steeper than this (tan) are no ICP target")
     map_min_count: int = param(3, unit="frames", lo=1, hi=100,

@@ -271,7 +271,8 @@ def worker_on_log(path: str, variants: list[str]) -> None:
                                  f"{np.sqrt(np.mean(np.concatenate(err2[i]))) * 1e3:.2f} mm; "
                                  f"measured cells within 0.6 m ahead over 2 cm off "
                                  f"{ahead[i][1]} of {ahead[i][0]}; final map's measured cells: "
-                                 f"RMSE {_rmse(pipes[i].map.firm_heights(), truth) * 1e3:.2f} mm"
+                                 f"RMSE {_rmse(pipes[i].map.firm_heights(), truth) * 1e3:.2f} mm; "
+                                 f"{pipes[i].map.carved} cells carved"
                                  if truth is not None else ""))
         print("    wall p50/p95 ms: " + "  ".join(
             f"{k[:-2]} {np.median(x) * 1e3:.1f}/{np.percentile(x, 95) * 1e3:.1f}"
