@@ -289,6 +289,8 @@ def run(args: argparse.Namespace) -> int:
         worker_on_log(args.log, args.variant)
         return 0
     cfg = config.load(args.config)
+    for v in args.variant:
+        _variant(cfg, v)                 # a bad variant fails before the long runs
     heightmap.warmup()
 
     print(f"ICP: 3000-point source vs 19881-point target, 2 cm / 3 deg initial error, "
