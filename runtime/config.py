@@ -140,8 +140,9 @@ class PerceptionConfig:
     cell_m: float = param(0.005, unit="m", lo=0.001, hi=0.05, doc="height-map cell size")
     latency_budget_s: float = param(0.25, unit="s", lo=0.0, hi=5.0,
                                     doc="lockstep: a frame's result is applied this long after capture")
-    stereo_mode: str = param("hh", choices=("sgbm", "3way", "hh"),
-                             doc="OpenCV SGBM variant (5 paths, 3-way, 8 paths)")
+    stereo_mode: str = param("hh4", choices=("sgbm", "3way", "hh", "hh4"),
+                             doc="OpenCV SGBM variant of the full-resolution pass (5 paths, "
+                                 "3-way, 8 paths, 4 paths); the near pass is always hh")
     stereo_num_disparities: int = param(96, unit="px", lo=16, hi=256,
                                         doc="disparity search width (multiple of 16); ground nearer "
                                             "than f B / (min + num) is mismatched, so cover it")
@@ -181,8 +182,9 @@ class PerceptionConfig:
                                      doc="a cell measurement this many sigmas off the map is an outlier")
     fusion_gate_floor_m: float = param(0.01, unit="m", lo=0.0, hi=1.0,
                                        doc="... and only if it is also this far off")
-    bound_stride: int = param(2, lo=1, hi=64,
-                              doc="every n-th fine point casts a line-of-sight ray for the upper bound")
+    bound_stride: int = param(4, lo=1, hi=64,
+                              doc="every n-th fine point casts a line-of-sight ray for the upper bound "
+                                  "(and carves)")
     icp_target_max_slope: float = param(1.5, lo=0.05, hi=100.0,
                                         doc="map cells steeper than this (tan) are no ICP target")
     map_min_count: int = param(3, unit="frames", lo=1, hi=100,
@@ -261,6 +263,9 @@ class FillConfig:
     order: str = param("priority", choices=("priority", "scan"),
                        doc="fill order: most known neighbours first (Efros-Leung) or the printed "
                            "x-then-y scan")
+    reach_m: float = param(0.5, unit="m", lo=0.0, hi=10.0,
+                           doc="onboard: fill only occluded cells within this distance of the body "
+                               "(the planner's reach; 0: the whole window of each frame)")
     library_terrains: int = param(10, lo=1, hi=100, doc="terrains in the Fill-Terrain library")
     library_seed: int = param(1000, lo=0, doc="first seed of the library terrains (seeds "
                                                "library_seed .. library_seed + library_terrains - 1)")

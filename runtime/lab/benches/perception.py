@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import subprocess
 import sys
 import time
@@ -20,6 +21,13 @@ def register(sub) -> None:
     p.add_argument("--trials", type=int, default=30, help="ICP trials (default 30)")
     p.add_argument("--frames", type=int, default=12, help="simulated frames for the whole-frame run")
     p.add_argument("--config", help="TOML configuration file")
+    p.add_argument("--log", metavar="LOG",
+                   help="instead: the worker's pipeline on a crossing's logged frames, once per "
+                        "--variant, the variants interleaved frame by frame")
+    p.add_argument("--variant", action="append", default=[], metavar="SECTION.KEY=V[,...]",
+                   help="a configuration variant of the whole frame (or, with --log, of the "
+                        "log's configuration): these keys changed; repeat the flag for more, "
+                        "the variants run interleaved frame by frame (an empty one: unchanged)")
     p.set_defaults(func=run)
 
 
@@ -168,13 +176,121 @@ def bench_icp(trials: int) -> list[tuple]:
     return rows
 
 
+def _variant(cfg, text: str):
+    from runtime import config
+    over = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        key, eq, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not (eq and dot and section in config.SECTIONS):
+            raise config.ConfigError(f"--variant: {item!r}: expected SECTION.KEY=VALUE")
+        import tomllib
+        try:
+            over[f"{section}__{name}"] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            over[f"{section}__{name}"] = value
+    return config.override(cfg, **over)
+
+
+def _rmse(H: np.ndarray, truth: np.ndarray) -> float:
+    m = np.isfinite(H)
+    return float(np.sqrt(np.mean((H[m] - truth[m]) ** 2))) if m.any() else float("nan")
+
+
+def worker_on_log(path: str, variants: list[str]) -> None:
+    """The onboard pipeline on a log's frames, each variant its own pipeline, the variants taking
+    each frame in turn (so the machine's load falls on all alike): CPU time per frame (this
+    thread) and the stage times (wall), p50 / p95."""
+    from types import SimpleNamespace
+
+    from perception.worker import OnboardPipeline, stage_durations
+    from runtime import config
+    from runtime.assembly import library_file, pipeline_kwargs
+    from runtime.commands.replay import load_session
+    from runtime.onboard import map_spec_for_course
+
+    session = load_session(path)
+    frames = sorted(session.get("frame", []), key=lambda r: r["seq"])
+    if session.get("source") != "crossing" or not frames:
+        raise config.ConfigError(f"--log: {path}: not a crossing log with camera frames")
+    base = config.from_dict(session["config"][0]["config"])
+    names = variants or [""]
+    pipes = []
+    for v in names:
+        cfg = _variant(base, v)
+        pipe = OnboardPipeline(map_spec_for_course(cfg), **pipeline_kwargs(cfg, library_file(cfg)))
+        pipe.warmup()
+        pipes.append(pipe)
+    truth = None
+    if base.camera.kind == "sim":
+        from sim_backend.terrain import build_course
+        sc = base.sim
+        terrain = build_course(sc.terrain, sc.terrain_seed, sc.terrain_height_m, base.perception.cell_m)
+        spec = pipes[0].spec
+        X, Y = np.meshgrid(spec.origin_xy[0] + spec.cell_m * np.arange(spec.shape[0]),
+                           spec.origin_xy[1] + spec.cell_m * np.arange(spec.shape[1]), indexing="ij")
+        truth = terrain.height_at(X, Y)
+    near_m = 0.4
+    err2 = [[] for _ in names]           # filled (not measured) cells within near_m of the body
+    ahead = [[0, 0] for _ in names]      # measured cells within 0.6 m ahead: all, over 2 cm off
+    cpu = [[] for _ in names]
+    filled = [0 for _ in names]
+    stages = [{} for _ in names]
+    for n, f in enumerate(frames):
+        job = SimpleNamespace(seq=f["seq"], t_capture_s=f["t_s"], pose_guess=f["pose_guess"],
+                              K=f["K"], T_body_cam=f["T_body_cam"], baseline_m=f["baseline_m"],
+                              prior=f.get("prior"))
+        for i, pipe in enumerate(pipes):
+            t = time.thread_time()
+            out = pipe.process(job, depth=f["depth"], left=f["left"], right=f["right"])
+            cpu[i].append(time.thread_time() - t)
+            filled[i] += int(out.stats.get("filled_cells", 0))
+            if truth is not None:
+                H = out.maps["heights"]
+                m = np.isfinite(H) & ~np.isfinite(out.maps["measured"])
+                m &= np.hypot(X - out.pose[0, 3], Y - out.pose[1, 3]) <= near_m
+                err2[i].append((H[m] - truth[m]) ** 2)
+                M = out.maps["measured"]
+                dx, dy = X - out.pose[0, 3], Y - out.pose[1, 3]
+                a = np.isfinite(M) & (dx >= 0) & (dx <= 0.6) & (np.abs(dy) <= 0.2)
+                ahead[i][0] += int(a.sum())
+                ahead[i][1] += int((np.abs(M[a] - truth[a]) > 0.02).sum())
+            for k, v in stage_durations(out.stats).items():
+                stages[i].setdefault(k, []).append(v)
+        if (n + 1) % 10 == 0:
+            print(f"  {n + 1}/{len(frames)} frames", flush=True)
+    print(f"{len(frames)} frames of {path}, {len(names)} variants interleaved, load "
+          f"{os.getloadavg()[0]:.2f}")
+    ref = np.median(cpu[0])
+    for i, v in enumerate(names):
+        print(f"[{v or 'the log'}] CPU a frame p50 {np.median(cpu[i]) * 1e3:.1f} ms, p95 "
+              f"{np.percentile(cpu[i], 95) * 1e3:.1f} ms (p50 / first variant's "
+              f"{np.median(cpu[i]) / ref:.2f}); filled cells "
+              f"{filled[i]}" + (f"; filled cells within {near_m} m of the body against the true "
+                                 f"terrain, over every frame's map: RMSE "
+                                 f"{np.sqrt(np.mean(np.concatenate(err2[i]))) * 1e3:.2f} mm; "
+                                 f"measured cells within 0.6 m ahead over 2 cm off "
+                                 f"{ahead[i][1]} of {ahead[i][0]}; final map's measured cells: "
+                                 f"RMSE {_rmse(pipes[i].map.firm_heights(), truth) * 1e3:.2f} mm; "
+                                 f"{pipes[i].map.carved} cells carved"
+                                 if truth is not None else ""))
+        print("    wall p50/p95 ms: " + "  ".join(
+            f"{k[:-2]} {np.median(x) * 1e3:.1f}/{np.percentile(x, 95) * 1e3:.1f}"
+            for k, x in stages[i].items()))
+
+
 def run(args: argparse.Namespace) -> int:
     import cv2
 
     from perception import heightmap
     from runtime import config
-    cfg = config.load(args.config)
     cv2.setNumThreads(1)
+    if args.log:
+        worker_on_log(args.log, args.variant)
+        return 0
+    cfg = config.load(args.config)
+    for v in args.variant:
+        _variant(cfg, v)                 # a bad variant fails before the long runs
     heightmap.warmup()
 
     print(f"ICP: 3000-point source vs 19881-point target, 2 cm / 3 deg initial error, "
@@ -188,14 +304,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"ratio numpy/scipy : numba = {np.median(rows[1][1]) / np.median(rows[0][1]):.1f}x")
 
     print()
-    whole_frame(cfg, args.frames)
+    whole_frame(cfg, args.frames, args.variant)
     print()
     startup()
     return 0
 
 
-def whole_frame(cfg, n_frames: int) -> None:
-    """SGBM, clouds, ICP, fusion and bound on rendered frames of the simulated crawl."""
+def whole_frame(cfg, n_frames: int, variants: list[str] | None = None) -> None:
+    """SGBM, clouds, ICP, fusion and bound on rendered frames of the simulated crawl; with
+    variants, each its own pipeline, the variants taking each frame in turn."""
     from perception.clouds import clouds_from_depth
     from perception.heightmap import HeightMap, TerrainMapper
     from perception.icp import transform_points
@@ -225,18 +342,22 @@ def whole_frame(cfg, n_frames: int) -> None:
 
     from perception.stereo import StereoMatcher
     from runtime.assembly import stereo_params
-    proc = FrameProcessor(cfg)
+    names = variants or [""]
+    cfgs = [_variant(cfg, v) for v in names]
     w, h = cfg.camera.width, cfg.camera.height
     for nd in sorted({64, cfg.perception.stereo_num_disparities}):
-        m = StereoMatcher(replace(stereo_params(cfg), num_disparities=nd))
-        sgbm = []
+        ms = [StereoMatcher(replace(stereo_params(cv), num_disparities=nd)) for cv in cfgs]
+        sgbm = [[] for _ in cfgs]
         for f in frames:
-            a = time.perf_counter()
-            m.disparity(f.left, f.right)
-            sgbm.append(time.perf_counter() - a)
-        print(f"SGBM ({cfg.perception.stereo_mode}) {w}x{h}, {nd} disparities, with masks"
-              f"{' and the half-resolution near pass' if m.near is not None else ''}: "
-              f"median {_ms(sgbm)} ms")
+            for i, m in enumerate(ms):
+                a = time.perf_counter()
+                m.disparity(f.left, f.right)
+                sgbm[i].append(time.perf_counter() - a)
+        for i, (v, m) in enumerate(zip(names, ms)):
+            print(f"SGBM ({m.p.mode}) {w}x{h}, {nd} disparities, with masks"
+                  f"{' and the half-resolution near pass' if m.near is not None else ''}"
+                  f"{f' [{v}]' if v else ''}: median {_ms(sgbm[i])} ms"
+                  + (f" ({np.median(sgbm[i]) / np.median(sgbm[0]):.2f} of the first)" if i else ""))
 
     # fusion of a full ideal frame (every pixel valid where the floor is in range)
     cp = cloud_params(cfg)
@@ -256,40 +377,47 @@ def whole_frame(cfg, n_frames: int) -> None:
           f"bound ({len(cl.fine) // cfg.perception.bound_stride} rays): median {_ms(bound_t)} ms")
 
     from perception.visual_odometry import VisualOdometry
-    mapper = TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m), mapper_params(cfg))
-    vo = VisualOdometry() if cfg.perception.visual_odometry else None
-    totals, parts = [], {k: [] for k in ("stereo+clouds", "vo", "target", "index", "icp", "fuse",
-                                         "bound+carving")}
-    cpu = []
+    runs = []
+    for cv in cfgs:
+        runs.append(dict(proc=FrameProcessor(cv), vo=VisualOdometry() if cv.perception.visual_odometry else None,
+                         mapper=TerrainMapper(HeightMap(terrain.shape, terrain.origin_xy, terrain.cell_m),
+                                              mapper_params(cv)),
+                         totals=[], cpu=[], parts={k: [] for k in ("stereo+clouds", "vo", "f2f", "target",
+                                                                    "index", "icp", "fuse", "bound+carving")}))
     for k, (f, T) in enumerate(zip(frames, poses)):
-        a = time.perf_counter()
-        a_cpu = time.process_time()
-        clouds = proc(f)
-        b = time.perf_counter()
-        D = None
-        if vo is not None:
-            D_guess = np.linalg.inv(poses[k - 1]) @ T if k else np.eye(4)
-            D = vo.increment(clouds.left_grey, clouds.depth_m, clouds.K, clouds.T_body_cam, D_guess)
-        c = time.perf_counter()
-        _, st = mapper.integrate(clouds, poses[k - 1] @ D if D is not None else T,
-                                 visual=D is not None)
-        e = time.perf_counter()
-        e_cpu = time.process_time()
-        if k == 0:
-            continue                        # the first frame has no map to align to
-        totals.append(e - a)
-        cpu.append(e_cpu - a_cpu)
-        parts["stereo+clouds"].append(b - a)
-        parts["vo"].append(c - b)
-        for key in ("target", "index", "icp", "fuse"):
-            parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
-        parts["bound+carving"].append(st.timings_s.get("bound_s", 0.0))
-    desc = ", ".join(f"{k} {np.median(v) * 1000:.1f}" for k, v in parts.items())
-    print(f"whole frame (rendered pair -> SGBM -> clouds -> visual odometry -> ICP -> fusion -> bound "
-          f"and carving), "
-          f"{len(totals)} frames: median {_ms(totals)} ms ({desc} ms); the process's CPU time "
-          f"per frame (one thread: what a loaded machine's wall clock inflates least) median "
-          f"{_ms(cpu)} ms")
+        for r in runs:
+            proc, vo, mapper, parts = r["proc"], r["vo"], r["mapper"], r["parts"]
+            a = time.perf_counter()
+            a_cpu = time.process_time()
+            clouds = proc(f)
+            b = time.perf_counter()
+            D = None
+            if vo is not None:
+                D_guess = np.linalg.inv(poses[k - 1]) @ T if k else np.eye(4)
+                D = vo.increment(clouds.left_grey, clouds.depth_m, clouds.K, clouds.T_body_cam, D_guess)
+            c = time.perf_counter()
+            _, st = mapper.integrate(clouds, poses[k - 1] @ D if D is not None else T,
+                                     visual=D is not None)
+            e = time.perf_counter()
+            e_cpu = time.process_time()
+            if k == 0:
+                continue                        # the first frame has no map to align to
+            r["totals"].append(e - a)
+            r["cpu"].append(e_cpu - a_cpu)
+            parts["stereo+clouds"].append(b - a)
+            parts["vo"].append(c - b)
+            for key in ("f2f", "target", "index", "icp", "fuse"):
+                parts[key].append(st.timings_s.get(f"{key}_s", 0.0))
+            parts["bound+carving"].append(st.timings_s.get("bound_s", 0.0))
+    for i, (v, r) in enumerate(zip(names, runs)):
+        desc = ", ".join(f"{k} {np.median(x) * 1000:.1f}" for k, x in r["parts"].items())
+        ratio = (f"; median / the first variant's {np.median(r['totals']) / np.median(runs[0]['totals']):.2f}, "
+                 f"CPU {np.median(r['cpu']) / np.median(runs[0]['cpu']):.2f}" if i else "")
+        print(f"whole frame{f' [{v}]' if v else ''} (rendered pair -> SGBM -> clouds -> visual odometry -> "
+              f"ICP -> fusion -> bound and carving), "
+              f"{len(r['totals'])} frames: median {_ms(r['totals'])} ms ({desc} ms); the process's CPU time "
+              f"per frame (one thread: what a loaded machine's wall clock inflates least) median "
+              f"{_ms(r['cpu'])} ms{ratio}; load {os.getloadavg()[0]:.2f}")
 
 
 def startup() -> None:
