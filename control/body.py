@@ -425,25 +425,34 @@ class BodyMove:
 
     def peak_accel_xy(self) -> float:
         """Largest horizontal acceleration (m/s²) along the move (sampled at 21 phases)."""
-        # per axis the acceleration is c1 s + c2 s² + c3 s³ (scalar code: this runs in the tick,
-        # a few dozen times when a step begins, where numpy's per-call cost would dominate)
-        c = []
-        for k in (0, 1):
-            d = float(self.delta[k])
-            u = 0.0 if self.m0 is None else float(self.m0[k])
-            w = 0.0 if self.m1 is None else float(self.m1[k])
-            c.append((60 * d - 36 * u - 24 * w, -180 * d + 96 * u + 84 * w, 120 * d - 60 * u - 60 * w))
-        (x1, x2, x3), (y1, y2, y3) = c
-        best = 0.0
-        for i in range(21):
-            s = i / 20
-            ax = s * (x1 + s * (x2 + s * x3))
-            ay = s * (y1 + s * (y2 + s * y3))
-            best = max(best, ax * ax + ay * ay)
-        return math.sqrt(best) / self.duration ** 2
+        # a kernel: this runs in the tick, a few dozen times when a step begins
+        return peak_accel_kernel(float(self.delta[0]), float(self.delta[1]),
+                                 0.0 if self.m0 is None else float(self.m0[0]),
+                                 0.0 if self.m0 is None else float(self.m0[1]),
+                                 0.0 if self.m1 is None else float(self.m1[0]),
+                                 0.0 if self.m1 is None else float(self.m1[1]),
+                                 self.duration ** 2)
 
     def finished(self, t_s: float) -> bool:
         return t_s - self.t0 >= self.duration
+
+
+@nb.njit(cache=True)
+def peak_accel_kernel(dx, dy, ux, uy, wx, wy, duration2_s2):
+    """BodyMove.peak_accel_xy from the move's xy change (dx, dy), its start and end rates times
+    its duration (u, w) and the duration squared: per axis the acceleration is c1 s + c2 s² +
+    c3 s³, sampled at 21 phases (the tests hold it to the plain-Python reference, bit for bit)."""
+    x1, x2, x3 = 60 * dx - 36 * ux - 24 * wx, -180 * dx + 96 * ux + 84 * wx, 120 * dx - 60 * ux - 60 * wx
+    y1, y2, y3 = 60 * dy - 36 * uy - 24 * wy, -180 * dy + 96 * uy + 84 * wy, 120 * dy - 60 * uy - 60 * wy
+    best = 0.0
+    for i in range(21):
+        s = i / 20
+        ax = s * (x1 + s * (x2 + s * x3))
+        ay = s * (y1 + s * (y2 + s * y3))
+        a2 = ax * ax + ay * ay
+        if a2 > best:
+            best = a2
+    return math.sqrt(best) / duration2_s2
 
 
 MIN_JERK_PEAK_ACC = 5.7735   # peak |d²f/ds²| of the minimum-jerk blend (10√3/3)
@@ -480,9 +489,16 @@ def moving_duration(start: np.ndarray, end: np.ndarray, v_start, v_end, base_s: 
     is within accel_m_s2; the speed, climb and base limits as shift_duration's."""
     rest = shift_duration(start, end, base_s, speed_m_s, climb_speed_m_s, math.inf, hips_xy)
     t_acc = shift_duration(start, end, base_s, speed_m_s, climb_speed_m_s, accel_m_s2, hips_xy)
+    # BodyMove(start, end, 0, T, v_start, v_end).peak_accel_xy() for each T, without building
+    # the moves (a step's first tick calls this once per candidate swing move)
+    dx, dy = float(end[0] - start[0]), float(end[1] - start[1])
+    v0 = (0.0, 0.0) if v_start is None else (float(v_start[0]), float(v_start[1]))
+    v1 = (0.0, 0.0) if v_end is None else (float(v_end[0]), float(v_end[1]))
     for f in (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.4, 1.7, 2.0):
         T = max(rest, f * t_acc)
-        if BodyMove(start, end, 0.0, T, v_start, v_end).peak_accel_xy() <= accel_m_s2 * 1.001:
+        d = max(T, 1e-6)
+        if peak_accel_kernel(dx, dy, v0[0] * d, v0[1] * d, v1[0] * d, v1[1] * d,
+                             d ** 2) <= accel_m_s2 * 1.001:
             return T
     return max(rest, 2.0 * t_acc)
 
@@ -501,3 +517,4 @@ def warmup() -> None:
     """Compile (or load from cache) the tick's load split (registered in runtime.warmup)."""
     feet = np.array([[0.1, 0.07, 0.0], [0.1, -0.07, 0.0], [-0.1, 0.07, 0.0], [-0.1, -0.07, 0.0]])
     load_split_kernel(0.0, 0.0, feet, np.ones(4), 27.0, np.zeros(4))
+    peak_accel_kernel(0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.25)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import body as bodymod
+from control import candidates as kern
 from control.body import (BodyMove, load_split_kernel, body_pose_from_feet, cog_target, incentre, inset_triangle,
                           rotation, support_margin)
 from control.estimator import DeadReckoning
@@ -116,11 +117,13 @@ class CrawlParams:
 class Crawl:
     """Controller protocol: step(state, t_s) -> JointCommand, done."""
 
+    between_ticks: bool | None = None    # the default of __init__'s between_ticks (None: wall clock)
+
     def __init__(self, params: CrawlParams, planner_params: PlannerParams, order, map_source,
                  mass_kg: float, kp3, kd3, q_min, q_max, tau_max,
                  start_xy=(0.0, 0.0), start_yaw: float = 0.0, threaded_planner: bool = True,
                  weights: FootholdWeights = FootholdWeights(), hip_motor_max: float = 0.0,
-                 route: bool = True):
+                 route: bool = True, between_ticks: bool | None = None):
         self.p = params
         self.geo = LITTLEDOG
         self.g = geometry_array(self.geo)
@@ -139,6 +142,18 @@ class Crawl:
         self.start_xy = np.asarray(start_xy, float)
         self.start_yaw = start_yaw
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="planner") if threaded_planner else None
+        # A step's geometry (the COG shift and the swing's body move, a few milliseconds of
+        # numpy on small arrays) runs between ticks, on the planner's thread, after the command
+        # of the tick that begins it went out: that command does not use it, the next tick joins
+        # it first thing (see _defer). Default: on the wall clock (threaded planner) only;
+        # lockstep computes it in place, in the tick.
+        if between_ticks is None:
+            between_ticks = threaded_planner if self.between_ticks is None else self.between_ticks
+        self._between_pool = (self._pool if self._pool is not None else
+                              ThreadPoolExecutor(1, thread_name_prefix="planner-step")) \
+            if between_ticks else None
+        self._between_job: tuple | None = None        # (method, args), deferred in this tick
+        self._between: Future | None = None           # ... running until the next tick
         self._grid: FootholdGrid | None = None
         self._grid_raw: FootholdGrid | None = None     # the map's grid, before the holes
         self._grid_key: tuple | None = None            # (map version, holes) self._grid is for
@@ -233,9 +248,42 @@ class Crawl:
         return self._grid
 
     def close(self) -> None:
+        if self._between_pool is not None and self._between_pool is not self._pool:
+            self._between_pool.shutdown(wait=True)
+        self._between_pool = None
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+
+    def _defer(self, method, *args) -> None:
+        """Run method(*args) after this tick's command, before the next tick (on the wall clock),
+        or now (lockstep). Only for work whose results this tick's command does not read (the
+        shift and swing moves a step begins with: the next tick's body follows them); the state
+        it reads is the tick's, as nothing else writes the crawl until the next tick joins it."""
+        if self._between_pool is None:
+            method(*args)
+        else:
+            # the command rewrites the commanded feet in place: the work sees them as it would
+            # have in the tick, before the command
+            self._between_job = (method, args, self.feet_cmd_world.copy())
+
+    def _start_between(self) -> None:
+        if self._between_job is not None:
+            job, self._between_job = self._between_job, None
+            self._between = self._between_pool.submit(self._between_work, *job)
+
+    def _between_work(self, method, args, feet_cmd: np.ndarray) -> None:
+        now = self.feet_cmd_world.copy()
+        self.feet_cmd_world[:] = feet_cmd
+        try:
+            method(*args)
+        finally:
+            self.feet_cmd_world[:] = now
+
+    def _join_between(self) -> None:
+        if self._between is not None:
+            fut, self._between = self._between, None
+            fut.result()          # its exception is this tick's, as it would have been the last's
 
     # -- planning -------------------------------------------------------------------------------
     def _plan_job(self, feet: np.ndarray, index: int, stride_m: float | None = None) -> Plan:
@@ -286,6 +334,7 @@ class Crawl:
 
     # -- tick -----------------------------------------------------------------------------------
     def step(self, state: RobotState, t_s: float) -> JointCommand:
+        self._join_between()
         if self.t_start is None:
             self.t_start = t_s
         t = t_s - self.t_start
@@ -304,7 +353,9 @@ class Crawl:
             odometry[self.seq.reflex_leg] = False     # in the air over the hole, not an anchor
         est.update(self._feet_meas, state.imu_quat_xyzw, odometry, t, state.q)
         self._advance(state, t)
-        return self._command(t)
+        cmd = self._command(t)
+        self._start_between()
+        return cmd
 
     def _seat_feet(self, stance: np.ndarray, contact: np.ndarray, t: float) -> None:
         """A stance foot that lost the ground (slid off a rim, or the body rocked off it) no
@@ -397,12 +448,12 @@ class Crawl:
                 self.load[:] = 1.0
                 if seq.reflex_leg is not None:
                     self.load[seq.reflex_leg] = 0.0      # no ground under it to carry anything
-                self._start_step(t)
+                self._start_step(t)           # its geometry deferred (_plan_step)
         elif ph == Phase.SHIFT:
             self._hold_shift(t)
             self._follow_body(t)
             if seq.update(t) == Phase.UNLOAD:
-                self._begin_unload(t)
+                self._defer(self._begin_unload, t)
         elif ph == Phase.UNLOAD:
             self._follow_body(t)
             s = min(1.0, seq.elapsed(t) / p.load_s)
@@ -593,6 +644,13 @@ class Crawl:
             self._finish(t, f"planner: {plan.reason}")
             return
         self._plan = plan
+        self._defer(self._plan_step, t)
+
+    def _plan_step(self, t: float) -> None:
+        """The step's geometry: the COG shift to the swing's support triangle and the swing's body
+        move after it (_start_step's, deferred to between ticks on the wall clock)."""
+        p, seq, est = self.p, self.seq, self.est
+        plan = self._plan
         self._stride, self._swing_s, self._accel, self._shift_s = self._gait_for(plan.rough_m)
         self.seq.swing_s = self._swing_s
         step = plan.steps[0]
@@ -860,15 +918,35 @@ class Crawl:
         return b0[:2] + (np.asarray(com_target) - com_now) / (1.0 - self._com_gain)
 
     def _belly_z(self, body_xy, pitch: float, roll: float = 0.0) -> float:
-        """Lowest body height at body_xy that keeps the trunk off the rocks (the map)."""
-        return float(bodymod.belly_min_z(self._grid, body_xy, self.start_yaw, pitch,
-                                         roll=roll)[0])
+        """Lowest body height at body_xy that keeps the trunk off the rocks (the map):
+        bodymod.belly_min_z, in the planner's kernel (a step's first tick calls this)."""
+        g = self._grid
+        out = np.empty(1)
+        kern.belly_kernel(np.ascontiguousarray(g.heights_dilated, dtype=float),
+                          float(g.origin_xy[0]), float(g.origin_xy[1]), float(g.cell_m),
+                          float(body_xy[0]), float(body_xy[1]), math.cos(self.start_yaw),
+                          math.sin(self.start_yaw), bodymod._BELLY_XY, np.array([float(pitch)]),
+                          np.array([float(roll)]), bodymod.BELLY_HALF_M[2], bodymod.BELLY_CLEARANCE_M,
+                          out)
+        return float(out[0])
 
     def _pose_for(self, feet_world: np.ndarray) -> tuple[float, float, float]:
-        """Body z, pitch and roll that follow the ground under these feet (4, 3)."""
-        p = self.p
-        return body_pose_from_feet(feet_world, p.body_height_m, self.geo.foot_radius_m,
-                                   p.max_pitch_rad, p.max_roll_rad)
+        """Body z, pitch and roll that follow the ground under these feet (4, 3):
+        body_pose_from_feet, in the planner's kernels (a step's first tick calls this)."""
+        p, r = self.p, self.geo.foot_radius_m
+        f = np.ascontiguousarray(feet_world, dtype=float)
+        feet4, yx = np.empty((1, 4, 3)), np.empty((2, 2))
+        kern.pose_args_kernel(f[None], 0, f[:1, :2].copy(), f[:1, 2].copy(), r, feet4, yx)
+        atan = np.arctan2(yx[0], yx[1])
+        pitch, full, level = np.empty(1), np.empty(1), np.empty((1, 4))
+        need = kern.level_kernel(feet4, atan, r, p.max_pitch_rad, p.max_roll_rad, bodymod.HIP_X_M,
+                                 bodymod.ROLL_SPAN_M, pitch, full, level)
+        tan_f = np.tan(bodymod.ROLL_FRACTIONS[1:, None] * full[need][None, :])
+        roll, gmin, z = np.empty(1), np.empty(1), np.empty(1)
+        kern.pose_kernel(feet4, level, pitch, full, need, tan_f, bodymod.ROLL_FRACTIONS, r,
+                         p.body_height_m, bodymod.HIP_X_M, bodymod.ROLL_SPAN_M,
+                         bodymod.HIP_ABOVE_LOWEST_MAX_M, bodymod.HIP_ABOVE_HIGHEST_MIN_M, roll, gmin, z)
+        return float(z[0]), float(pitch[0]), float(roll[0])
 
     def _com_offset(self, b0=None) -> np.ndarray:
         """COM minus body origin, world xy, for the commanded feet (body at pose b0, default

@@ -86,6 +86,17 @@ def _shifts(r_cells: int):
             if dx * dx + dy * dy <= r_cells * r_cells]
 
 
+_SHIFT_ARRAYS: dict[int, np.ndarray] = {}
+
+
+def _shift_array(r_cells: int) -> np.ndarray:
+    """_shifts(r_cells) as an (S, 2) int64 array (made once per radius)."""
+    a = _SHIFT_ARRAYS.get(r_cells)
+    if a is None:
+        a = _SHIFT_ARRAYS[r_cells] = np.array(_shifts(r_cells), dtype=np.int64).reshape(-1, 2)
+    return a
+
+
 def _disc_reduce(H: np.ndarray, r_cells: int, op) -> np.ndarray:
     """max or min of H over a disc of r_cells around each cell (edge cells padded by replication).
 
@@ -202,11 +213,15 @@ class FootholdGrid:
         r = int(np.ceil(radius_m / self.cell_m))
         ix, iy = self.index(xs, ys)
         nx, ny = self.heights.shape
-        best = -np.inf
-        for dx, dy in _shifts(r):
-            jx, jy = np.clip(ix + dx, 0, nx - 1), np.clip(iy + dy, 0, ny - 1)
-            best = max(best, float(self.heights[jx, jy].max()))
-        return best
+        # every shift of the disc at once (this runs in the tick that starts a swing): per shift
+        # the highest cell along the path, a shift with an unknown (NaN) cell left out, as the
+        # running max(best, ·) over the shifts did
+        sh = _shift_array(r)
+        jx = np.clip(ix[:, None] + sh[:, 0], 0, nx - 1)
+        jy = np.clip(iy[:, None] + sh[:, 1], 0, ny - 1)
+        per_shift = self.heights[jx, jy].max(axis=0)
+        per_shift = per_shift[~np.isnan(per_shift)]
+        return float(per_shift.max()) if per_shift.size else -np.inf
 
 
 def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights(),

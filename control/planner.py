@@ -409,15 +409,39 @@ class FootstepPlanner:
 
         A body lowered onto a stance shank rests on the rock, not on the foot: that foot then
         carries nothing and the support polygon is not the one the COG was placed in."""
+        # _legs_clear's checks leg by leg on the heights still clear, in the candidate kernels
+        # (the crawl calls this in the tick that starts a step, where numpy's per-call cost
+        # came to about a millisecond a call); the reference loop is in the tests
         hi = max(z0, min(z_max, z0 + rise_m))
         zs = z0 + np.arange(0.0, hi - z0 + 1e-9, step_m)
-        ok = np.ones(len(zs), dtype=bool)
-        bxy = np.asarray(body_xy, float)
+        n = len(zs)
+        ok = np.ones(n, dtype=bool)
+        at = np.asarray(body_xy, float)[None, :2].copy()
+        pitch_a, roll_a = np.full(n, float(pitch)), np.full(n, float(roll))
+        feet4 = np.empty((n, 4, 3))        # writable and C-contiguous: the kernels' warm-up type
+        feet4[:] = feet_world
+        dil = np.ascontiguousarray(grid.heights_dilated, dtype=float)
+        x0, y0, cell = float(grid.origin_xy[0]), float(grid.origin_xy[1]), float(grid.cell_m)
+        geo = LITTLEDOG
         for leg in range(len(feet_world)):
-            f = feet_world[leg]
-            ok &= self._legs_clear(grid, leg, np.repeat(f[None, :2], len(zs), 0),
-                                   np.full(len(zs), f[2]), bxy, zs, np.full(len(zs), pitch),
-                                   np.full(len(zs), roll))
+            rows = np.flatnonzero(ok)
+            m = rows.size
+            hip_geo = np.ascontiguousarray(geo.hips[leg], dtype=float)
+            offset_y = geo.sy[leg] * geo.pitch_offset_y_m
+            foot_b, yx2 = np.empty((m, 3)), np.empty((2, 2 * m))
+            cos_args, reach_ok = np.empty(2 * m), np.empty(m, dtype=bool)
+            kern.knee_args_kernel(feet4, leg, rows, at, zs, pitch_a, roll_a, hip_geo, offset_y,
+                                  geo.upper_m, self._lower_m, foot_b, yx2, cos_args, reach_ok)
+            a2 = np.arctan2(yx2[0], yx2[1])
+            ac = np.arccos(cos_args)
+            c = -geo.sx[leg] * ac[m:]
+            q0 = a2[:m] + ac[:m]
+            q1 = a2[m:] - np.arctan2(self._lower_m * np.sin(c), geo.upper_m + self._lower_m * np.cos(c))
+            clear = np.empty(m, dtype=bool)
+            kern.legs_clear_kernel(dil, x0, y0, cell, rows, at, zs, pitch_a, roll_a, foot_b, q0, q1,
+                                   hip_geo, np.ascontiguousarray(self.hips[leg]), offset_y,
+                                   geo.upper_m, self.p.shank_clearance_m, reach_ok, clear)
+            ok[rows] = clear
             if not ok.any():
                 return z0
         return float(zs[np.argmax(ok)])

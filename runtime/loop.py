@@ -3,6 +3,13 @@
 Lateness is how far past its deadline a tick woke (wall clock only; lockstep ticks are never late).
 Compute is the supervisor and controller's wall time; io is the driver's read and write. A tick that ends
 past the next deadline counts as missed, and the schedule skips ahead instead of bunching up.
+A tick's CPU is its own thread's CPU time from the wake-up to the end of the per-tick hook (what load
+on a shared machine does not add to): a tick over one period of it is the code's, not the host's.
+
+Python's cyclic garbage collector does not run inside a tick: automatic collection is off while the
+loop runs (objects alive at its start are frozen), and the young generation is collected between
+ticks, after the hook, when the count of new objects calls for it; older generations wait for the
+end of the run (a young collection takes ~0.1-0.3 ms, an older one 1-2 ms and more: a missed period).
 """
 from __future__ import annotations
 
@@ -26,6 +33,7 @@ from runtime.stats import TickStats
 log = logging.getLogger(__name__)
 
 MISS_CAUSES = ("wake-up", "catch-up", "read", "compute", "write", "hook")
+CPU_PARTS = ("read", "compute", "write", "hook")   # wall time of each, in a tick over its CPU budget
 
 
 class LoopStats(TickStats):
@@ -34,11 +42,18 @@ class LoopStats(TickStats):
     clock's idle hook ending past the deadline (catch-up), the driver read, the supervisor and
     controller (compute), the write, and the per-tick hook (perception, telemetry, evaluation)."""
 
-    def __init__(self, capacity: int, miss_capacity: int = 1 << 14):
+    def __init__(self, capacity: int, miss_capacity: int = 1 << 14, period_s: float = 0.002):
         super().__init__(capacity)
         self.misses = np.zeros((miss_capacity, 2 + len(MISS_CAUSES)))   # tick, behind, causes
         self.n_miss = 0
         self.others: Counter = Counter()     # (cause, thread, where) seen at overrunning ticks
+        self.period_s = period_s
+        self.cpu_s = np.zeros(capacity)      # each tick's own thread CPU time
+        self.over = np.zeros((miss_capacity, 2 + len(CPU_PARTS)))  # tick, cpu, wall parts
+        self.n_over = 0                      # ticks whose own CPU time exceeded one period
+        self.gc_young = 0                    # young collections between ticks
+        self.gc_s = 0.0                      # ... their total and largest time
+        self.gc_max_s = 0.0
 
     def record_others(self, cause: str) -> None:
         """What the process's other threads were running just after an overrunning tick (the
@@ -58,6 +73,32 @@ class LoopStats(TickStats):
         self.misses[i, 2:] = parts
         self.n_miss += 1
 
+    def record_cpu(self, tick: int, cpu_s: float, parts: tuple) -> None:
+        self.cpu_s[tick % self.capacity] = cpu_s
+        if cpu_s > self.period_s:
+            i = self.n_over % self.over.shape[0]
+            self.over[i, 0], self.over[i, 1] = tick, cpu_s
+            self.over[i, 2:] = parts
+            self.n_over += 1
+
+    def cpu_summary(self) -> dict:
+        """The ticks' own CPU time: percentiles, the largest, how many exceeded one period, and
+        for those (at most 20, the largest first) the tick, its CPU time and its parts' wall time
+        (the largest part is where the CPU went: the tick was not preempted long, or the wall
+        time would not be CPU time)."""
+        c = self._view(self.cpu_s)
+        if c.size == 0:
+            c = np.zeros(1)
+        rows = self.over[:min(self.n_over, self.over.shape[0])]
+        worst = rows[np.argsort(-rows[:, 1])[:20]]
+        return {"tick_cpu_p50_s": float(np.percentile(c, 50)),
+                "tick_cpu_p99_s": float(np.percentile(c, 99)),
+                "tick_cpu_max_s": float(c.max()),
+                "ticks_over_period": self.n_over,
+                "over_period": [{"tick": int(r[0]), "cpu_s": float(r[1]),
+                                 **{k: float(v) for k, v in zip(CPU_PARTS, r[2:])}} for r in worst],
+                "gc_young": self.gc_young, "gc_total_s": self.gc_s, "gc_max_s": self.gc_max_s}
+
     def miss_attribution(self) -> dict:
         """Per cause, the overrunning ticks it dominated, the deadlines they missed, and its
         median time (s) in those ticks (NaN where it dominated none)."""
@@ -74,7 +115,7 @@ class LoopStats(TickStats):
         return out
 
     def summary(self) -> dict:
-        out = {**super().summary(), "missed_by": self.miss_attribution()}
+        out = {**super().summary(), **self.cpu_summary(), "missed_by": self.miss_attribution()}
         if self.others:
             out["missed_by"]["other_threads"] = [
                 {"cause": c, "thread": t, "where": w, "ticks": n}
@@ -109,6 +150,9 @@ class Controller(Protocol):
 
 class ControlLoop:
     trace_misses = False      # diagnostic: note what the other threads run at each overrun
+    gc_young_objects = 700    # collect the young generation between ticks past this count (gc's default)
+    gc_slack_s = 0.0008       # ... on the wall clock only with this long left before the next deadline
+    gc_force_factor = 8       # ... and regardless past this many times the count
 
     def __init__(self, clock: Clock, driver: RobotDriver, controller: Controller,
                  supervisor: Supervisor, rate_hz: float = 500.0, stats_capacity: int = 1 << 20,
@@ -118,7 +162,7 @@ class ControlLoop:
         self.controller = controller
         self.supervisor = supervisor
         self.period_s = 1.0 / rate_hz
-        self.stats = LoopStats(stats_capacity)
+        self.stats = LoopStats(stats_capacity, period_s=self.period_s)
         self.on_tick = on_tick
         self.read_timeouts = 0
         self.driver_errors = 0
@@ -162,9 +206,29 @@ class ControlLoop:
             gc.freeze()      # start-up objects never get scanned again
             self._prepared = True
 
+    def collect_young(self, next_deadline: float) -> None:
+        """Between ticks: the young generation's collection when its count calls for it and (on
+        the wall clock) there is time for it before the next deadline."""
+        n = gc.get_count()[0]
+        if n < self.gc_young_objects:
+            return
+        if self.clock.realtime and n < self.gc_force_factor * self.gc_young_objects and \
+                next_deadline - self.clock.now() < self.gc_slack_s:
+            return
+        g0 = time.perf_counter()
+        gc.collect(0)
+        took = time.perf_counter() - g0
+        st = self.stats
+        st.gc_young += 1
+        st.gc_s += took
+        st.gc_max_s = max(st.gc_max_s, took)
+
     def run(self, duration_s: float | None = None) -> TickStats:
         clock, period = self.clock, self.period_s
         self.prepare()
+        gc_was_enabled = gc.isenabled()
+        gc.disable()                 # collected between ticks (collect_young), never inside one
+        thread_time = time.thread_time
         wall0 = time.perf_counter()
         t0 = clock.now()
         k = 0
@@ -174,6 +238,7 @@ class ControlLoop:
                 k += 1
                 deadline = t0 + k * period
                 clock.sleep_until(deadline)
+                cpu0 = thread_time()
                 c0 = time.perf_counter()
                 lateness = c0 - deadline if clock.realtime else 0.0
                 try:
@@ -193,6 +258,9 @@ class ControlLoop:
                 self.stats.record(lateness, c2 - c1, (c1 - c0) + (c3 - c2))
                 if self.on_tick is not None:
                     self.on_tick(self.ticks, state, cmd)
+                cpu = thread_time() - cpu0
+                self.stats.record_cpu(self.ticks, cpu, (c1 - c0, c2 - c1, c3 - c2,
+                                                        time.perf_counter() - c3))
                 self.ticks += 1
                 if clock.realtime:
                     c4 = clock.now()
@@ -208,8 +276,11 @@ class ControlLoop:
                             self.stats.record_others(MISS_CAUSES[int(np.argmax(parts))])
                 if getattr(self.controller, "done", False) and self.supervisor.mode != Mode.HOLD:
                     break
+                self.collect_young(t0 + (k + 1) * period)
         finally:
             self.wall_s = time.perf_counter() - wall0
+            if gc_was_enabled:
+                gc.enable()
             gc.unfreeze()
             self._prepared = False
         return self.stats

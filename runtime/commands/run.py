@@ -360,6 +360,7 @@ def print_summary(s: dict) -> None:
     print(f"        compute  p50 {lp['compute_p50_s'] * us:.0f} µs  p99 {lp['compute_p99_s'] * us:.0f} µs"
           f"  max {lp['compute_max_s'] * us:.0f} µs   (controller)")
     print(f"        driver   p50 {lp['io_p50_s'] * us:.0f} µs  p99 {lp['io_p99_s'] * us:.0f} µs   (read + write)")
+    _print_tick_cpu(lp)
     if sim is not None:
         print(f"sim     {sim['sim_time_s']:.2f} s simulated in {sim['wall_s']:.2f} s wall "
               f"({sim['realtime_factor']:.1f}x real time), {sim['torque_saturated_steps']} saturated joint-steps")
@@ -582,6 +583,17 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         rig.close()
 
 
+def _print_tick_cpu(lp: dict) -> None:
+    """The whole tick's own CPU time (read, controller, write, per-tick hook) against one period."""
+    if "tick_cpu_max_s" not in lp:
+        return
+    us = 1e6
+    print(f"        tick cpu p50 {lp['tick_cpu_p50_s'] * us:.0f} µs  p99 {lp['tick_cpu_p99_s'] * us:.0f} µs"
+          f"  max {lp['tick_cpu_max_s'] * us:.0f} µs, {lp['ticks_over_period']} of {lp['ticks']} ticks "
+          f"over one period ({us / lp['rate_hz']:.0f} µs); {lp['gc_young']} young gc between ticks "
+          f"(max {lp['gc_max_s'] * us:.0f} µs)")
+
+
 def print_crossing(s: dict) -> None:
     lp, sim, c = s["loop"], s["sim"], s["crossing"]
     us = 1e6
@@ -592,6 +604,7 @@ def print_crossing(s: dict) -> None:
     print(f"        cpu      p50 {lp['controller_cpu_p50_s'] * us:.0f} µs  p99 "
           f"{lp['controller_cpu_p99_s'] * us:.0f} µs  max {lp['controller_cpu_max_s'] * us:.0f} µs"
           f"   (crawl controller's own CPU time per tick; max is a planning tick)")
+    _print_tick_cpu(lp)
     print(f"sim     {sim['sim_time_s']:.1f} s simulated in {sim['wall_s']:.1f} s wall "
           f"({sim['realtime_factor']:.1f}x real time), terrain {sim['terrain']}")
     print(f"cross   {'SUCCESS' if c['success'] else 'FAILED'} ({c['reason']}): {c['distance_m']:.2f} m "
