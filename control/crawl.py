@@ -154,6 +154,7 @@ class Crawl:
             if between_ticks else None
         self._between_job: tuple | None = None        # (method, args), deferred in this tick
         self._between: Future | None = None           # ... running until the next tick
+        self.between_jobs = 0                         # step work done between ticks
         self._grid: FootholdGrid | None = None
         self._grid_raw: FootholdGrid | None = None     # the map's grid, before the holes
         self._grid_key: tuple | None = None            # (map version, holes) self._grid is for
@@ -271,6 +272,7 @@ class Crawl:
         if self._between_job is not None:
             job, self._between_job = self._between_job, None
             self._between = self._between_pool.submit(self._between_work, *job)
+            self.between_jobs += 1
 
     def _between_work(self, method, args, feet_cmd: np.ndarray) -> None:
         now = self.feet_cmd_world.copy()
@@ -1085,4 +1087,5 @@ class Crawl:
             "plan_p50_s": float(np.nanmedian(pt)),
             "plan_max_s": float(np.nanmax(pt)),
             "plans": len(self.plan_times_s),
+            "between_ticks_jobs": self.between_jobs,
         }

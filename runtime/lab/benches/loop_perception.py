@@ -4,6 +4,9 @@ Wall-clock crossings of the same course, one after another in one command: the o
 (perception off) and onboard perception with each capture path, side by side: missed deadlines,
 lateness, tick compute, the perception hook's own time per tick (all ticks, and the ticks where
 a result arrived) and capture → cost map latency. The load average is printed beside each row.
+Beside them each tick's own CPU time (thread time: what the load does not add): the controller's
+p99 and largest, the whole tick's (read, controller, write, hook) largest, and the ticks whose own
+CPU time exceeded one period, each attributed to its largest part.
 """
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ import argparse
 import json
 import logging
 import os
+from collections import Counter
 from pathlib import Path
 
 from runtime import config
@@ -66,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     us, ms = 1e6, 1e3
     results = []
     head = (f"{'perception':10} {'capt/nice':9} {'ok':>3} {'ticks':>6} {'missed':>6} "
-            f"{'late p50/p99 µs':>16} {'compute p50/p99 µs':>19} {'cpu p99 µs':>10} "
+            f"{'late p50/p99 µs':>16} {'compute p50/p99 µs':>19} {'cpu p99/max µs':>14} "
+            f"{'tick cpu max µs':>15} {'over':>4} "
             f"{'hook p99/max µs':>16} {'result-tick hook p50/max µs':>28} {'cap→cost p50/p95 ms':>20} "
             f"{'camera p50 ms':>13} {'load':>5}")
     lines = []
@@ -84,7 +89,10 @@ def run(args: argparse.Namespace) -> int:
                    "success": c["success"], "reason": c["reason"], "ticks": lp["ticks"],
                    "missed": lp["missed"], "lateness_p50_s": lp["lateness_p50_s"],
                    "lateness_p99_s": lp["lateness_p99_s"], "compute_p50_s": lp["compute_p50_s"],
-                   "compute_p99_s": lp["compute_p99_s"], "cpu_p99_s": lp["controller_cpu_p99_s"]}
+                   "compute_p99_s": lp["compute_p99_s"], "cpu_p99_s": lp["controller_cpu_p99_s"],
+                   "cpu_max_s": lp["controller_cpu_max_s"], "tick_cpu_p99_s": lp["tick_cpu_p99_s"],
+                   "tick_cpu_max_s": lp["tick_cpu_max_s"], "ticks_over_period": lp["ticks_over_period"],
+                   "over_period": lp["over_period"]}
             if p:
                 h = p["hook"]
                 row.update(hook_p99_s=h["all"]["p99_s"], hook_max_s=h["all"]["max_s"],
@@ -98,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
             line = (f"{mode:10} {row['capture']:9} {'yes' if row['success'] else 'no':>3} "
                     f"{row['ticks']:>6} {row['missed']:>6} "
                     f"{f('lateness_p50_s') + '/' + f('lateness_p99_s'):>16} "
-                    f"{f('compute_p50_s') + '/' + f('compute_p99_s'):>19} {f('cpu_p99_s'):>10} "
+                    f"{f('compute_p50_s') + '/' + f('compute_p99_s'):>19} "
+                    f"{f('cpu_p99_s') + '/' + f('cpu_max_s'):>14} {f('tick_cpu_max_s'):>15} "
+                    f"{row['ticks_over_period']:>4} "
                     f"{f('hook_p99_s') + '/' + f('hook_max_s'):>16} "
                     f"{f('result_hook_p50_s') + '/' + f('result_hook_max_s'):>28} "
                     f"{f('latency_p50_s', ms) + '/' + f('latency_p95_s', ms):>20} "
@@ -106,6 +116,13 @@ def run(args: argparse.Namespace) -> int:
             lines.append(line)
             print(head)
             print(line, flush=True)
+            if row["over_period"]:
+                from runtime.loop import CPU_PARTS
+                worst = Counter(max(CPU_PARTS, key=lambda k: o[k]) for o in row["over_period"])
+                print(f"    {row['ticks_over_period']} ticks over one period of own CPU, by their "
+                      "largest part: " + "  ".join(f"{k} {n}" for k, n in worst.most_common()) +
+                      "; largest " + ", ".join(f"{o['cpu_s'] * us:.0f}" for o in row["over_period"][:5])
+                      + " µs", flush=True)
             mb = row["missed_by"]
             if mb and mb["ticks"]:
                 print(f"    {mb['ticks']} overrunning ticks ({mb['missed']} missed) by their largest part, "

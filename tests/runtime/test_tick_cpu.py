@@ -1,0 +1,37 @@
+"""A short walk on the wall clock (the robot's own mode): no tick's own CPU time (thread time,
+which load on a shared machine does not add to) exceeds one period.
+
+The limits are what load cannot break: the controller's CPU per tick is ~0.2 ms (p50) and at
+most ~1.2 ms with a step's geometry between ticks, against 4-8 ms when it ran in the tick that
+begins the step; the whole tick (the simulator's read, the evaluation hook) is held to two
+periods. Timing itself is `rockstep bench loop-perception`'s."""
+import gc
+
+from runtime import config
+from runtime.commands.run import run_crossing
+
+
+def test_a_wall_clock_walk_has_no_tick_over_one_period_of_its_own_cpu():
+    cfg = config.override(config.load(None), loop__clock="wall", perception__mode="oracle",
+                          sim__terrain="rocks", sim__terrain_height_m=0.06, sim__terrain_seed=0,
+                          planner__goal_x_m=0.12, control__stand_s=1.0, service__loop_cpu=-1,
+                          service__worker_cpu=-1, service__rt_priority=0)
+    seen = {"gc_on": 0, "ticks": 0}
+
+    def hook(t_s, crawl, onboard):
+        seen["ticks"] += 1
+        seen["gc_on"] += gc.isenabled()
+    was = gc.isenabled()
+    s = run_crossing(cfg, duration_s=14.0, hook=hook)
+    lp, c = s["loop"], s["crossing"]
+    period = lp["period_s"]
+    assert c["steps"] >= 4, c["reason"]
+    rep = c["controller"]
+    # every step's geometry and every unload's swing move ran between ticks
+    assert rep["between_ticks_jobs"] >= 2 * rep["steps"] - 1
+    assert lp["controller_cpu_max_s"] < period, lp["controller_cpu_max_s"]
+    assert lp["tick_cpu_max_s"] < 2 * period, lp["over_period"]
+    assert 0 < lp["tick_cpu_p50_s"] < lp["tick_cpu_p99_s"] <= lp["tick_cpu_max_s"]
+    # the garbage collector never ran automatically while the loop did, and is back on after it
+    assert seen["ticks"] > 500 and seen["gc_on"] == 0     # (missed deadlines skip ticks)
+    assert gc.isenabled() == was
