@@ -158,6 +158,7 @@ class Crawl:
         self._grid: FootholdGrid | None = None
         self._grid_raw: FootholdGrid | None = None     # the map's grid, before the holes
         self._grid_key: tuple | None = None            # (map version, holes) self._grid is for
+        self._grid_job: Future | None = None           # the walk's first grid (wall clock)
         self.holes: list[tuple] = []         # where stance feet found no ground (world xy)
         self._future: Future | None = None
         self._plan: Plan | None = None
@@ -399,7 +400,7 @@ class Crawl:
         else:
             feet, vel = self.stand_feet, np.zeros((N_LEGS, 3))
         self._standing_still = t >= settle0 + p.stand_s
-        if t >= settle0 + p.stand_s + p.settle_s and self._map_ready():
+        if t >= settle0 + p.stand_s + p.settle_s and self._map_ready() and self._grid_ready():
             self._begin_walk(state, t)
             return self._command(t)
         force = np.zeros((N_LEGS, 3))
@@ -1039,6 +1040,22 @@ class Crawl:
         if self.est is None:
             return self._standing_still
         return self.seq.stable or (self._holding and self.seq.phase == Phase.LOAD)
+
+    def _grid_ready(self) -> bool:
+        """The newest map's foothold grid is built, for the walk to begin on. On the wall clock
+        it is built on the planner thread while the robot stands (a first onboard map's grid
+        took ~11 ms: in _begin_walk it was a tick's); lockstep builds it in _begin_walk."""
+        if self._pool is None:
+            return True
+        if self._grid_job is not None:
+            if not self._grid_job.done():
+                return False
+            job, self._grid_job = self._grid_job, None
+            job.result()
+        if self._grid_raw is not None and self._grid_raw.version == self.map_source.latest().version:
+            return True
+        self._grid_job = self._pool.submit(self._foothold_grid)
+        return False
 
     def _map_ready(self) -> bool:
         # an onboard map source is not ready before its first map or after a worker failure

@@ -456,7 +456,7 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
         rig.driver.open()
         sup = app.build_supervisor(cfg, rig.driver)
         mon = CrossingMonitor(world, crawl, rig.driver.limits.tau_max)
-        ahead = MapAheadMonitor(world.terrain) if onboard is not None else None
+        ahead = MapAheadMonitor(world.terrain).prime(map_source) if onboard is not None else None
         loop = None
 
         def on_tick(i, state, cmd):

@@ -261,8 +261,10 @@ class Service:
         self._go_limp(rig, loop)
         s = loop.stats.summary()
         log.info("stopped: %d ticks, %d missed deadlines, lateness p99 %.0f µs max %.0f µs, "
-                 "compute p99 %.0f µs; %s", s["ticks"], s["missed"], s["lateness_p99_s"] * 1e6,
-                 s["lateness_max_s"] * 1e6, s["compute_p99_s"] * 1e6, self.status_line())
+                 "compute p99 %.0f µs, tick CPU p99 %.0f µs max %.0f µs (%d ticks over one "
+                 "period); %s", s["ticks"], s["missed"], s["lateness_p99_s"] * 1e6,
+                 s["lateness_max_s"] * 1e6, s["compute_p99_s"] * 1e6, s["tick_cpu_p99_s"] * 1e6,
+                 s["tick_cpu_max_s"] * 1e6, s["ticks_over_period"], self.status_line())
         self._write_summary(telemetry_dir, s, rig, realtime)
         if sup.latched:
             why = self.fault_text()

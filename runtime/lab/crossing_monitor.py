@@ -55,19 +55,28 @@ class MapAheadMonitor:
         self.wrong = 0
         self._truth = None
 
+    def prime(self, map_source) -> "MapAheadMonitor":
+        """The true heights at the map's cells, before the loop (~5 ms: a wall-clock tick's
+        whole period, when the first map arrived)."""
+        snap = map_source.latest()
+        ox, oy = snap.origin_xy
+        nx, ny = map_source.measured.shape
+        X, Y = np.meshgrid(ox + snap.cell_m * np.arange(nx), oy + snap.cell_m * np.arange(ny),
+                           indexing="ij")
+        self._truth = (X, Y, self.terrain.height_at(X, Y))
+        return self
+
     def __call__(self, map_source, pos_world, yaw_rad: float) -> None:
         snap = map_source.latest()
         if snap.version == self.version or snap.version == 0:
             return
         self.version = snap.version
         H = map_source.measured
+        if self._truth is None:
+            self.prime(map_source)
+        X, Y, truth = self._truth
         ox, oy = snap.origin_xy
         nx, ny = H.shape
-        if self._truth is None:
-            X, Y = np.meshgrid(ox + snap.cell_m * np.arange(nx), oy + snap.cell_m * np.arange(ny),
-                               indexing="ij")
-            self._truth = (X, Y, self.terrain.height_at(X, Y))
-        X, Y, truth = self._truth
         r = self.ahead_m + self.half_width_m
         i0, i1 = (int(np.clip((pos_world[0] + s * r - ox) / snap.cell_m, 0, nx)) for s in (-1, 1))
         j0, j1 = (int(np.clip((pos_world[1] + s * r - oy) / snap.cell_m, 0, ny)) for s in (-1, 1))
