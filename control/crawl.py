@@ -20,7 +20,7 @@ import numpy as np
 
 from control import body as bodymod
 from control import candidates as kern
-from control.body import (BodyMove, load_split_kernel, body_pose_from_feet, cog_target, incentre, inset_triangle,
+from control.body import (BodyMove, load_split_kernel, cog_target, incentre, inset_triangle,
                           rotation, support_margin)
 from control.estimator import DeadReckoning
 from control.footholds import FootholdGrid, FootholdWeights, foothold_grid, without_discs
