@@ -1075,6 +1075,7 @@ class Crawl:
         return T
 
     def report(self) -> dict:
+        self._join_between()          # the last tick's step work, if the loop ended on one
         pt = np.array(self.plan_times_s) if self.plan_times_s else np.array([np.nan])
         return {
             "steps": self.seq.steps,
