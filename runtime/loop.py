@@ -49,7 +49,7 @@ class LoopStats(TickStats):
         self.others: Counter = Counter()     # (cause, thread, where) seen at overrunning ticks
         self.period_s = period_s
         self.cpu_s = np.zeros(capacity)      # each tick's own thread CPU time
-        self.over = np.zeros((miss_capacity, 2 + len(CPU_PARTS)))  # tick, cpu, wall parts
+        self.over = np.zeros((miss_capacity, 3 + len(CPU_PARTS)))  # tick, cpu, to command, wall parts
         self.n_over = 0                      # ticks whose own CPU time exceeded one period
         self.gc_young = 0                    # young collections between ticks
         self.gc_s = 0.0                      # ... their total and largest time
@@ -73,19 +73,21 @@ class LoopStats(TickStats):
         self.misses[i, 2:] = parts
         self.n_miss += 1
 
-    def record_cpu(self, tick: int, cpu_s: float, parts: tuple) -> None:
+    def record_cpu(self, tick: int, cpu_s: float, to_command_s: float, parts: tuple) -> None:
+        """A tick's own CPU time: all of it, and the part up to its command (read and controller;
+        the rest is the write and the hook), and its parts' wall times."""
         self.cpu_s[tick % self.capacity] = cpu_s
         if cpu_s > self.period_s:
             i = self.n_over % self.over.shape[0]
-            self.over[i, 0], self.over[i, 1] = tick, cpu_s
-            self.over[i, 2:] = parts
+            self.over[i, 0], self.over[i, 1], self.over[i, 2] = tick, cpu_s, to_command_s
+            self.over[i, 3:] = parts
             self.n_over += 1
 
     def cpu_summary(self) -> dict:
         """The ticks' own CPU time: percentiles, the largest, how many exceeded one period, and
-        for those (at most 20, the largest first) the tick, its CPU time and its parts' wall time
-        (the largest part is where the CPU went: the tick was not preempted long, or the wall
-        time would not be CPU time)."""
+        for those (at most 20, the largest first) the tick, its CPU time, the CPU time up to its
+        command (read + controller) and its parts' wall time (preemption adds to those, not to
+        the CPU times)."""
         c = self._view(self.cpu_s)
         if c.size == 0:
             c = np.zeros(1)
@@ -95,8 +97,8 @@ class LoopStats(TickStats):
                 "tick_cpu_p99_s": float(np.percentile(c, 99)),
                 "tick_cpu_max_s": float(c.max()),
                 "ticks_over_period": self.n_over,
-                "over_period": [{"tick": int(r[0]), "cpu_s": float(r[1]),
-                                 **{k: float(v) for k, v in zip(CPU_PARTS, r[2:])}} for r in worst],
+                "over_period": [{"tick": int(r[0]), "cpu_s": float(r[1]), "cpu_to_command_s": float(r[2]),
+                                 **{k: float(v) for k, v in zip(CPU_PARTS, r[3:])}} for r in worst],
                 "gc_young": self.gc_young, "gc_total_s": self.gc_s, "gc_max_s": self.gc_max_s}
 
     def miss_attribution(self) -> dict:
@@ -253,13 +255,14 @@ class ControlLoop:
                 c1 = time.perf_counter()
                 cmd = self.decide(state)
                 c2 = time.perf_counter()
+                cpu_cmd = thread_time() - cpu0
                 cmd = self.send(cmd)
                 c3 = time.perf_counter()
                 self.stats.record(lateness, c2 - c1, (c1 - c0) + (c3 - c2))
                 if self.on_tick is not None:
                     self.on_tick(self.ticks, state, cmd)
                 cpu = thread_time() - cpu0
-                self.stats.record_cpu(self.ticks, cpu, (c1 - c0, c2 - c1, c3 - c2,
+                self.stats.record_cpu(self.ticks, cpu, cpu_cmd, (c1 - c0, c2 - c1, c3 - c2,
                                                         time.perf_counter() - c3))
                 self.ticks += 1
                 if clock.realtime:

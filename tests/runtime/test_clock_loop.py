@@ -235,3 +235,40 @@ def test_traced_misses_name_what_the_other_threads_ran():
     seen = s["missed_by"]["other_threads"]
     assert any(o["thread"] == "helper" and o["where"].endswith(":busy_helper") for o in seen), seen
     assert sum(o["ticks"] for o in seen if o["thread"] == "helper") >= 5
+
+
+class BurnOrSleep(HoldController):
+    """Every 10th step burns 5 ms of CPU, every 10th (others) sleeps 5 ms: only the burn is the
+    tick's own CPU time. Each step also leaves 300 cyclic objects for the collector."""
+    n = 0
+
+    def step(self, state, t_s):
+        import gc
+        self.n += 1
+        for _ in range(300):
+            a = []
+            a.append(a)
+        if self.n % 10 == 3:
+            t = time.thread_time()
+            while time.thread_time() - t < 0.005:
+                pass
+        elif self.n % 10 == 7:
+            time.sleep(0.005)
+        self.gc_enabled = getattr(self, "gc_enabled", 0) + gc.isenabled()
+        return super().step(state, t_s)
+
+
+def test_tick_cpu_counts_own_cpu_over_a_period_and_collects_garbage_between_ticks():
+    import gc
+    ctl = BurnOrSleep()
+    loop, _ = make_loop(ScriptedDriver([]), ctl)
+    was = gc.isenabled()
+    s = loop.run(duration_s=0.2).summary()         # 100 lockstep ticks at 500 Hz
+    assert s["ticks"] == 100
+    assert s["ticks_over_period"] == 10              # the burns; the sleeps are not CPU
+    assert all(o["cpu_s"] >= 0.005 and o["cpu_to_command_s"] >= 0.005 and o["compute"] >= 0.005
+               for o in s["over_period"])
+    assert s["tick_cpu_max_s"] >= 0.005 > s["tick_cpu_p50_s"]
+    # 30 000 cyclic objects: young collections after the hook, none automatic inside a step
+    assert ctl.gc_enabled == 0 and gc.isenabled() == was
+    assert s["gc_young"] >= 30 and s["gc_max_s"] > 0

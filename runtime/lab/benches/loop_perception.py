@@ -120,9 +120,10 @@ def run(args: argparse.Namespace) -> int:
                 from runtime.loop import CPU_PARTS
                 worst = Counter(max(CPU_PARTS, key=lambda k: o[k]) for o in row["over_period"])
                 print(f"    {row['ticks_over_period']} ticks over one period of own CPU, by their "
-                      "largest part: " + "  ".join(f"{k} {n}" for k, n in worst.most_common()) +
-                      "; largest " + ", ".join(f"{o['cpu_s'] * us:.0f}" for o in row["over_period"][:5])
-                      + " µs", flush=True)
+                      "largest part in wall time: " + "  ".join(f"{k} {n}" for k, n in worst.most_common())
+                      + "; largest (CPU up to the command) " + ", ".join(
+                          f"{o['cpu_s'] * us:.0f} ({o['cpu_to_command_s'] * us:.0f})"
+                          for o in row["over_period"][:5]) + " µs", flush=True)
             mb = row["missed_by"]
             if mb and mb["ticks"]:
                 print(f"    {mb['ticks']} overrunning ticks ({mb['missed']} missed) by their largest part, "
