@@ -160,7 +160,8 @@ def test_broken_notify_socket_journal_levels_and_a_second_signal(tmp_path):
     err = log_path.read_text()
     assert rc == 0, err
     assert "ready:" in err and err.count("sd_notify") == 1
-    assert "going limp now" in err and stop_s < 1.5     # a sit would take 2.5 s
+    # a sit would take 2.5 s; a limp stop takes ~1.1 s quiet and 1.7 s at load 10
+    assert "going limp now" in err and stop_s < 2.2
     lines = [line for line in err.splitlines() if line.startswith("<")]
     assert any(line.startswith("<6>runtime.commands.serve: ready:") for line in lines)
     assert any(line.startswith("<4>runtime.sdnotify:") for line in lines)
