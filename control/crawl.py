@@ -89,6 +89,23 @@ class CrawlParams:
     reflex: bool = True
     reflex_hole_m: float = 0.05
     reflex_after_s: float = 0.1     # after the seat's full depth
+    # a stance foot that loses its ground on four feet (the shift, unload or wait) and finds it
+    # again lower down is on a hold the loaded ball is leaving (a rim, a flank): it is re-placed
+    # by a reflex step at once (the shift turns toward the triangle without it) instead of
+    # being leaned on again after a touch of ground; the disc of this radius around where it
+    # touched down is struck off for the re-plan
+    replace_unsteady: bool = True
+    unsteady_hole_m: float = 0.02
+    # ... and so is one that lost its ground this many times since it touched down (each time
+    # the seat found ground again a little lower: the ball working its way off a rim)
+    unsteady_losses: int = 3
+    # a swing whose measured COM margin is not met after the re-shifts re-places the stance foot
+    # whose own lift the measured COM allows (a reflex step of that leg) instead of stopping
+    margin_recovery: bool = True
+    # in the wait, a measured COM margin below this (outside the three feet) reloads the leg and
+    # shifts again at once
+    reload_on_tip: bool = True
+    tip_margin_m: float = 0.0
     # stepping about without getting anywhere is a stop too, with its reason
     progress_steps: int = 16
     progress_m: float = 0.01
@@ -142,7 +159,7 @@ class Crawl:
         self._grid: FootholdGrid | None = None
         self._grid_raw: FootholdGrid | None = None     # the map's grid, before the holes
         self._grid_key: tuple | None = None            # (map version, holes) self._grid is for
-        self.holes: list[tuple] = []         # where stance feet found no ground (world xy)
+        self.holes: list[tuple] = []         # where stance feet found no ground (world x, y, r)
         self._future: Future | None = None
         self._plan: Plan | None = None
         # stand-up geometry (body frame)
@@ -212,6 +229,13 @@ class Crawl:
         self._shift_held: tuple | None = None  # (goal, t): a shift stopped for a lost foot
         self._held_shift_t = -math.inf          # start of the last shift that was held
         self._swing_move: BodyMove | None = None   # the coming swing's body move, from the shift's goal
+        self._unsteady = np.zeros(N_LEGS, dtype=bool)  # lost its ground on four feet, this step
+        self._td_xy = np.full((N_LEGS, 2), np.nan)     # where each foot last touched down
+        self.unsteady_replaced = 0     # reflex steps for a foot that left its hold on four feet
+        self._reflex_unsteady = False
+        self.margin_recoveries = 0
+        self.tip_reloads = 0
+        self._losses = np.zeros(N_LEGS, dtype=np.int64)   # times lost since each touch-down
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -228,7 +252,8 @@ class Crawl:
             self._grid_raw = foothold_grid(snap, self.weights, previous=self._grid_raw)
         key = (self._grid_raw.version, len(holes))
         if key != self._grid_key:
-            self._grid = without_discs(self._grid_raw, holes, self.p.reflex_hole_m)
+            self._grid = without_discs(self._grid_raw, [h[:2] for h in holes],
+                                       [h[2] for h in holes])
             self._grid_key = key
         return self._grid
 
@@ -312,6 +337,7 @@ class Crawl:
         there it is re-anchored. The leg unloading for its swing is left alone."""
         p = self.p
         unloading = self.seq.phase in (Phase.UNLOAD, Phase.WAIT)
+        on_four = self.seq.phase in (Phase.SHIFT, Phase.UNLOAD, Phase.WAIT)
         dt = t - self._t_prev if self._t_prev is not None else 0.0
         self._t_prev = t
         if not self._lost.any() and (t - self._contact_t[stance] < p.seat_after_s).all():
@@ -332,6 +358,9 @@ class Crawl:
             elif t - self._contact_t[j] >= p.seat_after_s:
                 self._lost[j] = True
                 self.lost_feet += 1
+                self._losses[j] += 1
+                if on_four:
+                    self._unsteady[j] = True
 
     def _stand(self, state: RobotState, t: float) -> JointCommand:
         p = self.p
@@ -395,10 +424,19 @@ class Crawl:
                 return            # held on the feet that have ground (or re-placed: _seated)
             if ready and not self._holding and planned:
                 self.load[:] = 1.0
-                if seq.reflex_leg is not None:
+                if seq.reflex_leg is not None and not self._reflex_unsteady:
                     self.load[seq.reflex_leg] = 0.0      # no ground under it to carry anything
                 self._start_step(t)
         elif ph == Phase.SHIFT:
+            if self.load[seq.leg] < 1.0 and (seq.reflex_leg is None or self._reflex_unsteady):
+                # a re-shift: the leg unloaded for its swing takes its share back on first (not
+                # a foot re-placed for want of ground: it has none to carry anything)
+                self.load[seq.leg] = min(1.0, max(self.load[seq.leg], seq.elapsed(t) / p.load_s))
+            unsteady = self._unsteady_leg([j for j in range(N_LEGS) if j != seq.leg])
+            if unsteady is not None:
+                self.unsteady_replaced += 1
+                self._start_reflex(unsteady, t, unsteady=True)
+                return
             self._hold_shift(t)
             self._follow_body(t)
             if seq.update(t) == Phase.UNLOAD:
@@ -414,13 +452,36 @@ class Crawl:
             m = self._measured_margin(seq.leg)
             others = [j for j in range(N_LEGS) if j != seq.leg]
             grounded = bool((t - self._no_contact_t[others] >= p.stance_contact_s).all())
+            unsteady = self._unsteady_leg(others)
+            if unsteady is not None:
+                self.unsteady_replaced += 1
+                self._start_reflex(unsteady, t, unsteady=True)
+                return
             if not grounded:
                 self.contact_wait_ticks += 1
                 reflex = self._reflex_leg(others, t)
                 if reflex is not None:
                     self._start_reflex(reflex, t)
                     return
-            new = seq.update(t, margin_ok=grounded and m >= p.lift_margin_frac * p.margin_m)
+            margin_ok = grounded and m >= p.lift_margin_frac * p.margin_m
+            if m < p.tip_margin_m and p.reload_on_tip:
+                # the measured COM is outside the triangle the unloaded leg leaves: the body is
+                # tipping toward that corner; reload the leg and shift again now, not after the
+                # wait (a second on three feet with the COM outside them is a fall)
+                if seq.reshift(t):
+                    self.tip_reloads += 1
+                    self._reshift(t)
+                    return
+            if (not margin_ok and grounded and p.margin_recovery and seq.reflex_leg is None
+                    and seq.reshifts >= seq.max_reshifts and seq.elapsed(t) >= seq.wait_max_s):
+                # the COM cannot be placed for this swing: re-place the stance foot whose lift
+                # the measured COM allows best instead of stopping (the order then goes on)
+                j = max(others, key=self._measured_margin)
+                if self._measured_margin(j) >= p.lift_margin_frac * p.margin_m:
+                    self.margin_recoveries += 1
+                    self._start_reflex(j, t, unsteady=True, hole=False)
+                    return
+            new = seq.update(t, margin_ok=margin_ok)
             if new == Phase.SWING:
                 self._start_swing(t)
             elif new == Phase.SHIFT:
@@ -479,6 +540,8 @@ class Crawl:
         has gone."""
         p, seq = self.p, self.seq
         if self._shift_held is None:
+            if seq.reflex_leg is not None and self._reflex_unsteady:
+                return       # the shift carries the COM off the corner that is giving way
             if not self._lost_support() or self._held_shift_t == seq.t_phase:
                 return                       # (once a shift: a foot that never finds ground
             self._held_shift_t = seq.t_phase  # is for the reflex step in WAIT)
@@ -529,14 +592,46 @@ class Crawl:
                 return j
         return None
 
-    def _start_reflex(self, leg: int, t: float) -> None:
+    def _unsteady_leg(self, others) -> int | None:
+        """A stance leg that lost its ground in this step's shift, unload or wait (on four feet),
+        or unsteady_losses times since it touched down, and has found it again lower down, if
+        any: the hold is one the loaded ball is leaving."""
+        p = self.p
+        if not (p.replace_unsteady and p.reflex) or self.seq.reflex_leg is not None:
+            return None
+        for j in others:
+            # once it has ground again: a foot still without it is the seat's (and the reflex
+            # step's for no ground, when the seat gives up)
+            if (self._unsteady[j] or self._losses[j] >= p.unsteady_losses) and not self._lost[j]:
+                return j
+        return None
+
+    def _start_reflex(self, leg: int, t: float, unsteady: bool = False, hole: bool = True) -> None:
         """Re-place a stance foot that lost its ground: the leg due to swing reloads, the map
         around the lost foothold is struck off, and the lost leg steps (planned from where the feet
-        are) before the gait order goes on."""
+        are) before the gait order goes on. An unsteady foot (it left its hold on four feet and
+        found ground lower down) has only the disc around where it touched down struck off (the
+        rim it sat on), carries its share until its unload, and its shift is never held."""
         est = self.est
+        self._unsteady[:] = False
+        if self._shift_held is not None:       # started in a held shift: that shift is over
+            self.shift_held_s += t - self._shift_held[1]
+            self._shift_held = None
+        # an unsteady foot still stands on ground: it carries its share until its unload
+        self._reflex_unsteady = unsteady
         # the reflex plan's grid build strikes it off (the planner thread, not the tick)
-        self.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1])))
-        log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
+        if not hole:
+            log.info("COM margin not met for leg %s at t = %.2f s: re-placing %s",
+                     LEG_NAMES[self.seq.leg], t, LEG_NAMES[leg])
+        elif unsteady and np.isfinite(self._td_xy[leg]).all():
+            self.holes.append((float(self._td_xy[leg, 0]), float(self._td_xy[leg, 1]),
+                               self.p.unsteady_hole_m))
+            log.info("stance foot %s left its hold at t = %.2f s: reflex step",
+                     LEG_NAMES[leg], t)
+        else:
+            self.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1]),
+                               self.p.reflex_hole_m))
+            log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
         self.seq.begin_reflex(leg, t)
         # planned as if it were the leg's turn: with no stride, the hole struck off leaves a
         # hind foot little within reach behind it
@@ -593,6 +688,7 @@ class Crawl:
             self._finish(t, f"planner: {plan.reason}")
             return
         self._plan = plan
+        self._unsteady[:] = False
         self._stride, self._swing_s, self._accel, self._shift_s = self._gait_for(plan.rough_m)
         self.seq.swing_s = self._swing_s
         step = plan.steps[0]
@@ -888,6 +984,8 @@ class Crawl:
 
     def _touchdown(self, leg: int, t: float) -> None:
         self.est.touchdown(leg, self._feet_meas[leg])
+        self._td_xy[leg] = self.est.feet_world[leg, :2]
+        self._losses[leg] = 0
         self.load[leg] = 0.0
         if not self.p.continuous_com:
             self.move = BodyMove(self.body_vec, self.body_vec, t, 1e-3)
@@ -999,6 +1097,9 @@ class Crawl:
             "contact_wait_ticks": self.contact_wait_ticks,
             "lost_stance_feet": self.lost_feet,
             "reflex_steps": self.seq.reflex_steps,
+            "unsteady_replaced": self.unsteady_replaced,
+            "margin_recoveries": self.margin_recoveries,
+            "tip_reloads": self.tip_reloads,
             "shifts_held": self.shifts_held,
             "shift_held_s": self.shift_held_s,
             "odometry_reanchors": self.est.reanchors if self.est is not None else 0,

@@ -450,13 +450,15 @@ def _features_ignoring_missing(Hn: np.ndarray, unknown: np.ndarray, terrain: np.
             "slope": slope_foot, "rough": rough, "drop": drop, "rise": rise, "far": far}
 
 
-def without_discs(grid: FootholdGrid, centres_xy, radius_m: float) -> FootholdGrid:
+def without_discs(grid: FootholdGrid, centres_xy, radius_m) -> FootholdGrid:
     """The grid with no foothold within radius_m of any of the centres (world xy): where a foot
-    found no ground the map is wrong, and the planner must not send a foot back there. The
-    grid itself is not written to (the tick or the planner thread may be reading it)."""
+    found no ground the map is wrong, and the planner must not send a foot back there. radius_m:
+    one radius, or one per centre. The grid itself is not written to (the tick or the planner
+    thread may be reading it)."""
     c = np.asarray(centres_xy, float).reshape(-1, 2)
     if c.size == 0:
         return grid
+    radii = np.broadcast_to(np.asarray(radius_m, float), (len(c),))
     nx, ny = grid.cost.shape
     xs = grid.origin_xy[0] + grid.cell_m * np.arange(nx)
     ys = grid.origin_xy[1] + grid.cell_m * np.arange(ny)
@@ -466,7 +468,7 @@ def without_discs(grid: FootholdGrid, centres_xy, radius_m: float) -> FootholdGr
         if a is None:
             continue
         a = a.copy()
-        for cx, cy in c:
+        for (cx, cy), radius_m in zip(c, radii):
             ix = np.flatnonzero(np.abs(xs - cx) <= radius_m)
             iy = np.flatnonzero(np.abs(ys - cy) <= radius_m)
             if ix.size == 0 or iy.size == 0:

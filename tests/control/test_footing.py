@@ -1,6 +1,7 @@
 """Footing that survives the unexpected, in lockstep pybullet with a real height field: the ground
 under a stance foot gives way while the map (the oracle's, built before) still shows it."""
 import dataclasses
+import math
 
 import numpy as np
 import pybullet as pb
@@ -86,21 +87,67 @@ def test_a_stance_foot_whose_ground_is_removed_is_re_placed_and_the_crawl_goes_o
 
 def test_a_foot_sliding_off_a_rim_mid_stance_is_caught_without_a_fall():
     # the ground ahead of the foot's centre drops 2 cm in a COG shift: the loaded ball sits on
-    # the rim and slides off it, down the step, and the shift holds until the foot has ground
-    # again; the crawl follows the foot onto the lower ground, with no reflex step and no fall
+    # the rim and slides off it, down the step; the shift holds until the foot has ground again,
+    # and a foot that left its hold on four feet is not leaned on again: it is re-placed by a
+    # reflex step (the shift turning toward the triangle without it); no fall
     def rim(terrain, xy):
         return _lowered(terrain, lambda X, Y: (X >= xy[0] - 0.006) & (X <= xy[0] + 0.06)
                         & (np.abs(Y - xy[1]) <= 0.04), 0.02)
     s, (leg, p0, t_fault, p1, est1, stance_s) = _fault_run(rim, phase="shift")
     c = s["crossing"]
     ctl = c["controller"]
-    assert stance_s > 0.5                           # it stood on through a shift and more
-    assert p0[2] - p1[2] > 0.015                    # the foot slid off the rim, down the step
+    assert p0[2] - p1[2] > 0.005                    # the foot left the rim, down its edge
     assert abs(est1[2] - p1[2]) < 0.005             # and the crawl knew where it stood
+    assert stance_s < 1.5                           # re-placed within the step, not walked on
     assert c["success"], c["reason"]
-    assert ctl["reflex_steps"] == 0
     assert ctl["shifts_held"] >= 1                  # the held shift caught it
     assert 0.0 < ctl["shift_held_s"] < 1.0          # held until it had ground, not for ever
+    assert ctl["reflex_steps"] == 1 and ctl["unsteady_replaced"] == 1
     assert c["max_tilt_deg"] < 8.0
     assert c["min_stability_margin_m"] > 0.0        # the COM never left the support triangle
     assert s["safety"]["mode"] == "run"
+
+
+def test_a_stance_foot_that_leaves_its_hold_standing_still_is_re_placed():
+    # in the unload before a swing the ground under a stance foot drops 1 cm (a disc 3 cm
+    # across): the foot loses it with the body still, the seat finds it again lower down, and
+    # instead of trusting that hold for the lift-off the crawl re-places the foot by a reflex
+    # step, with the disc around where it had touched down struck off
+    def sink(terrain, xy):
+        return _lowered(terrain, lambda X, Y: (X - xy[0]) ** 2 + (Y - xy[1]) ** 2 <= 0.03 ** 2, 0.01)
+    holes = []
+
+    def watch(t_s, crawl):
+        if crawl.holes and not holes:
+            holes.append(crawl.holes[0])
+    s, (leg, p0, t_fault, *_) = _fault_run(sink, phase="unload", watch=watch)
+    c = s["crossing"]
+    ctl = c["controller"]
+    assert c["success"], c["reason"]
+    assert ctl["unsteady_replaced"] == 1
+    assert ctl["reflex_steps"] == 1
+    assert ctl["lost_stance_feet"] >= 1
+    x, y, r = holes[0]
+    assert r == 0.02 and math.hypot(x - p0[0], y - p0[1]) < 0.01   # where it had stood
+    assert c["max_tilt_deg"] < 10.0
+    assert s["safety"]["mode"] == "run"
+
+
+def test_a_wait_with_the_com_outside_the_three_feet_shifts_again_at_once():
+    # the sequencer's early re-shift (the crawl calls it when the measured COM margin of the
+    # unloaded leg's triangle is negative): only from WAIT, and only while the step has
+    # re-shifts left; after them the wait's ordinary end (stop or recovery) is left to run
+    from control.gait import Phase, Sequencer
+    seq = Sequencer(("HR", "FR", "HL", "FL"), 0.03, 0.3, 1.0, 0.5, max_reshifts=2)
+    seq._enter(Phase.LOAD, 0.0)
+    seq.begin_step(0.0, 0.2)
+    assert not seq.reshift(0.1)                       # in the shift: nothing to do
+    assert seq.update(0.2) == Phase.UNLOAD and seq.update(0.24) == Phase.WAIT
+    assert seq.reshift(0.25) and seq.phase == Phase.SHIFT and seq.t_phase == 0.25
+    seq.shift_s = 0.1
+    assert seq.update(0.36) == Phase.UNLOAD and seq.update(0.4) == Phase.WAIT
+    assert seq.reshift(0.41)
+    seq.update(0.52), seq.update(0.56)
+    assert seq.phase == Phase.WAIT and not seq.reshift(0.57)   # both re-shifts used
+    assert seq.reshifts == 2 and seq.reshifts_total == 2
+    assert seq.update(1.6, margin_ok=False) == Phase.STOP
