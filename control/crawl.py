@@ -93,18 +93,20 @@ class CrawlParams:
     # again lower down is on a hold the loaded ball is leaving (a rim, a flank): it is re-placed
     # by a reflex step at once (the shift turns toward the triangle without it) instead of
     # being leaned on again after a touch of ground; the disc of this radius around where it
-    # touched down is struck off for the re-plan
-    replace_unsteady: bool = True
+    # touched down is struck off for the re-plan. Off by default: on unseen 12 cm boards it
+    # crossed fewer (docs/results.md, issue 18 session 3)
+    replace_unsteady: bool = False
     unsteady_hole_m: float = 0.02
     # ... and so is one that lost its ground this many times since it touched down (each time
     # the seat found ground again a little lower: the ball working its way off a rim)
     unsteady_losses: int = 3
     # a swing whose measured COM margin is not met after the re-shifts re-places the stance foot
     # whose own lift the measured COM allows (a reflex step of that leg) instead of stopping
-    margin_recovery: bool = True
+    # (off by default, measured with the rest of that slice)
+    margin_recovery: bool = False
     # in the wait, a measured COM margin below this (outside the three feet) reloads the leg and
-    # shifts again at once
-    reload_on_tip: bool = True
+    # shifts again at once, and any re-shift reloads it (off by default, as above)
+    reload_on_tip: bool = False
     tip_margin_m: float = 0.0
     # stepping about without getting anywhere is a stop too, with its reason
     progress_steps: int = 16
@@ -428,7 +430,8 @@ class Crawl:
                     self.load[seq.reflex_leg] = 0.0      # no ground under it to carry anything
                 self._start_step(t)
         elif ph == Phase.SHIFT:
-            if self.load[seq.leg] < 1.0 and (seq.reflex_leg is None or self._reflex_unsteady):
+            if (p.reload_on_tip and self.load[seq.leg] < 1.0
+                    and (seq.reflex_leg is None or self._reflex_unsteady)):
                 # a re-shift: the leg unloaded for its swing takes its share back on first (not
                 # a foot re-placed for want of ground: it has none to carry anything)
                 self.load[seq.leg] = min(1.0, max(self.load[seq.leg], seq.elapsed(t) / p.load_s))

@@ -27,12 +27,13 @@ def _lowered(terrain: Terrain, mask_fn, dz_m: float) -> Terrain:
 
 
 def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: str = "wait",
-               watch=None):
+               watch=None, crawl_params: dict | None = None):
     """A short flat crossing; at the first `phase` tick after `after_steps` steps the ground under
     a stance foot is changed by make_fault(terrain, foot_xy): in a swing, under the foot with the
     longest stance ahead; on four feet, under the one the measured COM needs least. Returns the
     summary and (leg, true foot then, t, true foot at its next lift-off, the crawl's foot then,
-    the time from the fault to that lift-off). watch(t_s, crawl), if given, sees every tick."""
+    the time from the fault to that lift-off). watch(t_s, crawl), if given, sees every tick;
+    crawl_params: CrawlParams fields set before the walk (the crawl's constants, no config key)."""
     cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
                           planner__goal_x_m=goal_x_m)
     box = {}
@@ -42,6 +43,8 @@ def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: 
         box["world"] = world
 
     def hook(t_s, crawl, onboard):
+        if crawl_params and crawl.est is None:
+            crawl.p = dataclasses.replace(crawl.p, **crawl_params)
         if watch is not None:
             watch(t_s, crawl)
         if done and len(done[0]) == 3 and crawl.seq.swinging and crawl.seq.leg == done[0][0]:
@@ -87,29 +90,29 @@ def test_a_stance_foot_whose_ground_is_removed_is_re_placed_and_the_crawl_goes_o
 
 def test_a_foot_sliding_off_a_rim_mid_stance_is_caught_without_a_fall():
     # the ground ahead of the foot's centre drops 2 cm in a COG shift: the loaded ball sits on
-    # the rim and slides off it, down the step; the shift holds until the foot has ground again,
-    # and a foot that left its hold on four feet is not leaned on again: it is re-placed by a
-    # reflex step (the shift turning toward the triangle without it); no fall
+    # the rim and slides off it, down the step, and the shift holds until the foot has ground
+    # again; the crawl follows the foot onto the lower ground, with no reflex step and no fall
     def rim(terrain, xy):
         return _lowered(terrain, lambda X, Y: (X >= xy[0] - 0.006) & (X <= xy[0] + 0.06)
                         & (np.abs(Y - xy[1]) <= 0.04), 0.02)
     s, (leg, p0, t_fault, p1, est1, stance_s) = _fault_run(rim, phase="shift")
     c = s["crossing"]
     ctl = c["controller"]
-    assert p0[2] - p1[2] > 0.005                    # the foot left the rim, down its edge
+    assert stance_s > 0.5                           # it stood on through a shift and more
+    assert p0[2] - p1[2] > 0.015                    # the foot slid off the rim, down the step
     assert abs(est1[2] - p1[2]) < 0.005             # and the crawl knew where it stood
-    assert stance_s < 1.5                           # re-placed within the step, not walked on
     assert c["success"], c["reason"]
+    assert ctl["reflex_steps"] == 0
     assert ctl["shifts_held"] >= 1                  # the held shift caught it
     assert 0.0 < ctl["shift_held_s"] < 1.0          # held until it had ground, not for ever
-    assert ctl["reflex_steps"] == 1 and ctl["unsteady_replaced"] == 1
     assert c["max_tilt_deg"] < 8.0
     assert c["min_stability_margin_m"] > 0.0        # the COM never left the support triangle
     assert s["safety"]["mode"] == "run"
 
 
 def test_a_stance_foot_that_leaves_its_hold_standing_still_is_re_placed():
-    # in the unload before a swing the ground under a stance foot drops 1 cm (a disc 3 cm
+    # CrawlParams.replace_unsteady (off by default: on unseen 12 cm boards it did not help).
+    # In the unload before a swing the ground under a stance foot drops 1 cm (a disc 3 cm
     # across): the foot loses it with the body still, the seat finds it again lower down, and
     # instead of trusting that hold for the lift-off the crawl re-places the foot by a reflex
     # step, with the disc around where it had touched down struck off
@@ -120,7 +123,8 @@ def test_a_stance_foot_that_leaves_its_hold_standing_still_is_re_placed():
     def watch(t_s, crawl):
         if crawl.holes and not holes:
             holes.append(crawl.holes[0])
-    s, (leg, p0, t_fault, *_) = _fault_run(sink, phase="unload", watch=watch)
+    s, (leg, p0, t_fault, *_) = _fault_run(sink, phase="unload", watch=watch,
+                                           crawl_params=dict(replace_unsteady=True))
     c = s["crossing"]
     ctl = c["controller"]
     assert c["success"], c["reason"]
