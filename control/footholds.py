@@ -41,6 +41,12 @@ class FootholdWeights:
     # The no-fill ablation: unknown cells are left out of every feature (slope, drops, walls,
     # roughness, clearance) instead of counting as obstacles; they are still never footholds.
     ignore_missing: bool = False
+    # A foot rests only on a firm cell (MapSnapshot.measured) with at least firm_share of the
+    # square within the foot radius firm: a filled or single-view cell can be centimetres off (a
+    # filled rock top 45 mm too low), and the ball slides off the rock it was not aimed at. The
+    # last-resort grid allows them at relaxed_penalty.
+    firm_only: bool = True
+    firm_share: float = 0.5
 
 
 @dataclass
@@ -53,6 +59,10 @@ class MapSnapshot:
     cost: np.ndarray | None = None       # terrain cost in [0, 1], same shape, or None
     upper_bound: np.ndarray | None = None  # line-of-sight bound, +inf unconstrained, or None
     version: int = 0
+    # heights of the cells measured and confirmed (onboard: firm, seen from two viewpoints),
+    # NaN elsewhere, or None: every known cell. The others (filled, single-view) shape clearance
+    # and features but bear a foot only as a last resort (FootholdWeights.firm_only).
+    measured: np.ndarray | None = None
 
     def index(self, x, y):
         ix = np.rint((np.asarray(x, float) - self.origin_xy[0]) / self.cell_m).astype(np.int64)
@@ -255,6 +265,9 @@ def _basis(snap: MapSnapshot, w: FootholdWeights) -> dict:
     any_known = not unknown.all()
     out = {"shape": H.shape, "cell_m": snap.cell_m, "origin_xy": tuple(snap.origin_xy),
            "weights": w, "unknown": unknown}
+    meas = getattr(snap, "measured", None)
+    # cells that bear no foot of the strict grid (unknown, or known but not firm); None: unknown
+    out["loose"] = (unknown | ~np.isfinite(meas)) if (w.firm_only and meas is not None) else None
     if w.ignore_missing:
         out["field"] = np.where(unknown, np.nan, H)
         out["terrain"] = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=0.0)
@@ -295,6 +308,8 @@ def _update(previous: FootholdGrid, basis: dict, w: FootholdWeights) -> dict:
     R = _support_cells(w, basis["cell_m"])
     changed = (_differs(basis["field"], pb["field"]) | (basis["unknown"] != pb["unknown"])
                | _differs(basis["terrain"], pb["terrain"]))
+    if basis["loose"] is not None or pb["loose"] is not None:
+        changed |= _or_unknown(basis) != _or_unknown(pb)
     old = {"cost": previous.cost, "cost_relaxed": previous.cost_relaxed, "heights": previous.heights,
            "dil": previous.heights_dilated, "foot": previous.foot_heights, **previous.terms}
     if w.ignore_missing:
@@ -344,6 +359,11 @@ def _update(previous: FootholdGrid, basis: dict, w: FootholdWeights) -> dict:
     return out
 
 
+def _or_unknown(basis: dict) -> np.ndarray:
+    """The cells that bear no strict foothold: not firm (where the map says), or unknown."""
+    return basis["unknown"] if basis.get("loose") is None else basis["loose"]
+
+
 def _grow(mask: np.ndarray, r_cells: int, outside: bool = False) -> np.ndarray:
     """Cells within a (2 r + 1)² square of a True cell (rows, then columns)."""
     return _square(mask, r_cells, np.logical_or, outside)
@@ -370,6 +390,7 @@ def _uniform_outputs(height_m: float, w: FootholdWeights, cell_m: float, R: int)
     """Every output of a cell whose whole support is unknown at the same clearance height."""
     n = 4 * R + 1
     patch = {"field": np.full((n, n), height_m), "unknown": np.ones((n, n), bool),
+             "loose": None,
              "terrain": np.ones((n, n)), "cell_m": cell_m, "fill_hi": height_m}
     return {k: a[2 * R, 2 * R] for k, a in _features(patch, w, (slice(None), slice(None))).items()}
 
@@ -377,6 +398,7 @@ def _uniform_outputs(height_m: float, w: FootholdWeights, cell_m: float, R: int)
 def _features(basis: dict, w: FootholdWeights, win: tuple) -> dict:
     """Every output array of the grid over the window `win` of the basis (pure, local)."""
     Hc, unknown, terrain = basis["field"][win], basis["unknown"][win], basis["terrain"][win]
+    loose = basis["loose"][win] if basis.get("loose") is not None else None
     r = _radii(w, basis["cell_m"])
     c = basis["cell_m"]
     if w.ignore_missing:
@@ -398,7 +420,9 @@ def _features(basis: dict, w: FootholdWeights, win: tuple) -> dict:
     cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
             + w.edge * np.maximum(drop, 0.5 * rise))
     near_unknown = _disc_reduce(unknown.astype(float), r["foot"], np.maximum).astype(bool)
-    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | near_unknown
+    near_loose = near_unknown if loose is None else near_unknown | loose | (
+        _box_mean(loose.astype(float), r["foot"]) > 1.0 - w.firm_share + 1e-9)
+    bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | near_loose
     # Last resort when nothing passes: rims and drops up to about twice the limits, at a price.
     worse = (slope_foot > 2 * w.max_slope) | (drop > 1.7 * w.max_drop_m) | (
         rise > 1.5 * w.max_rise_m) | near_unknown

@@ -89,7 +89,7 @@ class OnboardMapSource:
         reading the previous snapshot keeps a consistent map."""
         self.snapshot = self._Snapshot(maps["heights"], self.spec.cell_m,
                                        tuple(self.spec.origin_xy), cost=maps["cost"],
-                                       upper_bound=maps["bound"],
+                                       upper_bound=maps["bound"], measured=maps["measured"],
                                        version=self.snapshot.version + 1)
         self.measured = maps["measured"]
         self.ready = True
@@ -102,6 +102,7 @@ class OnboardMapSource:
                                        upper_bound=None if s.upper_bound is None else np.array(s.upper_bound),
                                        version=s.version)
         self.measured = np.array(self.measured)
+        self.snapshot.measured = self.measured
 
 
 def pose_correction(T_corrected: np.ndarray, T_guess: np.ndarray, c_world: np.ndarray):
