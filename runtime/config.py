@@ -288,6 +288,8 @@ class PlannerConfig:
                              doc="terrain slope within the foot radius above which a foothold is a rim")
     max_drop_m: float = param(0.035, unit="m", lo=0.005, hi=0.2,
                               doc="a foothold with a drop larger than this within 2 cm is rejected")
+    firm_footholds: bool = param(True, doc="onboard: a foothold must be a firm (two-view) cell with "
+                                 "half of its foot square firm; filled cells only as a last resort")
 
 
 @dataclass(frozen=True)
