@@ -73,6 +73,10 @@ class CrawlParams:
     com_rate_min_shift_m: float = 0.005             # ... toward a next shift at least this long
     no_shift_climb_m: float = 0.01   # no shift when the body is there but for this much hip height
     com_arrive_rates_m_s: tuple = (0.25, 0.2, 0.15, 0.1)   # ... and a shift may end at these
+    # ... and, on rough ground (not the roughest), the swing's move after such a shift may run on
+    # toward its end instead of turning back (on smooth ground at its higher acceleration the
+    # faster arrivals left the measured margin short at lift-off and lost the 2 cm margin)
+    com_run_on: bool = True
     reach_speed_m_s: float = 0.08
     # lift-off also waits until the three stance feet have felt ground this long without a break
     stance_contact_s: float = 0.04
@@ -100,6 +104,7 @@ class CrawlParams:
     very_rough_height_m: float = 0.065
     very_rough_swing_s: float = 0.4
     very_rough_body_accel_m_s2: float = 0.6
+    very_rough_stride_m: float = 0.08   # the rough-ground stride before it was lengthened
 
     @property
     def seat_search_s(self) -> float:
@@ -212,6 +217,8 @@ class Crawl:
         self._shift_held: tuple | None = None  # (goal, t): a shift stopped for a lost foot
         self._held_shift_t = -math.inf          # start of the last shift that was held
         self._swing_move: BodyMove | None = None   # the coming swing's body move, from the shift's goal
+        self._run_on = False
+        self._brake: BodyMove | None = None        # the last brake _follow_body started
 
     # -- set-up ---------------------------------------------------------------------------------
     def warm(self) -> None:
@@ -263,7 +270,7 @@ class Crawl:
         """(stride, swing duration, body acceleration, shortest shift) for the terrain."""
         p = self.p
         if rough_m > p.very_rough_height_m:
-            return p.rough_stride_m, p.very_rough_swing_s, p.very_rough_body_accel_m_s2, p.rough_shift_s
+            return p.very_rough_stride_m, p.very_rough_swing_s, p.very_rough_body_accel_m_s2, p.rough_shift_s
         if rough_m > p.rough_height_m:
             return p.rough_stride_m, p.rough_swing_s, p.rough_body_accel_m_s2, p.rough_shift_s
         return p.stride_m, p.swing_s, p.body_accel_m_s2, p.shift_s
@@ -410,10 +417,12 @@ class Crawl:
             seq.update(t)
         elif ph == Phase.WAIT:
             self._follow_body(t)
-            self.load[seq.leg] = 0.0
             m = self._measured_margin(seq.leg)
             others = [j for j in range(N_LEGS) if j != seq.leg]
             grounded = bool((t - self._no_contact_t[others] >= p.stance_contact_s).all())
+            # the leg due to swing, still down, carries its share again while a stance foot has
+            # no ground (with the body moving on into the swing, three unloaded corners tip it)
+            self.load[seq.leg] = 0.0 if grounded else 1.0
             if not grounded:
                 self.contact_wait_ticks += 1
                 reflex = self._reflex_leg(others, t)
@@ -540,7 +549,8 @@ class Crawl:
         self.seq.begin_reflex(leg, t)
         # planned as if it were the leg's turn: with no stride, the hole struck off leaves a
         # hind foot little within reach behind it
-        self._submit_plan(index=self.seq.order.index(leg))
+        self._submit_plan(index=self.seq.order.index(leg),
+                          stride_m=self._gait_for(self.p.rough_height_m + 1e-6)[0])
 
     def _abort_swing(self, t: float) -> None:
         """The body tips toward the swing corner: put the swing foot down where it is, fast,
@@ -573,6 +583,7 @@ class Crawl:
             v = m.m1 / m.duration
             tau = max(0.02, 1.5 * math.hypot(v[0], v[1]) / self._accel)
             m = self.move = BodyMove(m.end, m.end + v * (0.5 * tau), m.t0 + m.duration, tau, v)
+            self._brake = m
         self.body_vec, self.body_rate = m.eval(t)
 
     def _start_step(self, t: float) -> None:
@@ -593,7 +604,11 @@ class Crawl:
             self._finish(t, f"planner: {plan.reason}")
             return
         self._plan = plan
-        self._stride, self._swing_s, self._accel, self._shift_s = self._gait_for(plan.rough_m)
+        # a reflex step (a stance foot re-placed out of the order) goes at the rough-ground gait
+        # at least: the fast smooth-ground gait tipped the body over a foot lost in a hole
+        rough = plan.rough_m if seq.reflex_leg is None else max(plan.rough_m, p.rough_height_m + 1e-6)
+        self._stride, self._swing_s, self._accel, self._shift_s = self._gait_for(rough)
+        self._run_on = p.com_run_on and p.rough_height_m < plan.rough_m <= p.very_rough_height_m
         self.seq.swing_s = self._swing_s
         step = plan.steps[0]
         leg = seq.leg
@@ -703,9 +718,13 @@ class Crawl:
             return                     # the body waits, still, for the lift-off (_start_swing)
         m = self._swing_move
         prev = self.move
-        if m is not None and np.array_equal(self.body_vec, m.start) and prev.finished(t):
+        # the shift ended this tick at the rate the planned move begins with (_follow_body has
+        # just started its brake, from the shift's end): the planned move takes over from it
+        braking = (m is not None and prev is self._brake and t - prev.t0 <= 0.004
+                   and np.array_equal(prev.start, m.start))
+        if m is not None and (braking or (np.array_equal(self.body_vec, m.start) and prev.finished(t))):
             # on from the shift's exact end (the tick after it), at the rate it ended with
-            t_end = prev.t0 + prev.duration
+            t_end = prev.t0 if braking else prev.t0 + prev.duration
             t0 = t_end if t - t_end <= 0.004 else t
         else:
             m = self._swing_body_move(self.body_vec, self.seq.leg, self._plan.steps[0].target,
@@ -765,6 +784,7 @@ class Crawl:
             end_com = np.asarray(self._step_target_com, float)
         com_now = b0[:2] + self._com_offset(b0)
         com_end_feet = com_now + self._com_gain_leg * (target[:2] - start[:2])
+        both = None
         if p.continuous_com and nxt is not None:
             # where this swing's and the next one's triangles overlap (both with the margin), the
             # nearest point of the overlap: the next swing then needs no shift at all
@@ -774,6 +794,8 @@ class Crawl:
                 both = bodymod.clip_convex(inner, inner_next)
                 if len(both) >= 3:
                     end_com = bodymod.nearest_in_polygon(com_end_feet, both)
+                else:
+                    both = None
         z_after, pitch_after, roll_after = self._pose_for(self._step_after)
         # with the swing foot at its target, where must the body be for the COM to be at end_com
         end_xy = self._body_for_com(end_com, com_end_feet, b0)
@@ -851,6 +873,21 @@ class Crawl:
                 m = BodyMove(b0, best.end, 0.0, T, v, v1)
                 if ok(m):
                     out.append(m)
+            if arrive_dir is not None and both is not None and self._run_on:
+                # or on along the shift's way without coming back: the move ends where a move
+                # from that rate to rest would (half its rate times its time on), the COM drawn
+                # back into the overlap of the two triangles, so the next swing still needs no
+                # shift. The shift may then arrive faster than a move that must turn back allows.
+                for v in p.com_arrive_rates_m_s:
+                    e = best.end.copy()
+                    e[:2] += arrive_dir[:2] * (0.5 * v * T)
+                    com_e = com_now + foot_com + (e[:2] - b0[:2]) * (1.0 - self._com_gain)
+                    com_e = bodymod.nearest_in_polygon(com_e, both)
+                    e[:2] = b0[:2] + (com_e - com_now - foot_com) / (1.0 - self._com_gain)
+                    m = BodyMove(b0, e, 0.0, T, arrive_dir * v, None)
+                    if ok(m):
+                        out.append(m)
+                        break
         return out
 
     def _body_for_com(self, com_target, com_now, b0=None) -> np.ndarray:
@@ -1007,4 +1044,6 @@ class Crawl:
             "plan_p50_s": float(np.nanmedian(pt)),
             "plan_max_s": float(np.nanmax(pt)),
             "plans": len(self.plan_times_s),
+            "phase_time_s": {k: round(v, 4) for k, v in self.seq.phase_time_s.items()},
+            "load_extra_s": round(self.seq.load_extra_s, 4),
         }

@@ -68,6 +68,10 @@ class Sequencer:
         self.reflex_leg: int | None = None   # a stance leg stepping out of the order
         self.reflex_steps = 0
         self._last_leg: int | None = None    # the leg that touched down last
+        # where a step's time goes: seconds spent in each phase once walking (phase value ->
+        # s), and in LOAD beyond the load ramp (held for a plan, a map or a foot's ground)
+        self.phase_time_s: dict[str, float] = {}
+        self.load_extra_s = 0.0
 
     # -- queries ------------------------------------------------------------------------------
     @property
@@ -107,6 +111,12 @@ class Sequencer:
 
     # -- transitions ----------------------------------------------------------------------------
     def _enter(self, phase: Phase, t_s: float) -> None:
+        if self.phase not in (Phase.STAND, Phase.STOP):
+            dt = t_s - self.t_phase
+            key = self.phase.value
+            self.phase_time_s[key] = self.phase_time_s.get(key, 0.0) + dt
+            if self.phase == Phase.LOAD:
+                self.load_extra_s += max(0.0, dt - self.unload_s)
         self.phase = phase
         self.t_phase = t_s
 

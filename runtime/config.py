@@ -296,11 +296,11 @@ class GaitConfig:
                              doc="static crawl swing order (a permutation of FL FR HL HR)")
     swing_s: float = param(0.25, unit="s", lo=0.05, hi=5.0, doc="swing duration")
     shift_s: float = param(0.1, unit="s", lo=0.01, hi=5.0, doc="shortest COG shift before a swing")
-    stride_m: float = param(0.12, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
+    stride_m: float = param(0.15, unit="m", lo=0.0, hi=0.2, doc="nominal stride length")
     body_height_m: float = param(0.14, unit="m", lo=0.06, hi=0.2,
                                  doc="nominal hip height above the terrain under the feet")
     step_height_m: float = param(0.03, unit="m", lo=0.005, hi=0.12, doc="swing clearance")
-    load_s: float = param(0.03, unit="s", lo=0.01, hi=2.0,
+    load_s: float = param(0.02, unit="s", lo=0.01, hi=2.0,
                           doc="a foot's load ramps on after touch-down and off before lift-off")
     body_speed_m_s: float = param(0.3, unit="m/s", lo=0.01, hi=1.0,
                                   doc="COG shifts are at most this fast on average")
@@ -312,11 +312,11 @@ class GaitConfig:
                                doc="longest wait for the COM margin before the crawl stops")
     reach_depth_m: float = param(0.04, unit="m", lo=0.0, hi=0.1,
                                  doc="a late touch-down lowers the foot at most this far below its target")
-    body_accel_m_s2: float = param(1.5, unit="m/s²", lo=0.05, hi=10.0,
+    body_accel_m_s2: float = param(2.0, unit="m/s²", lo=0.05, hi=10.0,
                                    doc="peak body acceleration of a COG move (the feet push it by friction)")
     rough_height_m: float = param(0.025, unit="m", lo=0.0, hi=0.5,
                                   doc="terrain height span around the robot above which it steps as on rough ground")
-    rough_stride_m: float = param(0.08, unit="m", lo=0.0, hi=0.2, doc="stride on rough ground")
+    rough_stride_m: float = param(0.12, unit="m", lo=0.0, hi=0.2, doc="stride on rough ground")
     rough_swing_s: float = param(0.3, unit="s", lo=0.05, hi=5.0, doc="swing duration on rough ground")
     rough_body_accel_m_s2: float = param(1.0, unit="m/s²", lo=0.05, hi=10.0,
                                          doc="peak body acceleration on rough ground")

@@ -68,17 +68,21 @@ def test_a_stance_foot_whose_ground_is_removed_is_re_placed_and_the_crawl_goes_o
     def hole(terrain, xy):
         return _lowered(terrain, lambda X, Y: (X - xy[0]) ** 2 + (Y - xy[1]) ** 2 <= 0.04 ** 2, 0.08)
     unload = []        # the reflex leg's load share while it unloads for its swing over the hole
+    held = []          # per held shift: was a foot other than the reflex leg without ground
 
     def watch(t_s, crawl):
         if crawl.seq.reflex_leg is not None and crawl.phase == "unload":
             unload.append(float(crawl.load[crawl.seq.reflex_leg]))
+        if crawl.shifts_held > len(held):
+            others = [j for j in range(4) if j != crawl.seq.leg]
+            held.append(bool(crawl._lost[others].any()))
     s, (leg, p0, t_fault, *_) = _fault_run(hole, phase="unload", watch=watch)
     c = s["crossing"]
     ctl = c["controller"]
     assert c["success"], c["reason"]
     assert ctl["reflex_steps"] == 1
     assert unload and max(unload) == 0.0        # nothing under it to carry weight
-    assert ctl["shifts_held"] == 0              # its own lost ground does not hold its shift
+    assert ctl["shifts_held"] == len(held) and all(held)   # its own lost ground holds no shift
     assert ctl["lost_stance_feet"] >= 1
     assert c["max_tilt_deg"] < 12.0
     assert s["safety"]["mode"] == "run"

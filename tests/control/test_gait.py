@@ -86,3 +86,26 @@ def test_a_reflex_step_goes_out_of_the_order_and_the_order_resumes():
     seq.update(0.74, contact=True)
     assert seq.phase == Phase.LOAD and seq.last_leg == 1 and seq.reflex_leg is None
     assert seq.leg == 3 and seq.index == 0 and seq.steps == 1 and seq.reflex_steps == 1
+
+
+def test_the_time_budget_adds_up_per_phase():
+    # 8 steps of load 0.1 + shift 0.3 + unload 0.1 + swing until contact at 0.35 s (the swing's
+    # early touch-down): where the walk's time went, phase by phase, and nothing lost between
+    seq = Sequencer(("HR", "FR", "HL", "FL"), unload_s=0.1, swing_s=0.4, wait_max_s=1.0,
+                    reach_max_s=0.5)
+    seq._enter(Phase.LOAD, 0.0)
+    t, dt = 0.0, 0.002
+    while seq.steps < 8:
+        if seq.ready_for_step(t):
+            seq.begin_step(t, 0.3)
+        seq.update(t, margin_ok=True, contact=seq.swinging and seq.elapsed(t) > 0.35 - 1e-9,
+                   swing_descending=True)
+        t += dt
+    b = seq.phase_time_s
+    assert sum(b.values()) == pytest.approx(t - dt - seq.elapsed(t - dt), abs=1e-9)
+    assert b["shift"] == pytest.approx(8 * 0.3, abs=8 * dt)
+    assert b["unload"] == pytest.approx(8 * 0.1, abs=8 * dt)
+    assert b["swing"] == pytest.approx(8 * 0.35, abs=8 * dt)
+    assert b["load"] == pytest.approx(7 * 0.1 + 0.1, abs=8 * dt)
+    assert seq.load_extra_s < 8 * dt                 # never held beyond its ramp
+    assert b.get("reach", 0.0) == 0.0 and b["wait"] < 8 * dt
