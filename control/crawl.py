@@ -77,6 +77,7 @@ class CrawlParams:
     # toward its end instead of turning back (on smooth ground at its higher acceleration the
     # faster arrivals left the measured margin short at lift-off and lost the 2 cm margin)
     com_run_on: bool = True
+    com_run_on_rates_m_s: tuple = (0.15, 0.1)
     reach_speed_m_s: float = 0.08
     # lift-off also waits until the three stance feet have felt ground this long without a break
     stance_contact_s: float = 0.04
@@ -218,6 +219,7 @@ class Crawl:
         self._held_shift_t = -math.inf          # start of the last shift that was held
         self._swing_move: BodyMove | None = None   # the coming swing's body move, from the shift's goal
         self._run_on = False
+        self.run_on_moves = 0
         self._brake: BodyMove | None = None        # the last brake _follow_body started
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -673,6 +675,8 @@ class Crawl:
             if best is None or dur < best[0] - 1e-9:
                 best = (dur, m, v_goal)
         dur, self._swing_move, v_goal = best
+        if not np.array_equal(self._swing_move.end, options[0].end):
+            self.run_on_moves += 1         # the shift arrives fast; the body runs on, not back
         self.move = BodyMove(self.body_vec, goal, t, dur, v_now, v_goal)
         seq.begin_step(t, dur)
 
@@ -878,7 +882,7 @@ class Crawl:
                 # from that rate to rest would (half its rate times its time on), the COM drawn
                 # back into the overlap of the two triangles, so the next swing still needs no
                 # shift. The shift may then arrive faster than a move that must turn back allows.
-                for v in p.com_arrive_rates_m_s:
+                for v in p.com_run_on_rates_m_s:
                     e = best.end.copy()
                     e[:2] += arrive_dir[:2] * (0.5 * v * T)
                     com_e = com_now + foot_com + (e[:2] - b0[:2]) * (1.0 - self._com_gain)
@@ -1044,6 +1048,7 @@ class Crawl:
             "plan_p50_s": float(np.nanmedian(pt)),
             "plan_max_s": float(np.nanmax(pt)),
             "plans": len(self.plan_times_s),
+            "run_on_moves": self.run_on_moves,
             "phase_time_s": {k: round(v, 4) for k, v in self.seq.phase_time_s.items()},
             "load_extra_s": round(self.seq.load_extra_s, 4),
         }

@@ -37,3 +37,25 @@ def test_a_triangle_too_small_for_the_buffer_steps_with_the_bare_margin():
     assert c["distance_m"] >= 0.20
     assert c["controller"]["margin_buffer_waived"] == c["steps"] > 4
     assert c["min_stability_margin_m"] > 0.012      # the bare 2 cm, less tracking error
+
+
+def test_on_rough_ground_the_body_runs_on_after_a_fast_shift_and_keeps_the_margin():
+    # flat ground walked in the rough-ground gait (every step's terrain counts as rough): the
+    # diagonal shifts arrive at a rate and the swing's move runs on into the next overlap
+    # instead of turning back; the true COM keeps the 2 cm margin on every single-swing tick
+    import dataclasses
+    cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
+                          planner__goal_x_m=0.3)
+    seen = []
+
+    def hook(t_s, crawl, onboard):
+        if not seen:
+            crawl.p = dataclasses.replace(crawl.p, rough_height_m=-1.0)
+            seen.append(crawl)
+    s = run_crossing(cfg, duration_s=20.0, hook=hook)
+    c = s["crossing"]
+    assert c["success"], c["reason"]
+    assert c["controller"]["run_on_moves"] >= 2
+    assert c["swing_ticks_below_margin_frac"] == 0.0
+    assert c["min_stability_margin_m"] >= 0.02
+    assert c["controller"]["lift_off_timeouts"] == 0
