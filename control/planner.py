@@ -29,7 +29,7 @@ RELAXED_BELLY_CLEARANCE_M = 0.008
 
 @dataclass(frozen=True)
 class PlannerParams:
-    stride_m: float = 0.12
+    stride_m: float = 0.15
     horizon_steps: int = 4
     search_radius_m: float = 0.04
     candidate_step_m: float = 0.005

@@ -39,7 +39,8 @@ def test_planner_avoids_a_hand_made_crack():
 
 def test_planner_steps_follow_the_order_and_advance():
     H, cell, origin = _flat()
-    planner = FootstepPlanner(PlannerParams(horizon_steps=4), ORDER)
+    # a 12 cm stride: from the standing stance a 15 cm one reaches two steps ahead, not four
+    planner = FootstepPlanner(PlannerParams(horizon_steps=4, stride_m=0.12), ORDER)
     plan = planner.plan(foothold_grid(MapSnapshot(H, cell, origin)), _stand_feet(), 0)
     assert [s.leg for s in plan.steps] == list(ORDER)
     feet = _stand_feet()
