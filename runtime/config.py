@@ -300,7 +300,7 @@ class GaitConfig:
     body_height_m: float = param(0.14, unit="m", lo=0.06, hi=0.2,
                                  doc="nominal hip height above the terrain under the feet")
     step_height_m: float = param(0.03, unit="m", lo=0.005, hi=0.12, doc="swing clearance")
-    load_s: float = param(0.02, unit="s", lo=0.01, hi=2.0,
+    load_s: float = param(0.03, unit="s", lo=0.01, hi=2.0,
                           doc="a foot's load ramps on after touch-down and off before lift-off")
     body_speed_m_s: float = param(0.3, unit="m/s", lo=0.01, hi=1.0,
                                   doc="COG shifts are at most this fast on average")
