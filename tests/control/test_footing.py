@@ -132,8 +132,10 @@ def test_a_stance_foot_that_leaves_its_hold_standing_still_is_re_placed():
     c = s["crossing"]
     ctl = c["controller"]
     assert c["success"], c["reason"]
-    assert ctl["unsteady_replaced"] == 1
-    assert ctl["reflex_steps"] == 1
+    # (with the fast smooth-ground gait another foot can leave its hold in the reflex's own
+    # shift, and is re-placed in turn)
+    assert 1 <= ctl["unsteady_replaced"] <= 2
+    assert ctl["reflex_steps"] == ctl["unsteady_replaced"]
     assert ctl["lost_stance_feet"] >= 1
     x, y, r = holes[0]
     assert r == 0.02 and math.hypot(x - p0[0], y - p0[1]) < 0.01   # where it had stood
