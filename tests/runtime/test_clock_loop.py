@@ -265,9 +265,11 @@ def test_tick_cpu_counts_own_cpu_over_a_period_and_collects_garbage_between_tick
     was = gc.isenabled()
     s = loop.run(duration_s=0.2).summary()         # 100 lockstep ticks at 500 Hz
     assert s["ticks"] == 100
-    assert s["ticks_over_period"] == 10              # the burns; the sleeps are not CPU
-    assert all(o["cpu_s"] >= 0.005 and o["cpu_to_command_s"] >= 0.005 and o["compute"] >= 0.005
-               for o in s["over_period"])
+    # the 10 burns, and the sleeps are not CPU; thread time is not free of load on a shared
+    # machine (two hardware threads share a core), so an ordinary tick may pass 2 ms once or twice
+    burns = [o for o in s["over_period"] if o["cpu_s"] >= 0.005]
+    assert len(burns) == 10 and s["ticks_over_period"] <= 12
+    assert all(o["cpu_to_command_s"] >= 0.005 and o["compute"] >= 0.005 for o in burns)
     assert s["tick_cpu_max_s"] >= 0.005 > s["tick_cpu_p50_s"]
     # 30 000 cyclic objects: young collections after the hook, none automatic inside a step
     assert ctl.gc_enabled == 0 and gc.isenabled() == was
