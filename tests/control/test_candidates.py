@@ -12,8 +12,9 @@ ORDER = (3, 1, 2, 0)      # HR FR HL FL
 STAND = np.array([[0.1, 0.075, 0.0], [0.1, -0.075, 0.0], [-0.1, 0.075, 0.0], [-0.1, -0.075, 0.0]])
 
 
-def _rocks(seed, n_rocks=70, h_max=0.11):
-    """Blobs up to h_max on flat ground (cells 5 mm), tall enough that bodies pitch and roll."""
+def _rocks(seed, n_rocks=70, h_max=0.11, unknown=0.0):
+    """Blobs up to h_max on flat ground (cells 5 mm), tall enough that bodies pitch and roll; a
+    share `unknown` of the cells left unknown."""
     rng = np.random.default_rng(seed)
     nx, ny, cell = 160, 100, 0.005
     X, Y = np.meshgrid(np.arange(nx) * cell - 0.3, np.arange(ny) * cell - 0.25, indexing="ij")
@@ -22,6 +23,8 @@ def _rocks(seed, n_rocks=70, h_max=0.11):
         cx, cy = rng.uniform(-0.3, 0.5), rng.uniform(-0.25, 0.25)
         r, h = rng.uniform(0.02, 0.06), rng.uniform(0.02, h_max)
         H = np.maximum(H, h * np.clip(1 - ((X - cx) ** 2 + (Y - cy) ** 2) / r ** 2, 0, None))
+    if unknown:
+        H[rng.random(H.shape) < unknown] = np.nan
     return foothold_grid(MapSnapshot(H, cell, (-0.3, -0.25), version=seed))
 
 

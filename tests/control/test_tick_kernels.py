@@ -3,26 +3,12 @@ per-leg / per-shift reference loops it replaced, bit for bit (the crawl's comman
 import numpy as np
 import pytest
 
-from control.footholds import MapSnapshot, foothold_grid
 from control.planner import FootstepPlanner, PlannerParams
 from control.planner import warmup as planner_warmup
+from test_candidates import _rocks         # the same rock fields the candidate kernels are held to
 
 ORDER = (3, 1, 2, 0)
 STAND = np.array([[0.1, 0.075, 0.0], [0.1, -0.075, 0.0], [-0.1, 0.075, 0.0], [-0.1, -0.075, 0.0]])
-
-
-def _rocks(seed, n_rocks=70, h_max=0.11, unknown=0.0):
-    rng = np.random.default_rng(seed)
-    nx, ny, cell = 160, 100, 0.005
-    X, Y = np.meshgrid(np.arange(nx) * cell - 0.3, np.arange(ny) * cell - 0.25, indexing="ij")
-    H = np.zeros((nx, ny))
-    for _ in range(n_rocks):
-        cx, cy = rng.uniform(-0.3, 0.5), rng.uniform(-0.25, 0.25)
-        r, h = rng.uniform(0.02, 0.06), rng.uniform(0.02, h_max)
-        H = np.maximum(H, h * np.clip(1 - ((X - cx) ** 2 + (Y - cy) ** 2) / r ** 2, 0, None))
-    if unknown:
-        H[rng.random(H.shape) < unknown] = np.nan
-    return foothold_grid(MapSnapshot(H, cell, (-0.3, -0.25), version=seed))
 
 
 @pytest.fixture(scope="module")
