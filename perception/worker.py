@@ -111,7 +111,8 @@ class OnboardPipeline:
                  window: int = 9, samples: int = 100, seed: int = 0, order: str = "priority",
                  margin_m: float = 0.06, mapper_params=None, cloud_params=None,
                  stereo_params=None, initial_map: dict | None = None, learn_odometry: bool = False,
-                 visual_odometry: bool = False, fill_reach_m: float = 0.0):
+                 visual_odometry: bool = False, fill_reach_m: float = 0.0,
+                 min_count: int = 3):
         from perception.clouds import CloudParams
         from perception.heightmap import HeightMap, MapperParams, TerrainMapper
 
@@ -125,7 +126,8 @@ class OnboardPipeline:
         self.margin_cells = int(round(margin_m / map_spec.cell_m))
         self.cloud_params = cloud_params or CloudParams()
         self.stereo_params = stereo_params
-        self.map = HeightMap(tuple(map_spec.shape), tuple(map_spec.origin_xy), map_spec.cell_m)
+        self.map = HeightMap(tuple(map_spec.shape), tuple(map_spec.origin_xy), map_spec.cell_m,
+                             min_count=min_count)
         self.mapper = TerrainMapper(self.map, mapper_params or MapperParams())
         self.heights = np.full(map_spec.shape, np.nan)
         self.cost = np.full(map_spec.shape, np.nan)

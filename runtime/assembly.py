@@ -241,7 +241,8 @@ def pipeline_kwargs(cfg: config.Config, library: Path | None) -> dict:
                 window=f.window, samples=f.samples, seed=f.seed, order=f.order,
                 mapper_params=mapper_params(cfg), cloud_params=cloud_params(cfg),
                 stereo_params=stereo_params(cfg), learn_odometry=cfg.perception.learn_odometry,
-                visual_odometry=cfg.perception.visual_odometry, fill_reach_m=f.reach_m)
+                visual_odometry=cfg.perception.visual_odometry, fill_reach_m=f.reach_m,
+                min_count=cfg.perception.map_min_count)
 
 
 # -- the robot's stack ----------------------------------------------------------------------------

@@ -98,6 +98,16 @@ def test_the_no_fill_ablation_leaves_unknown_cells_out_of_the_foothold_features(
     assert assembly.foothold_weights(config.override(CFG, perception__mode="no-fill")).ignore_missing
 
 
+def test_the_robots_map_counts_frames_as_configured():
+    from perception.worker import OnboardPipeline
+    from runtime.perception_proc import MapSpec
+    kw = assembly.pipeline_kwargs(config.override(CFG, perception__map_min_count=5), None)
+    assert kw["min_count"] == 5
+    kw = {**kw, "fill": False}
+    assert OnboardPipeline(MapSpec((40, 40), 0.01, (0.0, 0.0)), **kw).map.min_count == 5
+    assert assembly.pipeline_kwargs(CFG, None)["min_count"] == CFG.perception.map_min_count
+
+
 def _keyword_defaults(fn) -> dict:
     return {n: p.default for n, p in inspect.signature(fn).parameters.items()
             if p.default is not inspect.Parameter.empty}
