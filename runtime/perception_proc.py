@@ -4,7 +4,10 @@ The control loop hands a frame to a separate (spawned) process and gets maps and
 correction back, without pickling images: frames go through one shared-memory frame slot (a
 camera may render straight into it), maps come back through three result slots, and only small
 metadata travels on queues. The loop never blocks on the worker in wall-clock mode (`poll`); in
-lockstep it waits for a frame's result at capture time + latency budget (`wait`). A worker that
+lockstep it waits for a frame's result at capture time + latency budget (`wait`). A receiver
+thread takes each result off the process queue (reading and unpickling the records: a
+millisecond of CPU and up to several of wall time while the worker is still writing), so the
+loop only picks up results already received. A worker that
 dies or stops beating its heartbeat is detected (`health`) and can be restarted; the shared
 memory survives it.
 
@@ -20,6 +23,7 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import threading
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -205,6 +209,33 @@ class PerceptionWorker:
                   self._outbox, self._heartbeat, self._ready, self.nice, self._initial_slot, self.cpus))
         self._proc.start()
         self.in_flight = None
+        self._start_receiver()
+
+    def _start_receiver(self) -> None:
+        # one receiver per process: a restart gets a new queue pair, thread and inbox, so nothing
+        # the old process sent reaches the new generation
+        stop, outbox, received = threading.Event(), self._outbox, queue.SimpleQueue()
+
+        def receive() -> None:
+            while not stop.is_set():
+                try:
+                    item = outbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                except (EOFError, OSError, ValueError):      # the queue closed under us
+                    return
+                received.put(item)
+
+        self._received, self._rx_stop = received, stop
+        self._rx_thread = threading.Thread(target=receive, name="rockstep-perception-rx",
+                                           daemon=True)
+        self._rx_thread.start()
+
+    def _stop_receiver(self) -> None:
+        if getattr(self, "_rx_thread", None) is not None:
+            self._rx_stop.set()
+            self._rx_thread.join(1.0)
+            self._rx_thread = None
 
     def start(self) -> "PerceptionWorker":
         """Start the process and wait until its pipeline is warm."""
@@ -219,6 +250,7 @@ class PerceptionWorker:
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)
+        self._stop_receiver()
 
     def restart(self, wait: bool = True, resume: bool = False) -> None:
         """Kill and start again. wait=False returns at once (a real-time loop must not stall for
@@ -341,7 +373,7 @@ class PerceptionWorker:
     def poll(self) -> Result | None:
         """Newest finished result, never blocking."""
         try:
-            return self._take(self._outbox.get_nowait())
+            return self._take(self._received.get_nowait())
         except queue.Empty:
             return None
 
@@ -352,7 +384,7 @@ class PerceptionWorker:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                return self._take(self._outbox.get(timeout=0.05))
+                return self._take(self._received.get(timeout=0.05))
             except queue.Empty:
                 if time.monotonic() > deadline or self.health() != "ok":
                     return None
