@@ -20,21 +20,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from perception.stereo import CalibrationError, StereoCalibration
+from perception.stereo import CalibrationError, StereoCalibration, open_file_storage
 
 ROS_MODELS = {5: "plumb_bob", 8: "rational_polynomial"}
-
-
-def _open(path: Path):
-    if not path.is_file():
-        raise CalibrationError(f"{path}: no such calibration file")
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as e:
-        raise CalibrationError(f"{path}: not a readable YAML calibration file ({e})") from None
-    if not fs.isOpened():
-        raise CalibrationError(f"{path}: not a readable YAML calibration file")
-    return fs
 
 
 def _keys(fs) -> set:
@@ -123,7 +111,7 @@ def load_calibration(path: str | Path,
                                    "stereo_calibration.yaml, OpenCV stereo_calib's intrinsics.yml "
                                    "+ extrinsics.yml, or ROS camera_info left.yaml + right.yaml)")
         p = found
-    fs = _open(p)
+    fs = open_file_storage(p)
     try:
         keys = _keys(fs)
     finally:
@@ -140,7 +128,7 @@ def load_calibration(path: str | Path,
 
 
 def _load_own(p: Path, image_size) -> StereoCalibration:
-    fs = _open(p)
+    fs = open_file_storage(p)
     try:
         values = {k: _mat(fs, p, k) for k in ("K1", "D1", "K2", "D2", "R", "T")}
         size = _size(fs, p)
@@ -158,7 +146,7 @@ def load_stereo_calib(path: str | Path, image_size=None) -> StereoCalibration:
     """OpenCV's stereo_calib sample output: intrinsics.yml (M1 D1 M2 D2) and extrinsics.yml
     (R T); `path` is either, the other is found beside it."""
     p = Path(path)
-    fs = _open(p)
+    fs = open_file_storage(p)
     try:
         is_intr = "M1" in _keys(fs)
     finally:
@@ -175,7 +163,7 @@ def load_stereo_calib(path: str | Path, image_size=None) -> StereoCalibration:
     intr, extr = (p, other) if is_intr else (other, p)
     values = {}
     for f, keys in ((intr, ("M1", "D1", "M2", "D2")), (extr, ("R", "T"))):
-        fs = _open(f)
+        fs = open_file_storage(f)
         try:
             got = {k: _mat(fs, f, k) for k in keys}
             size = _size(fs, f) if f is intr else None
@@ -191,7 +179,7 @@ def load_stereo_calib(path: str | Path, image_size=None) -> StereoCalibration:
 
 
 def _read_camera_info(p: Path) -> dict:
-    fs = _open(p)
+    fs = open_file_storage(p)
     try:
         out = {k: _mat(fs, p, k) for k in ("camera_matrix", "distortion_coefficients",
                                             "rectification_matrix", "projection_matrix")}

@@ -28,6 +28,20 @@ class CalibrationError(ValueError):
     """A stereo calibration file is missing keys or holds inconsistent values."""
 
 
+def open_file_storage(path: Path):
+    """An OpenCV FileStorage opened for reading, or a CalibrationError naming the file and why."""
+    if not path.is_file():
+        raise CalibrationError(f"{path}: no such calibration file")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as e:
+        # OpenCV's parser error surfaces as cv2.error or, from the constructor, SystemError
+        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage YAML ({e})") from None
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: not an OpenCV FileStorage file")
+    return fs
+
+
 @dataclass
 class StereoCalibration:
     K1: np.ndarray
@@ -103,16 +117,8 @@ class StereoCalibration:
     @classmethod
     def load(cls, path: str | Path) -> "StereoCalibration":
         p = Path(path)
-        if not p.is_file():
-            raise CalibrationError(f"{p}: no such calibration file")
+        fs = open_file_storage(p)
         try:
-            fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-        except (cv2.error, SystemError) as e:
-            # OpenCV's parser error surfaces as cv2.error or, from the constructor, SystemError
-            raise CalibrationError(f"{p}: not a readable OpenCV FileStorage YAML ({e})") from None
-        try:
-            if not fs.isOpened():
-                raise CalibrationError(f"{p}: not an OpenCV FileStorage file")
             values = {}
             missing = []
             for k in MATRIX_KEYS:
