@@ -47,10 +47,10 @@ CRAWL_PARAMS: dict[str, Source] = {
     "body_height_m": "gait.body_height_m", "stand_s": "control.stand_s", "swing_s": "gait.swing_s",
     "shift_s": "gait.shift_s", "load_s": "gait.load_s", "body_speed_m_s": "gait.body_speed_m_s",
     "climb_speed_m_s": "gait.climb_speed_m_s", "body_accel_m_s2": "gait.body_accel_m_s2",
-    "step_clearance_m": "gait.step_height_m", "wait_max_s": "gait.lift_wait_s",
+    "step_height_m": "gait.step_height_m", "lift_wait_s": "gait.lift_wait_s",
     "lift_margin_frac": "gait.lift_margin_frac", "reach_depth_m": "gait.reach_depth_m",
     "max_roll_rad": _radians("gait.max_roll_deg"), "goal_x_m": "planner.goal_x_m",
-    "margin_m": "planner.stability_margin_m", "stride_m": "gait.stride_m",
+    "stability_margin_m": "planner.stability_margin_m", "stride_m": "gait.stride_m",
     "rough_height_m": "gait.rough_height_m", "rough_stride_m": "gait.rough_stride_m",
     "rough_swing_s": "gait.rough_swing_s", "rough_body_accel_m_s2": "gait.rough_body_accel_m_s2",
     "rough_shift_s": "gait.rough_shift_s",
@@ -110,7 +110,7 @@ MAPPER_PARAMS: dict[str, Source] = {
 
 
 def crawl_params(cfg: config.Config):
-    from control.crawl import CrawlParams
+    from control.crawl_params import CrawlParams
     return adapt(CrawlParams, CRAWL_PARAMS, cfg)
 
 

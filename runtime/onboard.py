@@ -124,7 +124,11 @@ class OnboardPerception:
     """The capture scheduler, the camera capture and the perception worker, driven per tick.
 
     `pipeline` holds the worker pipeline's keyword arguments (runtime.assembly.pipeline_kwargs);
-    `capture` is a capture source (runtime.capture protocol); None grabs `camera` inline."""
+    `capture` is a capture source (runtime.capture protocol); None grabs `camera` inline.
+    `controller` is the crawl, used only through its runtime interface (control.crawl.Crawl):
+    `stable` (when to capture), `walking`, `pose_estimate()` (a frame's pose guess),
+    `standing_feet(pose)` (the first map's footprint prior), `correct_pose(...)` and
+    `calibrate_odometry(...)` (the map registration's results)."""
 
     def __init__(self, cfg: Config, camera, controller, map_source: OnboardMapSource,
                  lockstep: bool, pipeline: dict, hang_timeout_s: float = 2.0,
@@ -235,7 +239,7 @@ class OnboardPerception:
             return
         prior = None
         if not self._prior_sent:
-            feet = self.ctl.stand_feet @ guess[:3, :3].T + guess[:3, 3]
+            feet = self.ctl.standing_feet(guess)
             prior = OnboardMapSource.footprint_prior(self.maps.spec, feet)
         self.scheduler.captured(t_s)
         self._capturing = (t_s, guess, wall0, prior)
@@ -302,14 +306,12 @@ class OnboardPerception:
             why = str(res.stats.get("reason", "?")).split(" (")[0]
             self.reject_reasons[why] = self.reject_reasons.get(why, 0) + 1
         else:
-            est = getattr(self.ctl, "est", None)
-            if est is not None:
-                shift, yaw = pose_correction(res.pose, guess, est.pos.copy())
-                est.correct(shift, yaw, t_s)
+            if self.ctl.walking:
+                shift, yaw = pose_correction(res.pose, guess, self.ctl.pose_estimate()[:3, 3].copy())
+                self.ctl.correct_pose(shift, yaw, t_s)
                 self.corrections.append({"t_s": t_s, "shift_m": shift.tolist(), "yaw_rad": yaw})
-        est = getattr(self.ctl, "est", None)
-        if est is not None and "odom_scale" in res.stats:
-            est.set_calibration(res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_per_s"])
+        if "odom_scale" in res.stats and self.ctl.calibrate_odometry(
+                res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_per_s"]):
             self.odom_scale = (res.stats["odom_scale"], res.stats["odom_yaw_rate_rad_per_s"])
         self.maps.update(res.maps)
         if self.telemetry is not None:

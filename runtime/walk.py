@@ -89,7 +89,7 @@ class WalkThenSit:
 
     def _settled(self, state, t_s: float) -> bool:
         c = self.crawl
-        if c.est is None or c.phase == "stop":
+        if not c.walking or c.phase == "stop":
             return True
         if not (c.phase == "load" and c.stable):
             self._held_since = None
@@ -107,7 +107,7 @@ class WalkThenSit:
             if self._t_request is None:
                 self._t_request = t_s
                 self.gate.closed = True
-                self.stop_phase, self.steps_at_stop = self.crawl.phase, self.crawl.seq.steps
+                self.stop_phase, self.steps_at_stop = self.crawl.phase, self.crawl.steps
                 log.info("stop requested while %s: finishing the step, settling on four feet",
                          self.crawl.phase)
             if self._settled(state, t_s) and self._last_q is not None:
@@ -126,7 +126,7 @@ class WalkThenSit:
         to[:, 2] = feet[:, 2] + (self.sit.rest_feet[:, 2].max() - feet[:, 2].max())
         self.sit.sit_from(feet, to)
         self._sitting = True
-        self.steps_at_sit = self.crawl.seq.steps
+        self.steps_at_sit = self.crawl.steps
         self.contacts_at_sit = [bool(c) for c in state.foot_contact]
         self.settle_s = t_s - self._t_request
         log.info("settled after %.2f s (%d steps since the stop request, feet in contact %s): "
@@ -134,12 +134,12 @@ class WalkThenSit:
                  self.contacts_at_sit)
 
     def report(self) -> dict:
-        return {"steps": self.crawl.seq.steps, "stop_phase": self.stop_phase,
+        return {"steps": self.crawl.steps, "stop_phase": self.stop_phase,
                 "steps_at_stop": self.steps_at_stop, "steps_at_sit": self.steps_at_sit,
                 "contacts_at_sit": self.contacts_at_sit, "settle_s": self.settle_s,
                 "crawl_stop_reason": self.crawl.stop_reason,
                 "reached_goal_estimate": self.crawl.reached_goal,
-                "estimated_x_m": float(self.crawl.est.pos[0]) if self.crawl.est is not None else 0.0}
+                "estimated_x_m": float(self.crawl.pose_estimate()[0, 3]) if self.crawl.walking else 0.0}
 
 
 class Walk:
@@ -167,13 +167,12 @@ class Walk:
 
     def pose_fields(self) -> dict:
         """The estimate for a tick record, as a crossing logs it (docs/telemetry.md); copies."""
-        crawl, est = self.crawl, self.crawl.est
-        if est is None:
+        crawl = self.crawl
+        if not crawl.walking:
             return {}
-        swinging = crawl.swing is not None and crawl.phase in ("swing", "reach")
-        return {"est_pos": est.pos.copy(), "est_R": est.R.copy(), "feet": est.feet_world.copy(),
-                "stance": crawl.seq.stance_mask().copy(),
-                "foothold": crawl.swing.target.copy() if swinging else None}
+        T = crawl.pose_estimate()
+        return {"est_pos": T[:3, 3].copy(), "est_R": T[:3, :3].copy(), "feet": crawl.feet_estimate(),
+                "stance": crawl.stance_mask().copy(), "foothold": crawl.swing_target}
 
     def report(self) -> dict:
         out = self.controller.report()

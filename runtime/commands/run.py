@@ -466,32 +466,32 @@ def run_crossing(cfg: config.Config, duration_s: float | None = None, terrain=No
                 stack.planner_thread.poll()
             if hook is not None and state is not None:
                 hook(state.t_s, crawl, onboard)
-            if i % 50 == 0 and crawl.est is not None:
+            if i % 50 == 0 and crawl.walking:
                 # evaluation only: the estimate beside the true path (Fig. 10)
-                path_est.append(crawl.est.pos.copy())
+                path_est.append(crawl.pose_estimate()[:3, 3].copy())
                 path_true.append(world.base_pose().pos)
                 if ahead is not None:
                     R = world.base_pose().matrix
                     ahead(map_source, path_true[-1], float(np.arctan2(R[1, 0], R[0, 0])))
             if telemetry is not None and i % 10 == 0 and state is not None:
                 k = (loop.stats.n - 1) % loop.stats.capacity
-                swinging = crawl.swing is not None and crawl.phase in ("swing", "reach")
+                T = crawl.pose_estimate() if crawl.walking else None
                 true = world.base_pose()
                 telemetry.put("tick", state.t_s, phase=crawl.phase,
                               lateness_s=float(loop.stats.lateness_s[k]),
                               compute_s=float(loop.stats.compute_s[k]),
-                              est_pos=crawl.est.pos.copy() if crawl.est is not None else None,
-                              est_R=crawl.est.R.copy() if crawl.est is not None else None,
-                              feet=crawl.est.feet_world.copy() if crawl.est is not None else None,
-                              stance=crawl.seq.stance_mask().copy() if crawl.est is not None else None,
-                              foothold=crawl.swing.target.copy() if swinging else None,
+                              est_pos=T[:3, 3].copy() if T is not None else None,
+                              est_R=T[:3, :3].copy() if T is not None else None,
+                              feet=crawl.feet_estimate(),
+                              stance=crawl.stance_mask().copy() if T is not None else None,
+                              foothold=crawl.swing_target,
                               q=state.q.copy(), qd=state.qd.copy(), tau=state.tau.copy(),
                               mode=sup.mode.value,
                               # evaluation only (simulation): never read by the controller
                               true_pos=true.pos, true_quat=true.quat_xyzw)
             if i % 500 == 0 and time.perf_counter() - said[0] >= PROGRESS_S:
                 said[0] = time.perf_counter()
-                x = crawl.est.pos[0] if crawl.est is not None else 0.0
+                x = crawl.pose_estimate()[0, 3] if crawl.walking else 0.0
                 log.info("crossing: %.0f s simulated, body at x = %.2f m (goal %.2f m), %s",
                          world.t, x, cfg.planner.goal_x_m, crawl.phase)
             if mon(i, state, cmd) or sup.mode == Mode.LIMP:

@@ -167,11 +167,11 @@ class CrossingMonitor:
                 self.body_contact = True
             else:
                 self.limb_contact_ticks += self.contact_every
-        if crawl.est is None or state is None:
+        if not crawl.walking or state is None:
             return self.body_contact
         if self.t_walk0 is None:
             self.t_walk0, self.x_walk0 = w.t, float(pos_t[0])
-        if crawl.seq.phase.value != "stop":
+        if crawl.phase != "stop":
             self.walk_ticks += 1
             if w.saturated_now.any():
                 self.saturated_ticks += 1
@@ -183,7 +183,7 @@ class CrossingMonitor:
         feet_b = self._feet_b
         fk_jac_kernel(state.q, self._g, feet_b, self._J)
         feet = pos + feet_b @ R.T
-        stance = crawl.seq.stance_mask()
+        stance = crawl.stance_mask()
         # A ball foot rolls as its shank turns; slip is what the contact point moved beyond that.
         yaw = np.arctan2(R[1, 0], R[0, 0])
         cy, sy = np.cos(yaw), np.sin(yaw)
@@ -205,12 +205,12 @@ class CrossingMonitor:
         d = np.hypot(feet[:, 0] - self.stance_p0[:, 0] - (cy * dx - sy * dy),
                      feet[:, 1] - self.stance_p0[:, 1] - (sy * dx + cy * dy))
         np.maximum(self.stance_max, d, out=self.stance_max, where=stance)
-        if crawl.seq.swinging:
+        leg = crawl.swing_leg
+        if leg is not None:
             self.swing_ticks += 1
-            leg = crawl.seq.leg
             com = pos + R @ self._com(feet_b)
             m = support_margin(com[:2], feet[[j for j in range(4) if j != leg], :2])
             self.true_margin_min = min(self.true_margin_min, m)
-            if m < crawl.p.margin_m:
+            if m < crawl.stability_margin_m:
                 self.true_margin_ticks_below += 1
         return self.body_contact

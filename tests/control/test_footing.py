@@ -57,7 +57,7 @@ def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: 
         if crawl.seq.swinging:
             leg = crawl.seq.last_leg           # the stance foot with the longest stance ahead
         else:                                  # the triangle without it holds the COM best
-            leg = max((j for j in range(4) if j != crawl.seq.leg), key=crawl._measured_margin)
+            leg = max((j for j in range(4) if j != crawl.seq.leg), key=crawl.stance.measured_margin)
         p = _foot(w, leg)
         w.replace_terrain(make_fault(w.terrain, p[:2]))
         done.append((leg, p, t_s))
@@ -77,9 +77,9 @@ def test_a_stance_foot_whose_ground_is_removed_is_re_placed_and_the_crawl_goes_o
     def watch(t_s, crawl):
         if crawl.seq.reflex_leg is not None and crawl.phase == "unload":
             unload.append(float(crawl.load[crawl.seq.reflex_leg]))
-        if crawl.shifts_held > len(held):
+        if crawl.body.shifts_held > len(held):
             others = [j for j in range(4) if j != crawl.seq.leg]
-            held.append(bool(crawl._lost[others].any()))
+            held.append(bool(crawl.stance.lost[others].any()))
     s, (leg, p0, t_fault, *_) = _fault_run(hole, phase="unload", watch=watch)
     c = s["crossing"]
     ctl = c["controller"]
@@ -125,8 +125,8 @@ def test_a_stance_foot_that_leaves_its_hold_standing_still_is_re_placed():
     holes = []
 
     def watch(t_s, crawl):
-        if crawl.holes and not holes:
-            holes.append(crawl.holes[0])
+        if crawl.thread.holes and not holes:
+            holes.append(crawl.thread.holes[0])
     s, (leg, p0, t_fault, *_) = _fault_run(sink, phase="unload", watch=watch,
                                            crawl_params=dict(replace_unsteady=True))
     c = s["crossing"]

@@ -150,12 +150,12 @@ def test_peak_acceleration_and_move_durations_are_the_python_reference_bit_for_b
 
 
 def test_the_crawls_body_pose_and_belly_height_are_body_mods_bit_for_bit(grids):
-    """Crawl._pose_for and Crawl._belly_z (the planner's kernels) against body_pose_from_feet
+    """BodyPlanner._pose_for and BodyPlanner._belly_z (the planner's kernels) against body_pose_from_feet
     and belly_min_z, on stances up to 12 cm apart in height, pitched and rolled."""
     from types import SimpleNamespace
 
     from control.body import belly_min_z, body_pose_from_feet
-    from control.crawl import Crawl
+    from control.body_planner import BodyPlanner
     from control.kinematics import LITTLEDOG
     planner_warmup()
     rng = np.random.default_rng(9)
@@ -164,17 +164,17 @@ def test_the_crawls_body_pose_and_belly_height_are_body_mods_bit_for_bit(grids):
         for max_roll in (0.0, np.radians(14.0)):
             me = SimpleNamespace(p=SimpleNamespace(body_height_m=0.14, max_pitch_rad=0.35,
                                                    max_roll_rad=max_roll),
-                                 geo=LITTLEDOG, _grid=grid, start_yaw=float(rng.uniform(-0.2, 0.2)))
+                                 geo=LITTLEDOG, start_yaw=float(rng.uniform(-0.2, 0.2)))
             for _ in range(300):
                 feet = STAND.copy()
                 feet[:, 0] += rng.uniform(0.0, 0.2) + rng.uniform(-0.03, 0.03, 4)
                 feet[:, 2] = rng.uniform(0.0, 0.12, 4)
-                got = Crawl._pose_for(me, feet)
+                got = BodyPlanner._pose_for(me, feet)
                 want = body_pose_from_feet(feet, 0.14, LITTLEDOG.foot_radius_m, 0.35, max_roll)
                 assert got == want
                 rolled += got[2] != 0.0
                 xy = feet[:, :2].mean(axis=0)
-                z = Crawl._belly_z(me, xy, got[1], got[2])
+                z = BodyPlanner._belly_z(me, grid, xy, got[1], got[2])
                 assert z == float(belly_min_z(grid, xy, me.start_yaw, got[1], roll=got[2])[0])
     assert rolled > 100
 

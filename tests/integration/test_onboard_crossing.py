@@ -140,13 +140,13 @@ def test_killed_worker_robot_holds_worker_restarts_walking_resumes():
     events = {}
 
     def hook(t_s, crawl, onboard):
-        if "kill_t" not in events and crawl.seq.steps >= 4:
-            events["kill_t"], events["steps_at_kill"] = t_s, crawl.seq.steps
+        if "kill_t" not in events and crawl.steps >= 4:
+            events["kill_t"], events["steps_at_kill"] = t_s, crawl.steps
             os.kill(onboard.worker.pid, signal.SIGKILL)
         elif "kill_t" in events and "ready_t" not in events and onboard.maps.ready \
                 and onboard.worker.restarts >= 1:
-            events["ready_t"], events["steps_at_ready"] = t_s, crawl.seq.steps
-            events["max_steps_while_down"] = crawl.seq.steps
+            events["ready_t"], events["steps_at_ready"] = t_s, crawl.steps
+            events["max_steps_while_down"] = crawl.steps
 
     s = run_crossing(onboard_cfg(goal_x_m=0.6), hook=hook)
     p, c = s["perception"], s["crossing"]

@@ -14,7 +14,7 @@ CFG = config.load(None)
 
 
 def _components():
-    from control.crawl import CrawlParams
+    from control.crawl_params import CrawlParams
     from control.footholds import FootholdWeights
     from control.planner import PlannerParams
     from perception.clouds import CloudParams
@@ -91,6 +91,16 @@ def test_the_crawl_runs_with_the_configured_gait():
     p = assembly.crawl_params(config.override(CFG, gait__swing_s=0.3, gait__max_roll_deg=10.0))
     assert p.swing_s == 0.3 and p.max_roll_rad == pytest.approx(math.radians(10.0))
     assert assembly.crawl_params(CFG).swing_s == CFG.gait.swing_s
+
+
+def test_the_crawls_parameters_are_named_as_their_configuration_keys():
+    # one name per parameter from the config file to the crawl (a unit conversion aside)
+    renamed = {n: src for n, src in assembly.CRAWL_PARAMS.items()
+               if isinstance(src, str) and n != src.split(".")[1]}
+    assert renamed == {}
+    p = assembly.crawl_params(config.override(CFG, gait__step_height_m=0.031, gait__lift_wait_s=0.7,
+                                              planner__stability_margin_m=0.017))
+    assert (p.step_height_m, p.lift_wait_s, p.stability_margin_m) == (0.031, 0.7, 0.017)
 
 
 def test_the_no_fill_ablation_leaves_unknown_cells_out_of_the_foothold_features():

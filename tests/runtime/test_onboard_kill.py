@@ -34,8 +34,8 @@ class KillAtStep:
     def __call__(self, t_s, crawl, onboard):
         ev = self.ev
         if "kill_t" not in ev:
-            if crawl.seq.steps >= self.at_step and crawl.phase == "swing":
-                ev.update(kill_t=t_s, steps_at_kill=crawl.seq.steps, pid=onboard.worker.pid)
+            if crawl.steps >= self.at_step and crawl.phase == "swing":
+                ev.update(kill_t=t_s, steps_at_kill=crawl.steps, pid=onboard.worker.pid)
                 os.kill(onboard.worker.pid, signal.SIGKILL)
             return
         if "ready_t" in ev:
@@ -44,16 +44,16 @@ class KillAtStep:
         if onboard.failures and "noticed_t" not in ev:
             ev["noticed_t"] = t_s
         if onboard.maps.ready and onboard.worker.restarts >= 1:
-            ev.update(ready_t=t_s, steps_at_ready=crawl.seq.steps, x_at_ready=float(crawl.est.pos[0]),
+            ev.update(ready_t=t_s, steps_at_ready=crawl.steps, x_at_ready=float(crawl.pose_estimate()[0, 3]),
                       new_pid=onboard.worker.pid)
             return
         if "hold_t" not in ev and crawl.phase == "load" and crawl.stable:
-            ev.update(hold_t=t_s, steps_at_hold=crawl.seq.steps)
+            ev.update(hold_t=t_s, steps_at_hold=crawl.steps)
         if "hold_t" in ev:
             self.held_ticks += 1
             self.held_phases.add(crawl.phase)
-            self.held_swinging += int(crawl.seq.swinging)
-            ev["steps_while_held"] = crawl.seq.steps
+            self.held_swinging += int(crawl.swing_leg is not None)
+            ev["steps_while_held"] = crawl.steps
 
 
 def test_worker_killed_on_the_wall_clock_robot_holds_then_walks_on():

@@ -24,8 +24,8 @@ class FakeCrawl:
         self.geo = LITTLEDOG
         self.map_source = gate
         self.phases = list(phases)
-        self.est = object()
-        self.seq = type("Seq", (), {"steps": 0})()
+        self.walking = True
+        self.steps = 0
         self.stop_reason, self.reached_goal = "", False
         self.q = REST_Q.copy()
         self.q[1::3] = [0.9, 0.9, -0.9, -0.9]       # a standing-ish pose
@@ -33,10 +33,13 @@ class FakeCrawl:
         self.phase, self.stable = "load", False
         self.steps_after_gate = 0
 
+    def pose_estimate(self):
+        return np.eye(4)
+
     def step(self, state, t_s):
         ph, stable, step = self.phases.pop(0) if self.phases else (self.phase, self.stable, False)
         if step:
-            self.seq.steps += 1
+            self.steps += 1
             if not self.map_source.ready:
                 self.steps_after_gate += 1
         self.phase, self.stable = ph, stable
@@ -86,7 +89,7 @@ def test_stop_mid_swing_finishes_the_step_settles_then_sits_keeping_the_footprin
 
 def test_stop_while_standing_up_sits_at_once_and_a_stop_at_the_goal_too():
     w, crawl, gate = make([])
-    crawl.est = None                       # still rising: nothing to finish
+    crawl.walking = False                  # still rising: nothing to finish
     w.step(state(0.0), 0.0)
     w.request_sit()
     w.step(state(0.002), 0.002)

@@ -104,7 +104,7 @@ def _signature(plan) -> tuple:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runtime.assembly import build_crawl
+    from runtime.assembly import build_crawl, foothold_weights
     from runtime.warmup import CONTROL_MODULES, warm_all
     from sim_backend.terrain import build_course
     from control.footholds import MapSnapshot, foothold_grid
@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     s = cfg.sim
     course = build_course(s.terrain, s.terrain_seed, s.terrain_height_m)
     crawl = build_crawl(cfg, None, threaded_planner=False)
-    grid = foothold_grid(MapSnapshot(course.heights, course.cell_m, course.origin_xy), crawl.weights)
+    grid = foothold_grid(MapSnapshot(course.heights, course.cell_m, course.origin_xy), foothold_weights(cfg))
     planner = crawl.planner
     n = len(rec["index"])
     print(f"{n} replans of an oracle crossing ({s.terrain}, {s.terrain_height_m * 100:.0f} cm, "
