@@ -150,8 +150,8 @@ def test_peak_acceleration_and_move_durations_are_the_python_reference_bit_for_b
 
 
 def test_the_crawls_body_pose_and_belly_height_are_body_mods_bit_for_bit(grids):
-    """BodyPlanner._pose_for and BodyPlanner._belly_z (the planner's kernels) against body_pose_from_feet
-    and belly_min_z, on stances up to 12 cm apart in height, pitched and rolled."""
+    """BodyPlanner._pose_for and BodyPlanner._belly_z (the planner's kernels) against
+    body_pose_from_feet and belly_min_z, on stances up to 12 cm apart in height, pitched and rolled."""
     from types import SimpleNamespace
 
     from control.body import belly_min_z, body_pose_from_feet
