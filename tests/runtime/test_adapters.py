@@ -14,7 +14,7 @@ CFG = config.load(None)
 
 
 def _components():
-    from control.crawl import CrawlParams
+    from control.crawl_params import CrawlParams
     from control.footholds import FootholdWeights
     from control.planner import PlannerParams
     from perception.clouds import CloudParams
@@ -93,9 +93,29 @@ def test_the_crawl_runs_with_the_configured_gait():
     assert assembly.crawl_params(CFG).swing_s == CFG.gait.swing_s
 
 
+def test_the_crawls_parameters_are_named_as_their_configuration_keys():
+    # one name per parameter from the config file to the crawl (a unit conversion aside)
+    renamed = {n: src for n, src in assembly.CRAWL_PARAMS.items()
+               if isinstance(src, str) and n != src.split(".")[1]}
+    assert renamed == {}
+    p = assembly.crawl_params(config.override(CFG, gait__step_height_m=0.031, gait__lift_wait_s=0.7,
+                                              planner__stability_margin_m=0.017))
+    assert (p.step_height_m, p.lift_wait_s, p.stability_margin_m) == (0.031, 0.7, 0.017)
+
+
 def test_the_no_fill_ablation_leaves_unknown_cells_out_of_the_foothold_features():
     assert not assembly.foothold_weights(CFG).ignore_missing
     assert assembly.foothold_weights(config.override(CFG, perception__mode="no-fill")).ignore_missing
+
+
+def test_the_robots_map_counts_frames_as_configured():
+    from perception.worker import OnboardPipeline
+    from runtime.perception_proc import MapSpec
+    kw = assembly.pipeline_kwargs(config.override(CFG, perception__map_min_count=5), None)
+    assert kw["min_count"] == 5
+    kw = {**kw, "fill": False}
+    assert OnboardPipeline(MapSpec((40, 40), 0.01, (0.0, 0.0)), **kw).map.min_count == 5
+    assert assembly.pipeline_kwargs(CFG, None)["min_count"] == CFG.perception.map_min_count
 
 
 def _keyword_defaults(fn) -> dict:
