@@ -128,6 +128,8 @@ class Crawl:
         self._best_x, self._best_step = -math.inf, 0
         self._unseated: tuple | None = None   # (leg, t): a swing that ended without ground
         self.unsteady_replaced = 0     # reflex steps for a foot that left its hold on four feet
+        self.off_target_replaced = 0   # reflex steps for a foot that touched down on a rejected cell
+        self._off_target: int | None = None   # that leg, until the next step's shift re-places it
         self._reflex_unsteady = False
         self.margin_recoveries = 0
         self.tip_reloads = 0
@@ -281,6 +283,11 @@ class Crawl:
                 # a re-shift: the leg unloaded for its swing takes its share back on first (not
                 # a foot re-placed for want of ground: it has none to carry anything)
                 self.load[seq.leg] = min(1.0, max(self.load[seq.leg], seq.elapsed(t) / p.load_s))
+            off, self._off_target = self._off_target, None
+            if off is not None and seq.reflex_leg is None and off != seq.leg:
+                self.off_target_replaced += 1
+                self._start_reflex(off, t, unsteady=True)
+                return
             unsteady = self._unsteady_leg([j for j in range(N_LEGS) if j != seq.leg])
             if unsteady is not None:
                 self.unsteady_replaced += 1
@@ -543,10 +550,24 @@ class Crawl:
     def _touchdown(self, leg: int, t: float) -> None:
         self.est.touchdown(leg, self._feet_meas[leg])
         self.stance.touched_down(leg, self.est.feet_world[leg, :2])
+        if self._off_target_hold(leg):
+            self._off_target = leg
         self.load[leg] = 0.0
         if not self.p.continuous_com:
             self.body.halt(t)
         self._submit_plan()
+
+    def _off_target_hold(self, leg: int) -> bool:
+        """The foot touched down off its target onto a cell the strict foothold grid rejects (a
+        rim, a drop's edge) in an ordinary step: with replace_off_target it is re-placed from
+        where it stands before the body leans on it (a reflex step's own touch-down is kept)."""
+        p = self.p
+        if not (p.replace_off_target and p.reflex) or self.seq.reflex_leg is not None:
+            return False
+        xy = self.est.feet_world[leg, :2]
+        if math.dist(xy, self.swing.target[:2]) < p.off_target_m:
+            return False
+        return not np.isfinite(self.thread.grid.cost_at(xy[:1], xy[1:])[0])
 
     def _finish(self, t: float, reason: str) -> None:
         self.body.stand_on(self.est.feet_world, t)
@@ -705,6 +726,7 @@ class Crawl:
             "lost_stance_feet": stance.lost_feet,
             "reflex_steps": self.seq.reflex_steps,
             "unsteady_replaced": self.unsteady_replaced,
+            "off_target_replaced": self.off_target_replaced,
             "margin_recoveries": self.margin_recoveries,
             "tip_reloads": self.tip_reloads,
             "shifts_held": body.shifts_held,

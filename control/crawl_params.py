@@ -74,6 +74,12 @@ class CrawlParams:
     # ... and so is one that lost its ground this many times since it touched down (each time
     # the seat found ground again a little lower: the ball working its way off a rim)
     unsteady_losses: int = 3
+    # a foot that touched down at least off_target_m from its target onto a cell the strict
+    # foothold grid rejects is re-placed by a reflex step in the next step's shift, with the disc
+    # of unsteady_hole_m around where it landed struck off (off by default: measured on the
+    # tuning seeds only)
+    replace_off_target: bool = False
+    off_target_m: float = 0.01
     # a swing whose measured COM margin is not met after the re-shifts re-places the stance foot
     # whose own lift the measured COM allows (a reflex step of that leg) instead of stopping
     # (off by default, measured with the rest of that slice)

@@ -161,3 +161,44 @@ def test_a_wait_with_the_com_outside_the_three_feet_shifts_again_at_once():
     assert seq.phase == Phase.WAIT and not seq.reshift(0.57)   # both re-shifts used
     assert seq.reshifts == 2 and seq.reshifts_total == 2
     assert seq.update(1.6, margin_ok=False) == Phase.STOP
+
+
+def test_a_touch_down_on_a_rejected_cell_is_re_placed_from_where_the_foot_landed():
+    # in the fifth step's swing the map strikes off a 1.2 cm disc around the swing's target, as
+    # if the foot were to land on a rim beside it; with replace_off_target (its distance
+    # threshold at 0 here: on flat ground the foot lands within millimetres) the foot is re-placed
+    # by a reflex step in the next step's shift, away from where it landed
+    done = []
+    landed = {}
+
+    def watch(t_s, crawl):
+        if crawl.est is None:
+            return
+        if not done and crawl.seq.steps >= 4 and crawl.phase == "swing":
+            leg, tgt = crawl.seq.leg, crawl.swing.target.copy()
+            crawl.thread.holes.append((float(tgt[0]), float(tgt[1]), 0.012))
+            crawl.thread.foothold_grid()             # the tick's grid has the disc struck off
+            done.append((leg, tgt))
+        if done and crawl.off_target_replaced and "at" not in landed:
+            landed["at"] = crawl.stance.touchdown_xy[done[0][0]].copy()
+        if "at" in landed and crawl.seq.reflex_leg is None and "after" not in landed:
+            landed["after"] = crawl.est.feet_world[done[0][0], :2].copy()
+
+    cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
+                          planner__goal_x_m=0.45)
+
+    def hook(t_s, crawl, onboard):
+        if crawl.est is None:
+            crawl.p = dataclasses.replace(crawl.p, replace_off_target=True, off_target_m=0.0)
+        watch(t_s, crawl)
+    s = run_crossing(cfg, duration_s=30.0, hook=hook)
+    c = s["crossing"]
+    ctl = c["controller"]
+    assert done, "the disc was never struck off"
+    assert c["success"], c["reason"]
+    assert ctl["off_target_replaced"] == 1
+    assert ctl["reflex_steps"] == 1
+    assert math.dist(landed["at"], done[0][1][:2]) < 0.012       # it landed in the disc
+    assert math.dist(landed["after"], landed["at"]) > 0.012      # and was put down outside it
+    assert c["max_tilt_deg"] < 10.0
+    assert s["safety"]["mode"] == "run"
