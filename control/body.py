@@ -325,6 +325,20 @@ def vertical_load_split(com_xy, feet_xy: np.ndarray, weight: np.ndarray, total_n
     return f * (total_n / s) if s > 0 else np.full(4, total_n / 4)
 
 
+def balance_point(com_planned_xy, com_measured_xy, gain: float) -> tuple[float, float]:
+    """Where the stance feet's vertical forces should balance the body weight (world xy): the
+    planned COM moved `gain` times the measured COM's error (0: at the planned COM, 1: at the
+    measured one, 2: as far again beyond it).
+
+    Balanced at the planned COM, a body that has sagged toward an edge of its support keeps its
+    weight's moment about that edge unbalanced; the soft servos give way further and it rolls
+    on its stance feet like an inverted pendulum. Balanced at the measured COM the weight is
+    carried where it is; beyond it, the feet push the body back toward the plan with a moment of
+    (gain − 1) · m g · error."""
+    cx, cy = float(com_planned_xy[0]), float(com_planned_xy[1])
+    return (cx + gain * (float(com_measured_xy[0]) - cx), cy + gain * (float(com_measured_xy[1]) - cy))
+
+
 @nb.njit(cache=True)
 def load_split_kernel(cx, cy, feet_xy, weight, total_n, out):
     """vertical_load_split for the tick (same maths, scalar code); fills out (4,)."""

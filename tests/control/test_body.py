@@ -2,8 +2,8 @@ import math
 
 import numpy as np
 
-from control.body import (BodyMove, body_pose_from_feet, cog_target, inradius, inset_triangle,
-                          shift_duration, support_margin, vertical_load_split)
+from control.body import (BodyMove, balance_point, body_pose_from_feet, cog_target, inradius,
+                          inset_triangle, shift_duration, support_margin, vertical_load_split)
 
 TRI = np.array([[0.10, 0.075], [0.10, -0.075], [-0.10, 0.075]])
 
@@ -194,3 +194,20 @@ def test_clipping_two_triangles_and_the_nearest_point_of_the_overlap():
     rng = np.random.default_rng(3)
     pts = rng.uniform(-0.5, 1.5, (50, 2))
     assert np.allclose(support_margins(pts, tri), [support_margin(p, tri) for p in pts])
+
+
+def test_the_feet_balance_the_weight_beyond_the_measured_com_and_push_it_back_toward_the_plan():
+    # three stance feet (a swing), the body sagged 8 mm toward the left edge of its plan
+    feet = np.array([[0.10, 0.075, 0.0], [0.10, -0.075, 0.0], [-0.10, 0.075, 0.0], [-0.10, -0.075, 0.0]])
+    w = np.array([1.0, 1.0, 1.0, 0.0])
+    planned = np.array([0.03, 0.03])
+    measured = planned + np.array([0.0, 0.008])
+    mg = 2.75 * 9.81
+    for gain, cop_want in ((0.0, planned), (1.0, measured), (2.0, measured + (measured - planned))):
+        b = balance_point(planned, measured, gain)
+        f = vertical_load_split(np.array(b), feet[:, :2], w, mg)
+        cop = (f[:, None] * feet[:, :2]).sum(axis=0) / f.sum()
+        assert np.allclose(cop, cop_want, atol=1e-9)
+        # the net moment about the measured COM, as a lever: (gain - 1) m g times the error
+        assert np.allclose(mg * (cop - measured), (gain - 1) * mg * (measured - planned), atol=1e-9)
+    assert f[3] < 1e-4 * mg and f[0] + f[2] > f[1]    # gain 2: the left feet carry more
