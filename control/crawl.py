@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from control.body import load_split_kernel, rotation
+from control.body import balance_point, load_split_kernel, rotation
 from control.body_planner import BodyPlanner
 from control.crawl_params import CrawlParams
 from control.estimator import DeadReckoning
@@ -92,6 +92,7 @@ class Crawl:
         self._Jm = np.zeros((N_LEGS, 3, 3))
         self._com_gain = com_feet_gain()
         self._com_k = self._com_gain / N_LEGS          # com_body(feet) = k · Σ (feet − hips)
+        self._balance = False          # the load split balances beyond the measured COM (rough)
         self._loads = np.ones(N_LEGS)
         self._fz = np.zeros(N_LEGS)
         self.feet_cmd_world = np.zeros((N_LEGS, 3))
@@ -500,6 +501,7 @@ class Crawl:
         # a reflex step (a stance foot re-placed out of the order) goes at the rough-ground gait
         # at least: the fast smooth-ground gait tipped the body over a foot lost in a hole
         rough = plan.rough_m if seq.reflex_leg is None else max(plan.rough_m, p.rough_height_m + 1e-6)
+        self._balance = plan.rough_m > p.rough_height_m      # the load split's (_command)
         self.body.set_gait(p.gait_for(rough),
                            p.com_run_on and p.rough_height_m < plan.rough_m <= p.very_rough_height_m)
         seq.swing_s = self.body.swing_s
@@ -572,13 +574,21 @@ class Crawl:
         R = rotation(bx[3], bx[4], bx[5])
         feet_b = (feet_w - bx[:3]) @ R
         vel_b = (vel_w - body.body_rate[:3]) @ R
-        # weight split over the loaded feet at the desired COM
+        # weight split over the loaded feet at the desired COM, moved by the measured COM's
+        # error (body.balance_point) on rough ground: the feet push a sagging body back toward
+        # the plan. Not while a stance foot has lost its ground (the body sags toward the foot
+        # that gave way, and the split would load that corner more), nor in a reflex step; on
+        # smooth ground the body did not sag, and flat ground's hole test fell with it
         loads = self._loads
         loads[:] = self.load
         if seq.swinging:
             loads[seq.leg] = 0.0
         com = bx[:3] + R @ (self._com_k * feet_b.sum(axis=0))
-        load_split_kernel(com[0], com[1], feet_w, loads, self.mass_kg * GRAVITY, self._fz)
+        cx, cy = com[0], com[1]
+        k = self.p.balance_gain
+        if k != 0.0 and self._balance and seq.reflex_leg is None and not self.stance.lost.any():
+            cx, cy = balance_point(com, self.stance.measured_com(), k)
+        load_split_kernel(cx, cy, feet_w, loads, self.mass_kg * GRAVITY, self._fz)
         # ground reaction is vertical in the world: express it in the measured body frame
         force = np.outer(self._fz, est.R[2, :])
         return self._joint_command(feet_b, vel_b, force)

@@ -86,6 +86,11 @@ class CrawlParams:
     progress_steps: int = 16
     progress_m: float = 0.01
     press_m: float = 0.003           # touch-down target a little into the ground, to load the foot
+    # the stance feet's vertical forces balance the weight at the planned COM moved this many
+    # times the measured COM's error (body.balance_point; 0: at the planned COM). At the planned
+    # COM a body sagging toward an edge of its three feet rolled on through the swing (3° and a
+    # centimetre in 0.3 s, the true margin under 2 cm); 2 pushes it back toward the plan
+    balance_gain: float = 2.0
     max_pitch_rad: float = 0.35
     margin_buffer_m: float = 0.008   # planned COG margin beyond stability_margin_m, for tracking error
     # ... and over the roughest (a span above very_rough_height_m: the 12 cm boards) slower still:

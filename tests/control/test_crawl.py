@@ -13,7 +13,10 @@ def test_short_flat_crawl_in_lockstep_advances_without_falling():
     assert c["success"], c["reason"]
     assert c["distance_m"] >= 0.20
     assert c["max_tilt_deg"] < 10
-    assert c["min_stability_margin_m"] > 0.015
+    # the 2 cm margin on every single-swing tick (true pose), the stance feet balancing the
+    # weight beyond the measured COM (CrawlParams.balance_gain)
+    assert c["min_stability_margin_m"] >= 0.02
+    assert c["swing_ticks_below_margin_frac"] == 0.0
     # the smooth-ground gait's 2 m/s² shifts slide a loaded ball up to about 14 mm (1.5 m/s²: 4)
     assert c["slip_per_stance_max_m"] < 0.016
     assert s["safety"]["mode"] == "run"
