@@ -12,7 +12,9 @@ ON = FootholdWeights(land_risk=1.0)
 
 def _risk(H, w=ON):
     snap = MapSnapshot(H, CELL, (0.0, 0.0))
-    return foothold_grid(snap, w).cost - foothold_grid(snap).cost
+    on, off = foothold_grid(snap, w).cost, foothold_grid(snap).cost
+    # rejected cells are inf in both: their difference is NaN, as a risk that is not there
+    return np.where(np.isfinite(off), on - np.where(np.isfinite(off), off, 0.0), np.nan)
 
 
 def test_a_foothold_costs_more_the_nearer_it_stands_to_a_drop():
@@ -59,6 +61,6 @@ def test_incremental_grid_with_land_risk_is_the_full_build_bit_for_bit(ignore_mi
     grids = assert_incremental_matches(growing_maps(), w)
     off = foothold_grid(growing_maps()[-1], FootholdWeights(ignore_missing=ignore_missing))
     fin = np.isfinite(off.cost)
-    added = (grids[-1].cost - off.cost)[fin]
+    added = grids[-1].cost[fin] - off.cost[fin]
     assert (added > 0).sum() > 100 and added.min() >= 0.0    # the term is there, never negative
     np.testing.assert_array_equal(np.isfinite(grids[-1].cost), fin)  # it rejects nothing
