@@ -46,6 +46,7 @@ class FrameClouds:
     left_grey: np.ndarray | None = None
     depth_m: np.ndarray | None = None
     K: np.ndarray | None = None
+    matched: bool = False            # the depth is matched from a stereo pair (not a range image)
 
 
 @nb.njit(cache=True)

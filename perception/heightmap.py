@@ -103,6 +103,10 @@ class MapperParams:
     # never pass it, a precise range image's do.
     f2f_frames: int = 20
     f2f_max_residual_m: float = 0.0004
+    # Frame to frame also for depth matched from a stereo pair (FrameClouds.matched). Rendered
+    # stereo's fits cost 3-8x the gate's cost per pair on the start pad, so they are never
+    # used: by default they are not computed (nor the matched frames' target clouds).
+    f2f_stereo: bool = False
     f2f_prior_sigma_m: float = 0.001
     f2f_prior_sigma_rad: float = math.radians(0.1)
     # A guess moved from the last estimate by visual odometry (integrate(..., visual=True)) is
@@ -522,6 +526,7 @@ class HeightMap:
             update_upper_bound(self.bound, self.origin_xy, self.cell_m, cam_pos_world, points_world)
             return 0
         # free is +inf outside this walk's box (every walk sets its own box back to +inf)
+        points_world = np.ascontiguousarray(points_world, dtype=np.float64)
         update_bound_and_free(self.bound, self.free, p.carve_shorten_m, self.origin_xy,
                               self.cell_m, cam_pos_world, points_world)
         box = self._ray_box(cam_pos_world, points_world)
@@ -535,14 +540,19 @@ class HeightMap:
         """The cells sight lines from the camera to the points can pass over (None: none), a
         cell of margin around the cells of their ends: a segment stays within the box of its
         ends."""
-        pts = np.asarray(points_world, np.float64).reshape(-1, 3)
+        pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
         c = np.asarray(cam_pos_world, np.float64).reshape(3)
         ok = np.isfinite(pts).all(axis=1)
         if not ok.any():
             return None
-        xy = np.vstack([pts[ok, :2], c[None, :2]])
-        lo = np.floor((xy.min(axis=0) - self.origin_xy) / self.cell_m + 0.5).astype(np.int64) - 1
-        hi = np.floor((xy.max(axis=0) - self.origin_xy) / self.cell_m + 0.5).astype(np.int64) + 2
+        if not ok.all():
+            pts = pts[ok]
+        # reductions over contiguous columns (a strided (N, 2) min is 4x slower)
+        x, y = pts[:, 0].copy(), pts[:, 1].copy()
+        lo_xy = np.array([min(x.min(), c[0]), min(y.min(), c[1])])
+        hi_xy = np.array([max(x.max(), c[0]), max(y.max(), c[1])])
+        lo = np.floor((lo_xy - self.origin_xy) / self.cell_m + 0.5).astype(np.int64) - 1
+        hi = np.floor((hi_xy - self.origin_xy) / self.cell_m + 0.5).astype(np.int64) + 2
         nx, ny = self.shape
         i0, j0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
         i1, j1 = min(int(hi[0]), nx), min(int(hi[1]), ny)
@@ -741,19 +751,21 @@ class TerrainMapper:
                          f"{st.correction_deg:.1f} deg)")
         return st
 
-    @property
-    def wants_frame_target(self) -> bool:
-        """Whether the next frames' target clouds (FrameClouds.target) can still be used."""
+    def wants_frame_target(self, matched: bool = False) -> bool:
+        """Whether the next frames' target clouds (FrameClouds.target) can still be used
+        (matched: the frames' depth is matched from a stereo pair)."""
         p = self.params
-        return p.icp_enabled and self._f2f_tried < p.f2f_frames
+        return (p.icp_enabled and self._f2f_tried < p.f2f_frames
+                and (p.f2f_stereo or not matched))
 
     def _frame_to_frame(self, clouds: FrameClouds, T_guess: np.ndarray, icp_params: IcpParams,
                         tm: dict) -> IcpResult | None:
         """The frame aligned to the last fused frame's target cloud from the guess (with the
         guess's prior); None when off or past f2f_frames, without a reference, or when the fit
-        did not converge, is not close enough or jumps beyond the gate."""
+        did not converge, is not close enough or jumps beyond the gate; None too for a matched
+        frame unless p.f2f_stereo."""
         p = self.params
-        if not (p.icp_enabled and self._f2f_tried < p.f2f_frames and self._ref is not None
+        if not (self.wants_frame_target(clouds.matched) and self._ref is not None
                 and clouds.coarse.shape[0] > 0):
             return None
         t0 = time.perf_counter()

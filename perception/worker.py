@@ -317,11 +317,13 @@ class OnboardPipeline:
         tm["stereo_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         cp = self.cloud_params
-        if cp.target_stride_px and not self.mapper.wants_frame_target:
-            # past the frame-to-frame start, a frame's target cloud is never used
+        matched = depth is None
+        if cp.target_stride_px and not self.mapper.wants_frame_target(matched):
+            # past the frame-to-frame start (or for matched depth), a target cloud is never used
             cp = replace(cp, target_stride_px=0)
         clouds = clouds_from_depth(d, intr, job.baseline_m, job.T_body_cam, cp,
                                    t_s=job.t_capture_s, seq=job.seq)
+        clouds.matched = matched
         tm["clouds_s"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         T_visual = self._visual_guess(job, left, d, K)

@@ -104,6 +104,7 @@ MAPPER_PARAMS: dict[str, Source] = {
     "target_normal_radius": "perception.icp_target_normal_radius",
     "f2f_frames": "perception.icp_f2f_frames",
     "f2f_max_residual_m": "perception.icp_f2f_max_residual_m",
+    "f2f_stereo": "perception.icp_f2f_stereo",
     "vo_prior_sigma_m": "perception.icp_vo_prior_sigma_m",
     "vo_prior_sigma_rad": _radians("perception.icp_vo_prior_sigma_deg"),
 }

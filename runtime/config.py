@@ -233,6 +233,9 @@ class PerceptionConfig:
                                           doc="... only where that fit's robust cost per pair is "
                                               "that of a residual below this (a precise range "
                                               "image; stereo's fits are noisier and biased)")
+    icp_f2f_stereo: bool = param(False, doc="... also where the depth is matched from a stereo "
+                                            "pair (its fits never pass that test, so by default "
+                                            "they are not computed)")
     visual_odometry: bool = param(True, doc="where a frame has a left image, ICP starts from the "
                                             "last pose moved by the images' frame-to-frame "
                                             "motion (tracked corners, PnP) instead of the "

@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,9 @@ class FrameProcessor:
         from perception.stereo import StereoMatcher
         self.cloud_params = cloud_params(cfg)
         self.matcher = StereoMatcher(stereo_params(cfg))
+        # a matched frame's target cloud serves only frame to frame, which is off for it
+        self.matched_cloud_params = (self.cloud_params if cfg.perception.icp_f2f_stereo
+                                     else replace(self.cloud_params, target_stride_px=0))
 
     def __call__(self, frame):
         return self.clouds(frame, self.depth(frame))
@@ -77,8 +81,11 @@ class FrameProcessor:
 
     def clouds(self, frame, depth):
         from perception.clouds import clouds_from_depth
+        matched = frame.depth_m is None
         c = clouds_from_depth(depth, frame.intrinsics, frame.baseline_m, frame.T_body_cam,
-                              self.cloud_params, frame.t_s, frame.seq)
+                              self.matched_cloud_params if matched else self.cloud_params,
+                              frame.t_s, frame.seq)
+        c.matched = matched
         if frame.left is not None:
             # the left image and its depth, for visual odometry
             c.left_grey, c.depth_m, c.K = frame.left, depth, frame.intrinsics.K

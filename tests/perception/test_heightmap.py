@@ -439,6 +439,18 @@ def test_frame_to_frame_alignment_before_the_map():
     mapper.integrate(frame(0, noise_m=0.001), poses[0])
     T1, st = mapper.integrate(frame(1, noise_m=0.001), off @ poses[1])
     assert st.accepted and st.frame_icp is None and st.icp is not None
+    # depth matched from a stereo pair is not aligned frame to frame at all (its fits never pass
+    # the residual test), unless f2f_stereo: the same precise frames, marked matched
+    for f2f_stereo, aligned in ((False, False), (True, True)):
+        mapper = TerrainMapper(HeightMap(H.shape, (0.0, 0.0), 0.005),
+                               MapperParams(f2f_frames=1, f2f_stereo=f2f_stereo))
+        assert mapper.wants_frame_target(matched=True) is f2f_stereo
+        f0, f1 = frame(0), frame(1)
+        f0.matched = f1.matched = True
+        mapper.integrate(f0, poses[0])
+        T1, st = mapper.integrate(f1, off @ poses[1])
+        assert st.accepted and (st.frame_icp is not None) is aligned
+        assert ("f2f_s" in st.timings_s) is aligned
 
 
 def cam_at(deg, dist=0.4, cell=(0.0, 0.0, 0.02)):
