@@ -542,7 +542,7 @@ class HeightMap:
         ends."""
         pts = np.ascontiguousarray(points_world, dtype=np.float64).reshape(-1, 3)
         c = np.asarray(cam_pos_world, np.float64).reshape(3)
-        ok = np.isfinite(pts).all(axis=1)
+        ok = np.isfinite(pts.sum(axis=1))     # a row's sum is finite iff all its values are
         if not ok.any():
             return None
         if not ok.all():

@@ -293,8 +293,8 @@ class StereoMatcher:
         top = self.p.min_disparity + self.p.num_disparities - 8
         ok = np.isfinite(dh)
         k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
-        hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
-        lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
+        hi = cv2.dilate(np.where(ok, dh, np.float32(-1.0)).astype(np.float32, copy=False), k)
+        lo = cv2.erode(np.where(ok, dh, np.float32(1e6)).astype(np.float32, copy=False), k)
         _merge_near(disp, dh, hi, lo, np.float32(top), np.float32(self.p.near_tol_px),
                     self.p.near_range_check, self.p.near_shadow)
         return disp
@@ -329,9 +329,10 @@ class StereoMatcher:
         drift. Removing a window's width around every jump and hole removes it."""
         ok = np.isfinite(disp)
         k = np.ones((self.p.edge_window_px, self.p.edge_window_px), np.uint8)
-        hi = cv2.dilate(np.where(ok, disp, -1e6).astype(np.float32), k)
-        lo = -cv2.dilate(np.where(ok, -disp, -1e6).astype(np.float32), k)
-        rim = cv2.dilate((~ok).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        hi = cv2.dilate(np.where(ok, disp, np.float32(-1e6)).astype(np.float32, copy=False), k)
+        lo = cv2.erode(np.where(ok, disp, np.float32(1e6)).astype(np.float32, copy=False), k)
+        # next to an invalid pixel inside the image (erosion ignores the border, as dilation)
+        rim = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8)) == 0
         jump = hi - lo > self.p.edge_max_jump_px
         if self.p.edge_near_side_only:
             with np.errstate(invalid="ignore"):
