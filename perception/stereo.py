@@ -208,6 +208,11 @@ class StereoParams:
     # SGBM's fattening gives background pixels the foreground's disparity, never the reverse,
     # so the far side's pixels beside a jump are kept
     edge_near_side_only: bool = True
+    # a jump also needs a step between neighbouring pixels over this many px within the window
+    # (0: the window's range over edge_max_jump_px alone). A near surface's disparity slopes by B / rho px a pixel (rho: its
+    # plane's distance from the camera), so the window's range flags every surface whose plane
+    # passes within ~0.12 m of the camera, rock tops beside the feet included; a step does not.
+    edge_step_px: float = 2.0
     # SGBM leaves the left min + num columns invalid (their search would leave the right image).
     # Padding both images on the left by that much lets it match them; a match whose right
     # window reaches the padding is dropped. A wide search then costs no columns.
@@ -333,7 +338,18 @@ class StereoMatcher:
         lo = cv2.erode(np.where(ok, disp, np.float32(1e6)).astype(np.float32, copy=False), k)
         # next to an invalid pixel inside the image (erosion ignores the border, as dilation)
         rim = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8)) == 0
-        jump = hi - lo > self.p.edge_max_jump_px
+        if self.p.edge_step_px > 0:
+            with np.errstate(invalid="ignore"):
+                sx = np.abs(np.diff(disp, axis=1)) > self.p.edge_step_px
+                sy = np.abs(np.diff(disp, axis=0)) > self.p.edge_step_px
+            step = np.zeros(disp.shape, np.uint8)
+            step[:, :-1] |= sx
+            step[:, 1:] |= sx
+            step[:-1] |= sy
+            step[1:] |= sy
+            jump = (cv2.dilate(step, k) > 0) & (hi - lo > self.p.edge_max_jump_px)
+        else:
+            jump = hi - lo > self.p.edge_max_jump_px
         if self.p.edge_near_side_only:
             with np.errstate(invalid="ignore"):
                 jump &= disp > 0.5 * (hi + lo)

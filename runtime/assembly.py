@@ -83,6 +83,7 @@ STEREO_PARAMS: dict[str, Source] = {
     "texture_min_std": "perception.stereo_texture_min_std", "min_range_m": "camera.min_range_m",
     "max_range_m": "camera.max_range_m", "mode": "perception.stereo_mode",
     "edge_max_jump_px": "perception.stereo_edge_max_jump_px",
+    "edge_step_px": "perception.stereo_edge_step_px",
     "pad_left": "perception.stereo_pad_left", "near_pass": "perception.stereo_near_pass",
 }
 ICP_PARAMS: dict[str, Source] = {     # the frame-to-map ICP (MapperParams.icp)

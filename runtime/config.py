@@ -204,6 +204,10 @@ class PerceptionConfig:
     stereo_edge_max_jump_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
                                            doc="pixels within 5 px of a larger disparity jump, or "
                                                "next to an invalid pixel, are dropped (0: kept)")
+    stereo_edge_step_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
+                                       doc="... where the window also holds a step between "
+                                           "neighbouring pixels over this (a near surface's "
+                                           "smooth slope is no jump; 0: the jump alone)")
     capture: str = param("auto", choices=("auto", "inline", "async"),
                          doc="camera capture: async = off the control thread (sim: a render "
                              "process; opencv: a grab thread), inline = grab in the tick; auto = "

@@ -264,9 +264,29 @@ def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
     assert not bad[20, 20:27].any() and not bad[20, 34:].any()
     assert bad[9:12, 9:12].sum() == 8 and not bad[10, 10]   # the rim of the hole (it is NaN anyway)
     # ground seen by the crawl camera changes by at most 0.3 px per pixel (20 .. 94 px over
-    # 240 rows): kept; 5 px windows of a slope of 0.5 px/px or more count as an edge
+    # 240 rows): kept (steeper slopes count as an edge only by the range, edge_step_px = 0)
     ground = np.tile(np.linspace(20, 38, 60, dtype=np.float32), (40, 1))
     assert not m.edge_mask(ground).any()
+
+
+def test_edge_mask_keeps_a_near_surfaces_smooth_slope_and_still_drops_a_jump_on_it():
+    # a rock top 0.06 m from the camera slopes by B / rho = 1 px a pixel: a 5 px window spans
+    # 4 px of disparity, which the window's range alone takes for a jump wherever matching
+    # noise lifts a pixel above the window's middle (about half of them)
+    rng = np.random.default_rng(0)
+    slope = (np.tile(np.linspace(60, 119, 60), (40, 1))
+             + rng.uniform(-0.2, 0.2, (40, 60))).astype(np.float32)
+    by_range = StereoMatcher(StereoParams(edge_step_px=0.0))
+    by_step = StereoMatcher(StereoParams(edge_step_px=2.0))
+    assert by_range.edge_mask(slope)[:, 3:-3].mean() > 0.4
+    assert not by_step.edge_mask(slope).any()
+    # a 10 px jump on that slope is still a jump: its near side within the window dropped
+    d = slope.copy()
+    d[:, 30:] += 10.0
+    bad = by_step.edge_mask(d)
+    assert bad[:, 30:32].all() and not bad[:, 34:].any()
+    assert not bad[:, 28:30].any()                    # the jump's far side
+    assert bad[:, :26].mean() < 0.02                  # the slope (noise beside the step's window)
 
 
 def test_edge_mask_near_side_only_keeps_the_far_side_of_a_jump():
