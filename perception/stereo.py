@@ -339,14 +339,9 @@ class StereoMatcher:
         # next to an invalid pixel inside the image (erosion ignores the border, as dilation)
         rim = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8)) == 0
         if self.p.edge_step_px > 0:
-            with np.errstate(invalid="ignore"):
-                sx = np.abs(np.diff(disp, axis=1)) > self.p.edge_step_px
-                sy = np.abs(np.diff(disp, axis=0)) > self.p.edge_step_px
             step = np.zeros(disp.shape, np.uint8)
-            step[:, :-1] |= sx
-            step[:, 1:] |= sx
-            step[:-1] |= sy
-            step[1:] |= sy
+            _steps(np.ascontiguousarray(disp, dtype=np.float32), np.float32(self.p.edge_step_px),
+                   step)
             jump = (cv2.dilate(step, k) > 0) & (hi - lo > self.p.edge_max_jump_px)
         else:
             jump = hi - lo > self.p.edge_max_jump_px
@@ -407,10 +402,34 @@ def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
                 disp[v, u] = e
 
 
+@nb.njit(cache=True)
+def _steps(disp, step_px, out):
+    """out (uint8, zeros) = 1 at both pixels of every pair of horizontal or vertical
+    neighbours whose disparities (float32, NaN invalid) differ by more than step_px. The tests
+    hold the plain-numpy expression it must reproduce."""
+    h, w = disp.shape
+    for v in range(h):
+        for u in range(w):
+            d = disp[v, u]
+            if d != d:
+                continue
+            if u + 1 < w:
+                e = disp[v, u + 1]
+                if abs(d - e) > step_px:                 # False for a NaN neighbour
+                    out[v, u] = 1
+                    out[v, u + 1] = 1
+            if v + 1 < h:
+                e = disp[v + 1, u]
+                if abs(d - e) > step_px:
+                    out[v, u] = 1
+                    out[v + 1, u] = 1
+
+
 def warmup() -> None:
-    """Compile (or load from the numba cache) the near-pass kernel."""
+    """Compile (or load from the numba cache) the near-pass and edge-step kernels."""
     z = np.zeros((2, 3), np.float32)
     _merge_near(z.copy(), z, z, z, np.float32(1.0), np.float32(1.0), True, True)
+    _steps(z, np.float32(1.0), np.zeros((2, 3), np.uint8))
 
 
 def as_grey(img: np.ndarray) -> np.ndarray:

@@ -289,6 +289,25 @@ def test_edge_mask_keeps_a_near_surfaces_smooth_slope_and_still_drops_a_jump_on_
     assert bad[:, :26].mean() < 0.02                  # the slope (noise beside the step's window)
 
 
+def test_step_kernel_matches_numpy():
+    from perception.stereo import _steps
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        d = rng.uniform(0, 10, (17, 23)).astype(np.float32)
+        d[rng.random(d.shape) < 0.2] = np.nan
+        with np.errstate(invalid="ignore"):
+            sx = np.abs(np.diff(d, axis=1)) > 2.5
+            sy = np.abs(np.diff(d, axis=0)) > 2.5
+        ref = np.zeros(d.shape, bool)
+        ref[:, :-1] |= sx
+        ref[:, 1:] |= sx
+        ref[:-1] |= sy
+        ref[1:] |= sy
+        out = np.zeros(d.shape, np.uint8)
+        _steps(d, np.float32(2.5), out)
+        assert np.array_equal(out.astype(bool), ref)
+
+
 def test_edge_mask_near_side_only_keeps_the_far_side_of_a_jump():
     # SGBM fattens the foreground: pixels beside a rock take its (larger) disparity, never the
     # reverse, so only the near side of a jump is doubtful
