@@ -26,6 +26,7 @@ def register(sub) -> None:
 
 def _variants(base):
     return [("rockstep default", base),
+            ("  jumps by the window's range alone (no neighbour step)", replace(base, edge_step_px=0.0)),
             ("  without the near pass", replace(base, near_pass=False)),
             ("  old masks (texture 3, both sides of jumps), one pass",
              replace(base, near_pass=False, texture_min_std=3.0, edge_near_side_only=False))]
