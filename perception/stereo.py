@@ -238,6 +238,12 @@ class StereoParams:
     # and it is dropped where a near surface to its right hides its match from the right
     # camera (the full pass's left-right check cannot see a surface beyond its search)
     near_shadow: bool = True
+    # the full pass leaves its left min + num columns unmatched (without pad_left); the half
+    # pass, padded, matches them: take its values there too (half-resolution depth, checked by
+    # its own left-right, uniqueness and edge tests only)
+    near_fill_strip: bool = False
+    near_strip_min_px: float = 60.0  # ... only where its value is at least this (full-res px):
+                                     # beyond ~0.27 m half-resolution depth is often 1 cm off
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -300,8 +306,11 @@ class StereoMatcher:
         k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
         hi = cv2.dilate(np.where(ok, dh, np.float32(-1.0)).astype(np.float32, copy=False), k)
         lo = cv2.erode(np.where(ok, dh, np.float32(1e6)).astype(np.float32, copy=False), k)
+        strip = (self.p.min_disparity + self.p.num_disparities
+                 if self.p.near_fill_strip and not self.p.pad_left else 0)
         _merge_near(disp, dh, hi, lo, np.float32(top), np.float32(self.p.near_tol_px),
-                    self.p.near_range_check, self.p.near_shadow)
+                    self.p.near_range_check, self.p.near_shadow, strip,
+                    np.float32(self.p.near_strip_min_px))
         return disp
 
     def _single(self, l8: np.ndarray, r8: np.ndarray) -> np.ndarray:
@@ -360,7 +369,7 @@ class StereoMatcher:
 
 
 @nb.njit(cache=True)
-def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
+def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow, strip, strip_min):
     """The near pass's verdict on the full pass's disparities, in place (all float32, dh the
     half pass upsampled, hi / lo its largest / smallest value within the window):
 
@@ -370,7 +379,9 @@ def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
     - with shadow, a match is dropped where a near surface (half-pass value at or above top)
       to its right covers its right-image column (u - d >= the leftmost column u' - d' any
       near pixel u' > u covers, less tol): hidden from the right camera;
-    - a pixel left without a match takes a near half-pass value.
+    - a pixel left without a match takes a near half-pass value, and so does one in the
+      columns left of strip (the full pass's unsearched strip; 0: none) where its value is at
+      least strip_min.
     The tests hold the plain-numpy expressions it must reproduce bit for bit."""
     h, w = disp.shape
     for v in range(h):
@@ -398,7 +409,7 @@ def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
                         cover = c
         for u in range(w):
             e = dh[v, u]
-            if e == e and e >= top and disp[v, u] != disp[v, u]:
+            if e == e and (e >= top or (u < strip and e >= strip_min)) and disp[v, u] != disp[v, u]:
                 disp[v, u] = e
 
 
@@ -428,7 +439,8 @@ def _steps(disp, step_px, out):
 def warmup() -> None:
     """Compile (or load from the numba cache) the near-pass and edge-step kernels."""
     z = np.zeros((2, 3), np.float32)
-    _merge_near(z.copy(), z, z, z, np.float32(1.0), np.float32(1.0), True, True)
+    _merge_near(z.copy(), z, z, z, np.float32(1.0), np.float32(1.0), True, True, 0,
+                np.float32(0.0))
     _steps(z, np.float32(1.0), np.zeros((2, 3), np.uint8))
 
 

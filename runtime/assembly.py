@@ -84,6 +84,8 @@ STEREO_PARAMS: dict[str, Source] = {
     "max_range_m": "camera.max_range_m", "mode": "perception.stereo_mode",
     "edge_max_jump_px": "perception.stereo_edge_max_jump_px",
     "edge_step_px": "perception.stereo_edge_step_px",
+    "near_fill_strip": "perception.stereo_near_strip",
+    "near_strip_min_px": "perception.stereo_near_strip_min_px",
     "pad_left": "perception.stereo_pad_left", "near_pass": "perception.stereo_near_pass",
 }
 ICP_PARAMS: dict[str, Source] = {     # the frame-to-map ICP (MapperParams.icp)

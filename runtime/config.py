@@ -204,6 +204,12 @@ class PerceptionConfig:
     stereo_edge_max_jump_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
                                            doc="pixels within 5 px of a larger disparity jump, or "
                                                "next to an invalid pixel, are dropped (0: kept)")
+    stereo_near_strip: bool = param(False, doc="the full pass's unmatched left strip (min + num "
+                                               "columns) takes the half-resolution pass's depth "
+                                               "where it is nearer than stereo_near_strip_min_px")
+    stereo_near_strip_min_px: float = param(60.0, unit="px", lo=0.0, hi=1000.0,
+                                            doc="... at least this disparity (full-resolution "
+                                                "px; farther, half-resolution depth is coarse)")
     stereo_edge_step_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
                                        doc="... where the window also holds a step between "
                                            "neighbouring pixels over this (a near surface's "

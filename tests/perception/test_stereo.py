@@ -334,6 +334,21 @@ def near_rock_pair(d_rock=160.0, d_ground=40.0, cols=(190, 300), rows=(110, 240)
     return to8(left), to8(right), rock_l
 
 
+def test_the_left_strip_takes_the_half_pass_depth_where_near_enough():
+    # ground at 62 px (0.26 m) to 72 px down the image; the full pass leaves u < 112 unmatched
+    left, right, d = synthetic_pair(lambda v: 62.0 + 10.0 * v / H)
+    strip = np.s_[20:-20, 82:108]                            # matchable: u - d >= 10
+    off = StereoMatcher(StereoParams()).disparity(left, right)
+    assert np.isfinite(off[strip]).mean() < 0.01
+    on = StereoMatcher(StereoParams(near_fill_strip=True)).disparity(left, right)
+    got = np.isfinite(on[strip])
+    assert got.mean() > 0.8
+    assert np.percentile(np.abs(on[strip][got] - d[strip][got]), 95) < 1.5   # half-res px
+    # farther than near_strip_min_px, none
+    far = StereoMatcher(StereoParams(near_fill_strip=True, near_strip_min_px=80.0))
+    assert np.isfinite(far.disparity(left, right)[strip]).mean() < 0.01
+
+
 def test_a_near_rock_gets_its_depth_or_none():
     left, right, rock = near_rock_pair()
     z_rock, z_ground = F * B / 160.0, F * B / 40.0            # 0.10 m and 0.40 m
@@ -428,7 +443,8 @@ def test_sim_camera_through_a_calibration_is_rectified_like_a_real_one(tmp_path)
         world.close()
 
 
-def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True):
+def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True, strip=0,
+                      strip_min=0.0):
     """The near pass's verdict in plain numpy: the reference the kernel reproduces bit for bit."""
     disp = disp.copy()
     ok = np.isfinite(dh)
@@ -444,13 +460,15 @@ def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True)
             cover = np.minimum.accumulate(r_near[:, ::-1], axis=1)[:, ::-1]
             cover = np.concatenate([cover[:, 1:], np.full((disp.shape[0], 1), np.inf, np.float32)], 1)
             disp[(u - disp) >= cover - tol] = np.nan
+        near |= ok & (np.arange(disp.shape[1]) < strip) & (dh >= strip_min)
         near &= np.isnan(disp)
     disp[near] = dh[near]
     return disp
 
 
-@pytest.mark.parametrize("range_check, shadow", [(True, True), (False, True), (True, False)])
-def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow):
+@pytest.mark.parametrize("range_check, shadow, strip", [(True, True, 0), (False, True, 0),
+                                                        (True, False, 0), (True, True, 30)])
+def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow, strip):
     from perception.stereo import _merge_near
     rng = np.random.default_rng(3)
     h, w = 60, 90
@@ -463,9 +481,11 @@ def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow
     ok = np.isfinite(dh)
     hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
     lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
-    ref = _merge_near_numpy(disp, dh, hi, lo, 104, 2.0, range_check, shadow)
+    disp[:, :strip] = np.nan                                # the full pass's unsearched strip
+    ref = _merge_near_numpy(disp, dh, hi, lo, 104, 2.0, range_check, shadow, strip, 48.0)
     got = disp.copy()
-    _merge_near(got, dh, hi, lo, np.float32(104), np.float32(2.0), range_check, shadow)
+    _merge_near(got, dh, hi, lo, np.float32(104), np.float32(2.0), range_check, shadow, strip,
+                np.float32(48.0))
     assert np.array_equal(got, ref, equal_nan=True)
     # every rule had cells to act on
     assert 0 < np.isnan(got[np.isfinite(disp)]).sum() and (got[~np.isfinite(disp)] > 100).sum() > 20
