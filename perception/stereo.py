@@ -214,6 +214,11 @@ class StereoParams:
     # SGBM's fattening gives background pixels the foreground's disparity, never the reverse,
     # so the far side's pixels beside a jump are kept
     edge_near_side_only: bool = True
+    # a jump also needs a step between neighbouring pixels over this many px within the window
+    # (0: the window's range over edge_max_jump_px alone). A near surface's disparity slopes by B / rho px a pixel (rho: its
+    # plane's distance from the camera), so the window's range flags every surface whose plane
+    # passes within ~0.12 m of the camera, rock tops beside the feet included; a step does not.
+    edge_step_px: float = 2.0
     # SGBM leaves the left min + num columns invalid (their search would leave the right image).
     # Padding both images on the left by that much lets it match them; a match whose right
     # window reaches the padding is dropped. A wide search then costs no columns.
@@ -239,6 +244,12 @@ class StereoParams:
     # and it is dropped where a near surface to its right hides its match from the right
     # camera (the full pass's left-right check cannot see a surface beyond its search)
     near_shadow: bool = True
+    # the full pass leaves its left min + num columns unmatched (without pad_left); the half
+    # pass, padded, matches them: take its values there too (half-resolution depth, checked by
+    # its own left-right, uniqueness and edge tests only)
+    near_fill_strip: bool = False
+    near_strip_min_px: float = 60.0  # ... only where its value is at least this (full-res px):
+                                     # beyond ~0.27 m half-resolution depth is often 1 cm off
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
@@ -299,10 +310,13 @@ class StereoMatcher:
         top = self.p.min_disparity + self.p.num_disparities - 8
         ok = np.isfinite(dh)
         k = np.ones((self.p.near_window_px, self.p.near_window_px), np.uint8)
-        hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
-        lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
+        hi = cv2.dilate(np.where(ok, dh, np.float32(-1.0)).astype(np.float32, copy=False), k)
+        lo = cv2.erode(np.where(ok, dh, np.float32(1e6)).astype(np.float32, copy=False), k)
+        strip = (self.p.min_disparity + self.p.num_disparities
+                 if self.p.near_fill_strip and not self.p.pad_left else 0)
         _merge_near(disp, dh, hi, lo, np.float32(top), np.float32(self.p.near_tol_px),
-                    self.p.near_range_check, self.p.near_shadow)
+                    self.p.near_range_check, self.p.near_shadow, strip,
+                    np.float32(self.p.near_strip_min_px))
         return disp
 
     def _single(self, l8: np.ndarray, r8: np.ndarray) -> np.ndarray:
@@ -335,10 +349,17 @@ class StereoMatcher:
         drift. Removing a window's width around every jump and hole removes it."""
         ok = np.isfinite(disp)
         k = np.ones((self.p.edge_window_px, self.p.edge_window_px), np.uint8)
-        hi = cv2.dilate(np.where(ok, disp, -1e6).astype(np.float32), k)
-        lo = -cv2.dilate(np.where(ok, -disp, -1e6).astype(np.float32), k)
-        rim = cv2.dilate((~ok).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        jump = hi - lo > self.p.edge_max_jump_px
+        hi = cv2.dilate(np.where(ok, disp, np.float32(-1e6)).astype(np.float32, copy=False), k)
+        lo = cv2.erode(np.where(ok, disp, np.float32(1e6)).astype(np.float32, copy=False), k)
+        # next to an invalid pixel inside the image (erosion ignores the border, as dilation)
+        rim = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8)) == 0
+        if self.p.edge_step_px > 0:
+            step = np.zeros(disp.shape, np.uint8)
+            _steps(np.ascontiguousarray(disp, dtype=np.float32), np.float32(self.p.edge_step_px),
+                   step)
+            jump = (cv2.dilate(step, k) > 0) & (hi - lo > self.p.edge_max_jump_px)
+        else:
+            jump = hi - lo > self.p.edge_max_jump_px
         if self.p.edge_near_side_only:
             with np.errstate(invalid="ignore"):
                 jump &= disp > 0.5 * (hi + lo)
@@ -354,7 +375,7 @@ class StereoMatcher:
 
 
 @nb.njit(cache=True)
-def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
+def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow, strip, strip_min):
     """The near pass's verdict on the full pass's disparities, in place (all float32, dh the
     half pass upsampled, hi / lo its largest / smallest value within the window):
 
@@ -364,7 +385,9 @@ def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
     - with shadow, a match is dropped where a near surface (half-pass value at or above top)
       to its right covers its right-image column (u - d >= the leftmost column u' - d' any
       near pixel u' > u covers, less tol): hidden from the right camera;
-    - a pixel left without a match takes a near half-pass value.
+    - a pixel left without a match takes a near half-pass value, and so does one in the
+      columns left of strip (the full pass's unsearched strip; 0: none) where its value is at
+      least strip_min.
     The tests hold the plain-numpy expressions it must reproduce bit for bit."""
     h, w = disp.shape
     for v in range(h):
@@ -392,14 +415,39 @@ def _merge_near(disp, dh, hi, lo, top, tol, range_check, shadow):
                         cover = c
         for u in range(w):
             e = dh[v, u]
-            if e == e and e >= top and disp[v, u] != disp[v, u]:
+            if e == e and (e >= top or (u < strip and e >= strip_min)) and disp[v, u] != disp[v, u]:
                 disp[v, u] = e
 
 
+@nb.njit(cache=True)
+def _steps(disp, step_px, out):
+    """out (uint8, zeros) = 1 at both pixels of every pair of horizontal or vertical
+    neighbours whose disparities (float32, NaN invalid) differ by more than step_px. The tests
+    hold the plain-numpy expression it must reproduce."""
+    h, w = disp.shape
+    for v in range(h):
+        for u in range(w):
+            d = disp[v, u]
+            if d != d:
+                continue
+            if u + 1 < w:
+                e = disp[v, u + 1]
+                if abs(d - e) > step_px:                 # False for a NaN neighbour
+                    out[v, u] = 1
+                    out[v, u + 1] = 1
+            if v + 1 < h:
+                e = disp[v + 1, u]
+                if abs(d - e) > step_px:
+                    out[v, u] = 1
+                    out[v + 1, u] = 1
+
+
 def warmup() -> None:
-    """Compile (or load from the numba cache) the near-pass kernel."""
+    """Compile (or load from the numba cache) the near-pass and edge-step kernels."""
     z = np.zeros((2, 3), np.float32)
-    _merge_near(z.copy(), z, z, z, np.float32(1.0), np.float32(1.0), True, True)
+    _merge_near(z.copy(), z, z, z, np.float32(1.0), np.float32(1.0), True, True, 0,
+                np.float32(0.0))
+    _steps(z, np.float32(1.0), np.zeros((2, 3), np.uint8))
 
 
 def as_grey(img: np.ndarray) -> np.ndarray:

@@ -83,6 +83,9 @@ STEREO_PARAMS: dict[str, Source] = {
     "texture_min_std": "perception.stereo_texture_min_std", "min_range_m": "camera.min_range_m",
     "max_range_m": "camera.max_range_m", "mode": "perception.stereo_mode",
     "edge_max_jump_px": "perception.stereo_edge_max_jump_px",
+    "edge_step_px": "perception.stereo_edge_step_px",
+    "near_fill_strip": "perception.stereo_near_strip",
+    "near_strip_min_px": "perception.stereo_near_strip_min_px",
     "pad_left": "perception.stereo_pad_left", "near_pass": "perception.stereo_near_pass",
 }
 ICP_PARAMS: dict[str, Source] = {     # the frame-to-map ICP (MapperParams.icp)
@@ -104,6 +107,7 @@ MAPPER_PARAMS: dict[str, Source] = {
     "target_normal_radius": "perception.icp_target_normal_radius",
     "f2f_frames": "perception.icp_f2f_frames",
     "f2f_max_residual_m": "perception.icp_f2f_max_residual_m",
+    "f2f_stereo": "perception.icp_f2f_stereo",
     "vo_prior_sigma_m": "perception.icp_vo_prior_sigma_m",
     "vo_prior_sigma_rad": _radians("perception.icp_vo_prior_sigma_deg"),
 }

@@ -204,6 +204,16 @@ class PerceptionConfig:
     stereo_edge_max_jump_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
                                            doc="pixels within 5 px of a larger disparity jump, or "
                                                "next to an invalid pixel, are dropped (0: kept)")
+    stereo_near_strip: bool = param(False, doc="the full pass's unmatched left strip (min + num "
+                                               "columns) takes the half-resolution pass's depth "
+                                               "where it is nearer than stereo_near_strip_min_px")
+    stereo_near_strip_min_px: float = param(60.0, unit="px", lo=0.0, hi=1000.0,
+                                            doc="... at least this disparity (full-resolution "
+                                                "px; farther, half-resolution depth is coarse)")
+    stereo_edge_step_px: float = param(2.0, unit="px", lo=0.0, hi=100.0,
+                                       doc="... where the window also holds a step between "
+                                           "neighbouring pixels over this (a near surface's "
+                                           "smooth slope is no jump; 0: the jump alone)")
     capture: str = param("auto", choices=("auto", "inline", "async"),
                          doc="camera capture: async = off the control thread (sim: a render "
                              "process; opencv: a grab thread), inline = grab in the tick; auto = "
@@ -233,6 +243,9 @@ class PerceptionConfig:
                                           doc="... only where that fit's robust cost per pair is "
                                               "that of a residual below this (a precise range "
                                               "image; stereo's fits are noisier and biased)")
+    icp_f2f_stereo: bool = param(False, doc="... also where the depth is matched from a stereo "
+                                            "pair (its fits never pass that test, so by default "
+                                            "they are not computed)")
     visual_odometry: bool = param(True, doc="where a frame has a left image, ICP starts from the "
                                             "last pose moved by the images' frame-to-frame "
                                             "motion (tracked corners, PnP) instead of the "

@@ -264,9 +264,48 @@ def test_edge_mask_drops_a_window_around_disparity_jumps_and_holes():
     assert not bad[20, 20:27].any() and not bad[20, 34:].any()
     assert bad[9:12, 9:12].sum() == 8 and not bad[10, 10]   # the rim of the hole (it is NaN anyway)
     # ground seen by the crawl camera changes by at most 0.3 px per pixel (20 .. 94 px over
-    # 240 rows): kept; 5 px windows of a slope of 0.5 px/px or more count as an edge
+    # 240 rows): kept (steeper slopes count as an edge only by the range, edge_step_px = 0)
     ground = np.tile(np.linspace(20, 38, 60, dtype=np.float32), (40, 1))
     assert not m.edge_mask(ground).any()
+
+
+def test_edge_mask_keeps_a_near_surfaces_smooth_slope_and_still_drops_a_jump_on_it():
+    # a rock top 0.06 m from the camera slopes by B / rho = 1 px a pixel: a 5 px window spans
+    # 4 px of disparity, which the window's range alone takes for a jump wherever matching
+    # noise lifts a pixel above the window's middle (about half of them)
+    rng = np.random.default_rng(0)
+    slope = (np.tile(np.linspace(60, 119, 60), (40, 1))
+             + rng.uniform(-0.2, 0.2, (40, 60))).astype(np.float32)
+    by_range = StereoMatcher(StereoParams(edge_step_px=0.0))
+    by_step = StereoMatcher(StereoParams(edge_step_px=2.0))
+    assert by_range.edge_mask(slope)[:, 3:-3].mean() > 0.4
+    assert not by_step.edge_mask(slope).any()
+    # a 10 px jump on that slope is still a jump: its near side within the window dropped
+    d = slope.copy()
+    d[:, 30:] += 10.0
+    bad = by_step.edge_mask(d)
+    assert bad[:, 30:32].all() and not bad[:, 34:].any()
+    assert not bad[:, 28:30].any()                    # the jump's far side
+    assert bad[:, :26].mean() < 0.02                  # the slope (noise beside the step's window)
+
+
+def test_step_kernel_matches_numpy():
+    from perception.stereo import _steps
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        d = rng.uniform(0, 10, (17, 23)).astype(np.float32)
+        d[rng.random(d.shape) < 0.2] = np.nan
+        with np.errstate(invalid="ignore"):
+            sx = np.abs(np.diff(d, axis=1)) > 2.5
+            sy = np.abs(np.diff(d, axis=0)) > 2.5
+        ref = np.zeros(d.shape, bool)
+        ref[:, :-1] |= sx
+        ref[:, 1:] |= sx
+        ref[:-1] |= sy
+        ref[1:] |= sy
+        out = np.zeros(d.shape, np.uint8)
+        _steps(d, np.float32(2.5), out)
+        assert np.array_equal(out.astype(bool), ref)
 
 
 def test_edge_mask_near_side_only_keeps_the_far_side_of_a_jump():
@@ -293,6 +332,21 @@ def near_rock_pair(d_rock=160.0, d_ground=40.0, cols=(190, 300), rows=(110, 240)
     right = np.where(rock_r, warp(tex_r, d_rock), warp(tex_g, d_ground))
     to8 = lambda x: np.clip(128 + 40 * x, 0, 255).astype(np.uint8)
     return to8(left), to8(right), rock_l
+
+
+def test_the_left_strip_takes_the_half_pass_depth_where_near_enough():
+    # ground at 62 px (0.26 m) to 72 px down the image; the full pass leaves u < 112 unmatched
+    left, right, d = synthetic_pair(lambda v: 62.0 + 10.0 * v / H)
+    strip = np.s_[20:-20, 82:108]                            # matchable: u - d >= 10
+    off = StereoMatcher(StereoParams()).disparity(left, right)
+    assert np.isfinite(off[strip]).mean() < 0.01
+    on = StereoMatcher(StereoParams(near_fill_strip=True)).disparity(left, right)
+    got = np.isfinite(on[strip])
+    assert got.mean() > 0.8
+    assert np.percentile(np.abs(on[strip][got] - d[strip][got]), 95) < 1.5   # half-res px
+    # farther than near_strip_min_px, none
+    far = StereoMatcher(StereoParams(near_fill_strip=True, near_strip_min_px=80.0))
+    assert np.isfinite(far.disparity(left, right)[strip]).mean() < 0.01
 
 
 def test_a_near_rock_gets_its_depth_or_none():
@@ -389,7 +443,8 @@ def test_sim_camera_through_a_calibration_is_rectified_like_a_real_one(tmp_path)
         world.close()
 
 
-def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True):
+def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True, strip=0,
+                      strip_min=0.0):
     """The near pass's verdict in plain numpy: the reference the kernel reproduces bit for bit."""
     disp = disp.copy()
     ok = np.isfinite(dh)
@@ -405,13 +460,15 @@ def _merge_near_numpy(disp, dh, hi, lo, top, tol, range_check=True, shadow=True)
             cover = np.minimum.accumulate(r_near[:, ::-1], axis=1)[:, ::-1]
             cover = np.concatenate([cover[:, 1:], np.full((disp.shape[0], 1), np.inf, np.float32)], 1)
             disp[(u - disp) >= cover - tol] = np.nan
+        near |= ok & (np.arange(disp.shape[1]) < strip) & (dh >= strip_min)
         near &= np.isnan(disp)
     disp[near] = dh[near]
     return disp
 
 
-@pytest.mark.parametrize("range_check, shadow", [(True, True), (False, True), (True, False)])
-def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow):
+@pytest.mark.parametrize("range_check, shadow, strip", [(True, True, 0), (False, True, 0),
+                                                        (True, False, 0), (True, True, 30)])
+def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow, strip):
     from perception.stereo import _merge_near
     rng = np.random.default_rng(3)
     h, w = 60, 90
@@ -424,9 +481,11 @@ def test_the_near_pass_kernel_is_the_numpy_rules_bit_for_bit(range_check, shadow
     ok = np.isfinite(dh)
     hi = cv2.dilate(np.where(ok, dh, -1.0).astype(np.float32), k)
     lo = -cv2.dilate(np.where(ok, -dh, -1e6).astype(np.float32), k)
-    ref = _merge_near_numpy(disp, dh, hi, lo, 104, 2.0, range_check, shadow)
+    disp[:, :strip] = np.nan                                # the full pass's unsearched strip
+    ref = _merge_near_numpy(disp, dh, hi, lo, 104, 2.0, range_check, shadow, strip, 48.0)
     got = disp.copy()
-    _merge_near(got, dh, hi, lo, np.float32(104), np.float32(2.0), range_check, shadow)
+    _merge_near(got, dh, hi, lo, np.float32(104), np.float32(2.0), range_check, shadow, strip,
+                np.float32(48.0))
     assert np.array_equal(got, ref, equal_nan=True)
     # every rule had cells to act on
     assert 0 < np.isnan(got[np.isfinite(disp)]).sum() and (got[~np.isfinite(disp)] > 100).sum() > 20
