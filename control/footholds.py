@@ -45,7 +45,7 @@ class FootholdWeights:
     # square within the foot radius firm: a filled or single-view cell can be centimetres off (a
     # filled rock top 45 mm too low), and the ball slides off the rock it was not aimed at. The
     # last-resort grid allows them at relaxed_penalty.
-    firm_only: bool = True
+    firm_footholds: bool = True
     firm_share: float = 0.5
     # A touch-down lands up to about 1.5 cm off its target and a loaded foot creeps about 1 cm in
     # a stance: a foothold whose neighbourhood holds rejected cells (a rim, a drop, a wall) is a
@@ -68,7 +68,7 @@ class MapSnapshot:
     version: int = 0
     # heights of the cells measured and confirmed (onboard: firm, seen from two viewpoints),
     # NaN elsewhere, or None: every known cell. The others (filled, single-view) shape clearance
-    # and features but bear a foot only as a last resort (FootholdWeights.firm_only).
+    # and features but bear a foot only as a last resort (FootholdWeights.firm_footholds).
     measured: np.ndarray | None = None
 
     def index(self, x, y):
@@ -291,7 +291,7 @@ def _basis(snap: MapSnapshot, w: FootholdWeights) -> dict:
            "weights": w, "unknown": unknown}
     meas = getattr(snap, "measured", None)
     # cells that bear no foot of the strict grid (unknown, or known but not firm); None: unknown
-    out["loose"] = (unknown | ~np.isfinite(meas)) if (w.firm_only and meas is not None) else None
+    out["loose"] = (unknown | ~np.isfinite(meas)) if (w.firm_footholds and meas is not None) else None
     if w.ignore_missing:
         out["field"] = np.where(unknown, np.nan, H)
         out["terrain"] = np.zeros_like(H) if snap.cost is None else np.nan_to_num(snap.cost, nan=0.0)

@@ -33,7 +33,7 @@ class PlannerParams:
     horizon_steps: int = 4
     search_radius_m: float = 0.04
     candidate_step_m: float = 0.005
-    margin_m: float = 0.02
+    stability_margin_m: float = 0.02
     stability_slack_m: float = 0.008     # the next support triangle's inradius beyond the margin
     kinematic_weight: float = 0.3        # cost at the search radius from the nominal foothold
     beam_width: int = 6
@@ -277,7 +277,7 @@ class FootstepPlanner:
         if next_leg != leg:
             fixed = [j for j in range(4) if j not in (leg, next_leg)]
             stable = np.concatenate([
-                _inradius_many(f[fixed[0], :2], f[fixed[1], :2], xy1) >= p.margin_m + p.stability_slack_m
+                _inradius_many(f[fixed[0], :2], f[fixed[1], :2], xy1) >= p.stability_margin_m + p.stability_slack_m
                 for f in feet_b])
             feas &= stable
         else:
@@ -362,7 +362,7 @@ class FootstepPlanner:
             side = np.array([math.dist(f[fixed[0], :2], f[fixed[1], :2]) for f in feet_b])
             stable = np.empty(n, dtype=bool)
             kern.stability_kernel(feet_b, fixed[0], fixed[1], side, xy1,
-                                  p.margin_m + p.stability_slack_m, stable)
+                                  p.stability_margin_m + p.stability_slack_m, stable)
             feas &= stable
         else:
             stable = np.ones(n, dtype=bool)

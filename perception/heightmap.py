@@ -74,8 +74,8 @@ class MapperParams:
                                prior_sigma_rad=math.radians(0.6), residual_sigma_m=0.003,
                                prior_tilt_sigma_rad=math.radians(0.1))
     icp_enabled: bool = True
-    jump_m: float = 0.05             # a larger ICP correction rejects the frame
-    jump_deg: float = 5.0
+    jump_gate_m: float = 0.05             # a larger ICP correction rejects the frame
+    jump_gate_deg: float = 5.0
     min_map_cells: int = 500         # below this the map cannot anchor ICP: fuse at the guess
     target_stride: int = 1           # map cells subsampled for the ICP target
     max_target_points: int = 40_000
@@ -745,7 +745,7 @@ class TerrainMapper:
         correction = result.transform @ correction
         st = FrameStats(clouds.seq, True, "", result, correction, target_points=n_target,
                         timings_s=tm, frame_icp=frame_icp)
-        if st.correction_m > p.jump_m or st.correction_deg > p.jump_deg:
+        if st.correction_m > p.jump_gate_m or st.correction_deg > p.jump_gate_deg:
             st.accepted = False
             st.reason = (f"jump gate ({st.correction_m * 1000:.0f} mm, "
                          f"{st.correction_deg:.1f} deg)")
@@ -786,8 +786,8 @@ class TerrainMapper:
         if not (r.converged and r.cost <= 0.5 * k2 * math.log1p(p.f2f_max_residual_m ** 2 / k2)):
             return None
         c = np.clip((np.trace(r.transform[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        if (np.linalg.norm(r.transform[:3, 3]) > p.jump_m
-                or math.degrees(math.acos(c)) > p.jump_deg):
+        if (np.linalg.norm(r.transform[:3, 3]) > p.jump_gate_m
+                or math.degrees(math.acos(c)) > p.jump_gate_deg):
             return None
         return r
 

@@ -247,7 +247,7 @@ class StereoParams:
     # the full pass leaves its left min + num columns unmatched (without pad_left); the half
     # pass, padded, matches them: take its values there too (half-resolution depth, checked by
     # its own left-right, uniqueness and edge tests only)
-    near_fill_strip: bool = False
+    near_strip: bool = False
     near_strip_min_px: float = 60.0  # ... only where its value is at least this (full-res px):
                                      # beyond ~0.27 m half-resolution depth is often 1 cm off
 
@@ -313,7 +313,7 @@ class StereoMatcher:
         hi = cv2.dilate(np.where(ok, dh, np.float32(-1.0)).astype(np.float32, copy=False), k)
         lo = cv2.erode(np.where(ok, dh, np.float32(1e6)).astype(np.float32, copy=False), k)
         strip = (self.p.min_disparity + self.p.num_disparities
-                 if self.p.near_fill_strip and not self.p.pad_left else 0)
+                 if self.p.near_strip and not self.p.pad_left else 0)
         _merge_near(disp, dh, hi, lo, np.float32(top), np.float32(self.p.near_tol_px),
                     self.p.near_range_check, self.p.near_shadow, strip,
                     np.float32(self.p.near_strip_min_px))

@@ -58,13 +58,13 @@ CRAWL_PARAMS: dict[str, Source] = {
 PLANNER_PARAMS: dict[str, Source] = {
     "stride_m": "gait.stride_m", "horizon_steps": "planner.horizon_steps",
     "search_radius_m": "planner.search_radius_m", "candidate_step_m": "planner.candidate_step_m",
-    "margin_m": "planner.stability_margin_m", "kinematic_weight": "planner.kinematic_weight",
+    "stability_margin_m": "planner.stability_margin_m", "kinematic_weight": "planner.kinematic_weight",
     "beam_width": "planner.beam_width", "body_height_m": "gait.body_height_m",
     "goal_x_m": "planner.goal_x_m", "max_roll_rad": _radians("gait.max_roll_deg"),
 }
 FOOTHOLD_WEIGHTS: dict[str, Source] = {
     "max_slope": "planner.max_slope", "max_drop_m": "planner.max_drop_m",
-    "firm_only": "planner.firm_footholds", "land_risk": "planner.land_risk",
+    "firm_footholds": "planner.firm_footholds", "land_risk": "planner.land_risk",
     # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
     # features too, not only out of the perception cost map
     "ignore_missing": lambda cfg: cfg.perception.mode == "no-fill",
@@ -84,7 +84,7 @@ STEREO_PARAMS: dict[str, Source] = {
     "max_range_m": "camera.max_range_m", "mode": "perception.stereo_mode",
     "edge_max_jump_px": "perception.stereo_edge_max_jump_px",
     "edge_step_px": "perception.stereo_edge_step_px",
-    "near_fill_strip": "perception.stereo_near_strip",
+    "near_strip": "perception.stereo_near_strip",
     "near_strip_min_px": "perception.stereo_near_strip_min_px",
     "pad_left": "perception.stereo_pad_left", "near_pass": "perception.stereo_near_pass",
 }
@@ -102,7 +102,7 @@ FUSION_PARAMS: dict[str, Source] = {
 }
 MAPPER_PARAMS: dict[str, Source] = {
     "fusion": lambda cfg: fusion_params(cfg), "icp": lambda cfg: icp_params(cfg),
-    "jump_m": "perception.jump_gate_m", "jump_deg": "perception.jump_gate_deg",
+    "jump_gate_m": "perception.jump_gate_m", "jump_gate_deg": "perception.jump_gate_deg",
     "target_max_slope": "perception.icp_target_max_slope",
     "target_normal_radius": "perception.icp_target_normal_radius",
     "f2f_frames": "perception.icp_f2f_frames",

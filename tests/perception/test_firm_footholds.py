@@ -32,7 +32,7 @@ def test_unconfirmed_cells_and_mostly_unconfirmed_squares_are_no_footholds():
                                full.cost[60:70, 40:50] + FootholdWeights().relaxed_penalty)
     assert np.isfinite(full.cost[60:70, 40:50]).all()
     # off: every known cell bears a foot as before
-    off = foothold_grid(MapSnapshot(H, CELL, ORIGIN, measured=measured), FootholdWeights(firm_only=False))
+    off = foothold_grid(MapSnapshot(H, CELL, ORIGIN, measured=measured), FootholdWeights(firm_footholds=False))
     np.testing.assert_array_equal(off.cost, full.cost)
 
 

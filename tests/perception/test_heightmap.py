@@ -167,7 +167,7 @@ def test_integrate_corrects_the_guess_and_gates_jumps():
     m.heights[:] = H
     m.weight[:] = 1e6
     m.count[:] = 3
-    mapper = TerrainMapper(m, MapperParams(jump_m=0.03))
+    mapper = TerrainMapper(m, MapperParams(jump_gate_m=0.03))
     T_true = np.eye(4)
     T_true[:3, 3] = (0.3, 0.25, 0.25)
     rng = np.random.default_rng(1)

@@ -340,12 +340,12 @@ def test_the_left_strip_takes_the_half_pass_depth_where_near_enough():
     strip = np.s_[20:-20, 82:108]                            # matchable: u - d >= 10
     off = StereoMatcher(StereoParams()).disparity(left, right)
     assert np.isfinite(off[strip]).mean() < 0.01
-    on = StereoMatcher(StereoParams(near_fill_strip=True)).disparity(left, right)
+    on = StereoMatcher(StereoParams(near_strip=True)).disparity(left, right)
     got = np.isfinite(on[strip])
     assert got.mean() > 0.8
     assert np.percentile(np.abs(on[strip][got] - d[strip][got]), 95) < 1.5   # half-res px
     # farther than near_strip_min_px, none
-    far = StereoMatcher(StereoParams(near_fill_strip=True, near_strip_min_px=80.0))
+    far = StereoMatcher(StereoParams(near_strip=True, near_strip_min_px=80.0))
     assert np.isfinite(far.disparity(left, right)[strip]).mean() < 0.01
 
 

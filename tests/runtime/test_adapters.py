@@ -103,6 +103,23 @@ def test_the_crawls_parameters_are_named_as_their_configuration_keys():
     assert (p.step_height_m, p.lift_wait_s, p.stability_margin_m) == (0.031, 0.7, 0.017)
 
 
+# a [perception] key names its part with a prefix that its component's field drops
+KEY_PREFIXES = ("icp_", "stereo_", "fusion_")
+
+
+@pytest.mark.parametrize("name, cls, table, own", COMPONENTS, ids=[c[0] for c in COMPONENTS])
+def test_a_parameter_keeps_its_configuration_keys_name(name, cls, table, own):
+    # one name per parameter from the config file to the component (a unit conversion aside)
+    renamed = {}
+    for field, src in table.items():
+        if not isinstance(src, str):
+            continue
+        key = src.split(".")[1]
+        if field != key and not any(key == pre + field for pre in KEY_PREFIXES):
+            renamed[field] = src
+    assert renamed == {}, f"{name}: fields named unlike their configuration keys: {renamed}"
+
+
 def test_the_no_fill_ablation_leaves_unknown_cells_out_of_the_foothold_features():
     assert not assembly.foothold_weights(CFG).ignore_missing
     assert assembly.foothold_weights(config.override(CFG, perception__mode="no-fill")).ignore_missing
