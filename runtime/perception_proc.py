@@ -231,10 +231,14 @@ class PerceptionWorker:
                                            daemon=True)
         self._rx_thread.start()
 
-    def _stop_receiver(self) -> None:
+    def _stop_receiver(self, join: bool) -> None:
+        # a restart only tells the old receiver to end (it does within its 0.1 s poll; what it
+        # still takes goes to its own generation's inbox, which nobody reads): the loop that
+        # restarts a hung worker must not wait for it. stop() joins it.
         if getattr(self, "_rx_thread", None) is not None:
             self._rx_stop.set()
-            self._rx_thread.join(1.0)
+            if join:
+                self._rx_thread.join(1.0)
             self._rx_thread = None
 
     def start(self) -> "PerceptionWorker":
@@ -250,7 +254,7 @@ class PerceptionWorker:
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)
-        self._stop_receiver()
+        self._stop_receiver(join=False)
 
     def restart(self, wait: bool = True, resume: bool = False) -> None:
         """Kill and start again. wait=False returns at once (a real-time loop must not stall for
@@ -278,6 +282,7 @@ class PerceptionWorker:
                 except queue.Full:
                     pass
                 self._proc.join(3)
+            self._stop_receiver(join=True)
             self._kill()
             self._proc = None
         self._frames = None
