@@ -123,9 +123,9 @@ def rock_texture(width_px: int = 2048, height_px: int = 1024, seed: int = 7) -> 
     return np.clip(128 + 40 * img, 0, 255).astype(np.uint8)
 
 
-def apply_terrain_texture(world: SimWorld, texture: np.ndarray | None = None) -> int:
-    """Give the terrain body an albedo texture (written once as an uncompressed TGA, a format
-    pybullet's loader reads without extra libraries)."""
+def load_terrain_texture(world: SimWorld, texture: np.ndarray | None = None) -> int:
+    """Load the terrain's albedo texture into the world's client (written once as an uncompressed
+    TGA, a format pybullet's loader reads without extra libraries); its texture id."""
     tex = rock_texture() if texture is None else texture
     rgb = np.repeat(tex[..., None], 3, axis=2) if tex.ndim == 2 else tex
     h, w = rgb.shape[:2]
@@ -135,12 +135,46 @@ def apply_terrain_texture(world: SimWorld, texture: np.ndarray | None = None) ->
         with os.fdopen(fd, "wb") as f:
             f.write(header)
             f.write(np.ascontiguousarray(rgb[..., ::-1], dtype=np.uint8).tobytes())
-        tex_id = pb.loadTexture(path, physicsClientId=world.client)
+        return pb.loadTexture(path, physicsClientId=world.client)
     finally:
         os.unlink(path)
+
+
+def apply_terrain_texture(world: SimWorld, texture: np.ndarray | None = None) -> int:
+    """Give the terrain body (its heightfield) the albedo texture."""
+    tex_id = load_terrain_texture(world, texture)
     pb.changeVisualShape(world.terrain_id, -1, textureUniqueId=tex_id, rgbaColor=[1, 1, 1, 1],
                          physicsClientId=world.client)
     return tex_id
+
+
+def heightfield_visual(terrain, i0: int, i1: int, j0: int, j1: int):
+    """The triangles pybullet draws for cells [i0, i1) x [j0, j1) of the terrain's heightfield
+    (sim_backend.world's), as (vertices (n, 3), flat normals (n, 3), texture uvs (n, 2)), three
+    unshared vertices a triangle, in the heightfield body's frame: the same values in the same
+    order and vertex order, so TinyRenderer rasterises and textures them exactly as it does the
+    heightfield. (Bullet's btHeightfieldTerrainShape with its winding flipped, and pybullet's
+    visual of it: heights as float32 about the middle of their range, one flat normal a triangle,
+    uvs from the float vertex over the shape's bounds.)"""
+    H = np.asarray(terrain.heights, np.float32).astype(np.float64)
+    nx, ny = H.shape
+    mid = 0.5 * (H.min() + H.max())
+    c = terrain.cell_m
+    hx, hy = 0.5 * (nx - 1) * c, 0.5 * (ny - 1) * c
+    jj, ii = np.meshgrid(np.arange(j0, j1), np.arange(i0, i1), indexing="ij")   # x fastest
+    ii, jj = ii.ravel(), jj.ravel()
+
+    def v(i, j):
+        return np.stack([(-0.5 * (nx - 1) + i) * c, (-0.5 * (ny - 1) + j) * c, H[i, j] - mid], -1)
+
+    tris = np.stack([v(ii + 1, jj), v(ii, jj + 1), v(ii, jj),
+                     v(ii + 1, jj + 1), v(ii, jj + 1), v(ii + 1, jj)], 1).reshape(-1, 3, 3)
+    n = np.cross(tris[:, 0] - tris[:, 1], tris[:, 0] - tris[:, 2])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    V = tris.reshape(-1, 3)
+    Vf = V.astype(np.float32).astype(np.float64)
+    uv = np.stack([1.0 - (Vf[:, 0] + hx) / (2 * hx), 1.0 - (Vf[:, 1] + hy) / (2 * hy)], -1)
+    return V, np.repeat(n, 3, axis=0), uv
 
 
 class TerrainTiles:
@@ -148,23 +182,50 @@ class TerrainTiles:
 
     TinyRenderer transforms and clips every triangle of every visible shape: the whole-board
     heightfield (481 x 201 cells, 190 k triangles) costs ~50 ms a frame although the camera sees
-    a fifth of it. The tiles carry the heightfield's own triangles (its vertices and diagonals,
-    measured: depth within 4 um of the heightfield's), and each frame hides (alpha 0: not drawn)
-    the tiles whose bounding box lies wholly outside one side of the view frustum, nearer than
-    the near plane or beyond the valid range (whose pixels are invalid anyway): the image is
-    exactly that of all tiles shown. The heightfield's own visual is hidden. The tiles change
-    the physics of the world they are in (measured: pybullet's stepping differs with them),
-    so they go only into a world that only renders."""
+    a fifth of it. The tiles carry the heightfield's own triangles, and each frame hides (alpha 0:
+    not drawn) the tiles whose bounding box lies wholly outside one side of the view frustum,
+    nearer than the near plane or beyond `far_m` (the ideal camera passes its valid range,
+    whose pixels are invalid anyway; the textured pair the far plane, beyond which nothing is
+    drawn): the image is exactly that of all tiles shown. The heightfield's own visual is hidden.
+    The tiles change the physics of the world they are in (measured: pybullet's stepping differs
+    with them), so they go only into a world that only renders.
 
-    def __init__(self, world: SimWorld, tile_cells: int = 16):
+    Untextured (the ideal depth camera): vertices in world coordinates (measured: depth within
+    4 um of the heightfield's). textured (a texture id of the world's client, the rendered
+    pair): heightfield_visual's exact triangles, normals and uvs in the heightfield body's frame
+    at its pose, so each tile's pixels are the heightfield's own, bit for bit (tested). Each
+    textured tile holds its own copy of the texture in TinyRenderer (2048 x 1024 RGB, 6 MB), so
+    those tiles are larger."""
+
+    def __init__(self, world: SimWorld, tile_cells: int | None = None, texture_id: int | None = None):
         t = world.terrain
         H = np.asarray(t.heights, float)
         nx, ny = H.shape
         self.client = world.client
+        self.textured = texture_id is not None
+        tile_cells = tile_cells or (64 if self.textured else 16)
+        self.color = [1, 1, 1] if self.textured else [0.62, 0.55, 0.47]
+        base = np.array(pb.getBasePositionAndOrientation(world.terrain_id, physicsClientId=self.client)[0])
         self.bodies, boxes = [], []
-        for i0 in range(0, nx - 1, tile_cells):
-            for j0 in range(0, ny - 1, tile_cells):
-                i1, j1 = min(i0 + tile_cells, nx - 1), min(j0 + tile_cells, ny - 1)
+        starts = [(i0, j0) for i0 in range(0, nx - 1, tile_cells) for j0 in range(0, ny - 1, tile_cells)]
+        if self.textured:
+            # the heightfield's order (j-major, x fastest): of two triangles that share an edge,
+            # the same one is drawn last (and takes a pixel on the edge)
+            starts.sort(key=lambda ij: (ij[1], ij[0]))
+        for i0, j0 in starts:
+            i1, j1 = min(i0 + tile_cells, nx - 1), min(j0 + tile_cells, ny - 1)
+            if self.textured:
+                V, N, uv = heightfield_visual(t, i0, i1, j0, j1)
+                vs = pb.createVisualShape(pb.GEOM_MESH, vertices=V.tolist(),
+                                          indices=list(range(len(V))), normals=N.tolist(),
+                                          uvs=uv.tolist(), rgbaColor=[1, 1, 1, 1],
+                                          physicsClientId=self.client)
+                body = pb.createMultiBody(0, -1, vs, basePosition=base.tolist(),
+                                          physicsClientId=self.client)
+                pb.changeVisualShape(body, -1, textureUniqueId=texture_id, rgbaColor=[1, 1, 1, 1],
+                                     physicsClientId=self.client)
+                V = V + base
+            else:
                 ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
                 V = np.stack([t.origin_xy[0] + ii * t.cell_m, t.origin_xy[1] + jj * t.cell_m,
                               H[ii, jj]], -1).reshape(-1, 3)
@@ -175,11 +236,12 @@ class TerrainTiles:
                 # the heightfield's diagonal (x, j + 1)-(x + 1, j), wound to face up
                 idx = np.stack([v00, v10, v01, v10, v11, v01], 1).ravel()
                 vs = pb.createVisualShape(pb.GEOM_MESH, vertices=V.tolist(), indices=idx.tolist(),
-                                          rgbaColor=[0.62, 0.55, 0.47, 1], physicsClientId=self.client)
-                self.bodies.append(pb.createMultiBody(0, -1, vs, physicsClientId=self.client))
-                lo, hi = V.min(axis=0), V.max(axis=0)
-                boxes.append([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                              for z in (lo[2], hi[2])])
+                                          rgbaColor=self.color + [1], physicsClientId=self.client)
+                body = pb.createMultiBody(0, -1, vs, physicsClientId=self.client)
+            self.bodies.append(body)
+            lo, hi = V.min(axis=0), V.max(axis=0)
+            boxes.append([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                          for z in (lo[2], hi[2])])
         self.corners = np.array(boxes)               # (tiles, 8, 3) world
         self.shown = np.ones(len(self.bodies), bool)
         pb.changeVisualShape(world.terrain_id, -1, rgbaColor=[1, 1, 1, 0], physicsClientId=self.client)
@@ -199,18 +261,19 @@ class TerrainTiles:
 
     def show(self, visible: np.ndarray) -> None:
         for k in np.flatnonzero(visible != self.shown):
-            pb.changeVisualShape(self.bodies[k], -1, rgbaColor=[0.62, 0.55, 0.47, float(visible[k])],
+            pb.changeVisualShape(self.bodies[k], -1, rgbaColor=self.color + [float(visible[k])],
                                  physicsClientId=self.client)
         self.shown = visible.copy()
 
 
 class SimStereoCamera(StereoCamera):
     """own_world: `world` exists only to render this camera (the render process's), so the
-    terrain tiles go into it; otherwise an ideal-depth camera renders from a private copy of the
-    world (terrain and robot, posed from `world` at each frame), leaving `world`'s physics
-    untouched. tiles=False renders the whole heightfield (the rendered mode always does: the
-    tiles carry no texture). ideal_left: ideal frames carry the textured left image too (the
-    depth stays ideal), for visual odometry."""
+    terrain tiles go into it; otherwise the camera renders from a private copy of the world
+    (terrain and robot, posed from `world` at each frame), leaving `world`'s physics untouched.
+    The rendered pair's tiles are textured and give the heightfield's own images, bit for bit.
+    tiles=False renders the whole heightfield of `world`. ideal_left: ideal frames carry the
+    textured left image too (the depth stays ideal), for visual odometry; it is rendered from
+    the whole textured heightfield of `world`."""
 
     def __init__(self, world: SimWorld, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
@@ -237,18 +300,20 @@ class SimStereoCamera(StereoCamera):
         self.min_range_m, self.max_range_m = min_range_m, max_range_m
         self._proj = projection_matrix(intrinsics, self.near, self.far)
         self._render_world, self._tiles = world, None
-        self._private = mode == "ideal" and tiles and not own_world
+        self._private = tiles and not own_world
         # ideal depth with the textured left image beside it (for visual odometry)
         self.ideal_left = ideal_left and mode == "ideal"
-        if mode == "rendered" or self.ideal_left:
-            apply_terrain_texture(world)
+        if mode == "rendered" and not tiles or self.ideal_left:
+            apply_terrain_texture(world)     # (ideal_left: its depth tiles come at the first frame)
         elif tiles:
             self._prepare()
 
     def _prepare(self) -> None:
         if self._private:
             self._render_world = SimWorld(self.world.terrain, limits=self.world.limits)
-        self._tiles = TerrainTiles(self._render_world)
+        rw = self._render_world
+        tex = load_terrain_texture(rw) if self.mode == "rendered" else None
+        self._tiles = TerrainTiles(rw, texture_id=tex)
 
     def _close(self) -> None:
         if self._private and self._render_world is not self.world:
@@ -314,13 +379,17 @@ class SimStereoCamera(StereoCamera):
             K = self.intrinsics
         else:
             proj = projection_matrix(K, self.near, self.far)
+        client = self.world.client
+        if self._tiles is not None and self._tiles.textured:
+            self._tiles.show(self._tiles.visible(T_world_cam, K, self.near, self.far))
+            client = self._render_world.client
         _, _, rgba, _, _ = pb.getCameraImage(K.width, K.height, self._view(T_world_cam), proj,
                                              renderer=pb.ER_TINY_RENDERER,
                                              flags=pb.ER_NO_SEGMENTATION_MASK,
                                              lightDirection=[0.4, 0.3, 1.0], shadow=0,
                                              lightAmbientCoeff=0.6, lightDiffuseCoeff=0.5,
                                              lightSpecularCoeff=0.0,
-                                             physicsClientId=self.world.client)
+                                             physicsClientId=client)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(K.height, K.width, 4)[..., :3]
         return np.ascontiguousarray(
             (0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]).astype(np.uint8))

@@ -147,6 +147,39 @@ def test_terrain_tiles_render_the_heightfields_depth_and_culling_changes_no_pixe
         tiled.close()
 
 
+def test_textured_tiles_give_the_whole_heightfields_pair_bit_for_bit(world):
+    """The rendered pair from textured tiles (the heightfield's own triangles, normals and uvs),
+    most of them hidden, is pixel for pixel the pair rendered from the whole textured
+    heightfield, the robot's leg in view included; the physics world gets no bodies."""
+    import pybullet as pb
+
+    from sim_backend.camera import SimStereoCamera, mount_transform
+    intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
+    T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
+    bodies = pb.getNumBodies(physicsClientId=world.client)
+    tiled = SimStereoCamera(world, intr, T_bc, mode="rendered").open()
+    whole = SimStereoCamera(world, intr, T_bc, mode="rendered", tiles=False).open()
+    assert pb.getNumBodies(physicsClientId=world.client) == bodies
+    try:
+        T = world.base_pose().matrix
+        for dx, dy, yaw, pitch in ((0.0, 0.0, 0.0, 0.0), (0.3, 0.1, 0.3, 0.1), (0.6, -0.1, -0.5, -0.15)):
+            Tb = T.copy()
+            c, s = math.cos(yaw), math.sin(yaw)
+            cp, sp = math.cos(pitch), math.sin(pitch)
+            Tb[:3, :3] = (np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+                          @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ T[:3, :3])
+            Tb[:2, 3] += (dx, dy)
+            a, b = tiled.frame_at(Tb), whole.frame_at(Tb)
+            shown = tiled._tiles.shown
+            assert 0 < shown.sum() < shown.size, shown.sum()
+            assert 40 < a.left.std() and np.mean(a.left == 255) < 0.5     # a textured view
+            np.testing.assert_array_equal(a.left, b.left)
+            np.testing.assert_array_equal(a.right, b.right)
+    finally:
+        tiled.close()
+        whole.close()
+
+
 def test_a_calibrated_pair_from_the_process_equals_the_in_process_one(world):
     """A sensor model (distortion, noise, gain) gives the same rectified frames, and the same
     rectified geometry on the parent's side, from the render process as inline."""
