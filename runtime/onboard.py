@@ -153,6 +153,7 @@ class OnboardPerception:
         self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall trigger)
         self.latency_s: list[float] = []
         self.camera_s: list[float] = []          # trigger → frame in the worker's slot, wall
+        self.frame_parts_s: list[tuple] = []     # per result: (camera, hand-over and queues, worker)
         self.stage_s: dict[str, list] = {}
         self.corrections: list[dict] = []
         self.odom_scale: tuple[float, float] | None = None   # learnt (stride scale, yaw rate)
@@ -276,7 +277,7 @@ class OnboardPerception:
                                right=cp(frame.right), K=frame.intrinsics.K, T_body_cam=frame.T_body_cam,
                                baseline_m=frame.baseline_m, pose_guess=guess, prior=prior)
         self._prior_sent = True
-        self._pending[seq] = (t_cap, guess, wall0)
+        self._pending[seq] = (t_cap, guess, wall0, self.camera_s[-1])
 
     def _collect(self, t_s: float) -> None:
         if self.worker.in_flight is None:
@@ -294,8 +295,11 @@ class OnboardPerception:
         if res is None:
             return
         self._kind |= 4
-        t_cap, guess, wall0 = self._pending.pop(res.seq)
-        self.latency_s.append(res.t_done_wall_s - wall0)      # trigger → cost map, wall time
+        t_cap, guess, wall0, cam_s = self._pending.pop(res.seq)
+        lat = res.t_done_wall_s - wall0                       # trigger → cost map, wall time
+        self.latency_s.append(lat)
+        work = float(res.stats.get("worker_total_s", 0.0))
+        self.frame_parts_s.append((cam_s, lat - cam_s - work, work))
         for k, v in stage_durations(res.stats).items():
             self.stage_s.setdefault(k, []).append(v)
         self.frames += 1
@@ -344,6 +348,7 @@ class OnboardPerception:
         lat = np.array(self.latency_s) if self.latency_s else np.array([np.nan])
         stages = {k: {"p50_s": float(np.median(v)), "p95_s": float(np.percentile(v, 95))}
                   for k, v in self.stage_s.items()}
+        render = list(getattr(self.capture, "render_s", []))    # the sim render process's own time
         return {"frames": self.frames, "rejected": self.rejected,
                 "reject_reasons": dict(self.reject_reasons), "worker_failures": self.failures,
                 "worker_restarts": self.worker.restarts, "worker_jit_compiled": list(self.jit_compiled),
@@ -353,6 +358,11 @@ class OnboardPerception:
                 "latency_p50_s": float(np.nanmedian(lat)), "latency_p95_s": float(np.nanpercentile(lat, 95)),
                 "camera_p50_s": float(np.median(self.camera_s)) if self.camera_s else float("nan"),
                 "camera_p95_s": float(np.percentile(self.camera_s, 95)) if self.camera_s else float("nan"),
+                "render_p50_s": float(np.median(render)) if render else float("nan"),
+                "render_p95_s": float(np.percentile(render, 95)) if render else float("nan"),
+                # where each frame's trigger → cost map time went: (camera, hand-over and queues,
+                # worker) per result, in order
+                "frame_parts_s": [list(p) for p in self.frame_parts_s],
                 "camera_errors": self.camera_errors, "frames_dropped": self.frames_dropped,
                 "capture": type(self.capture).__name__,
                 "stages": stages, "corrections": len(self.corrections),

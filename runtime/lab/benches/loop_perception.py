@@ -52,6 +52,24 @@ def _rows(text: str) -> list[tuple[str, str, int | None]]:
     return rows
 
 
+def _parts_line(row: dict) -> str:
+    """Where capture → cost map time goes: camera (trigger to the frame in the worker's slot; the
+    render process's own time beside it), hand-over and queues, the worker; p50/p95 of each, and
+    their means over the frames at or above the latency's p95."""
+    import numpy as np
+    parts = np.array(row.get("frame_parts_s") or np.zeros((0, 3)), float).reshape(-1, 3)
+    if parts.shape[0] == 0:
+        return "cap→cost by part: no frames"
+    lat = parts.sum(axis=1)
+    tail = parts[lat >= np.percentile(lat, 95)].mean(axis=0)
+    q = lambda a: f"{np.median(a) * 1e3:.0f}/{np.percentile(a, 95) * 1e3:.0f}"  # noqa: E731
+    render = (f" (its render {row['render_p50_s'] * 1e3:.0f}/{row['render_p95_s'] * 1e3:.0f})"
+              if np.isfinite(row.get("render_p50_s", np.nan)) else "")
+    return (f"cap→cost by part, p50/p95 ms: camera {q(parts[:, 0])}{render}  hand-over and queues "
+            f"{q(parts[:, 1])}  worker {q(parts[:, 2])}; frames at the p95 and above (mean ms): "
+            f"camera {tail[0] * 1e3:.0f}  hand-over {tail[1] * 1e3:.0f}  worker {tail[2] * 1e3:.0f}")
+
+
 def run(args: argparse.Namespace) -> int:
     from runtime.commands.run import run_crossing
     from runtime.assembly import library_file
@@ -98,7 +116,9 @@ def run(args: argparse.Namespace) -> int:
                 row.update(hook_p99_s=h["all"]["p99_s"], hook_max_s=h["all"]["max_s"],
                            result_hook_p50_s=h["result"]["p50_s"], result_hook_max_s=h["result"]["max_s"],
                            latency_p50_s=p["latency_p50_s"], latency_p95_s=p["latency_p95_s"],
-                           camera_p50_s=p["camera_p50_s"], frames=p["frames"], capture_kind=p["capture"],
+                           camera_p50_s=p["camera_p50_s"], camera_p95_s=p["camera_p95_s"],
+                           render_p50_s=p["render_p50_s"], render_p95_s=p["render_p95_s"],
+                           frame_parts_s=p["frame_parts_s"], frames=p["frames"], capture_kind=p["capture"],
                            hook=h, stages=p.get("stages", {}))
             row["missed_by"] = lp.get("missed_by")
             results.append(row)
@@ -140,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"    {row['frames']} frames; stages p50/p95 ms: " + "  ".join(
                     f"{k[:-2]} {v['p50_s'] * ms:.1f}/{v['p95_s'] * ms:.1f}" for k, v in st.items()),
                     flush=True)
+                print("    " + _parts_line(row), flush=True)
     print()
     print(head)
     for line in lines:
