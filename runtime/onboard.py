@@ -153,7 +153,8 @@ class OnboardPerception:
         self._pending: dict[int, tuple] = {}     # seq -> (t_capture, pose_guess, wall trigger)
         self.latency_s: list[float] = []
         self.camera_s: list[float] = []          # trigger → frame in the worker's slot, wall
-        self.frame_parts_s: list[tuple] = []     # per result: (camera, hand-over and queues, worker)
+        # per result: (camera, hand-over and queues, worker, result transport), wall
+        self.frame_parts_s: list[tuple] = []
         self.stage_s: dict[str, list] = {}
         self.corrections: list[dict] = []
         self.odom_scale: tuple[float, float] | None = None   # learnt (stride scale, yaw rate)
@@ -296,10 +297,14 @@ class OnboardPerception:
             return
         self._kind |= 4
         t_cap, guess, wall0, cam_s = self._pending.pop(res.seq)
-        lat = res.t_done_wall_s - wall0                       # trigger → cost map, wall time
+        # trigger → the cost map in the planner's hands (this tick), wall time; the worker's
+        # own end splits it into the parts before and the result's transport after
+        now = time.monotonic()
+        lat = now - wall0
         self.latency_s.append(lat)
         work = float(res.stats.get("worker_total_s", 0.0))
-        self.frame_parts_s.append((cam_s, lat - cam_s - work, work))
+        done = res.t_done_wall_s - wall0
+        self.frame_parts_s.append((cam_s, done - cam_s - work, work, now - res.t_done_wall_s))
         for k, v in stage_durations(res.stats).items():
             self.stage_s.setdefault(k, []).append(v)
         self.frames += 1
@@ -349,6 +354,7 @@ class OnboardPerception:
         stages = {k: {"p50_s": float(np.median(v)), "p95_s": float(np.percentile(v, 95))}
                   for k, v in self.stage_s.items()}
         render = list(getattr(self.capture, "render_s", []))    # the sim render process's own time
+        render_cpu = list(getattr(self.capture, "render_cpu_s", []))
         return {"frames": self.frames, "rejected": self.rejected,
                 "reject_reasons": dict(self.reject_reasons), "worker_failures": self.failures,
                 "worker_restarts": self.worker.restarts, "worker_jit_compiled": list(self.jit_compiled),
@@ -360,8 +366,10 @@ class OnboardPerception:
                 "camera_p95_s": float(np.percentile(self.camera_s, 95)) if self.camera_s else float("nan"),
                 "render_p50_s": float(np.median(render)) if render else float("nan"),
                 "render_p95_s": float(np.percentile(render, 95)) if render else float("nan"),
+                "render_cpu_p50_s": float(np.median(render_cpu)) if render_cpu else float("nan"),
+                "render_cpu_p95_s": float(np.percentile(render_cpu, 95)) if render_cpu else float("nan"),
                 # where each frame's trigger → cost map time went: (camera, hand-over and queues,
-                # worker) per result, in order
+                # worker, result transport) per result, in order
                 "frame_parts_s": [list(p) for p in self.frame_parts_s],
                 "camera_errors": self.camera_errors, "frames_dropped": self.frames_dropped,
                 "capture": type(self.capture).__name__,

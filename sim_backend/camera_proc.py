@@ -75,7 +75,7 @@ def _render_main(terrain_shm: str, terrain_meta: dict, limits, camera_kwargs: di
                 views = slot_views(shm.buf, msg[2], shape)
                 continue
             _, token, t_s, pos, quat, q = msg
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             world.reset_robot(np.asarray(q), pos, quat)
             # the same matrix the in-process camera builds from the same pose: identical images
             T = BasePose(np.asarray(pos), np.asarray(quat), np.zeros(3), np.zeros(3)).matrix
@@ -86,7 +86,7 @@ def _render_main(terrain_shm: str, terrain_meta: dict, limits, camera_kwargs: di
                 views["left"][...] = frame.left
                 views["right"][...] = frame.right
             conn_done.send((token, frame.depth_m is not None, frame.left is not None,
-                            time.perf_counter() - t0))
+                            time.perf_counter() - t0, time.process_time() - c0))
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
@@ -134,7 +134,8 @@ class SimCameraProcess(Openable):
         self.frames = 0
         self.timeouts = 0
         self.restarts = 0
-        self.render_s: list[float] = []
+        self.render_s: list[float] = []         # per frame, the render process's wall time
+        self.render_cpu_s: list[float] = []     # ... and its CPU time (what the load does not add)
 
     # -- life cycle ---------------------------------------------------------------------------
     def _spawn(self) -> None:
@@ -249,7 +250,7 @@ class SimCameraProcess(Openable):
 
     def _receive(self) -> StereoFrame | None:
         try:
-            token, has_depth, has_stereo, render_s = self._done_r.recv()
+            token, has_depth, has_stereo, render_s, render_cpu_s = self._done_r.recv()
         except (EOFError, OSError):
             self._in_flight = None
             raise CameraError("camera render process died") from None
@@ -259,6 +260,7 @@ class SimCameraProcess(Openable):
         self._in_flight = None
         self.frames += 1
         self.render_s.append(render_s)
+        self.render_cpu_s.append(render_cpu_s)
         v = self._views
         return StereoFrame(t_s=t_s, intrinsics=self.intrinsics, T_body_cam=self.T_body_cam.copy(),
                            baseline_m=self.baseline_m, depth_m=v["depth"] if has_depth else None,

@@ -54,20 +54,23 @@ def _rows(text: str) -> list[tuple[str, str, int | None]]:
 
 def _parts_line(row: dict) -> str:
     """Where capture → cost map time goes: camera (trigger to the frame in the worker's slot; the
-    render process's own time beside it), hand-over and queues, the worker; p50/p95 of each, and
-    their means over the frames at or above the latency's p95."""
+    render process's own wall and CPU time beside it), hand-over and queues, the worker (its CPU
+    time is the stages line's worker_cpu), the result's way to the tick that gives the planner
+    its map; p50/p95 of each, and their means over the frames at or above the latency's p95."""
     import numpy as np
-    parts = np.array(row.get("frame_parts_s") or np.zeros((0, 3)), float).reshape(-1, 3)
+    parts = np.array(row.get("frame_parts_s") or np.zeros((0, 4)), float).reshape(-1, 4)
     if parts.shape[0] == 0:
         return "cap→cost by part: no frames"
     lat = parts.sum(axis=1)
     tail = parts[lat >= np.percentile(lat, 95)].mean(axis=0)
     q = lambda a: f"{np.median(a) * 1e3:.0f}/{np.percentile(a, 95) * 1e3:.0f}"  # noqa: E731
-    render = (f" (its render {row['render_p50_s'] * 1e3:.0f}/{row['render_p95_s'] * 1e3:.0f})"
+    render = (f" (its render {row['render_p50_s'] * 1e3:.0f}/{row['render_p95_s'] * 1e3:.0f}, "
+              f"CPU {row['render_cpu_p50_s'] * 1e3:.0f}/{row['render_cpu_p95_s'] * 1e3:.0f})"
               if np.isfinite(row.get("render_p50_s", np.nan)) else "")
     return (f"cap→cost by part, p50/p95 ms: camera {q(parts[:, 0])}{render}  hand-over and queues "
-            f"{q(parts[:, 1])}  worker {q(parts[:, 2])}; frames at the p95 and above (mean ms): "
-            f"camera {tail[0] * 1e3:.0f}  hand-over {tail[1] * 1e3:.0f}  worker {tail[2] * 1e3:.0f}")
+            f"{q(parts[:, 1])}  worker {q(parts[:, 2])}  result to the planner {q(parts[:, 3])}; "
+            f"frames at the p95 and above (mean ms): camera {tail[0] * 1e3:.0f}  hand-over "
+            f"{tail[1] * 1e3:.0f}  worker {tail[2] * 1e3:.0f}  result {tail[3] * 1e3:.0f}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -118,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
                            latency_p50_s=p["latency_p50_s"], latency_p95_s=p["latency_p95_s"],
                            camera_p50_s=p["camera_p50_s"], camera_p95_s=p["camera_p95_s"],
                            render_p50_s=p["render_p50_s"], render_p95_s=p["render_p95_s"],
+                           render_cpu_p50_s=p["render_cpu_p50_s"], render_cpu_p95_s=p["render_cpu_p95_s"],
                            frame_parts_s=p["frame_parts_s"], frames=p["frames"], capture_kind=p["capture"],
                            hook=h, stages=p.get("stages", {}))
             row["missed_by"] = lp.get("missed_by")
