@@ -268,12 +268,14 @@ class TerrainTiles:
 
 class SimStereoCamera(StereoCamera):
     """own_world: `world` exists only to render this camera (the render process's), so the
-    terrain tiles go into it; otherwise the camera renders from a private copy of the world
-    (terrain and robot, posed from `world` at each frame), leaving `world`'s physics untouched.
-    The rendered pair's tiles are textured and give the heightfield's own images, bit for bit.
-    tiles=False renders the whole heightfield of `world`. ideal_left: ideal frames carry the
-    textured left image too (the depth stays ideal), for visual odometry; it is rendered from
-    the whole textured heightfield of `world`."""
+    terrain tiles go into it (the rendered pair's are textured: the same images as the whole
+    heightfield's, bit for bit, in about half the time, for ~0.5 GB and a few seconds at the
+    start); otherwise an ideal-depth camera renders from a private copy of the world (terrain
+    and robot, posed from `world` at each frame), leaving `world`'s physics untouched, and a
+    rendered pair from `world`'s whole heightfield (in lockstep the render's time is not
+    latency: a private copy would cost more at the start than it saves). tiles=False renders
+    the whole heightfield. ideal_left: ideal frames carry the textured left image too (the
+    depth stays ideal), for visual odometry."""
 
     def __init__(self, world: SimWorld, intrinsics: CameraIntrinsics, T_body_cam: np.ndarray,
                  baseline_m: float = 0.06, min_range_m: float = 0.08, max_range_m: float = 1.2,
@@ -300,20 +302,20 @@ class SimStereoCamera(StereoCamera):
         self.min_range_m, self.max_range_m = min_range_m, max_range_m
         self._proj = projection_matrix(intrinsics, self.near, self.far)
         self._render_world, self._tiles = world, None
-        self._private = tiles and not own_world
+        self._private = mode == "ideal" and tiles and not own_world
         # ideal depth with the textured left image beside it (for visual odometry)
         self.ideal_left = ideal_left and mode == "ideal"
-        if mode == "rendered" and not tiles or self.ideal_left:
-            apply_terrain_texture(world)     # (ideal_left: its depth tiles come at the first frame)
+        if mode == "rendered" and tiles and own_world:
+            self._tiles = TerrainTiles(world, texture_id=load_terrain_texture(world))
+        elif mode == "rendered" or self.ideal_left:
+            apply_terrain_texture(world)
         elif tiles:
             self._prepare()
 
     def _prepare(self) -> None:
         if self._private:
             self._render_world = SimWorld(self.world.terrain, limits=self.world.limits)
-        rw = self._render_world
-        tex = load_terrain_texture(rw) if self.mode == "rendered" else None
-        self._tiles = TerrainTiles(rw, texture_id=tex)
+        self._tiles = TerrainTiles(self._render_world)
 
     def _close(self) -> None:
         if self._private and self._render_world is not self.world:

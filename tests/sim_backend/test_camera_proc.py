@@ -148,19 +148,22 @@ def test_terrain_tiles_render_the_heightfields_depth_and_culling_changes_no_pixe
 
 
 def test_textured_tiles_give_the_whole_heightfields_pair_bit_for_bit(world):
-    """The rendered pair from textured tiles (the heightfield's own triangles, normals and uvs),
-    most of them hidden, is pixel for pixel the pair rendered from the whole textured
-    heightfield, the robot's leg in view included; the physics world gets no bodies."""
+    """The render process's pair, from textured tiles (the heightfield's own triangles, normals
+    and uvs) with most of them hidden, is pixel for pixel the pair the in-process camera renders
+    from the whole textured heightfield, the robot's leg in view included."""
     import pybullet as pb
 
     from sim_backend.camera import SimStereoCamera, mount_transform
+    from sim_backend.world import SimWorld
     intr = CameraIntrinsics.from_fov(W, H, math.radians(62))
     T_bc = mount_transform((0.13, 0.0, 0.03), 40.0)
-    bodies = pb.getNumBodies(physicsClientId=world.client)
-    tiled = SimStereoCamera(world, intr, T_bc, mode="rendered").open()
-    whole = SimStereoCamera(world, intr, T_bc, mode="rendered", tiles=False).open()
-    assert pb.getNumBodies(physicsClientId=world.client) == bodies
+    own = SimWorld(world.terrain, limits=world.limits)      # a world that only renders
+    pos, quat = pb.getBasePositionAndOrientation(world.robot, physicsClientId=world.client)
+    own.reset_robot(world.joint_state()[0], pos, quat)
+    tiled = SimStereoCamera(own, intr, T_bc, mode="rendered", own_world=True).open()
+    whole = SimStereoCamera(world, intr, T_bc, mode="rendered").open()
     try:
+        assert tiled._tiles is not None and tiled._tiles.textured and whole._tiles is None
         T = world.base_pose().matrix
         for dx, dy, yaw, pitch in ((0.0, 0.0, 0.0, 0.0), (0.3, 0.1, 0.3, 0.1), (0.6, -0.1, -0.5, -0.15)):
             Tb = T.copy()
@@ -178,6 +181,7 @@ def test_textured_tiles_give_the_whole_heightfields_pair_bit_for_bit(world):
     finally:
         tiled.close()
         whole.close()
+        own.close()
 
 
 def test_a_calibrated_pair_from_the_process_equals_the_in_process_one(world):
