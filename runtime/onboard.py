@@ -297,14 +297,15 @@ class OnboardPerception:
             return
         self._kind |= 4
         t_cap, guess, wall0, cam_s = self._pending.pop(res.seq)
-        # trigger → the cost map in the planner's hands (this tick), wall time; the worker's
-        # own end splits it into the parts before and the result's transport after
+        # trigger → the cost map in the planner's hands (this tick), wall time; the worker's own
+        # start and end split it into camera, hand-over (frame in the slot to the worker's
+        # start), worker, and the result's transport
         now = time.monotonic()
         lat = now - wall0
         self.latency_s.append(lat)
-        work = float(res.stats.get("worker_total_s", 0.0))
-        done = res.t_done_wall_s - wall0
-        self.frame_parts_s.append((cam_s, done - cam_s - work, work, now - res.t_done_wall_s))
+        start = float(res.stats.get("started_wall", wall0 + cam_s))
+        self.frame_parts_s.append((cam_s, start - wall0 - cam_s, res.t_done_wall_s - start,
+                                   now - res.t_done_wall_s))
         for k, v in stage_durations(res.stats).items():
             self.stage_s.setdefault(k, []).append(v)
         self.frames += 1

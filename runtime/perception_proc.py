@@ -149,7 +149,7 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
             continue
         if job is None:
             break
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, started = time.perf_counter(), time.process_time(), time.monotonic()
         frame = {k: v.copy() for k, v in frames.items()}   # free the slot's contents at once
         out = pipeline.process(job, depth=frame["depth"] if job.has_depth else None,
                                left=frame["left"] if job.has_stereo else None,
@@ -160,6 +160,7 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
         stats = dict(out.stats)
         stats["worker_total_s"] = time.perf_counter() - t0
         stats["worker_cpu_s"] = time.process_time() - c0     # what the machine's load does not add
+        stats["started_wall"] = started                     # (monotonic) the job's start here
         compiled = jit.check()
         if compiled:
             stats["jit_compiled"] = " ".join(compiled)
