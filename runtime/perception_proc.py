@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 MAP_LAYERS = ("heights", "bound", "cost", "measured")   # measured: fused heights before filling
 MAX_BACKOFF = 16    # the hang timeout grows to at most this multiple over repeated restarts
 RESULT_SLOTS = 3    # the current map, one the planner may still be reading, one being written
+NOOP = "noop"       # an inbox item the worker skips: the first put, made at the spawn (below)
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,8 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
             continue
         if job is None:
             break
+        if isinstance(job, str) and job == NOOP:
+            continue
         t0, c0, started = time.perf_counter(), time.process_time(), time.monotonic()
         frame = {k: v.copy() for k, v in frames.items()}   # free the slot's contents at once
         out = pipeline.process(job, depth=frame["depth"] if job.has_depth else None,
@@ -210,6 +213,9 @@ class PerceptionWorker:
                   self._frame_shm.name, [s.name for s in self._result_shm], self._inbox,
                   self._outbox, self._heartbeat, self._ready, self.nice, self._initial_slot, self.cpus))
         self._proc.start()
+        # a queue's first put starts its feeder thread (5-20 ms): here, not in the tick that
+        # hands the first frame over
+        self._inbox.put_nowait(NOOP)
         self.in_flight = None
         self._start_receiver()
 

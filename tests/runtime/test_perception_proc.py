@@ -49,6 +49,21 @@ def test_round_trip_through_shared_memory(worker):
     assert r.stats["points"] > 1000 and r.stats["worker_total_s"] > 0
 
 
+def test_the_first_hand_over_finds_the_inbox_thread_running_and_times_are_split(worker):
+    """The inbox's feeder thread (a queue starts it at its first put, 5-20 ms) runs from the
+    start, not from the tick that hands the first frame over; a result says when the worker
+    started its job, between the submit and the result's arrival, and its CPU time."""
+    import threading
+    feeders = [t for t in threading.enumerate() if t.name == "QueueFeederThread"]
+    assert worker._inbox._thread is not None and worker._inbox._thread in feeders
+    t_submit = time.monotonic()
+    worker.submit(flat_frame(), pose_at(0.5), 0.0)
+    r = worker.wait(10.0)
+    assert r is not None and r.seq == 1
+    assert t_submit < r.stats["started_wall"] < r.t_done_wall_s < time.monotonic()
+    assert 0 < r.stats["worker_cpu_s"] < 10 * r.stats["worker_total_s"] + 0.05
+
+
 def test_worker_runs_below_the_loop_priority(worker):
     assert os.getpriority(os.PRIO_PROCESS, worker.pid) == min(os.getpriority(os.PRIO_PROCESS, 0) + 2, 19)
 
