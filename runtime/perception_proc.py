@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 MAP_LAYERS = ("heights", "bound", "cost", "measured")   # measured: fused heights before filling
 MAX_BACKOFF = 16    # the hang timeout grows to at most this multiple over repeated restarts
 RESULT_SLOTS = 3    # the current map, one the planner may still be reading, one being written
-NOOP = "noop"       # an inbox item the worker skips: the first put, made at the spawn (below)
+NOOP = "noop"       # a queue item the other side skips: each queue's first put, made at the start
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,7 @@ def _worker_main(factory_path: str, factory_kwargs: dict, frame_spec: FrameSpec,
     from runtime.warmup import JitWatch
     jit = JitWatch("perception worker")      # a kernel compiled mid-frame is a warm-up gap
     heartbeat.value = time.monotonic()
+    outbox.put(NOOP)         # its feeder thread starts now, not after the first frame's work
     ready.set()
     while True:
         heartbeat.value = time.monotonic()
@@ -232,7 +233,8 @@ class PerceptionWorker:
                     continue
                 except (EOFError, OSError, ValueError):      # the queue closed under us
                     return
-                received.put(item)
+                if not (isinstance(item, str) and item == NOOP):
+                    received.put(item)
 
         self._received, self._rx_stop = received, stop
         self._rx_thread = threading.Thread(target=receive, name="rockstep-perception-rx",
