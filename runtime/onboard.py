@@ -155,6 +155,7 @@ class OnboardPerception:
         self.camera_s: list[float] = []          # trigger → frame in the worker's slot, wall
         # per result: (camera, hand-over and queues, worker, result transport), wall
         self.frame_parts_s: list[tuple] = []
+        self.frame_cpu_s: list[tuple] = []       # per result: (render, worker) CPU time
         self.stage_s: dict[str, list] = {}
         self.corrections: list[dict] = []
         self.odom_scale: tuple[float, float] | None = None   # learnt (stride scale, yaw rate)
@@ -278,7 +279,9 @@ class OnboardPerception:
                                right=cp(frame.right), K=frame.intrinsics.K, T_body_cam=frame.T_body_cam,
                                baseline_m=frame.baseline_m, pose_guess=guess, prior=prior)
         self._prior_sent = True
-        self._pending[seq] = (t_cap, guess, wall0, self.camera_s[-1])
+        render_cpu = getattr(self.capture, "render_cpu_s", None)       # the sim render process's
+        self._pending[seq] = (t_cap, guess, wall0, self.camera_s[-1],
+                              render_cpu[-1] if render_cpu else float("nan"))
 
     def _collect(self, t_s: float) -> None:
         if self.worker.in_flight is None:
@@ -296,7 +299,7 @@ class OnboardPerception:
         if res is None:
             return
         self._kind |= 4
-        t_cap, guess, wall0, cam_s = self._pending.pop(res.seq)
+        t_cap, guess, wall0, cam_s, cam_cpu = self._pending.pop(res.seq)
         # trigger → the cost map in the planner's hands (this tick), wall time; the worker's own
         # start and end split it into camera, hand-over (frame in the slot to the worker's
         # start), worker, and the result's transport
@@ -306,6 +309,7 @@ class OnboardPerception:
         start = float(res.stats.get("started_wall", wall0 + cam_s))
         self.frame_parts_s.append((cam_s, start - wall0 - cam_s, res.t_done_wall_s - start,
                                    now - res.t_done_wall_s))
+        self.frame_cpu_s.append((cam_cpu, float(res.stats.get("worker_cpu_s", float("nan")))))
         for k, v in stage_durations(res.stats).items():
             self.stage_s.setdefault(k, []).append(v)
         self.frames += 1
@@ -372,6 +376,7 @@ class OnboardPerception:
                 # where each frame's trigger → cost map time went: (camera, hand-over and queues,
                 # worker, result transport) per result, in order
                 "frame_parts_s": [list(p) for p in self.frame_parts_s],
+                "frame_cpu_s": [list(p) for p in self.frame_cpu_s],
                 "camera_errors": self.camera_errors, "frames_dropped": self.frames_dropped,
                 "capture": type(self.capture).__name__,
                 "stages": stages, "corrections": len(self.corrections),

@@ -67,10 +67,14 @@ def _parts_line(row: dict) -> str:
     render = (f" (its render {row['render_p50_s'] * 1e3:.0f}/{row['render_p95_s'] * 1e3:.0f}, "
               f"CPU {row['render_cpu_p50_s'] * 1e3:.0f}/{row['render_cpu_p95_s'] * 1e3:.0f})"
               if np.isfinite(row.get("render_p50_s", np.nan)) else "")
+    cpu = np.array(row.get("frame_cpu_s") or np.zeros((0, 2)), float).reshape(-1, 2).sum(axis=1)
+    cpu = cpu[np.isfinite(cpu)]
+    floor = (f"; CPU a frame (render + worker: what a quiet machine waits for) "
+             f"{q(cpu)}" if cpu.size else "")
     return (f"cap→cost by part, p50/p95 ms: camera {q(parts[:, 0])}{render}  hand-over and queues "
             f"{q(parts[:, 1])}  worker {q(parts[:, 2])}  result to the planner {q(parts[:, 3])}; "
             f"frames at the p95 and above (mean ms): camera {tail[0] * 1e3:.0f}  hand-over "
-            f"{tail[1] * 1e3:.0f}  worker {tail[2] * 1e3:.0f}  result {tail[3] * 1e3:.0f}")
+            f"{tail[1] * 1e3:.0f}  worker {tail[2] * 1e3:.0f}  result {tail[3] * 1e3:.0f}" + floor)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
                            camera_p50_s=p["camera_p50_s"], camera_p95_s=p["camera_p95_s"],
                            render_p50_s=p["render_p50_s"], render_p95_s=p["render_p95_s"],
                            render_cpu_p50_s=p["render_cpu_p50_s"], render_cpu_p95_s=p["render_cpu_p95_s"],
-                           frame_parts_s=p["frame_parts_s"], frames=p["frames"], capture_kind=p["capture"],
+                           frame_parts_s=p["frame_parts_s"], frame_cpu_s=p["frame_cpu_s"],
+                           frames=p["frames"], capture_kind=p["capture"],
                            hook=h, stages=p.get("stages", {}))
             row["missed_by"] = lp.get("missed_by")
             results.append(row)
