@@ -69,7 +69,7 @@ def _parts_line(row: dict) -> str:
               if np.isfinite(row.get("render_p50_s", np.nan)) else "")
     cpu = np.array(row.get("frame_cpu_s") or np.zeros((0, 2)), float).reshape(-1, 2).sum(axis=1)
     cpu = cpu[np.isfinite(cpu)]
-    floor = (f"; CPU a frame (render + worker: what a quiet machine waits for) "
+    floor = (f"; CPU a frame (render + worker; a loaded machine inflates it too) "
              f"{q(cpu)}" if cpu.size else "")
     return (f"cap→cost by part, p50/p95 ms: camera {q(parts[:, 0])}{render}  hand-over and queues "
             f"{q(parts[:, 1])}  worker {q(parts[:, 2])}  result to the planner {q(parts[:, 3])}; "
