@@ -269,7 +269,7 @@ class TerrainTiles:
 class SimStereoCamera(StereoCamera):
     """own_world: `world` exists only to render this camera (the render process's), so the
     terrain tiles go into it (the rendered pair's are textured: the same images as the whole
-    heightfield's, bit for bit, in about half the time, for ~0.5 GB and a few seconds at the
+    heightfield's, bit for bit, for ~0.65 of the CPU time, at ~0.5 GB and a few seconds at the
     start); otherwise an ideal-depth camera renders from a private copy of the world (terrain
     and robot, posed from `world` at each frame), leaving `world`'s physics untouched, and a
     rendered pair from `world`'s whole heightfield (in lockstep the render's time is not
