@@ -57,8 +57,12 @@ class FusionParams:
     carve_shorten_m: float = 0.01
     # a cell's variance stays above its best frame's over this (see _fuse; 0: no cap)
     var_cap_ratio: float = 4.0
-    # ... and a frame this many times more precise than the cell's best replaces it (0: never)
-    override_var_ratio: float = 16.0
+    # ... and a gated frame this many times more precise than the cell's best replaces it (0:
+    # never). Far views of a steep cell (a rock's far rim, the foot of a wall) are biased the
+    # same way from every viewpoint, so they agree and cap the cell's variance near their best
+    # one's; a view 2x more precise (about 16 % nearer) that disagrees is the better estimate,
+    # and, starting again, it is not firm until a view 8 deg apart agrees with it
+    override_var_ratio: float = 2.0
 
 
 @dataclass(frozen=True)

@@ -539,7 +539,7 @@ def test_carving_is_per_frame_an_old_frame_ray_does_not_clear_a_later_estimate()
 def test_a_nearer_view_corrects_a_cell_many_far_views_agreed_on():
     """Twenty far frames (1.5 cm sigma) agree on a height 3 cm off; the first near frame (1 mm)
     passes the gate and outweighs them, where uncapped weights would gate it out; 8 cm off, it
-    is gated but, 16 times more precise than any frame before, replaces the cell."""
+    is gated but, over twice as precise as any frame before, replaces the cell."""
     pt = lambda z: np.array([[0.0, 0.0, z]])
     for off in (0.03, 0.08):
         capped, plain = (HeightMap((1, 1), (0.0, 0.0), 0.01) for _ in range(2))
@@ -550,8 +550,11 @@ def test_a_nearer_view_corrects_a_cell_many_far_views_agreed_on():
             m.fuse(pt(0.02), 0.001 ** 2, p)
         assert capped.heights[0, 0] == pytest.approx(0.02, abs=0.001)
         assert plain.heights[0, 0] == pytest.approx(0.02 + off)
-    # a frame no more precise than the cell's best is gated, as before
+    # a frame less than twice as precise as the cell's best is gated, as before
     m = HeightMap((1, 1), (0.0, 0.0), 0.01)
     for _ in range(5):
         m.fuse(pt(0.02), 0.001 ** 2)
-    assert m.fuse(pt(0.10), 0.0005 ** 2) == (0, 1) and m.heights[0, 0] == pytest.approx(0.02)
+    assert m.fuse(pt(0.10), 0.0008 ** 2) == (0, 1) and m.heights[0, 0] == pytest.approx(0.02)
+    # ... and one twice as precise replaces it, not firm until a second viewpoint agrees
+    m.fuse(pt(0.10), 0.0007 ** 2, cam_pos_world=np.array([0.0, -0.3, 0.3]))
+    assert m.heights[0, 0] == pytest.approx(0.10) and not m.firm[0, 0]
