@@ -97,11 +97,6 @@ class DeadReckoningPipeline:
                               {"points": int(ok.sum()), "fuse_s": time.perf_counter() - t0})
 
 
-# the first frame's view begins at the nearest row of the prior's box where it measured this
-# many cells (a stray point under the body does not move it)
-PRIOR_VIEW_MIN_CELLS = 3
-
-
 class OnboardPipeline:
     """The paper's onboard perception, one frame at a time.
 
@@ -117,7 +112,7 @@ class OnboardPipeline:
                  margin_m: float = 0.06, mapper_params=None, cloud_params=None,
                  stereo_params=None, initial_map: dict | None = None, learn_odometry: bool = False,
                  visual_odometry: bool = False, fill_reach_m: float = 0.0,
-                 min_count: int = 3, prior_to_first_view: bool = True):
+                 min_count: int = 3):
         from perception.clouds import CloudParams
         from perception.heightmap import HeightMap, MapperParams, TerrainMapper
 
@@ -128,7 +123,6 @@ class OnboardPipeline:
             raise ValueError(f"fill_reach_m must be >= 0 (0: no limit), got {fill_reach_m}")
         self.fill_reach_m = float(fill_reach_m)
         self.seed = seed
-        self.prior_to_first_view = prior_to_first_view
         self.margin_cells = int(round(margin_m / map_spec.cell_m))
         self.cloud_params = cloud_params or CloudParams()
         self.stereo_params = stereo_params
@@ -185,21 +179,8 @@ class OnboardPipeline:
             fill_terrain(H, np.full(H.shape, np.inf), self.library, seed=0, **self.fill_kwargs)
 
     def _seed_prior(self, prior: dict) -> None:
-        """Ground known without the camera (the plane under the start footprint), where unknown,
-        and only short of where the camera's view begins.
-
-        The prior bridges the ground between the feet and the first frame's view. Beyond the
-        nearest row (along x, the start's forward axis) the first frame measured, the camera
-        speaks for the ground: there a cell it left unknown (the full pass's unmatched left
-        strip, a masked rock outline) may be a rock, and a level-ground guess there is firm
-        at once (a 12 cm board's first row, 30-90 mm high, was mapped flat and firm for the
-        first dozen frames)."""
+        """Ground known without the camera (the plane under the start footprint), where unknown."""
         i0, i1, j0, j1 = prior["cells"]
-        if self.prior_to_first_view:
-            seen = np.count_nonzero(self.map.count[i0:i1, j0:j1] > 0, axis=1)
-            rows = np.nonzero(seen >= PRIOR_VIEW_MIN_CELLS)[0]
-            if rows.size:
-                i1 = i0 + int(rows[0])
         a, b, c = prior["plane"]
         s = self.spec
         X, Y = np.meshgrid(s.origin_xy[0] + s.cell_m * np.arange(i0, i1),

@@ -194,26 +194,3 @@ def test_a_cell_seen_from_one_viewpoint_is_filled_not_stood_on(filled_pipeline):
     truth = _rocks(pipe.spec.shape, 3)
     # filled from its firm neighbours like a shadow: near the truth, not 8 cm up
     assert np.abs(pipe.heights[50:54, 50:54] - truth[50:54, 50:54]).max() < 0.02
-
-
-# -- the start footprint's level-ground prior -----------------------------------------------------
-def test_the_start_prior_stops_where_the_first_frames_view_begins():
-    """The first frame measured the ground from row 30 on, but not the columns 20-39 there (an
-    unmatched image strip) nor the rock 40 mm high in rows 34-39: the level-ground prior covers
-    the rows short of row 30 only, so none of the rock's cells becomes firm at 0 m."""
-    pipe = _pipeline(False)
-    m = pipe.map
-    for k in range(3):                  # three frames of the ground seen from row 30 on
-        i, j = np.meshgrid(np.arange(30, 34), np.arange(0, 20), indexing="ij")
-        pts = np.column_stack([i.ravel() * 0.005, j.ravel() * 0.005, np.zeros(i.size)])
-        m.fuse(pts, np.full(len(pts), 1e-6))
-    prior = {"cells": (0, 40, 0, 40), "plane": (0.0, 0.0, 0.0)}
-    pipe._seed_prior(prior)
-    firm = m.firm_heights()
-    assert np.isfinite(firm[:30, :]).all()              # the footprint and the gap to the view
-    assert not np.isfinite(firm[30:, 20:]).any()        # the camera's ground: not the prior's
-    assert np.isfinite(firm[30:34, :20]).all()          # what the camera measured stays
-    pipe = _pipeline(False)
-    pipe.prior_to_first_view = False
-    pipe._seed_prior(prior)                             # no frame: the whole box
-    assert np.isfinite(pipe.map.firm_heights()[:40, :40]).all()
