@@ -74,11 +74,13 @@ class OnboardMapSource:
         four feet, over their footprint plus `margin_m`, and `ahead_m` in front of the front
         feet (past where the camera's view begins). The body-mounted camera never sees under
         the body, so without this the first steps would have no map. It assumes the robot
-        starts on level ground; the worker uses it only where the map is unknown."""
+        starts on level ground; the worker uses it only where the map is unknown. The cells are
+        those whose centres lie inside that box (one row more reached past it onto a 12 cm
+        board's first row, mapped flat and firm where the first frames had not matched it)."""
         lo = (feet_world[:, :2].min(axis=0) - margin_m - spec.origin_xy) / spec.cell_m
         hi = (feet_world[:, :2].max(axis=0) + np.array([ahead_m, margin_m]) - spec.origin_xy) / spec.cell_m
-        i0, j0 = (int(v) for v in np.maximum(np.floor(lo).astype(int), 0))
-        i1, j1 = (int(v) for v in np.minimum(np.ceil(hi).astype(int) + 1, spec.shape))
+        i0, j0 = (int(v) for v in np.maximum(np.ceil(lo - 1e-9).astype(int), 0))
+        i1, j1 = (int(v) for v in np.minimum(np.floor(hi + 1e-9).astype(int) + 1, spec.shape))
         A = np.column_stack([feet_world[:, 0], feet_world[:, 1], np.ones(len(feet_world))])
         a, b, c = np.linalg.lstsq(A, feet_world[:, 2] - foot_radius_m, rcond=None)[0]
         return {"cells": (i0, i1, j0, j1), "plane": (float(a), float(b), float(c))}
