@@ -128,12 +128,6 @@ class Crawl:
         self._holding = False          # loaded on four feet, waiting for a (fresh) map
         self._best_x, self._best_step = -math.inf, 0
         self._unseated: tuple | None = None   # (leg, t): a swing that ended without ground
-        self.unsteady_replaced = 0     # reflex steps for a foot that left its hold on four feet
-        self.off_target_replaced = 0   # reflex steps for a foot that touched down on a rejected cell
-        self._off_target: int | None = None   # that leg, until the next step's shift re-places it
-        self._reflex_unsteady = False
-        self.margin_recoveries = 0
-        self.tip_reloads = 0
 
     @property
     def p(self) -> CrawlParams:
@@ -207,9 +201,8 @@ class Crawl:
         are re-anchored there. The leg unloading for its swing is left alone."""
         seq = self.seq
         unloading = seq.phase in (Phase.UNLOAD, Phase.WAIT)
-        on_four = seq.phase in (Phase.SHIFT, Phase.UNLOAD, Phase.WAIT)
         for j in self.stance.seat(stance, contact, t, seq.leg if unloading else None,
-                                  seq.reflex_leg, on_four):
+                                  seq.reflex_leg):
             self.est.touchdown(j, self._feet_meas[j])
 
     def _stand(self, state: RobotState, t: float) -> JointCommand:
@@ -275,25 +268,10 @@ class Crawl:
                 return            # held on the feet that have ground (or re-placed: _seated)
             if ready and not self._holding and planned:
                 self.load[:] = 1.0
-                if seq.reflex_leg is not None and not self._reflex_unsteady:
+                if seq.reflex_leg is not None:
                     self.load[seq.reflex_leg] = 0.0      # no ground under it to carry anything
                 self._start_step(t)           # its geometry deferred (_plan_step)
         elif ph == Phase.SHIFT:
-            if (p.reload_on_tip and self.load[seq.leg] < 1.0
-                    and (seq.reflex_leg is None or self._reflex_unsteady)):
-                # a re-shift: the leg unloaded for its swing takes its share back on first (not
-                # a foot re-placed for want of ground: it has none to carry anything)
-                self.load[seq.leg] = min(1.0, max(self.load[seq.leg], seq.elapsed(t) / p.load_s))
-            off, self._off_target = self._off_target, None
-            if off is not None and seq.reflex_leg is None and off != seq.leg:
-                self.off_target_replaced += 1
-                self._start_reflex(off, t, unsteady=True)
-                return
-            unsteady = self._unsteady_leg([j for j in range(N_LEGS) if j != seq.leg])
-            if unsteady is not None:
-                self.unsteady_replaced += 1
-                self._start_reflex(unsteady, t, unsteady=True)
-                return
             self._hold_shift(t)
             self.body.follow(t)
             if seq.update(t) == Phase.UNLOAD:
@@ -308,11 +286,6 @@ class Crawl:
             m = self.stance.measured_margin(seq.leg)
             others = [j for j in range(N_LEGS) if j != seq.leg]
             grounded = self.stance.all_grounded(others, t)
-            unsteady = self._unsteady_leg(others)
-            if unsteady is not None:
-                self.unsteady_replaced += 1
-                self._start_reflex(unsteady, t, unsteady=True)
-                return
             # the leg due to swing, still down, carries its share again while a stance foot has
             # no ground (with the body moving on into the swing, three unloaded corners tip it)
             self.load[seq.leg] = 0.0 if grounded else 1.0
@@ -323,23 +296,6 @@ class Crawl:
                     self._start_reflex(reflex, t)
                     return
             margin_ok = grounded and m >= p.lift_margin_frac * p.stability_margin_m
-            if m < p.tip_margin_m and p.reload_on_tip:
-                # the measured COM is outside the triangle the unloaded leg leaves: the body is
-                # tipping toward that corner; reload the leg and shift again now, not after the
-                # wait (a second on three feet with the COM outside them is a fall)
-                if seq.reshift(t):
-                    self.tip_reloads += 1
-                    self._reshift(t)
-                    return
-            if (not margin_ok and grounded and p.margin_recovery and seq.reflex_leg is None
-                    and seq.reshifts >= seq.max_reshifts and seq.elapsed(t) >= seq.wait_max_s):
-                # the COM cannot be placed for this swing: re-place the stance foot whose lift
-                # the measured COM allows best instead of stopping (the order then goes on)
-                j = max(others, key=self.stance.measured_margin)
-                if self.stance.measured_margin(j) >= p.lift_margin_frac * p.stability_margin_m:
-                    self.margin_recoveries += 1
-                    self._start_reflex(j, t, unsteady=True, hole=False)
-                    return
             new = seq.update(t, margin_ok=margin_ok)
             if new == Phase.SWING:
                 self._start_swing(t)
@@ -395,11 +351,8 @@ class Crawl:
 
     def _hold_shift(self, t: float) -> None:
         """A stance foot that loses its ground in a COG shift holds the shift (body planner's
-        hold_shift), except in a reflex step for an unsteady foot: that shift carries the COM
-        off the corner that is giving way."""
+        hold_shift)."""
         seq = self.seq
-        if not self.body.shift_held and seq.reflex_leg is not None and self._reflex_unsteady:
-            return
         left = self.body.hold_shift(t, self.stance.lost_support(seq.leg), seq.t_phase)
         if left is not None:
             seq.shift_s = seq.elapsed(t) + left
@@ -424,39 +377,16 @@ class Crawl:
             return None
         return self.stance.reflex_leg(others, t)
 
-    def _unsteady_leg(self, others) -> int | None:
-        """A stance leg whose hold the loaded ball is leaving (control.stance), if any and if
-        such feet are re-placed."""
-        p = self.p
-        if not (p.replace_unsteady and p.reflex) or self.seq.reflex_leg is not None:
-            return None
-        return self.stance.unsteady_leg(others)
-
-    def _start_reflex(self, leg: int, t: float, unsteady: bool = False, hole: bool = True) -> None:
+    def _start_reflex(self, leg: int, t: float) -> None:
         """Re-place a stance foot that lost its ground: the leg due to swing reloads, the map
         around the lost foothold is struck off, and the lost leg steps (planned from where the feet
-        are) before the gait order goes on. An unsteady foot (it left its hold on four feet and
-        found ground lower down) has only the disc around where it touched down struck off (the
-        rim it sat on), carries its share until its unload, and its shift is never held."""
+        are) before the gait order goes on."""
         est = self.est
-        self.stance.new_step()
         self.body.release_hold(t)              # started in a held shift: that shift is over
-        # an unsteady foot still stands on ground: it carries its share until its unload
-        self._reflex_unsteady = unsteady
         # the reflex plan's grid build strikes it off (the planner thread, not the tick)
-        td_xy = self.stance.touchdown_xy
-        if not hole:
-            log.info("COM margin not met for leg %s at t = %.2f s: re-placing %s",
-                     LEG_NAMES[self.seq.leg], t, LEG_NAMES[leg])
-        elif unsteady and np.isfinite(td_xy[leg]).all():
-            self.thread.holes.append((float(td_xy[leg, 0]), float(td_xy[leg, 1]),
-                                      self.p.unsteady_hole_m))
-            log.info("stance foot %s left its hold at t = %.2f s: reflex step",
-                     LEG_NAMES[leg], t)
-        else:
-            self.thread.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1]),
-                                      self.p.reflex_hole_m))
-            log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
+        self.thread.holes.append((float(est.feet_world[leg, 0]), float(est.feet_world[leg, 1]),
+                                  self.p.reflex_hole_m))
+        log.info("stance foot %s found no ground at t = %.2f s: reflex step", LEG_NAMES[leg], t)
         self.seq.begin_reflex(leg, t)
         # planned as if it were the leg's turn: with no stride, the hole struck off leaves a
         # hind foot little within reach behind it
@@ -496,7 +426,6 @@ class Crawl:
             self.plan_failures += 1
             self._finish(t, f"planner: {plan.reason}")
             return
-        self.stance.new_step()
         self._defer(self._plan_step, t)
 
     def _plan_step(self, t: float) -> None:
@@ -551,25 +480,10 @@ class Crawl:
 
     def _touchdown(self, leg: int, t: float) -> None:
         self.est.touchdown(leg, self._feet_meas[leg])
-        self.stance.touched_down(leg, self.est.feet_world[leg, :2])
-        if self._off_target_hold(leg):
-            self._off_target = leg
         self.load[leg] = 0.0
         if not self.p.continuous_com:
             self.body.halt(t)
         self._submit_plan()
-
-    def _off_target_hold(self, leg: int) -> bool:
-        """The foot touched down off its target onto a cell the strict foothold grid rejects (a
-        rim, a drop's edge) in an ordinary step: with replace_off_target it is re-placed from
-        where it stands before the body leans on it (a reflex step's own touch-down is kept)."""
-        p = self.p
-        if not (p.replace_off_target and p.reflex) or self.seq.reflex_leg is not None:
-            return False
-        xy = self.est.feet_world[leg, :2]
-        if math.dist(xy, self.swing.target[:2]) < p.off_target_m:
-            return False
-        return not np.isfinite(self.thread.grid.cost_at(xy[:1], xy[1:])[0])
 
     def _finish(self, t: float, reason: str) -> None:
         self.body.stand_on(self.est.feet_world, t)
@@ -735,10 +649,6 @@ class Crawl:
             "contact_wait_ticks": self.contact_wait_ticks,
             "lost_stance_feet": stance.lost_feet,
             "reflex_steps": self.seq.reflex_steps,
-            "unsteady_replaced": self.unsteady_replaced,
-            "off_target_replaced": self.off_target_replaced,
-            "margin_recoveries": self.margin_recoveries,
-            "tip_reloads": self.tip_reloads,
             "shifts_held": body.shifts_held,
             "shift_held_s": body.shift_held_s,
             "odometry_reanchors": self.est.reanchors if self.est is not None else 0,

@@ -63,31 +63,6 @@ class CrawlParams:
     reflex: bool = True
     reflex_hole_m: float = 0.05
     reflex_after_s: float = 0.1     # after the seat's full depth
-    # a stance foot that loses its ground on four feet (the shift, unload or wait) and finds it
-    # again lower down is on a hold the loaded ball is leaving (a rim, a flank): it is re-placed
-    # by a reflex step at once (the shift turns toward the triangle without it) instead of
-    # being leaned on again after a touch of ground; the disc of this radius around where it
-    # touched down is struck off for the re-plan. Off by default: on unseen 12 cm boards it
-    # crossed fewer (docs/results.md, issue 18 session 3)
-    replace_unsteady: bool = False
-    unsteady_hole_m: float = 0.02
-    # ... and so is one that lost its ground this many times since it touched down (each time
-    # the seat found ground again a little lower: the ball working its way off a rim)
-    unsteady_losses: int = 3
-    # a foot that touched down at least off_target_m from its target onto a cell the strict
-    # foothold grid rejects is re-placed by a reflex step in the next step's shift, with the disc
-    # of unsteady_hole_m around where it landed struck off (off by default: measured on the
-    # tuning seeds only)
-    replace_off_target: bool = False
-    off_target_m: float = 0.01
-    # a swing whose measured COM margin is not met after the re-shifts re-places the stance foot
-    # whose own lift the measured COM allows (a reflex step of that leg) instead of stopping
-    # (off by default, measured with the rest of that slice)
-    margin_recovery: bool = False
-    # in the wait, a measured COM margin below this (outside the three feet) reloads the leg and
-    # shifts again at once, and any re-shift reloads it (off by default, as above)
-    reload_on_tip: bool = False
-    tip_margin_m: float = 0.0
     # stepping about without getting anywhere is a stop too, with its reason
     progress_steps: int = 16
     progress_m: float = 0.01

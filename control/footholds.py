@@ -47,13 +47,6 @@ class FootholdWeights:
     # last-resort grid allows them at relaxed_penalty.
     firm_footholds: bool = True
     firm_share: float = 0.5
-    # A touch-down lands up to about 1.5 cm off its target and a loaded foot creeps about 1 cm in
-    # a stance: a foothold whose neighbourhood holds rejected cells (a rim, a drop, a wall) is a
-    # gamble on where the ball ends up. land_risk per unit share of rejected cells within
-    # land_radius_m (a square) is added to the cost; 0 switches it off.
-    land_risk: float = 0.0
-    land_radius_m: float = 0.015
-    land_depth_m: float = 0.02
 
 
 @dataclass
@@ -265,7 +258,7 @@ def foothold_grid(snap: MapSnapshot, w: FootholdWeights = FootholdWeights(),
 def _radii(w: FootholdWeights, cell_m: float) -> dict:
     r = lambda m: max(1, int(round(m / cell_m)))  # noqa: E731
     return {"edge": r(w.edge_radius_m), "foot": r(w.foot_radius_m), "rough": r(w.rough_radius_m),
-            "leg": r(w.leg_radius_m), "slide": r(w.slide_m), "land": r(w.land_radius_m)}
+            "leg": r(w.leg_radius_m), "slide": r(w.slide_m)}
 
 
 def _support_cells(w: FootholdWeights, cell_m: float) -> int:
@@ -276,8 +269,6 @@ def _support_cells(w: FootholdWeights, cell_m: float) -> int:
     reach = max(1 + r["foot"], r["edge"], r["rough"], r["leg"])
     if w.ball_slope:         # the ball's rest, then its slide
         reach = max(reach, int(math.floor(w.foot_radius_m / cell_m + 1e-9)) + r["slide"])
-    if w.land_risk:          # around a foothold: the rejected cells and where the ball slides
-        reach = max(reach, int(math.floor(w.foot_radius_m / cell_m + 1e-9)) + r["edge"]) + r["land"]
     return max(reach, 2 * r["edge"] + r["leg"]) if w.ignore_missing else reach
 
 
@@ -447,7 +438,6 @@ def _features(basis: dict, w: FootholdWeights, win: tuple) -> dict:
     near_loose = near_unknown if loose is None else near_unknown | loose | (
         _box_mean(loose.astype(float), r["foot"]) > 1.0 - w.firm_share + 1e-9)
     bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | near_loose
-    cost = _with_land_risk(cost, bad, foot, w, r)
     # Last resort when nothing passes: rims and drops up to about twice the limits, at a price.
     worse = (slope_foot > 2 * w.max_slope) | (drop > 1.7 * w.max_drop_m) | (
         rise > 1.5 * w.max_rise_m) | near_unknown
@@ -456,31 +446,6 @@ def _features(basis: dict, w: FootholdWeights, win: tuple) -> dict:
     dil = _disc_reduce(Hc, r["leg"], np.maximum)
     return {"cost": cost, "cost_relaxed": cost_relaxed, "heights": Hc, "dil": dil, "foot": foot,
             "slope": slope_foot, "rough": rough, "drop": drop, "rise": rise}
-
-
-def _with_land_risk(cost: np.ndarray, bad: np.ndarray, foot: np.ndarray, w: FootholdWeights,
-                    r: dict, fmin=np.minimum) -> np.ndarray:
-    """cost plus land_risk times the rejected cells' share in the square of land_radius_m around
-    each cell, each counted by how far below the foothold the ball can end up from there (it
-    lands there and slides up to the edge radius; in full from land_depth_m): where a foot aimed
-    at the cell may land or creep to and not hold. A rejected cell that sends the ball back
-    (a pocket's flanks, a wall) costs nothing. Unknown heights (NaN) count as no drop."""
-    if not w.land_risk:
-        return cost
-    k = r["land"]
-    low = _disc_reduce(foot, r["edge"], fmin)     # lowest rest within the edge radius
-    p_bad = np.pad(bad, k, mode="edge")
-    p_low = np.pad(low, k, mode="edge")
-    nx, ny = bad.shape
-    acc = np.zeros(bad.shape)
-    for dx in range(-k, k + 1):
-        for dy in range(-k, k + 1):
-            with np.errstate(invalid="ignore"):
-                fall = np.clip((foot - p_low[k + dx:k + dx + nx, k + dy:k + dy + ny])
-                               / w.land_depth_m, 0.0, 1.0)
-            acc += np.where(p_bad[k + dx:k + dx + nx, k + dy:k + dy + ny],
-                            np.nan_to_num(fall, nan=0.0), 0.0)
-    return cost + w.land_risk * acc / ((2 * k + 1) ** 2)
 
 
 def _features_ignoring_missing(Hn: np.ndarray, unknown: np.ndarray, terrain: np.ndarray,
@@ -511,7 +476,6 @@ def _features_ignoring_missing(Hn: np.ndarray, unknown: np.ndarray, terrain: np.
     cost = (w.terrain * terrain + w.slope * slope_foot + w.roughness * rough
             + w.edge * np.maximum(drop, 0.5 * rise))
     bad = (slope_foot > w.max_slope) | (drop > w.max_drop_m) | (rise > w.max_rise_m) | unknown
-    cost = _with_land_risk(cost, bad, feet_n, w, r, np.fmin)
     worse = (slope_foot > 2 * w.max_slope) | (drop > 1.7 * w.max_drop_m) | (
         rise > 1.5 * w.max_rise_m) | unknown
     cost_relaxed = np.where(worse, np.inf, cost + np.where(bad, w.relaxed_penalty, 0.0))

@@ -131,16 +131,6 @@ class Sequencer:
         if self.phase == Phase.SWING:
             self._enter(Phase.REACH, t_s)
 
-    def reshift(self, t_s: float) -> bool:
-        """From WAIT: shift again now (the controller found the COM outside the triangle), if
-        the step has re-shifts left; False when it has none."""
-        if self.phase != Phase.WAIT or self.reshifts >= self.max_reshifts:
-            return False
-        self.reshifts += 1
-        self.reshifts_total += 1
-        self._enter(Phase.SHIFT, t_s)
-        return True
-
     def begin_reflex(self, leg: int, t_s: float) -> None:
         """From WAIT: the leg due to swing reloads (LOAD), then `leg` steps out of the order."""
         self._last_leg = self.leg

@@ -3,7 +3,7 @@ foot that lost it, the feet to re-place by a reflex step, and the measured COM m
 
 It reads the foot contacts and the measured feet (body frame) each tick and keeps, per leg, when
 it last felt ground and when it last did not, whether it is lost (being seated) and how far its
-setpoint went down, how often it lost its ground since it touched down, and where that was.
+setpoint went down.
 """
 from __future__ import annotations
 
@@ -29,9 +29,6 @@ class StanceTracker:
         self.seat_dz = np.zeros(N_LEGS)                # how far each is lowered
         self._t_prev: float | None = None
         self.lost_feet = 0                             # times a stance foot lost its ground
-        self._unsteady = np.zeros(N_LEGS, dtype=bool)  # lost its ground on four feet, this step
-        self.touchdown_xy = np.full((N_LEGS, 2), np.nan)   # where each foot last touched down
-        self._losses = np.zeros(N_LEGS, dtype=np.int64)    # times lost since each touch-down
 
     def sense(self, contact: np.ndarray, t: float) -> None:
         """This tick's foot contacts."""
@@ -39,12 +36,11 @@ class StanceTracker:
         self._contact_t[contact] = t
 
     def seat(self, stance: np.ndarray, contact: np.ndarray, t: float, unloading_leg: int | None,
-             reflex_leg: int | None, on_four: bool) -> list[int]:
+             reflex_leg: int | None) -> list[int]:
         """A stance foot that lost the ground (slid off a rim, or the body rocked off it) no
         longer anchors the odometry, and its setpoint goes down until it feels ground again; the
         legs that found it again are returned, to be re-anchored there. The leg unloading for its
-        swing (`unloading_leg`) is left alone; `on_four`: the body is on four feet (shift, unload,
-        wait), where a loss makes the foot unsteady."""
+        swing (`unloading_leg`) is left alone."""
         p = self.p
         dt = t - self._t_prev if self._t_prev is not None else 0.0
         self._t_prev = t
@@ -67,18 +63,7 @@ class StanceTracker:
             elif t - self._contact_t[j] >= p.seat_after_s:
                 self.lost[j] = True
                 self.lost_feet += 1
-                self._losses[j] += 1
-                if on_four:
-                    self._unsteady[j] = True
         return found
-
-    def touched_down(self, leg: int, xy: np.ndarray) -> None:
-        self.touchdown_xy[leg] = xy
-        self._losses[leg] = 0
-
-    def new_step(self) -> None:
-        """A step (or a reflex step) begins: feet unsteady in the last one are forgotten."""
-        self._unsteady[:] = False
 
     # -- questions ----------------------------------------------------------------------------------
     def grounded_for(self, leg: int, t: float) -> bool:
@@ -98,18 +83,6 @@ class StanceTracker:
         p = self.p
         for j in others:
             if self.lost[j] and t - self._contact_t[j] >= p.reflex_give_up_s:
-                return j
-        return None
-
-    def unsteady_leg(self, others) -> int | None:
-        """A stance leg that lost its ground in this step's shift, unload or wait (on four feet),
-        or unsteady_losses times since it touched down, and has found it again lower down, if
-        any: the hold is one the loaded ball is leaving."""
-        p = self.p
-        for j in others:
-            # once it has ground again: a foot still without it is the seat's (and the reflex
-            # step's for no ground, when the seat gives up)
-            if (self._unsteady[j] or self._losses[j] >= p.unsteady_losses) and not self.lost[j]:
                 return j
         return None
 

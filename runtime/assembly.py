@@ -64,7 +64,7 @@ PLANNER_PARAMS: dict[str, Source] = {
 }
 FOOTHOLD_WEIGHTS: dict[str, Source] = {
     "max_slope": "planner.max_slope", "max_drop_m": "planner.max_drop_m",
-    "firm_footholds": "planner.firm_footholds", "land_risk": "planner.land_risk",
+    "firm_footholds": "planner.firm_footholds",
     # no-fill: the ablation without terrain modelling leaves unknown cells out of the foothold
     # features too, not only out of the perception cost map
     "ignore_missing": lambda cfg: cfg.perception.mode == "no-fill",

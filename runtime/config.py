@@ -308,9 +308,6 @@ class PlannerConfig:
                               doc="a foothold with a drop larger than this within 2 cm is rejected")
     firm_footholds: bool = param(True, doc="onboard: a foothold must be a firm (two-view) cell with "
                                  "half of its foot square firm; filled cells only as a last resort")
-    land_risk: float = param(0.0, lo=0.0, hi=10.0,
-                             doc="foothold cost per unit share of rejected cells within 1.5 cm that "
-                                 "let the ball fall below it (0: off)")
 
 
 @dataclass(frozen=True)

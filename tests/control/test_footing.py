@@ -1,8 +1,5 @@
 """Footing that survives the unexpected, in lockstep pybullet with a real height field: the ground
 under a stance foot gives way while the map (the oracle's, built before) still shows it."""
-import dataclasses
-import math
-
 import numpy as np
 import pybullet as pb
 
@@ -27,13 +24,12 @@ def _lowered(terrain: Terrain, mask_fn, dz_m: float) -> Terrain:
 
 
 def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: str = "wait",
-               watch=None, crawl_params: dict | None = None):
+               watch=None):
     """A short flat crossing; at the first `phase` tick after `after_steps` steps the ground under
     a stance foot is changed by make_fault(terrain, foot_xy): in a swing, under the foot with the
     longest stance ahead; on four feet, under the one the measured COM needs least. Returns the
     summary and (leg, true foot then, t, true foot at its next lift-off, the crawl's foot then,
-    the time from the fault to that lift-off). watch(t_s, crawl), if given, sees every tick;
-    crawl_params: CrawlParams fields set before the walk (the crawl's constants, no config key)."""
+    the time from the fault to that lift-off). watch(t_s, crawl), if given, sees every tick."""
     cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
                           planner__goal_x_m=goal_x_m)
     box = {}
@@ -43,8 +39,6 @@ def _fault_run(make_fault, goal_x_m: float = 0.45, after_steps: int = 4, phase: 
         box["world"] = world
 
     def hook(t_s, crawl, onboard):
-        if crawl_params and crawl.est is None:
-            crawl.p = dataclasses.replace(crawl.p, **crawl_params)
         if watch is not None:
             watch(t_s, crawl)
         if done and len(done[0]) == 3 and crawl.seq.swinging and crawl.seq.leg == done[0][0]:
@@ -111,94 +105,4 @@ def test_a_foot_sliding_off_a_rim_mid_stance_is_caught_without_a_fall():
     assert 0.0 < ctl["shift_held_s"] < 1.0          # held until it had ground, not for ever
     assert c["max_tilt_deg"] < 8.0
     assert c["min_stability_margin_m"] > 0.0        # the COM never left the support triangle
-    assert s["safety"]["mode"] == "run"
-
-
-def test_a_stance_foot_that_leaves_its_hold_standing_still_is_re_placed():
-    # CrawlParams.replace_unsteady (off by default: on unseen 12 cm boards it did not help).
-    # In the unload before a swing the ground under a stance foot drops 1 cm (a disc 3 cm
-    # across): the foot loses it with the body still, the seat finds it again lower down, and
-    # instead of trusting that hold for the lift-off the crawl re-places the foot by a reflex
-    # step, with the disc around where it had touched down struck off
-    def sink(terrain, xy):
-        return _lowered(terrain, lambda X, Y: (X - xy[0]) ** 2 + (Y - xy[1]) ** 2 <= 0.03 ** 2, 0.01)
-    holes = []
-
-    def watch(t_s, crawl):
-        if crawl.thread.holes and not holes:
-            holes.append(crawl.thread.holes[0])
-    s, (leg, p0, t_fault, *_) = _fault_run(sink, phase="unload", watch=watch,
-                                           crawl_params=dict(replace_unsteady=True))
-    c = s["crossing"]
-    ctl = c["controller"]
-    assert c["success"], c["reason"]
-    # (with the fast smooth-ground gait another foot can leave its hold in the reflex's own
-    # shift, and is re-placed in turn)
-    assert 1 <= ctl["unsteady_replaced"] <= 2
-    assert ctl["reflex_steps"] == ctl["unsteady_replaced"]
-    assert ctl["lost_stance_feet"] >= 1
-    x, y, r = holes[0]
-    assert r == 0.02 and math.hypot(x - p0[0], y - p0[1]) < 0.01   # where it had stood
-    assert c["max_tilt_deg"] < 10.0
-    assert s["safety"]["mode"] == "run"
-
-
-def test_a_wait_with_the_com_outside_the_three_feet_shifts_again_at_once():
-    # the sequencer's early re-shift (the crawl calls it when the measured COM margin of the
-    # unloaded leg's triangle is negative): only from WAIT, and only while the step has
-    # re-shifts left; after them the wait's ordinary end (stop or recovery) is left to run
-    from control.gait import Phase, Sequencer
-    seq = Sequencer(("HR", "FR", "HL", "FL"), 0.03, 0.3, 1.0, 0.5, max_reshifts=2)
-    seq._enter(Phase.LOAD, 0.0)
-    seq.begin_step(0.0, 0.2)
-    assert not seq.reshift(0.1)                       # in the shift: nothing to do
-    assert seq.update(0.2) == Phase.UNLOAD and seq.update(0.24) == Phase.WAIT
-    assert seq.reshift(0.25) and seq.phase == Phase.SHIFT and seq.t_phase == 0.25
-    seq.shift_s = 0.1
-    assert seq.update(0.36) == Phase.UNLOAD and seq.update(0.4) == Phase.WAIT
-    assert seq.reshift(0.41)
-    seq.update(0.52), seq.update(0.56)
-    assert seq.phase == Phase.WAIT and not seq.reshift(0.57)   # both re-shifts used
-    assert seq.reshifts == 2 and seq.reshifts_total == 2
-    assert seq.update(1.6, margin_ok=False) == Phase.STOP
-
-
-def test_a_touch_down_on_a_rejected_cell_is_re_placed_from_where_the_foot_landed():
-    # in the fifth step's swing the map strikes off a 1.2 cm disc around the swing's target, as
-    # if the foot were to land on a rim beside it; with replace_off_target (its distance
-    # threshold at 0 here: on flat ground the foot lands within millimetres) the foot is re-placed
-    # by a reflex step in the next step's shift, away from where it landed
-    done = []
-    landed = {}
-
-    def watch(t_s, crawl):
-        if crawl.est is None:
-            return
-        if not done and crawl.seq.steps >= 4 and crawl.phase == "swing":
-            leg, tgt = crawl.seq.leg, crawl.swing.target.copy()
-            crawl.thread.holes.append((float(tgt[0]), float(tgt[1]), 0.012))
-            crawl.thread.foothold_grid()             # the tick's grid has the disc struck off
-            done.append((leg, tgt))
-        if done and crawl.off_target_replaced and "at" not in landed:
-            landed["at"] = crawl.stance.touchdown_xy[done[0][0]].copy()
-        if "at" in landed and crawl.seq.reflex_leg is None and "after" not in landed:
-            landed["after"] = crawl.est.feet_world[done[0][0], :2].copy()
-
-    cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
-                          planner__goal_x_m=0.45)
-
-    def hook(t_s, crawl, onboard):
-        if crawl.est is None:
-            crawl.p = dataclasses.replace(crawl.p, replace_off_target=True, off_target_m=0.0)
-        watch(t_s, crawl)
-    s = run_crossing(cfg, duration_s=30.0, hook=hook)
-    c = s["crossing"]
-    ctl = c["controller"]
-    assert done, "the disc was never struck off"
-    assert c["success"], c["reason"]
-    assert ctl["off_target_replaced"] == 1
-    assert ctl["reflex_steps"] == 1
-    assert math.dist(landed["at"], done[0][1][:2]) < 0.012       # it landed in the disc
-    assert math.dist(landed["after"], landed["at"]) > 0.012      # and was put down outside it
-    assert c["max_tilt_deg"] < 10.0
     assert s["safety"]["mode"] == "run"
