@@ -74,14 +74,12 @@ class CrawlParams:
     balance_gain: float = 2.0
     max_pitch_rad: float = 0.35
     margin_buffer_m: float = 0.008   # planned COG margin beyond stability_margin_m, for tracking error
-    # ... and over the roughest (a span above very_rough_height_m: the 12 cm boards) slower swings
-    # and shifts: there the faster rough-ground swings fell and stranded the trunk more often, and
-    # with 1 m/s² shifts fewer 12 cm boards were crossed. The stride is the rough ground's: an
-    # 8 cm one moved the body 2 cm a step for about the same 0.9 s of shift and swing
+    # ... and over the roughest (a span above very_rough_height_m: the 12 cm boards) slower still:
+    # there the faster rough-ground swings fell and stranded the trunk more often
     very_rough_height_m: float = 0.065
     very_rough_swing_s: float = 0.4
     very_rough_body_accel_m_s2: float = 0.6
-    very_rough_stride_m: float = 0.12
+    very_rough_stride_m: float = 0.08   # the rough-ground stride before it was lengthened
 
     @property
     def seat_search_s(self) -> float:
