@@ -103,12 +103,24 @@ class PlanThread:
 
     @staticmethod
     def _roughness(grid: FootholdGrid, feet: np.ndarray) -> float:
-        """Height span (m) of the terrain under and one stride ahead of the feet."""
+        """Height span (m) of the terrain under and one stride ahead of the feet: of the firm
+        cells where the map marks them (onboard) and they cover a tenth of the window or more.
+        The filled and single-view cells (and the unknown ones, at their clearance height) stand
+        out by centimetres here and there, and one such cell sets a span: it would choose the
+        roughest tier's slow gait over ground whose measured span is well under its threshold."""
         c = feet[:, :2].mean(axis=0)
         xs = np.arange(c[0] - 0.15, c[0] + 0.3, 0.01)
         ys = np.arange(c[1] - 0.1, c[1] + 0.1001, 0.01)
         X, Y = np.meshgrid(xs, ys, indexing="ij")
         h = grid.height_at(X.ravel(), Y.ravel())
+        loose = None if grid.basis is None else grid.basis.get("loose")
+        if loose is not None:
+            ix, iy = grid.index(X.ravel(), Y.ravel())
+            ins = (ix >= 0) & (ix < loose.shape[0]) & (iy >= 0) & (iy < loose.shape[1])
+            firm = ins.copy()
+            firm[ins] = ~loose[ix[ins], iy[ins]]
+            if firm.sum() >= 0.1 * h.size:
+                h = h[firm]
         h = h[np.isfinite(h)]
         return float(h.max() - h.min()) if h.size else 0.0
 
