@@ -42,6 +42,7 @@ class BodyPlanner:
         self._stride, self._swing_s, self._accel, self._shift_s = (
             params.stride_m, params.swing_s, params.body_accel_m_s2, params.shift_s)
         self._run_on = False
+        self._load_s = params.load_s
         self._swing_move: BodyMove | None = None   # the coming swing's body move, from the shift's goal
         self._brake: BodyMove | None = None        # the last brake follow started
         self._step_after: np.ndarray | None = None  # the feet after the step's swing
@@ -66,10 +67,13 @@ class BodyPlanner:
         self.body_vec = np.array([*pos, pitch, self.start_yaw, roll])
         self.body_rate = np.zeros(6)
 
-    def set_gait(self, gait: tuple[float, float, float, float], run_on: bool) -> None:
-        """The step's gait (CrawlParams.gait_for) and whether its swing move may run on."""
+    def set_gait(self, gait: tuple[float, float, float, float], run_on: bool,
+                 load_s: float | None = None) -> None:
+        """The step's gait (CrawlParams.gait_for), whether its swing move may run on, and its
+        load ramps' duration (default load_s)."""
         self._stride, self._swing_s, self._accel, self._shift_s = gait
         self._run_on = run_on
+        self._load_s = self.p.load_s if load_s is None else load_s
 
     def halt(self, t: float) -> None:
         """Stop where the body is (a moment's move to its own pose)."""
@@ -335,7 +339,7 @@ class BodyPlanner:
         # It runs from the unload to the next step's start (unload, swing, load) and ends at a
         # rate toward where the next shift goes (that shift begins at it); as far toward its end
         # point, and as fast at its end, as the acceleration limit allows.
-        T = self._swing_s + 2 * p.load_s
+        T = self._swing_s + 2 * self._load_s
         u = None
         if nxt is not None:
             nxt_com = cog_target(nxt, end_com, p.stability_margin_m + p.margin_buffer_m)

@@ -111,6 +111,8 @@ class Crawl:
         self._reach_speed = params.reach_speed_m_s
         self._reach_depth = params.reach_depth_m
         self.load = np.ones(N_LEGS)           # share of the body weight each foot may carry
+        self._load_s = params.load_s          # this step's load ramps (smooth_load_s on smooth ground)
+        self._follow_load = False             # the body moves on in this step's load (follow_in_load)
         # report
         self.clamped = 0
         self.unreachable_ticks = 0
@@ -262,8 +264,10 @@ class Crawl:
         contact = bool(state.foot_contact[seq.leg])
         descending = False
         if ph == Phase.LOAD:
+            if self._follow_load and seq.reflex_leg is None:
+                self.body.follow(t)           # the swing's move runs on through the load ramp
             leg = seq.last_leg
-            s = min(1.0, seq.elapsed(t) / p.load_s)
+            s = min(1.0, seq.elapsed(t) / self._load_s)
             self.load[leg] = max(self.load[leg], s) if seq.steps > 0 else 1.0
             ready = seq.ready_for_step(t)
             # loaded on four feet and held for want of a map: as stable as a finished shift
@@ -283,7 +287,7 @@ class Crawl:
                     and (seq.reflex_leg is None or self._reflex_unsteady)):
                 # a re-shift: the leg unloaded for its swing takes its share back on first (not
                 # a foot re-placed for want of ground: it has none to carry anything)
-                self.load[seq.leg] = min(1.0, max(self.load[seq.leg], seq.elapsed(t) / p.load_s))
+                self.load[seq.leg] = min(1.0, max(self.load[seq.leg], seq.elapsed(t) / self._load_s))
             off, self._off_target = self._off_target, None
             if off is not None and seq.reflex_leg is None and off != seq.leg:
                 self.off_target_replaced += 1
@@ -300,7 +304,7 @@ class Crawl:
                 self._defer(self._begin_unload, t)
         elif ph == Phase.UNLOAD:
             self.body.follow(t)
-            s = min(1.0, seq.elapsed(t) / p.load_s)
+            s = min(1.0, seq.elapsed(t) / self._load_s)
             self.load[seq.leg] = min(self.load[seq.leg], 1.0 - s)
             seq.update(t)
         elif ph == Phase.WAIT:
@@ -509,9 +513,14 @@ class Crawl:
         # at least: the fast smooth-ground gait tipped the body over a foot lost in a hole
         rough = plan.rough_m if seq.reflex_leg is None else max(plan.rough_m, p.rough_height_m + 1e-6)
         self._balance = plan.rough_m > p.rough_height_m      # the load split's (_command)
+        self._follow_load = (p.follow_in_load and seq.reflex_leg is None
+                             and plan.rough_m <= p.very_rough_height_m)
+        self._load_s = p.smooth_load_s if rough <= p.rough_height_m else p.load_s
         self.body.set_gait(p.gait_for(rough),
-                           p.com_run_on and p.rough_height_m < plan.rough_m <= p.very_rough_height_m)
+                           p.com_run_on and p.rough_height_m < plan.rough_m <= p.very_rough_height_m,
+                           self._load_s)
         seq.swing_s = self.body.swing_s
+        seq.unload_s = self._load_s
         step = plan.steps[0]
         leg = seq.leg
         if step.leg != leg:

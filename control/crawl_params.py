@@ -48,6 +48,12 @@ class CrawlParams:
     com_run_on: bool = True
     com_run_on_rates_m_s: tuple = (0.15, 0.1)
     reach_speed_m_s: float = 0.08
+    # on smooth ground the load ramps are this long (rough ground keeps load_s: with 0.02 s there
+    # an onboard 6 cm crossing fell after its perception worker's restart)
+    smooth_load_s: float = 0.02
+    # the swing's body move (planned through the unload, the swing and the load after it) is
+    # followed in that load too, instead of the commanded body standing still at the touch-down
+    follow_in_load: bool = True
     # lift-off also waits until the three stance feet have felt ground this long without a break
     stance_contact_s: float = 0.04
     # a swing whose measured COM margin collapses below this (the body tipping toward the swing
