@@ -8,10 +8,24 @@ from runtime.commands.run import run_crossing
 def test_short_flat_crawl_in_lockstep_advances_without_falling():
     cfg = config.override(config.load(), perception__mode="oracle", sim__terrain="flat",
                           planner__goal_x_m=0.22)
-    s = run_crossing(cfg, duration_s=16.0)
+    moved = []              # per LOAD tick after a swing: the commanded body moved since the last
+
+    def hook(t_s, crawl, onboard):
+        x = float(crawl.body.body_vec[0])
+        if crawl.phase == "load" and crawl.steps > 0 and moved and moved[-1][0] == "load":
+            moved.append(("load", x != moved[-1][1], x))
+        else:
+            moved.append((crawl.phase, False, x))
+    s = run_crossing(cfg, duration_s=16.0, hook=hook)
     c = s["crossing"]
     assert c["success"], c["reason"]
     assert c["distance_m"] >= 0.20
+    # smooth ground's 0.02 s load ramps, a tick over each (the first step's is load_s)
+    steps = c["steps"]
+    assert c["controller"]["phase_time_s"]["load"] <= 0.035 + steps * 0.0225
+    # the swing's body move goes on through the load ramp after its touch-down
+    load_ticks = [m for m in moved if m[0] == "load"]
+    assert sum(m[1] for m in load_ticks) >= 0.5 * len(load_ticks) > 10
     assert c["max_tilt_deg"] < 10
     # the 2 cm margin on every single-swing tick (true pose), the stance feet balancing the
     # weight beyond the measured COM (CrawlParams.balance_gain)
