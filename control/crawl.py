@@ -111,7 +111,6 @@ class Crawl:
         self._reach_speed = params.reach_speed_m_s
         self._reach_depth = params.reach_depth_m
         self.load = np.ones(N_LEGS)           # share of the body weight each foot may carry
-        self._load_s = params.load_s          # this step's load ramps (smooth_load_s on smooth ground)
         self._follow_load = False             # the body moves on in this step's load (follow_in_load)
         # report
         self.clamped = 0
@@ -260,7 +259,7 @@ class Crawl:
             if self._follow_load and seq.reflex_leg is None:
                 self.body.follow(t)           # the swing's move runs on through the load ramp
             leg = seq.last_leg
-            s = min(1.0, seq.elapsed(t) / self._load_s)
+            s = min(1.0, seq.elapsed(t) / seq.unload_s)
             self.load[leg] = max(self.load[leg], s) if seq.steps > 0 else 1.0
             ready = seq.ready_for_step(t)
             # loaded on four feet and held for want of a map: as stable as a finished shift
@@ -282,7 +281,7 @@ class Crawl:
                 self._defer(self._begin_unload, t)
         elif ph == Phase.UNLOAD:
             self.body.follow(t)
-            s = min(1.0, seq.elapsed(t) / self._load_s)
+            s = min(1.0, seq.elapsed(t) / seq.unload_s)
             self.load[seq.leg] = min(self.load[seq.leg], 1.0 - s)
             seq.update(t)
         elif ph == Phase.WAIT:
@@ -444,12 +443,12 @@ class Crawl:
         self._balance = plan.rough_m > p.rough_height_m      # the load split's (_command)
         self._follow_load = (p.follow_in_load and seq.reflex_leg is None
                              and plan.rough_m <= p.very_rough_height_m)
-        self._load_s = p.smooth_load_s if rough <= p.rough_height_m else p.load_s
+        # this step's load ramps (the sequencer's unload_s, which times the ramps' phases too)
+        seq.unload_s = p.smooth_load_s if rough <= p.rough_height_m else p.load_s
         self.body.set_gait(p.gait_for(rough),
                            p.com_run_on and p.rough_height_m < plan.rough_m <= p.very_rough_height_m,
-                           self._load_s)
+                           seq.unload_s)
         seq.swing_s = self.body.swing_s
-        seq.unload_s = self._load_s
         step = plan.steps[0]
         leg = seq.leg
         if step.leg != leg:
